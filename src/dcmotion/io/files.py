@@ -1,0 +1,90 @@
+"""File helpers shared by every command: atomic writes and `.npy` loading with clear errors.
+
+Every output of dcmotion is written to a temporary file in the destination folder and renamed
+into place, so an interrupted run never leaves a half-written file and never damages an earlier
+output of the same name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["MotionFileError", "atomic_path", "atomic_write_bytes", "atomic_write_text",
+           "save_npy", "load_npy"]  # fmt: skip
+
+
+class MotionFileError(ValueError):
+    """A file that cannot be used: names the file, what was found and what was expected."""
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside `path`; on success it is renamed onto `path`.
+
+    On any exception the temporary file is removed and `path` is left as it was. `suffix`
+    defaults to the destination's suffix (some writers choose the format from it).
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        raise MotionFileError(f"{parent}: output folder is a file, expected a directory")
+    parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix, dir=parent
+    )
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp_path.unlink()
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write one array as `.npy`, atomically."""
+    with atomic_path(path, suffix=".npy") as tmp:
+        with open(tmp, "wb") as fh:
+            np.save(fh, np.asarray(array), allow_pickle=False)
+
+
+def load_npy(path: str | os.PathLike, *, ndim: int | None = None) -> np.ndarray:
+    """Load a numeric `.npy` file, raising `MotionFileError` that names the file on any problem.
+
+    Args:
+        path: the file.
+        ndim: if given, the number of dimensions expected.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise MotionFileError(f"{path}: no such file")
+    try:
+        array = np.load(path, allow_pickle=False)
+    except Exception as exc:  # numpy raises ValueError/EOFError/OSError/UnpicklingError
+        raise MotionFileError(
+            f"{path}: not a readable .npy array ({type(exc).__name__}: {exc}); the file may be "
+            "truncated or of another format"
+        ) from None
+    if not isinstance(array, np.ndarray) or not np.issubdtype(array.dtype, np.number):
+        raise MotionFileError(f"{path}: expected a numeric array, got dtype {array.dtype}")
+    if ndim is not None and array.ndim != ndim:
+        raise MotionFileError(f"{path}: expected a {ndim}-d array, got shape {array.shape}")
+    return array

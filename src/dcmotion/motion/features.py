@@ -1,0 +1,281 @@
+"""Joint positions <-> HumanML3D's redundant features (263-d t2m, 251-d kit).
+
+`joints_to_features` is HumanML3D's `process_file` (motion_process.py) as a pure, batched
+function; `features_to_joints` is its `recover_from_ric`. The quirks of the released data are
+kept on purpose so that features computed here match HumanML3D's (docs/representation.md lists
+them); the one that breaks recovery, the yaw-velocity sign flip at ±180° (Q5), can be turned off
+with `fix_heading_wrap=True`, which dcmotion's own dataset builders use.
+
+Shapes: joints (..., T, J, 3) in the skeleton's units (metres for t2m); features (..., T', F).
+Both functions accept numpy arrays (computed in float64, returned in the input's float dtype) or
+torch tensors (computed and returned in their dtype and device).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import torch
+
+from dcmotion.motion.kinematics import (
+    facing_direction, forward_kinematics, inverse_kinematics, root_heading, set_bone_lengths,
+)  # fmt: skip
+from dcmotion.motion.layout import feature_layout
+from dcmotion.motion.rotation import (
+    cont6d_to_quat, qbetween, qinv, qmul, qrot, quat_to_cont6d, yaw_quat,
+)  # fmt: skip
+from dcmotion.motion.skeleton import Skeleton, get_skeleton
+
+__all__ = [
+    "MotionShapeError", "HeadingWrapWarning", "canonicalize_joints", "joints_to_features",
+    "features_to_joints", "features_to_root", "heading_wrap_frames",
+]  # fmt: skip
+
+#: Heading smoothing of HumanML3D's IK, in frames (gaussian sigma).
+HEADING_SMOOTH_SIGMA = 20.0
+
+
+class MotionShapeError(ValueError):
+    """A motion array of the wrong shape, size or content."""
+
+
+class HeadingWrapWarning(UserWarning):
+    """The facing yaw crosses ±180°, where HumanML3D's yaw velocity flips sign (quirk Q5)."""
+
+
+# --- input handling ------------------------------------------------------------------------------
+def _to_tensor(x, name: str) -> tuple[torch.Tensor, object]:
+    """Return (float tensor, restore) where restore(out) converts back to the input's kind."""
+    if isinstance(x, torch.Tensor):
+        if not x.is_floating_point():
+            x = x.double()
+        return x, lambda out: out
+    arr = np.asarray(x)
+    if not np.issubdtype(arr.dtype, np.number):
+        raise MotionShapeError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+    out_dtype = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.dtype(np.float32)
+    return torch.from_numpy(arr.astype(np.float64)), lambda out: out.numpy().astype(out_dtype)
+
+
+def _check_finite(x: torch.Tensor, name: str) -> None:
+    if not torch.isfinite(x).all():
+        bad = (~torch.isfinite(x)).nonzero()[0].tolist()
+        raise MotionShapeError(f"{name}: contains NaN or Inf (first at index {tuple(bad)})")
+
+
+def _check_joints(joints: torch.Tensor, skel: Skeleton, min_frames: int) -> None:
+    if joints.ndim < 3 or joints.shape[-1] != 3 or joints.shape[-2] != skel.num_joints:
+        raise MotionShapeError(
+            f"joints: expected shape (..., T, {skel.num_joints}, 3) for skeleton {skel.name!r}, "
+            f"got {tuple(joints.shape)}"
+        )
+    if joints.shape[-3] < min_frames:
+        raise MotionShapeError(
+            f"joints: motion has {joints.shape[-3]} frames, at least {min_frames} are needed"
+        )
+    _check_finite(joints, "joints")
+
+
+def _check_features(features: torch.Tensor, skel: Skeleton) -> None:
+    dim = feature_layout(skel).dim
+    if features.ndim < 2 or features.shape[-1] != dim:
+        other = {feature_layout(s).dim: s for s in ("t2m", "kit")}.get(features.shape[-1])
+        hint = f" (that is the {other!r} size)" if other and other != skel.name else ""
+        raise MotionShapeError(
+            f"features: expected shape (..., T, {dim}) for skeleton {skel.name!r}, got "
+            f"{tuple(features.shape)}{hint}"
+        )
+    if features.shape[-2] < 1:
+        raise MotionShapeError("features: motion has 0 frames")
+    _check_finite(features, "features")
+
+
+# --- joints -> features --------------------------------------------------------------------------
+def _canonicalize(joints: torch.Tensor, skel: Skeleton) -> torch.Tensor:
+    joints = set_bone_lengths(joints, skel)
+    # floor: lowest point of the whole clip at y = 0
+    floor = joints[..., 1].amin(dim=(-1, -2), keepdim=True)
+    joints = joints - torch.stack(
+        (torch.zeros_like(floor), floor, torch.zeros_like(floor)), dim=-1
+    )
+    # frame-0 root at the origin of the XZ plane
+    origin = joints[..., :1, :1, :].clone()
+    origin[..., 1] = 0.0
+    joints = joints - origin
+    # face +Z at frame 0 (true hip order here, unlike the IK heading)
+    forward = facing_direction(joints[..., 0, :, :], skel.face_joints)
+    forward = forward / forward.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    target = torch.zeros_like(forward)
+    target[..., 2] = 1.0
+    quat = qbetween(forward, target)  # (..., 4)
+    return qrot(quat[..., None, None, :], joints)
+
+
+def canonicalize_joints(joints, skeleton: str | Skeleton = "t2m"):
+    """HumanML3D's canonical frame: target bone lengths, on the floor, at the origin, facing +Z.
+
+    Args:
+        joints: (..., T, J, 3).
+    Returns:
+        (..., T, J, 3), the global positions from which the features are computed.
+    """
+    skel = get_skeleton(skeleton)
+    x, restore = _to_tensor(joints, "joints")
+    _check_joints(x, skel, min_frames=1)
+    return restore(_canonicalize(x, skel))
+
+
+def heading_wrap_frames(features, skeleton: str | Skeleton = "t2m") -> list:
+    """Rows where the stored yaw velocity looks sign-flipped by the ±180° quirk (Q5).
+
+    Heuristic for released data: a yaw velocity whose magnitude exceeds 1 rad/frame is not a
+    human turn. Returns the indices along the time axis (flattened over the batch).
+    """
+    skel = get_skeleton(skeleton)
+    x, _ = _to_tensor(features, "features")
+    _check_features(x, skel)
+    vel = x[..., feature_layout(skel)["root_rot_velocity"]].squeeze(-1)
+    return sorted(set((vel.abs() > 1.0).nonzero()[:, -1].tolist()))
+
+
+def joints_to_features(
+    joints, skeleton: str | Skeleton = "t2m", *, fix_heading_wrap: bool = False
+):
+    """Joint positions -> HumanML3D features, as HumanML3D's `process_file` computes them.
+
+    Steps: retarget to the target bone lengths, put on the floor, move frame-0 root to the XZ
+    origin, rotate so the body faces +Z at frame 0, then per frame: foot contacts, the smoothed
+    IK root heading, swing-only 6-D local rotations, root velocities, root-relative positions
+    (ric) and local velocities.
+
+    Args:
+        joints: (..., T, J, 3) positions in the skeleton's units (metres for t2m), Y up, T >= 2.
+        skeleton: `"t2m"` (J = 22 -> F = 263) or `"kit"` (J = 21 -> F = 251).
+        fix_heading_wrap: HumanML3D takes arcsin of the y component of the frame-to-frame root
+            rotation without making its w positive, so at a frame where the heading crosses
+            ±180° the yaw velocity has the wrong sign and everything recovered after it is
+            rotated (quirk Q5). False keeps the released data's behaviour (and warns when it
+            happens); True makes the rotation's w positive first, so recovery stays exact.
+    Returns:
+        (..., T - 1, F) features; the last frame survives only through the velocities.
+    """
+    skel = get_skeleton(skeleton)
+    x, restore = _to_tensor(joints, "joints")
+    _check_joints(x, skel, min_frames=2)
+    g = _canonicalize(x, skel)  # (..., T, J, 3) global positions
+
+    # foot contacts: squared displacement below the threshold (units²)
+    feet = list(skel.foot_joints)
+    disp2 = ((g[..., 1:, feet, :] - g[..., :-1, feet, :]) ** 2).sum(-1)
+    contacts = (disp2 < skel.contact_threshold).to(g.dtype)  # (..., T-1, 4)
+
+    r_rot = root_heading(g, skel, HEADING_SMOOTH_SIGMA)  # (..., T, 4)
+    local = inverse_kinematics(g, skel, r_rot)  # (..., T, J, 4)
+    rot6d = quat_to_cont6d(local[..., 1:, :])  # (..., T, J-1, 6)
+
+    # root linear velocity in the facing frame of t+1 (Q4), keep (x, z)
+    root_disp = g[..., 1:, 0, :] - g[..., :-1, 0, :]
+    lin_vel = qrot(r_rot[..., 1:, :], root_disp)[..., [0, 2]]
+    # root angular velocity: arcsin of the y part of r_rot[t+1] r_rot[t]^-1 = half the yaw step
+    q_vel = qmul(r_rot[..., 1:, :], qinv(r_rot[..., :-1, :]))
+    wrapped = q_vel[..., 0] < 0
+    if fix_heading_wrap:
+        q_vel = torch.where(wrapped[..., None], -q_vel, q_vel)
+    elif bool(wrapped.any()):
+        frames = wrapped.nonzero()[:, -1].unique().tolist()[:5]
+        warnings.warn(
+            f"joints_to_features: the facing yaw crosses ±180° at frame(s) {frames}; like "
+            "HumanML3D, the yaw velocity there has the wrong sign and features_to_joints will "
+            "not recover the motion after it. Pass fix_heading_wrap=True to avoid this.",
+            HeadingWrapWarning,
+            stacklevel=2,
+        )
+    rot_vel = torch.asin(q_vel[..., 2].clamp(-1.0, 1.0))[..., None]
+    root_y = g[..., :-1, 0, 1:2]
+
+    # ric: root-relative in x and z (y absolute), rotated into the facing frame of t
+    rel = g.clone()
+    rel[..., 0] = rel[..., 0] - g[..., 0:1, 0]
+    rel[..., 2] = rel[..., 2] - g[..., 0:1, 2]
+    ric = qrot(r_rot[..., None, :], rel)[..., :-1, 1:, :]
+    # local velocity of all joints in the facing frame of t (Q4: t, not t+1)
+    local_vel = qrot(r_rot[..., :-1, None, :], g[..., 1:, :, :] - g[..., :-1, :, :])
+
+    lead = g.shape[:-3]
+    rows = g.shape[-3] - 1
+    feats = torch.cat(
+        (
+            rot_vel,
+            lin_vel,
+            root_y,
+            ric.reshape(*lead, rows, -1),
+            rot6d[..., :-1, :, :].reshape(*lead, rows, -1),
+            local_vel.reshape(*lead, rows, -1),
+            contacts,
+        ),
+        dim=-1,
+    )
+    assert feats.shape[-1] == feature_layout(skel).dim
+    return restore(feats)
+
+
+# --- features -> joints --------------------------------------------------------------------------
+def _recover_root(features: torch.Tensor, skel: Skeleton) -> tuple[torch.Tensor, torch.Tensor]:
+    """HumanML3D's `recover_root_rot_pos`: (root rotation (..., T, 4), root position (..., T, 3))."""
+    layout = feature_layout(skel)
+    rot_vel = features[..., layout["root_rot_velocity"]].squeeze(-1)
+    # exclusive cumulative sum: theta[0] = 0, theta[t] = sum_{k<t} rot_vel[k]
+    theta = torch.cumsum(rot_vel, dim=-1) - rot_vel
+    # r_rot = (cos θ, 0, sin θ, 0): a yaw of 2θ, world -> facing frame
+    r_rot = yaw_quat(2.0 * theta)
+    lin = features[..., layout["root_linear_velocity"]]
+    disp = torch.zeros(*features.shape[:-1], 3, dtype=features.dtype, device=features.device)
+    disp[..., 1:, 0] = lin[..., :-1, 0]
+    disp[..., 1:, 2] = lin[..., :-1, 1]
+    disp = qrot(qinv(r_rot), disp)
+    root = torch.cumsum(disp, dim=-2)
+    root[..., 1] = features[..., layout["root_height"]].squeeze(-1)
+    return r_rot, root
+
+
+def features_to_root(features, skeleton: str | Skeleton = "t2m"):
+    """Root rotation (..., T, 4) and root position (..., T, 3) from (..., T, F) features."""
+    skel = get_skeleton(skeleton)
+    x, restore = _to_tensor(features, "features")
+    _check_features(x, skel)
+    r_rot, root = _recover_root(x, skel)
+    return restore(r_rot), restore(root)
+
+
+def features_to_joints(features, skeleton: str | Skeleton = "t2m", *, method: str = "ric"):
+    """HumanML3D features -> joint positions.
+
+    Args:
+        features: (..., T, F) raw (not normalised) features; F = 263 (t2m) or 251 (kit).
+        method: `"ric"` (HumanML3D's `recover_from_ric`, the standard; exact for the released
+            `new_joints`) or `"rot"` (`recover_from_rot`: forward kinematics of the 6-D
+            rotations with the target bone lengths, so bone lengths are exact even for
+            generated features).
+    Returns:
+        (..., T, J, 3) positions in the skeleton's units.
+    """
+    skel = get_skeleton(skeleton)
+    x, restore = _to_tensor(features, "features")
+    _check_features(x, skel)
+    layout = feature_layout(skel)
+    r_rot, root = _recover_root(x, skel)
+    if method == "ric":
+        ric = x[..., layout["ric"]].reshape(*x.shape[:-1], skel.num_joints - 1, 3)
+        ric = qrot(qinv(r_rot)[..., None, :], ric)
+        ric[..., 0] = ric[..., 0] + root[..., None, 0]
+        ric[..., 2] = ric[..., 2] + root[..., None, 2]
+        joints = torch.cat((root[..., None, :], ric), dim=-2)
+    elif method == "rot":
+        rot6d = x[..., layout["rotations"]].reshape(*x.shape[:-1], skel.num_joints - 1, 6)
+        # the root's rotation enters as r_rot itself, not its inverse (humanml3d-facts B.4)
+        local = torch.cat((r_rot[..., None, :], cont6d_to_quat(rot6d)), dim=-2)
+        joints = forward_kinematics(local, root, skel, skel.target_offsets)
+    else:
+        raise ValueError(f"unknown recovery method {method!r}; expected 'ric' or 'rot'")
+    return restore(joints)
