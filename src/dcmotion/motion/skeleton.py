@@ -179,12 +179,18 @@ _KIT_RAW = np.array(
     dtype=np.float64,
 )  # fmt: skip
 
-# KIT-ML's target skeleton is clip 03950 (not available here); see docs/representation.md for
-# where these lengths (millimetre-scale units) come from and how exact they are.
+# KIT-ML's target skeleton is clip 03950, which is not available here. KIT-ML's joints come from
+# a fixed-proportion MMM skeleton (Language2Pose's preprocessing, chahuja/language2pose
+# src/skeleton/mmm.xml translations with y and z swapped, body height 1000 units), so every clip
+# has the same bone lengths; these are those lengths in KIT units. Arms, legs and feet agree with
+# the official MMM reference table; the spine and shoulder entries (joints 1, 2, 3, 5, 8) differ
+# from that table (40 / 60 / 210 / 112.2) and are the least certain. Only the leg joints'
+# lengths (17, 18: 245 + 246) enter the retargeting scale. Check with any KIT-ML new_joints file
+# (see docs/representation.md) and pass your own Skeleton if it differs.
 _KIT_LENGTHS = np.array(
     [
-        0.0, 40.0, 270.0, 150.0, 120.0, 190.0, 290.0, 240.0, 190.0, 290.0, 240.0,
-        90.0, 420.0, 420.0, 60.0, 120.0, 90.0, 420.0, 420.0, 60.0, 120.0,
+        0.0, 80.0, 120.0, 44.0, 30.0, 110.0, 188.0, 145.0, 110.0, 188.0, 145.0,
+        52.0, 245.0, 246.0, 30.2736, 56.2893, 52.0, 245.0, 246.0, 30.2736, 56.2873,
     ]
 )  # fmt: skip
 
