@@ -1,0 +1,196 @@
+"""Invariants of joints_to_features / features_to_joints on synthetic motions (t2m and kit)."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from dcmotion.motion import (
+    HeadingWrapWarning, MotionShapeError, canonicalize_joints, feature_layout, features_to_joints,
+    features_to_root, get_skeleton, joints_to_features,
+)  # fmt: skip
+from tests.conftest import synthetic_motion
+
+
+@pytest.mark.parametrize("skeleton, dim", [("t2m", 263), ("kit", 251)])
+def test_feature_sizes(skeleton, dim):
+    joints = synthetic_motion(skeleton, frames=30)
+    feats = joints_to_features(joints, skeleton)
+    assert feats.shape == (29, dim)
+    assert feature_layout(skeleton).dim == dim
+    assert features_to_joints(feats, skeleton).shape == (29, get_skeleton(skeleton).num_joints, 3)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    seed=st.integers(0, 10_000),
+    frames=st.integers(2, 90),
+    turn=st.floats(-170.0, 170.0),
+    skeleton=st.sampled_from(["t2m", "kit"]),
+)
+def test_round_trip_equals_canonical_input(seed, frames, turn, skeleton):
+    """joints -> features -> joints reproduces the canonicalised joints within 1 mm."""
+    joints = synthetic_motion(skeleton, frames=frames, seed=seed, turn_degrees=turn)
+    canonical = canonicalize_joints(joints, skeleton)
+    recovered = features_to_joints(joints_to_features(joints, skeleton), skeleton)
+    metres = get_skeleton(skeleton).unit_scale
+    assert np.abs(recovered - canonical[:-1]).max() * metres < 1e-3
+
+
+def test_rot_recovery_agrees_with_ric_recovery():
+    joints = synthetic_motion("t2m", frames=50, seed=3, turn_degrees=60)
+    feats = joints_to_features(joints)
+    ric = features_to_joints(feats, method="ric")
+    rot = features_to_joints(feats, method="rot")
+    assert np.abs(ric - rot).max() < 1e-3
+
+
+def test_canonical_frame():
+    """Retargeted bone lengths, on the floor, frame-0 root at the XZ origin, facing +Z."""
+    skel = get_skeleton("t2m")
+    joints = synthetic_motion("t2m", frames=40, seed=1) * 1.3 + np.array([2.0, 0.5, -1.0])
+    canon = canonicalize_joints(joints)
+    lengths = np.linalg.norm(canon[:, 1:] - canon[:, list(skel.parents[1:])], axis=-1)
+    assert np.abs(lengths - skel.target_bone_lengths[1:]).max() < 1e-9
+    assert canon[..., 1].min() == pytest.approx(0.0, abs=1e-12)
+    assert np.abs(canon[0, 0, [0, 2]]).max() < 1e-12
+    r_hip, l_hip, r_sdr, l_sdr = skel.face_joints
+    across = canon[0, r_hip] - canon[0, l_hip] + canon[0, r_sdr] - canon[0, l_sdr]
+    forward = np.cross([0.0, 1.0, 0.0], across)
+    forward /= np.linalg.norm(forward)
+    assert np.allclose(forward, [0, 0, 1], atol=1e-9)
+    # the body's left (+X) is where the left hip is
+    assert canon[0, skel.index("left_hip"), 0] > canon[0, skel.index("right_hip"), 0]
+
+
+def test_features_invariant_to_global_placement():
+    """Translating and turning a whole clip about +Y changes nothing in the features."""
+    joints = synthetic_motion("t2m", frames=40, seed=5)
+    yaw = np.deg2rad(123.0)
+    rot = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+    moved = joints @ rot.T + np.array([3.0, 0.7, -5.0])
+    a, b = joints_to_features(joints), joints_to_features(moved)
+    assert np.abs(a - b).max() < 1e-6
+
+
+def test_batched_equals_one_by_one():
+    clips = np.stack([synthetic_motion("t2m", frames=33, seed=s) for s in range(4)])
+    batched = joints_to_features(clips)
+    assert batched.shape == (4, 32, 263)
+    for i in range(4):
+        assert np.abs(batched[i] - joints_to_features(clips[i])).max() < 1e-12
+    rec = features_to_joints(batched)
+    for i in range(4):
+        assert np.abs(rec[i] - features_to_joints(batched[i])).max() < 1e-12
+    # arbitrary leading dimensions
+    assert features_to_joints(batched.reshape(2, 2, 32, 263)).shape == (2, 2, 32, 22, 3)
+
+
+def test_numpy_in_numpy_out_torch_in_torch_out():
+    joints = synthetic_motion("t2m", frames=20).astype(np.float32)
+    out = joints_to_features(joints)
+    assert isinstance(out, np.ndarray) and out.dtype == np.float32
+    t = torch.from_numpy(joints).double()
+    out_t = joints_to_features(t)
+    assert isinstance(out_t, torch.Tensor) and out_t.dtype == torch.float64
+    assert np.abs(out_t.numpy() - out).max() < 1e-5
+    rec = features_to_joints(torch.from_numpy(out))
+    assert isinstance(rec, torch.Tensor) and rec.dtype == torch.float32
+
+
+def test_torch_path_is_differentiable():
+    feats = torch.from_numpy(joints_to_features(synthetic_motion("t2m", frames=20))).requires_grad_()
+    features_to_joints(feats).square().sum().backward()
+    assert feats.grad is not None and torch.isfinite(feats.grad).all()
+
+
+def test_foot_contacts_known_answer():
+    """A foot that stays still is in contact; one moving 5 cm per frame is not (0.0025 > 0.002)."""
+    skel = get_skeleton("t2m")
+    joints = synthetic_motion("t2m", frames=10, amplitude=0.0, speed=0.0, turn_degrees=0.0)
+    feats = joints_to_features(joints)
+    assert (feats[:, feature_layout("t2m")["foot_contact"]] == 1).all()
+    moving = joints.copy()
+    moving += np.arange(10)[:, None, None] * np.array([0.0, 0.0, 0.05])
+    feats = joints_to_features(moving)
+    assert (feats[:, feature_layout("t2m")["foot_contact"]] == 0).all()
+    assert skel.foot_joints == (7, 10, 8, 11)
+
+
+def test_root_velocity_known_answer():
+    """Walking straight ahead at 1 m/s: forward velocity 0.05 m/frame, no yaw velocity."""
+    joints = synthetic_motion("t2m", frames=40, amplitude=0.0, speed=1.0, turn_degrees=0.0)
+    feats = joints_to_features(joints)
+    layout = feature_layout("t2m")
+    lin = feats[:, layout["root_linear_velocity"]]
+    assert np.allclose(lin[:, 0], 0.0, atol=1e-9)
+    assert np.allclose(lin[:, 1], 1.0 / 20, atol=1e-9)
+    assert np.allclose(feats[:, layout["root_rot_velocity"]], 0.0, atol=1e-9)
+    _, root = features_to_root(feats)
+    assert np.allclose(root[:, 2], np.arange(39) / 20, atol=1e-9)
+
+
+def test_yaw_velocity_is_half_the_turn_per_frame():
+    """A steady turn of 90° over the clip: the feature is half the per-frame yaw step, with
+    HumanML3D's sign (positive = the facing yaw decreases)."""
+    frames = 301
+    joints = synthetic_motion("t2m", frames=frames, amplitude=0.0, speed=0.0, turn_degrees=90.0)
+    feats = joints_to_features(joints)
+    step = np.deg2rad(90.0) / (frames - 1)
+    vel = feats[1:-1, feature_layout("t2m")["root_rot_velocity"]][:, 0]
+    # more than 80 frames (the smoothing radius) from both ends, the smoothed heading of a
+    # steady turn turns at the true rate
+    assert np.allclose(vel[100:200], -step / 2, rtol=1e-6)
+
+
+def test_heading_wrap_quirk_and_fix():
+    """Turning through 180°: HumanML3D's arcsin flips the yaw velocity sign at the crossing,
+    which breaks recovery after it; fix_heading_wrap keeps recovery exact."""
+    joints = synthetic_motion("t2m", frames=120, seed=2, turn_degrees=400.0, amplitude=0.15)
+    canonical = canonicalize_joints(joints)
+    with pytest.warns(HeadingWrapWarning):
+        quirky = joints_to_features(joints)
+    assert np.abs(features_to_joints(quirky) - canonical[:-1]).max() > 0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fixed = joints_to_features(joints, fix_heading_wrap=True)
+    assert np.abs(features_to_joints(fixed) - canonical[:-1]).max() < 1e-3
+    # before the first crossing the two agree exactly
+    first = int(np.argmax(np.abs(quirky[:, 0] - fixed[:, 0]) > 1e-9))
+    assert first > 0
+    assert np.abs(quirky[:first] - fixed[:first]).max() < 1e-12
+
+
+@pytest.mark.parametrize(
+    "shape, message",
+    [((10, 21, 3), "22, 3"), ((10, 22), "(..., T, 22, 3)"), ((1, 22, 3), "at least 2")],
+)
+def test_bad_joint_shapes(shape, message):
+    with pytest.raises(MotionShapeError, match=message.replace("(", r"\(").replace(")", r"\)")
+                       .replace(".", r"\.")):  # fmt: skip
+        joints_to_features(np.zeros(shape))
+
+
+def test_bad_features():
+    with pytest.raises(MotionShapeError, match="263.*251.*kit"):
+        features_to_joints(np.zeros((10, 251)))
+    with pytest.raises(MotionShapeError, match="263"):
+        features_to_joints(np.zeros((10, 100)))
+    bad = np.zeros((10, 263))
+    bad[3, 7] = np.nan
+    with pytest.raises(MotionShapeError, match="NaN or Inf"):
+        features_to_joints(bad)
+    joints = synthetic_motion("t2m", frames=5)
+    joints[2, 4, 1] = np.inf
+    with pytest.raises(MotionShapeError, match="NaN or Inf"):
+        joints_to_features(joints)
+    with pytest.raises(ValueError, match="unknown recovery method"):
+        features_to_joints(np.zeros((10, 263)), method="fk")
+
+
+def test_unknown_skeleton():
+    with pytest.raises(ValueError, match="unknown skeleton 'smpl'.*kit.*t2m"):
+        joints_to_features(np.zeros((5, 22, 3)), skeleton="smpl")
