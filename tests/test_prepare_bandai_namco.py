@@ -1,0 +1,92 @@
+"""The whole Bandai-Namco copy converted with the shipped map (slow: about 1.5 min on 2 cores).
+
+Checks the issue's real-data promises on every clip: converted or reported, feet on the floor,
+first frame at the origin facing +Z, target bone lengths, and recovery equal to the retargeted
+source within 1 mm.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from dcmotion.data import HumanML3DFolder, Text2MotionDataset
+from dcmotion.io.retarget import bvh_to_t2m_joints
+from dcmotion.motion import T2M, canonicalize_joints
+from dcmotion.prepare.bandai_namco import find_parts, list_clips, prepare_bandai_namco
+from tests.conftest import BANDAI_NAMCO, require
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    require(BANDAI_NAMCO / "Bandai-Namco-Research-Motiondataset-1.tar.xz")
+    cache = tmp_path_factory.mktemp("bn_cache")
+    out = tmp_path_factory.mktemp("bn_out")
+    report = prepare_bandai_namco(BANDAI_NAMCO, out, cache=cache, progress=False)
+    return report, out, cache
+
+
+def test_every_clip_converted_or_reported(built):
+    report, out, cache = built
+    clips, _ = list_clips(find_parts(BANDAI_NAMCO, cache))
+    assert len(clips) == 2656
+    assert len(report.results) == len(clips)
+    assert report.ok, report.summary()
+    missing = [m for m, _ in report.missing]
+    assert any(m.endswith("dataset-1_dance-long_normal_001.json") for m in missing)
+    card = json.loads((out / "dataset.json").read_text())
+    assert card["clips"] == 2656 and card["license"] == "CC BY-NC 4.0"
+    assert len(card["test_unseen_combinations"]) == 4
+
+
+def test_canonical_placement_and_skeleton(built):
+    _, out, _ = built
+    folder = HumanML3DFolder(out)
+    parents = list(T2M.parents[1:])
+    feet = list(T2M.foot_joints)
+    r_hip, l_hip, r_sdr, l_sdr = T2M.face_joints
+    worst = {"foot": 0.0, "origin": 0.0, "facing": 0.0, "bones": 0.0}
+    for name in folder.read_split("all"):
+        j = folder.read_joints(name).astype(np.float64)
+        worst["foot"] = max(worst["foot"], j[:, feet, 1].min())
+        worst["origin"] = max(worst["origin"], np.abs(j[0, 0, [0, 2]]).max())
+        across = j[0, r_hip] - j[0, l_hip] + j[0, r_sdr] - j[0, l_sdr]
+        forward = np.cross([0.0, 1.0, 0.0], across)
+        forward /= np.linalg.norm(forward)
+        worst["facing"] = max(worst["facing"], np.abs(forward - [0, 0, 1]).max())
+        bones = np.linalg.norm(j[:, 1:] - j[:, parents], axis=-1)
+        worst["bones"] = max(worst["bones"], np.abs(bones - T2M.target_bone_lengths[1:]).max())
+    assert worst["foot"] < 0.02, worst  # lowest foot within 2 cm of the floor, every clip
+    assert worst["origin"] < 1e-5, worst
+    assert worst["facing"] < 1e-4, worst
+    assert worst["bones"] < 1e-4, worst
+
+
+def test_recovery_equals_retargeted_source(built):
+    _, out, cache = built
+    folder = HumanML3DFolder(out)
+    clips, _ = list_clips(find_parts(BANDAI_NAMCO, cache))
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for i in rng.choice(len(clips), size=150, replace=False):
+        clip = clips[i]
+        source = canonicalize_joints(bvh_to_t2m_joints(clip.bvh, "bandai_namco"))
+        worst = max(worst, np.abs(folder.read_joints(clip.name) - source[:-1]).max())
+    assert worst < 1e-3, worst
+
+
+def test_splits_and_loader(built):
+    _, out, _ = built
+    folder = HumanML3DFolder(out)
+    train, test = set(folder.read_split("train")), set(folder.read_split("test"))
+    unseen = set(folder.read_split("test_unseen"))
+    assert not train & test and not train & unseen and not test & unseen
+    assert 0.75 < len(train) / (len(folder.read_split("all")) - len(unseen)) < 0.85
+    combo = {n: tuple(n.split("_")[1:3]) for n in folder.read_split("all")}
+    assert not {combo[n] for n in unseen} & {combo[n] for n in train}
+    dataset = Text2MotionDataset(out, "test", seed=0)
+    assert len(dataset) > 100
+    item = dataset[0]
+    assert item.motion.shape == (196, 263) and item.caption

@@ -1,0 +1,156 @@
+"""The dataset builder: parallel, idempotent, atomic, reports bad clips and carries on."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dcmotion.data import HumanML3DFolder, read_captions
+from dcmotion.motion import canonicalize_joints, features_to_joints
+from dcmotion.prepare.builder import ClipJob, build_dataset, segment_windows
+from dcmotion.prepare.bvh_folder import prepare_bvh_folder, read_captions_table
+from dcmotion.io.files import MotionFileError
+from tests.conftest import synthetic_motion
+
+
+class FakeSource:
+    """Picklable converter: the 'BVH file' holds a seed and a frame count, or is broken."""
+
+    def __call__(self, path: Path) -> np.ndarray:
+        text = Path(path).read_text()
+        if text.startswith("broken"):
+            raise ValueError("malformed BVH: missing MOTION section")
+        seed, frames = map(int, text.split())
+        return synthetic_motion("t2m", frames=frames, seed=seed, turn_degrees=300)
+
+
+def _jobs(tmp_path, spec):
+    jobs = []
+    for name, content in spec.items():
+        path = tmp_path / "src" / f"{name}.bvh"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(content)
+        jobs.append(ClipJob(name, path, (("a person walks.", ("a/DET", "person/NOUN",
+                                                            "walk/VERB"), 0.0, 0.0),)))  # fmt: skip
+    return jobs
+
+
+def test_segment_windows():
+    assert segment_windows(150, 20) == [(0.0, 0.0)]
+    assert segment_windows(180, 20) == [(0.0, 0.0)]
+    wins = segment_windows(20 * 25, 20)  # 25 s
+    assert wins[0][0] == 0 and wins[-1][1] <= 25
+    assert all(b - a == 9 for a, b in wins) and len(wins) == 3
+    assert all(float(a).is_integer() for a, _ in wins)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_build_reports_failures_and_keeps_the_rest(tmp_path, workers):
+    jobs = _jobs(tmp_path, {"good": "1 60", "long": "2 600", "bad": "broken", "short": "3 5"})
+    out = tmp_path / "out"
+    report = build_dataset(jobs, out, FakeSource(), splits={"train": ["good", "long", "bad"]},
+                           workers=workers, progress=False)  # fmt: skip
+    assert not report.ok
+    status = {r.name: r.status for r in report.results}
+    assert status == {"good": "converted", "long": "converted", "bad": "failed", "short": "failed"}
+    reasons = {r.name: r.reason for r in report.of("failed")}
+    assert "missing MOTION" in reasons["bad"] and "bad.bvh" in reasons["bad"]
+    assert "too short" in reasons["short"]
+    folder = HumanML3DFolder(out)
+    assert folder.read_split("train") == ["good", "long"]  # failed clips left out
+    assert not (out / "new_joint_vecs" / "bad.npy").exists()
+    # no temporary files left behind
+    assert not [p for p in out.rglob(".*") if p.is_file()]
+    # long clips: full features, captions on 9-second windows
+    caps = read_captions(out / "texts" / "long.txt")
+    assert len(caps) == 4 and all(c.end - c.start == 9 for c in caps)
+    assert folder.read_motion("long").shape == (599, 263)
+
+
+def test_written_clip_is_consistent(tmp_path):
+    jobs = _jobs(tmp_path, {"turning": "5 80"})
+    out = tmp_path / "out"
+    assert build_dataset(jobs, out, FakeSource(), workers=1, progress=False).ok
+    folder = HumanML3DFolder(out)
+    feats, joints = folder.read_motion("turning"), folder.read_joints("turning")
+    # new_joints are the recovery of the features (as in HumanML3D)
+    assert np.abs(features_to_joints(feats) - joints).max() < 1e-5
+    # and equal the canonicalised source, even though it turns through ±180° (fix applied)
+    source = canonicalize_joints(synthetic_motion("t2m", frames=80, seed=5, turn_degrees=300))
+    assert np.abs(joints - source[:-1]).max() < 1e-3
+    mean, std = folder.statistics()
+    assert mean.shape == (263,) and (std > 0).all()
+
+
+def test_idempotent_and_force(tmp_path):
+    jobs = _jobs(tmp_path, {"a": "1 50", "b": "2 50"})
+    out = tmp_path / "out"
+    build_dataset(jobs, out, FakeSource(), workers=1, progress=False)
+    first = (out / "new_joint_vecs" / "a.npy").stat().st_mtime_ns
+    again = build_dataset(jobs, out, FakeSource(), workers=1, progress=False)
+    assert {r.status for r in again.results} == {"skipped"}
+    assert (out / "new_joint_vecs" / "a.npy").stat().st_mtime_ns == first
+    (out / "texts" / "b.txt").unlink()  # an incomplete clip is redone
+    third = build_dataset(jobs, out, FakeSource(), workers=1, progress=False)
+    assert {r.name: r.status for r in third.results} == {"a": "skipped", "b": "converted"}
+    forced = build_dataset(jobs, out, FakeSource(), workers=1, force=True, progress=False)
+    assert {r.status for r in forced.results} == {"converted"}
+
+
+def test_output_folder_is_a_file(tmp_path):
+    (tmp_path / "out").write_text("x")
+    with pytest.raises(NotADirectoryError, match="out"):
+        build_dataset(_jobs(tmp_path, {"a": "1 50"}), tmp_path / "out", FakeSource(),
+                      progress=False)  # fmt: skip
+
+
+def test_captions_table_csv_and_json(tmp_path):
+    csv_path = tmp_path / "caps.csv"
+    csv_path.write_text("file,caption,start,end,split\nwalk.bvh,A person walks,,,\n"
+                        "mix,a person waves,2.0,6.5,test\n")  # fmt: skip
+    rows = read_captions_table(csv_path)
+    assert rows[0].file == "walk.bvh" and rows[0].caption == "a person walks"
+    assert (rows[1].start, rows[1].end, rows[1].split) == (2.0, 6.5, "test")
+    json_path = tmp_path / "caps.json"
+    json_path.write_text(json.dumps([{"file": "walk", "caption": "a person walks"}]))
+    assert read_captions_table(json_path)[0].start == 0.0
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ("file,caption\nwalk.bvh,\n", "must not be empty"),
+        ("name,text\nwalk.bvh,a\n", "header"),
+        ("file,caption,start,end\nwalk.bvh,a,3,1\n", "after start"),
+        ("file,caption,start\nwalk.bvh,a,soon\n", "not a number"),
+        ("file,caption\n", "no captions"),
+    ],
+)
+def test_bad_captions_tables(tmp_path, content, message):
+    path = tmp_path / "caps.csv"
+    path.write_text(content)
+    with pytest.raises(MotionFileError, match=message) as info:
+        read_captions_table(path)
+    assert str(path) in str(info.value)
+
+
+def test_prepare_bvh_folder_reports_missing_clips(tmp_path, monkeypatch):
+    import dcmotion.prepare.bvh_folder as bvh_folder
+
+    monkeypatch.setattr(bvh_folder, "BvhToT2MJoints", lambda _: FakeSource())
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "walk.bvh").write_text("1 60")
+    caps = tmp_path / "caps.csv"
+    caps.write_text("file,caption,split\nwalk.bvh,a person walks,train\n"
+                    "ghost.bvh,a person floats,\n")  # fmt: skip
+    report = prepare_bvh_folder(src, caps, "unused.yaml", tmp_path / "out", workers=1,
+                                progress=False)  # fmt: skip
+    assert not report.ok
+    failed = report.of("failed")
+    assert [r.name for r in failed] == ["ghost"] and "ghost.bvh" in failed[0].reason
+    folder = HumanML3DFolder(tmp_path / "out")
+    assert folder.read_split("train") == ["walk"]
+    assert [c.tokens for c in folder.read_captions("walk")] == [("a/DET", "person/NOUN",
+                                                                 "walk/VERB")]  # fmt: skip
