@@ -311,7 +311,8 @@ class Text2MotionDataset(_SeededDataset):
         folder: a HumanML3D-format folder (path or `HumanML3DFolder`).
         split: the split file to read, e.g. `"train"`, `"test"`.
         normalizer: applied to every item; default: the folder's `Mean.npy` / `Std.npy`.
-        min_motion_len: shortest entry kept, in frames; default 40 (t2m) / 24 (kit).
+        min_motion_len: shortest entry kept, in frames; default: the folder's
+            `dataset.json` "protocol" if it states one, else 40 (t2m) / 24 (kit).
         max_motion_len: entries of this many frames or more are dropped (exclusive).
         max_motion_length: padded length of `MotionItem.motion` (rows); crops never exceed it.
         unit_length: crop lengths are multiples of it.
@@ -342,6 +343,9 @@ class Text2MotionDataset(_SeededDataset):
         self.folder = _open_folder(folder)
         self.split = split
         self.skeleton = self.folder.skeleton
+        if min_motion_len is None:
+            # a folder may state its own protocol (dcmotion's dataset cards do)
+            min_motion_len = self.folder.protocol.get("min_motion_len")
         if min_motion_len is None:
             if self.skeleton not in MIN_MOTION_LEN:
                 raise ValueError(f"no default min_motion_len for skeleton {self.skeleton!r}")

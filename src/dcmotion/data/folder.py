@@ -22,6 +22,8 @@ a bare `try/except: pass` and skip them silently.
 
 from __future__ import annotations
 
+import json
+
 import os
 import warnings
 from collections.abc import Iterable, Sequence
@@ -48,6 +50,7 @@ TEXT_DIR = "texts"
 MEAN_FILE = "Mean.npy"
 STD_FILE = "Std.npy"
 SPLIT_SUFFIX = ".txt"
+CARD_FILE = "dataset.json"
 
 OnError = Literal["raise", "skip"]
 
@@ -172,6 +175,22 @@ class HumanML3DFolder:
 
     def __repr__(self) -> str:
         return f"HumanML3DFolder({str(self.root)!r}, skeleton={self._skeleton!r})"
+
+    @property
+    def protocol(self) -> dict:
+        """Loader settings the folder's dataset card states (`dataset.json` -> "protocol"),
+        e.g. {"min_motion_len": 24}; empty for HumanML3D and KIT-ML themselves."""
+        card = self.root / CARD_FILE
+        if not card.is_file():
+            return {}
+        try:
+            data = json.loads(card.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise DataFolderError(f"{card}: unreadable dataset card ({exc})") from None
+        protocol = data.get("protocol", {}) if isinstance(data, dict) else {}
+        if not isinstance(protocol, dict):
+            raise DataFolderError(f"{card}: 'protocol' is {protocol!r}, expected an object")
+        return protocol
 
     # -- paths --------------------------------------------------------------------------------
     def motion_path(self, name: str) -> Path:

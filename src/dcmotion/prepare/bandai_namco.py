@@ -33,6 +33,8 @@ ARCHIVE_GLOB = "Bandai-Namco-Research-Motiondataset-*.tar.xz"
 PART_GLOB = "Bandai-Namco-Research-Motiondataset-*"
 DEFAULT_MAP = Path(__file__).resolve().parents[1] / "io" / "maps" / "bandai_namco.yaml"
 CAPTIONS_PER_CLIP = 3
+#: Loader minimum (feature rows) stated in the dataset card: KIT-ML's value.
+MIN_MOTION_LEN = 24
 LICENSE = "CC BY-NC 4.0"
 ATTRIBUTION = (
     "Bandai-Namco-Research-Motiondataset, Bandai Namco Research Inc. (2022), "
@@ -149,6 +151,9 @@ def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits,
         "splits": {k: len(v) for k, v in splits.items()},
         "test_unseen_combinations": [list(p) for p in unseen],
         "captions_per_clip": CAPTIONS_PER_CLIP,
+        # Many raise-hand clips last 1.2-2 s; HumanML3D's 40-frame minimum would drop 15% of
+        # the clips, KIT-ML's 24 drops 23.
+        "protocol": {"min_motion_len": MIN_MOTION_LEN, "max_motion_len": 200, "unit_length": 4},
         "conversion": {
             "joint_map": map_path.name,
             "features": "HumanML3D process_file with fix_heading_wrap=True (see "
@@ -172,6 +177,8 @@ def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits,
         "- held-out content-style combinations (`test_unseen.txt`): "
         + ", ".join(f"{c} + {s}" for c, s in unseen),
         f"- captions: {CAPTIONS_PER_CLIP} per clip, generated from the content and style labels",
+        f"- loader protocol: clips of {MIN_MOTION_LEN} to 199 rows (the T2M loaders' 40-row "
+        "minimum would drop most raise-hand clips)",
         f"- failed: {len(card['failed'])}, missing: {len(card['missing'])}",
         "",
         "| content | clips |",
