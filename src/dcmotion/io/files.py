@@ -40,6 +40,10 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     )
     os.close(fd)
     tmp_path = Path(tmp)
+    # mkstemp creates 0600; give the result the permissions a plain open() would
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp_path, 0o666 & ~umask)
     try:
         yield tmp_path
         os.replace(tmp_path, path)
@@ -76,6 +80,13 @@ def load_npy(path: str | os.PathLike, *, ndim: int | None = None) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise MotionFileError(f"{path}: no such file")
+    with open(path, "rb") as fh:
+        magic = fh.read(6)
+    if magic != b"\x93NUMPY":
+        raise MotionFileError(
+            f"{path}: not a .npy file (it does not start with the NumPy magic bytes); expected an "
+            "array saved with numpy.save"
+        )
     try:
         array = np.load(path, allow_pickle=False)
     except Exception as exc:  # numpy raises ValueError/EOFError/OSError/UnpicklingError

@@ -1,0 +1,227 @@
+"""The `dcmotion` command: argument parsing only; each subcommand calls into the package.
+
+Adding a subcommand is one decorated function:
+
+    @command("evaluate", "score generated motions", [
+        arg("folder", type=Path, help="..."),
+        arg("--replications", type=int, default=20),
+    ])
+    def evaluate(args: argparse.Namespace) -> int:
+        from dcmotion.evaluation import run  # imported here: `dcmotion --help` stays fast
+        ...
+        return 0
+
+Errors the package raises on purpose (ValueError and its subclasses such as MotionShapeError
+and MotionFileError, and OSError from the file system) are printed as one line,
+`dcmotion: error: ...`, with exit status 2; `--debug` shows the traceback instead. Ctrl-C exits
+with 130. Outputs are written atomically by the package, so neither leaves a partial file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from dcmotion import __version__
+
+__all__ = ["main", "build_parser", "command", "arg", "CommandError"]
+
+EXIT_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+
+class CommandError(Exception):
+    """A problem with how a command was called (e.g. an output exists); printed as one line."""
+
+
+# --- registry: one decorated function per subcommand ---------------------------------------------
+_Handler = Callable[[argparse.Namespace], int | None]
+_COMMANDS: list[tuple[str, str, list[tuple[tuple, dict]], _Handler]] = []
+
+
+def arg(*flags: str, **kwargs) -> tuple[tuple, dict]:
+    """One `add_argument` call, recorded for `command`."""
+    return flags, kwargs
+
+
+def command(name: str, help: str, arguments: Sequence[tuple[tuple, dict]] = ()):
+    """Register `fn(args) -> exit code` as the subcommand `name` with these arguments."""
+
+    def register(fn: _Handler) -> _Handler:
+        _COMMANDS.append((name, help, list(arguments), fn))
+        return fn
+
+    return register
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dcmotion", description="DC-Motion: text-to-motion and the HumanML3D representation."
+    )
+    parser.add_argument("--version", action="version", version=f"dcmotion {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, help_text, arguments, fn in _COMMANDS:
+        sub = subparsers.add_parser(name, help=help_text, description=fn.__doc__)
+        for flags, kwargs in arguments:
+            sub.add_argument(*flags, **kwargs)
+        # also accepted after the subcommand; SUPPRESS keeps the top-level value otherwise
+        sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                         help="show tracebacks on errors")  # fmt: skip
+        sub.set_defaults(handler=fn)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `dcmotion` console script; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except KeyboardInterrupt:
+        print("dcmotion: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (ValueError, OSError, CommandError) as exc:
+        if args.debug:
+            raise
+        print(f"dcmotion: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_ERROR
+
+
+def _one_line(exc: BaseException) -> str:
+    """The error as one line: `FILE: reason` for OSError, newlines folded otherwise."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        return f"{exc.filename}: {exc.strerror}"
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _check_output(path: Path, force: bool, suffixes: Sequence[str]) -> None:
+    """Refuse an existing output unless --force, and a suffix no writer knows, before any work."""
+    if path.suffix.lower() not in suffixes:
+        raise CommandError(
+            f"{path}: unknown output format {path.suffix or '(no suffix)'!r}; expected one of "
+            f"{', '.join(suffixes)}"
+        )
+    if path.is_dir():
+        raise CommandError(f"{path}: is a directory; expected a file name")
+    if path.exists() and not force:
+        raise CommandError(f"{path}: already exists; pass --force to overwrite it")
+    # an output folder that is a file is found by atomic_path, before anything is drawn
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+# --- render --------------------------------------------------------------------------------------
+@command(
+    "render",
+    "draw a motion .npy (features or joints) as a GIF or MP4",
+    [
+        arg("file", type=Path, metavar="FILE.npy",
+            help="features (T, 263 | 251) or joints (T, 22 | 21, 3)"),
+        arg("-o", "--output", type=Path, required=True, metavar="OUT",
+            help="clip.gif or clip.mp4 (the suffix picks the format)"),
+        # checked by dcmotion.motion.get_skeleton, so the list of skeletons lives in one place
+        arg("--skeleton", help="t2m or kit (default: inferred from the shape)"),
+        arg("--mean", type=Path, metavar="Mean.npy", help="de-normalise features with this mean"),
+        arg("--std", type=Path, metavar="Std.npy", help="... and this std (both or neither)"),
+        arg("--caption", help="title drawn above the figure"),
+        arg("--fps", type=_positive_float, help="playback rate (default: the skeleton's)"),
+        arg("--force", action="store_true", help="overwrite OUT if it exists"),
+    ],
+)  # fmt: skip
+def render(args: argparse.Namespace) -> int:
+    """Draw a motion as a stick figure: left limbs blue, right limbs orange, ground at y = 0."""
+    from dcmotion.io.render import VIDEO_SUFFIXES, load_joints, render_motion
+
+    _check_output(args.output, args.force, VIDEO_SUFFIXES)
+    if (args.mean is None) != (args.std is None):
+        raise CommandError("--mean and --std go together; pass both or neither")
+    start = time.perf_counter()
+    joints, skel = load_joints(args.file, args.skeleton, mean=args.mean, std=args.std)
+    fps = args.fps or skel.fps
+    render_motion(args.output, joints, skel, caption=args.caption, fps=fps)
+    print(
+        f"{args.output}: {len(joints)} frames, {fps:g} fps, skeleton {skel.name} "
+        f"({time.perf_counter() - start:.1f} s)"
+    )
+    return 0
+
+
+# --- demo ----------------------------------------------------------------------------------------
+def _reference_motion() -> Path:
+    """HumanML3D clip 000000 in the shared data folder beside the repository."""
+    import dcmotion
+
+    repo = Path(dcmotion.__file__).resolve().parents[2]
+    return (repo / ".." / "shared" / "data" / "humanml3d-reference" / "new_joint_vecs"
+            / "000000.npy").resolve()  # fmt: skip
+
+
+def _first_caption(source: Path) -> str | None:
+    """The first caption of HumanML3D's `texts/<id>.txt` beside `new_joint_vecs/<id>.npy`."""
+    from dcmotion.data import read_captions
+
+    texts = source.parent.parent / "texts" / f"{source.stem}.txt"
+    if not texts.is_file():
+        return None
+    return read_captions(texts)[0].caption
+
+
+@command(
+    "demo",
+    "render the reference HumanML3D motion (until the generator exists)",
+    [
+        arg("-o", "--output", type=Path, required=True, metavar="DIR", help="output folder"),
+        arg("--source", type=Path, metavar="FILE.npy",
+            help="a motion to render instead of the reference clip (features or joints)"),
+        arg("--caption", help="title (default: the first caption in texts/<id>.txt)"),
+    ],
+)  # fmt: skip
+def demo(args: argparse.Namespace) -> int:
+    """Write DIR/<id>.gif, DIR/<id>_joints.npy and DIR/<id>_sheet.png (replacing old ones)."""
+    source = args.source if args.source is not None else _reference_motion()
+    if not source.is_file():
+        hint = "" if args.source is not None else "the reference HumanML3D clip; "
+        raise CommandError(
+            f"{source}: no such file ({hint}looked for it there); pass --source FILE.npy to "
+            "render another motion"
+        )
+    if args.output.exists() and not args.output.is_dir():
+        raise CommandError(f"{args.output}: is a file, expected an output folder")
+
+    from dcmotion.io.files import save_npy
+    from dcmotion.io.render import load_joints, render_motion, save_contact_sheet
+
+    caption = args.caption if args.caption is not None else _first_caption(source)
+    total = time.perf_counter()
+    joints, skel = load_joints(source)
+    print(f"{'motion':<14} {source}: {len(joints)} frames, skeleton {skel.name}, "
+          f"caption {caption!r}  ({time.perf_counter() - total:.1f} s)")  # fmt: skip
+    stem, out = source.stem, args.output
+    steps = [
+        ("joints", out / f"{stem}_joints.npy", lambda p: save_npy(p, joints)),
+        ("animation", out / f"{stem}.gif",
+         lambda p: render_motion(p, joints, skel, caption=caption)),
+        ("contact sheet", out / f"{stem}_sheet.png",
+         lambda p: save_contact_sheet(p, joints, skel, caption=caption)),
+    ]  # fmt: skip
+    for label, path, write in steps:
+        start = time.perf_counter()
+        write(path)
+        print(f"{label:<14} {path}  ({time.perf_counter() - start:.1f} s)")
+    print(f"{'done':<14} {time.perf_counter() - total:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
