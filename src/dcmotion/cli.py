@@ -225,3 +225,54 @@ def demo(args: argparse.Namespace) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# --- prepare -------------------------------------------------------------------------------------
+@command(
+    "prepare",
+    "convert mocap into a HumanML3D-format dataset folder",
+    [
+        arg("source", choices=["bandai-namco", "bvh"],
+            help="bandai-namco: the Bandai-Namco Research Motion dataset; bvh: any BVH folder "
+                 "with a captions file"),
+        arg("src", type=Path, metavar="SRC",
+            help="bandai-namco: folder with the .tar.xz archives or the unpacked parts; "
+                 "bvh: folder of .bvh files"),
+        arg("--out", type=Path, required=True, metavar="DIR", help="dataset folder to write"),
+        arg("--captions", type=Path, metavar="FILE",
+            help="bvh: CSV or JSON with file, caption[, start, end, split]"),
+        arg("--map", type=Path, metavar="MAP.yaml",
+            help="joint map to t2m (bvh: required; bandai-namco: the shipped map by default)"),
+        arg("--workers", type=int, default=None, help="processes (default: all cores)"),
+        arg("--force", action="store_true", help="convert clips that are already complete"),
+        arg("--cache", type=Path, default=None,
+            help="where archives are unpacked (default ~/.cache/dcmotion/bandai-namco)"),
+        arg("--seed", type=int, default=0, help="split seed"),
+        arg("--unseen", type=int, default=4,
+            help="bandai-namco: content-style combinations held out as test_unseen"),
+    ],
+)
+def prepare(args: argparse.Namespace) -> int:
+    """Convert every clip (in parallel, skipping complete ones), then write Mean/Std, the
+    split files and a dataset card. Bad clips are reported with the reason and the others
+    proceed; the exit status is 1 when any clip failed."""
+    if args.workers is not None and args.workers < 1:
+        raise CommandError(f"--workers {args.workers}: expected at least 1")
+    start = time.perf_counter()
+    if args.source == "bandai-namco":
+        from dcmotion.prepare.bandai_namco import prepare_bandai_namco
+
+        report = prepare_bandai_namco(args.src, args.out, map_path=args.map, cache=args.cache,
+                                      workers=args.workers, force=args.force,
+                                      unseen=args.unseen, seed=args.seed)  # fmt: skip
+    else:
+        if args.captions is None or args.map is None:
+            raise CommandError("prepare bvh needs --captions FILE and --map MAP.yaml")
+        from dcmotion.prepare.bvh_folder import prepare_bvh_folder
+
+        report = prepare_bvh_folder(args.src, args.captions, args.map, args.out,
+                                    workers=args.workers, force=args.force,
+                                    seed=args.seed)  # fmt: skip
+    print(report.summary())
+    print(f"took {time.perf_counter() - start:.1f} s")
+    return 0 if report.ok else 1

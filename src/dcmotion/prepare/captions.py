@@ -30,7 +30,7 @@ class UnknownLabelError(KeyError):
 
 
 # Verb phrases in the third person present, as HumanML3D's annotators write them. Every label's
-# meaning is spelled out: `walk-back` walks backwards, `walk-left` moves to the left, `bye` waves
+# meaning is spelled out: `walk-back` walks backwards, `walk-left` walks diagonally forward-left, `bye` waves
 # one hand, `byebye` waves goodbye vigorously, `guide` shows the way with an arm, `respond`
 # acknowledges someone, `call` beckons someone over.
 CONTENT_PHRASES: dict[str, tuple[str, ...]] = {
@@ -46,13 +46,14 @@ CONTENT_PHRASES: dict[str, tuple[str, ...]] = {
     "walk-back": (
         "walks backwards", "walks backward", "steps backwards", "walks back without turning around",
     ),
+    # measured on the clips: about 2.5 m to the side and 3.7 m forward, facing ahead throughout
     "walk-left": (
-        "walks to the left", "moves to the left", "walks sideways to the left",
-        "steps towards the left",
+        "walks diagonally forward to the left", "walks forward and to the left",
+        "walks towards the front left", "moves forward at an angle to the left",
     ),
     "walk-right": (
-        "walks to the right", "moves to the right", "walks sideways to the right",
-        "steps towards the right",
+        "walks diagonally forward to the right", "walks forward and to the right",
+        "walks towards the front right", "moves forward at an angle to the right",
     ),
     "walk-turn-left": (
         "walks forward and turns left", "walks and makes a left turn", "turns left while walking",
