@@ -17,6 +17,11 @@ computed here are bit-compatible with the released data):
   `cont6d_to_matrix` orthonormalises with Gram-Schmidt: x = normalise(a), z = normalise(x × b),
   y = z × x, R = [x y z].
 - World frame: Y up; yaw is a rotation about +Y.
+- Euler angles (`euler_to_matrix`, `matrix_to_euler`): the order string names the axes in the
+  order they are multiplied, R = R_{order[0]}(a0) R_{order[1]}(a1) R_{order[2]}(a2), i.e.
+  intrinsic rotations about the moving axes. This is the BVH channel order ("Zrotation Xrotation
+  Yrotation" is "ZXY") and scipy's upper-case orders; Blender names the same rotation by the
+  reversed string.
 
 All functions take torch tensors or numpy arrays with any leading batch shape; numpy in gives
 numpy out (computed in float64), torch in gives torch out (same dtype and device).
@@ -32,7 +37,8 @@ import torch
 __all__ = [
     "as_tensor_fn", "qmul", "qrot", "qinv", "qnormalize", "qbetween", "qfix", "quat_to_matrix",
     "matrix_to_quat", "matrix_to_cont6d", "cont6d_to_matrix", "quat_to_cont6d", "cont6d_to_quat",
-    "axis_angle_to_quat", "quat_to_axis_angle", "yaw_quat",
+    "axis_angle_to_quat", "quat_to_axis_angle", "yaw_quat", "qslerp", "euler_to_matrix",
+    "matrix_to_euler", "unwrap_euler", "best_fit_rotation",
 ]  # fmt: skip
 
 _EPS = 1e-12
@@ -256,3 +262,158 @@ def yaw_quat(angle: torch.Tensor) -> torch.Tensor:
     half = 0.5 * angle
     zero = torch.zeros_like(half)
     return torch.stack((torch.cos(half), zero, torch.sin(half), zero), dim=-1)
+
+
+# --- interpolation, Euler angles, best-fit rotations ----------------------------------------------
+@as_tensor_fn
+def qslerp(q0: torch.Tensor, q1: torch.Tensor, t) -> torch.Tensor:
+    """Spherical linear interpolation from q0 (t = 0) to q1 (t = 1) along the shorter arc.
+
+    Args:
+        q0, q1: (..., 4) unit quaternions (broadcasting).
+        t: a float or a (...) tensor of fractions (broadcasting against the batch shape).
+    Returns:
+        (..., 4) unit quaternions; constant angular velocity in t.
+    """
+    _check_last(q0, 4, "qslerp q0")
+    _check_last(q1, 4, "qslerp q1")
+    t = torch.as_tensor(t, dtype=q0.dtype, device=q0.device)[..., None]
+    dot = (q0 * q1).sum(-1, keepdim=True)
+    q1 = torch.where(dot < 0, -q1, q1)  # q and -q are the same rotation: take the short way
+    dot = dot.abs().clamp(max=1.0)
+    theta = torch.acos(dot)
+    sin = torch.sin(theta)
+    small = sin < 1e-6  # nearly equal: the linear blend is exact to second order
+    safe = torch.where(small, torch.ones_like(sin), sin)
+    w0 = torch.where(small, 1 - t, torch.sin((1 - t) * theta) / safe)
+    w1 = torch.where(small, t, torch.sin(t * theta) / safe)
+    return qnormalize(w0 * q0 + w1 * q1)
+
+
+def _euler_axes(order: str, *, tait_bryan: bool) -> tuple[int, ...]:
+    axes = tuple("XYZ".find(c) for c in str(order).upper())
+    ok = len(axes) >= 1 and -1 not in axes
+    if tait_bryan:
+        ok = ok and len(axes) == 3 and len(set(axes)) == 3
+    if not ok:
+        kind = "three different axes, e.g. 'ZXY'" if tait_bryan else "axes from 'XYZ', e.g. 'ZXY'"
+        raise ValueError(f"Euler order {order!r}: expected {kind}")
+    return axes
+
+
+def _axis_matrix(axis: int, angle: torch.Tensor) -> torch.Tensor:
+    """(...,) angles -> (..., 3, 3) rotations about one coordinate axis."""
+    c, s = torch.cos(angle), torch.sin(angle)
+    one, zero = torch.ones_like(angle), torch.zeros_like(angle)
+    if axis == 0:
+        rows = (one, zero, zero, zero, c, -s, zero, s, c)
+    elif axis == 1:
+        rows = (c, zero, s, zero, one, zero, -s, zero, c)
+    else:
+        rows = (c, -s, zero, s, c, zero, zero, zero, one)
+    return torch.stack(rows, dim=-1).reshape(*angle.shape, 3, 3)
+
+
+@as_tensor_fn
+def euler_to_matrix(angles: torch.Tensor, order: str) -> torch.Tensor:
+    """(..., n) Euler angles in radians -> (..., 3, 3), R = R_{order[0]}(a0) ... R_{order[n-1]}.
+
+    `order` is any string of n axes from "XYZ" ("ZXY", "XZ", "Y", even "ZXZ"), matching the
+    angles' last dimension; see the module docstring for the convention.
+    """
+    axes = _euler_axes(order, tait_bryan=False)
+    _check_last(angles, len(axes), f"euler_to_matrix order {order!r}")
+    out = _axis_matrix(axes[0], angles[..., 0])
+    for k, axis in enumerate(axes[1:], start=1):
+        out = out @ _axis_matrix(axis, angles[..., k])
+    return out
+
+
+@as_tensor_fn
+def matrix_to_euler(m: torch.Tensor, order: str) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) Euler angles in radians for a Tait-Bryan order.
+
+    The inverse of `euler_to_matrix` for the six orders with three different axes ("XYZ",
+    "ZXY", ...). Returns the principal solution: the middle angle in [-π/2, π/2], the others in
+    (-π, π]. At gimbal lock (middle angle ±π/2) only a0 ± a2 is defined; a2 is set to 0 there.
+    Use `unwrap_euler` to make a sequence continuous in time.
+    """
+    if m.shape[-2:] != (3, 3):
+        raise ValueError(f"matrix_to_euler: expected (..., 3, 3), got {tuple(m.shape)}")
+    i, j, k = _euler_axes(order, tait_bryan=True)
+    # +1 for the cyclic orders (XYZ, YZX, ZXY), -1 for the others
+    s = 1.0 if (j - i) % 3 == 1 else -1.0
+    r_ik, r_jk, r_kk = m[..., i, k], m[..., j, k], m[..., k, k]
+    r_ij, r_ii = m[..., i, j], m[..., i, i]
+    cos_b = torch.sqrt(r_ii * r_ii + r_ij * r_ij)
+    b = torch.atan2(s * r_ik, cos_b)
+    locked = cos_b < 1e3 * torch.finfo(m.dtype).eps
+    a = torch.where(
+        locked, torch.atan2(s * m[..., k, j], m[..., j, j]), torch.atan2(-s * r_jk, r_kk)
+    )
+    c = torch.where(locked, torch.zeros_like(b), torch.atan2(-s * r_ij, r_ii))
+    return torch.stack((a, b, c), dim=-1)
+
+
+@as_tensor_fn
+def unwrap_euler(angles: torch.Tensor, dim: int = -2) -> torch.Tensor:
+    """Make a sequence of Tait-Bryan angle triples continuous along a time dimension.
+
+    Every rotation has two Tait-Bryan triples, (a, b, c) and (a + π, π - b, c + π), each up to
+    multiples of 2π per angle (for any order of three different axes). Frame by frame, this picks
+    the one nearest the previous frame's, so a turn through ±180° or a pass near gimbal lock
+    gives no 360° spin. Sequential over time (a loop over frames, vectorised over the rest).
+    A frame exactly at gimbal lock keeps `matrix_to_euler`'s split of a0 ± a2 (a2 = 0), which
+    can differ from its neighbours' split: the rotation is right, the curve has a one-frame
+    blip (such frames have measure zero in real data).
+
+    Args:
+        angles: (..., T, ..., 3) radians; `dim` indexes T (default: the dimension before last).
+    Returns:
+        The same shape; each frame the same rotation as the input's.
+    """
+    _check_last(angles, 3, "unwrap_euler")
+    x = angles.movedim(dim, 0)
+    if x.shape[0] == 0:
+        return angles.clone()
+    two_pi = 2 * torch.pi
+    flip = x.new_tensor([torch.pi, torch.pi, torch.pi])
+    sign = x.new_tensor([1.0, -1.0, 1.0])
+    out = [x[0]]
+    prev = x[0]
+    for cur in x[1:]:
+        best, best_dist = None, None
+        for cand in (cur, flip + sign * cur):
+            cand = cand - two_pi * torch.round((cand - prev) / two_pi)
+            dist = ((cand - prev) ** 2).sum(-1, keepdim=True)
+            if best is None:
+                best, best_dist = cand, dist
+            else:
+                best = torch.where(dist < best_dist, cand, best)
+        out.append(best)
+        prev = best
+    return torch.stack(out, dim=0).movedim(0, dim)
+
+
+@as_tensor_fn
+def best_fit_rotation(src: torch.Tensor, dst: torch.Tensor, weights=None) -> torch.Tensor:
+    """The rotation R minimising sum_i w_i |R src_i - dst_i|² (Kabsch / Wahba's problem).
+
+    Args:
+        src, dst: (..., N, 3) vectors (broadcasting), N >= 2 not all parallel for a unique answer.
+        weights: optional (N,) or (..., N) non-negative weights.
+    Returns:
+        (..., 3, 3) proper rotations (det +1).
+    """
+    _check_last(src, 3, "best_fit_rotation src")
+    _check_last(dst, 3, "best_fit_rotation dst")
+    src, dst = torch.broadcast_tensors(src, dst)
+    if weights is not None:
+        w = torch.as_tensor(weights, dtype=src.dtype, device=src.device)
+        dst = dst * w[..., None]
+    h = dst.transpose(-1, -2) @ src  # (..., 3, 3) = sum_i w_i dst_i src_i^T
+    u, _, vt = torch.linalg.svd(h)
+    det = torch.linalg.det(u @ vt)
+    d = torch.ones_like(h[..., 0])
+    d[..., 2] = torch.sign(det) + (det == 0).to(det.dtype)
+    return (u * d[..., None, :]) @ vt
