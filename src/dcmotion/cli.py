@@ -241,8 +241,9 @@ if __name__ == "__main__":
         arg("--out", type=Path, required=True, metavar="DIR", help="dataset folder to write"),
         arg("--captions", type=Path, metavar="FILE",
             help="bvh: CSV or JSON with file, caption[, start, end, split]"),
-        arg("--map", type=Path, metavar="MAP.yaml",
-            help="joint map to t2m (bvh: required; bandai-namco: the shipped map by default)"),
+        arg("--map", metavar="MAP.yaml",
+            help="joint map to t2m: a YAML file or a shipped map's name (bandai_namco, t2m); "
+                 "bvh: required; bandai-namco: the shipped map by default"),
         arg("--workers", type=int, default=None, help="processes (default: all cores)"),
         arg("--force", action="store_true", help="convert clips that are already complete"),
         arg("--cache", type=Path, default=None,
@@ -276,3 +277,29 @@ def prepare(args: argparse.Namespace) -> int:
     print(report.summary())
     print(f"took {time.perf_counter() - start:.1f} s")
     return 0 if report.ok else 1
+
+
+# --- export --------------------------------------------------------------------------------------
+@command(
+    "export",
+    "write a t2m motion .npy (features or joints) as a BVH file for Blender and other tools",
+    [
+        arg("file", type=Path, metavar="FILE.npy", help="features (T, 263) or joints (T, 22, 3)"),
+        arg("-o", "--output", type=Path, required=True, metavar="OUT.bvh"),
+        arg("--mean", type=Path, help="Mean.npy, if the features are normalised"),
+        arg("--std", type=Path, help="Std.npy, if the features are normalised"),
+        arg("--fps", type=_positive_float, default=None, help="frame rate (default 20)"),
+        arg("--force", action="store_true", help="overwrite an existing output"),
+    ],
+)
+def export(args: argparse.Namespace) -> int:
+    """Metres, Y up, the t2m target skeleton as the rest pose; Blender imports it at 1:1 scale
+    with its default settings."""
+    _check_output(args.output, args.force, (".bvh",))
+    from dcmotion.io.bvh import write_bvh
+    from dcmotion.io.render import load_joints
+
+    joints, skel = load_joints(args.file, "t2m", mean=args.mean, std=args.std)
+    write_bvh(args.output, joints, fps=args.fps)
+    print(f"bvh  {args.output}  ({joints.shape[0]} frames, {skel.name})")
+    return 0
