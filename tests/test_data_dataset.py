@@ -263,3 +263,23 @@ def test_real_reference_clip_through_the_dataset(tmp_path):
         matches = [c for c in crops if np.allclose(window, c, atol=1e-5)]
         assert matches, "the item is not a normalised crop of the clip"
         assert item.caption.endswith(("leg.", "stance.", "leg"))
+
+
+def test_set_epoch_makes_items_a_function_of_seed_epoch_index(known):
+    ds = Text2MotionDataset(known, "train", seed=5)
+    ds.set_epoch(3)
+    a = [(ds[i].caption, ds[i].length, ds[i].motion[:, 0].tolist()) for i in range(len(ds))]
+    other = Text2MotionDataset(known, "train", seed=5)
+    other.set_epoch(3)
+    b = [(other[i].caption, other[i].length, other[i].motion[:, 0].tolist())
+         for i in reversed(range(len(other)))][::-1]  # fmt: skip
+    assert a == b  # order of access does not matter
+    other.set_epoch(4)
+    c = [(other[i].caption, other[i].length, other[i].motion[:, 0].tolist())
+         for i in range(len(other))]  # fmt: skip
+    assert c != a
+    windows = MotionWindowDataset(known, "train", window_size=8, seed=1)
+    windows.set_epoch(0)
+    assert torch.equal(windows[0].motion, windows[0].motion)
+    with pytest.raises(ValueError, match="epoch"):
+        windows.set_epoch(-1)

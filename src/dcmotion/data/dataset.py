@@ -272,6 +272,18 @@ class _SeededDataset(Dataset):
             raise ValueError(f"seed must be non-negative, got {seed}")
         self._gen: torch.Generator | None = None
         self._gen_owner: tuple[int, int] | None = None
+        self.epoch: int | None = getattr(self, "epoch", None)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Make every item a pure function of (seed, epoch, index).
+
+        Until this is called, items draw from one stream per worker (a new crop every call).
+        After it, item i of epoch e is the same in any process, worker or order: what training
+        needs to resume a killed run exactly and to shard an epoch across DDP ranks.
+        """
+        if epoch < 0:
+            raise ValueError(f"epoch must be non-negative, got {epoch}")
+        self.epoch = int(epoch)
 
     def _generator(self) -> torch.Generator:
         info = get_worker_info()
@@ -284,9 +296,18 @@ class _SeededDataset(Dataset):
             self._gen_owner = owner
         return self._gen
 
+    def _begin_item(self, index: int) -> None:
+        """Select the random stream for item `index` (see `set_epoch`)."""
+        if self.epoch is None:
+            self._item_gen = None
+        else:
+            state = np.random.SeedSequence([self.seed, self.epoch, int(index)]).generate_state(2)
+            self._item_gen = torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+
     def _randint(self, high: int) -> int:
         """Uniform integer in [0, high)."""
-        return int(torch.randint(high, (1,), generator=self._generator()).item())
+        gen = getattr(self, "_item_gen", None) or self._generator()
+        return int(torch.randint(high, (1,), generator=gen).item())
 
     def __getstate__(self) -> dict:  # workers started with spawn rebuild the generator
         state = self.__dict__.copy()
@@ -388,6 +409,7 @@ class Text2MotionDataset(_SeededDataset):
         return min(m, (self.max_motion_length // unit) * unit)
 
     def __getitem__(self, index: int) -> MotionItem:
+        self._begin_item(index)
         entry = self.entries[index]
         caption = entry.captions[self._randint(len(entry.captions))]
         m = self.crop_length(entry.length)
@@ -437,6 +459,7 @@ class MotionWindowDataset(_SeededDataset):
         return len(self.clips)
 
     def __getitem__(self, index: int) -> MotionItem:
+        self._begin_item(index)
         clip = self.clips[index]
         start = self._randint(clip.num_frames - self.window_size + 1)
         return self._make_item(clip.features[start : start + self.window_size], self.window_size,
