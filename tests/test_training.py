@@ -229,3 +229,21 @@ def test_ddp_two_processes_same_weights_rank0_writes(tmp_path):
     # one log, written by rank 0 only
     lines = (run_dir / "metrics.jsonl").read_text().splitlines()
     assert len([x for x in lines if '"train/loss"' in x]) == 3
+
+
+def test_epoch_indices_shard_bucket_and_cover():
+    import numpy as np
+
+    from dcmotion.training.distributed import epoch_indices
+
+    lengths = np.random.default_rng(0).integers(20, 200, size=103)
+    ranks = [epoch_indices(103, 2, 7, r, 2, 8, lengths=lengths) for r in range(2)]
+    assert all(len(r) == 96 // 2 for r in ranks)  # 103 -> 6 global batches of 16
+    joined = np.concatenate(ranks)
+    assert len(set(joined.tolist())) == 96  # no item twice
+    assert np.array_equal(ranks[0], epoch_indices(103, 2, 7, 0, 2, 8, lengths=lengths))
+    assert not np.array_equal(ranks[0], epoch_indices(103, 3, 7, 0, 2, 8, lengths=lengths))
+    # bucketing: the length spread inside a batch is far below the spread of random batches
+    spread = lambda idx: np.mean([np.ptp(lengths[b]) for b in idx.reshape(-1, 8)])  # noqa: E731
+    plain = epoch_indices(103, 2, 7, 0, 1, 8)
+    assert spread(epoch_indices(103, 2, 7, 0, 1, 8, lengths=lengths)) < 0.5 * spread(plain)

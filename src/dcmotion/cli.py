@@ -77,7 +77,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `dcmotion` console script; returns the exit status."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    # `key=value` config overrides may come anywhere after the subcommand (train)
+    args, extra = parser.parse_known_args(argv)
+    overrides = [e for e in extra if "=" in e and not e.startswith("-")]
+    rest = [e for e in extra if e not in overrides]
+    if rest or (overrides and not hasattr(args, "overrides")):
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    if hasattr(args, "overrides"):
+        args.overrides = list(args.overrides or []) + overrides
     try:
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:
@@ -302,4 +310,46 @@ def export(args: argparse.Namespace) -> int:
     joints, skel = load_joints(args.file, "t2m", mean=args.mean, std=args.std)
     write_bvh(args.output, joints, fps=args.fps)
     print(f"bvh  {args.output}  ({joints.shape[0]} frames, {skel.name})")
+    return 0
+
+
+# --- train ---------------------------------------------------------------------------------------
+def _stage_registry():
+    """stage name -> (config class, stage class); imported lazily to keep --help fast."""
+    from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
+
+    return {"tokenizer": (TokenizerConfig, TokenizerStage)}
+
+
+@command(
+    "train",
+    "train a stage (tokenizer, ...) with a preset or config file; torchrun-ready",
+    [
+        arg("stage", choices=["tokenizer"], help="what to train"),
+        arg("--config", default="cpu", metavar="PRESET|FILE.yaml",
+            help="a preset (paper, cpu) or a YAML file (default: cpu)"),
+        arg("--data", metavar="DIR", help="HumanML3D-format dataset folder"),
+        arg("--out", type=Path, required=True, metavar="RUN", help="run folder"),
+        arg("--resume", action="store_true", help="continue the run in RUN where it stopped"),
+        arg("overrides", nargs="*", metavar="key=value",
+            help="config overrides, anywhere after the stage, e.g. train.lr=2e-4 model.dim=128"),
+    ],
+)
+def train(args: argparse.Namespace) -> int:
+    """Writes RUN/config.yaml, RUN/metrics.jsonl, RUN/tb (TensorBoard), RUN/last and RUN/best
+    (safetensors + JSON checkpoints). Under `torchrun --nproc_per_node N` it trains with DDP;
+    only rank 0 writes."""
+    from dcmotion.training.config import load_config
+    from dcmotion.training.loop import fit
+
+    config_cls, stage_cls = _stage_registry()[args.stage]
+    config = load_config(config_cls, args.stage, args.config, list(args.overrides))
+    if args.data is not None:  # a path, not parsed as YAML
+        config.data.dir = str(args.data)
+    if config.data.dir is not None and not Path(config.data.dir).is_dir():
+        raise CommandError(f"{config.data.dir}: no such dataset folder")
+    result = fit(stage_cls(config), config, args.out, resume=args.resume)
+    metrics = ", ".join(f"{k} {v:.4g}" for k, v in sorted(result.last_metrics.items())
+                        if k.startswith("val/"))  # fmt: skip
+    print(f"trained {args.stage}: {result.step} steps -> {args.out} (best {result.best}); {metrics}")
     return 0

@@ -79,13 +79,31 @@ def broadcast_object(obj, src: int = 0):
 
 def epoch_indices(
     num_items: int, epoch: int, seed: int, rank: int = 0, world_size: int = 1,
-    batch_size: int = 1, shuffle: bool = True,
+    batch_size: int = 1, shuffle: bool = True, lengths: np.ndarray | None = None,
+    bucket_batches: int = 32,
 ) -> np.ndarray:  # fmt: skip
-    """This rank's item indices for an epoch: a permutation fixed by (seed, epoch), cut to a
-    whole number of global batches (drop_last) and dealt round-robin to the ranks, so every rank
-    gets the same number of full batches."""
-    order = (np.random.default_rng([seed, epoch]).permutation(num_items) if shuffle
-             else np.arange(num_items))  # fmt: skip
+    """This rank's item indices for an epoch; consecutive `batch_size` runs are its batches.
+
+    A permutation fixed by (seed, epoch) is cut into global batches of batch_size x world_size
+    items (drop_last) and each rank takes its share of every global batch, so all ranks run the
+    same number of full batches. With `lengths` (per item), items are first sorted by length
+    inside pools of `bucket_batches` global batches and the batch order is shuffled again:
+    batches of similar lengths pad less (about half the compute on variable-length clips) while
+    every epoch still visits the items in a new random order.
+    """
+    rng = np.random.default_rng([seed, epoch])
+    order = rng.permutation(num_items) if shuffle else np.arange(num_items)
     per_step = batch_size * world_size
-    usable = (num_items // per_step) * per_step
-    return order[:usable][rank::world_size]
+    steps = num_items // per_step
+    order = order[: steps * per_step]
+    if lengths is not None and steps > 1:
+        lengths = np.asarray(lengths)
+        pool = per_step * max(1, bucket_batches)
+        chunks = [order[i : i + pool] for i in range(0, len(order), pool)]
+        order = np.concatenate([c[np.argsort(lengths[c], kind="stable")] for c in chunks])
+        batches = order.reshape(steps, per_step)
+        if shuffle:
+            batches = batches[rng.permutation(steps)]
+        order = batches.reshape(-1)
+    batches = order.reshape(steps, world_size, batch_size)
+    return batches[:, rank].reshape(-1)

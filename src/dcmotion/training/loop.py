@@ -60,6 +60,7 @@ class TrainConfig:
     val_every: int = 250
     save_every: int = 250
     seed: int = 0
+    bucket_by_length: bool = True  # batches of similar lengths (when the dataset has lengths)
     num_workers: int = 0
     device: str = "auto"
     progress: bool = True
@@ -284,8 +285,9 @@ def fit(
         while step < cfg.max_steps:
             if hasattr(train_ds, "set_epoch"):
                 train_ds.set_epoch(epoch)
+            lengths = getattr(train_ds, "lengths", None) if cfg.bucket_by_length else None
             indices = epoch_indices(len(train_ds), epoch, cfg.seed, dist.rank, dist.world_size,
-                                    cfg.batch_size)  # fmt: skip
+                                    cfg.batch_size, lengths=lengths)  # fmt: skip
             if len(indices) < cfg.batch_size:
                 raise ValueError(
                     f"{stage.name}: the training set has {len(train_ds)} items, fewer than one "

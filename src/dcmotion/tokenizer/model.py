@@ -1,0 +1,292 @@
+"""The tokenizer family behind one interface: DC-VAE and the paper's baseline tokenizers.
+
+DC-VAE (section III-B of the paper): the encoder maps motion x to N latent tokens z = E(x); the
+nearest codebook entry gives the structural token y_i = argmin_k ||z_i - e_k||² and its
+prototype z_q = e_y; the quantisation residual r = s (z - z_q) is kept as a continuous latent,
+with s the residual scale (estimated so that r has unit variance); the decoder reconstructs
+x^ = D(z_q + r / s). Here is where the residual is computed: `Tokenizer.encode`.
+
+Kinds (`TokenizerModelConfig.kind`), i.e. the rows of the paper's Table III:
+
+| kind   | latent given to the decoder          | paper row          |
+| ------ | ------------------------------------ | ------------------ |
+| `dc`   | z_q + r / s (= z in training)        | DC-VAE             |
+| `vq`   | z_q (straight-through)               | w/o Residual       |
+| `rvq`  | sum of Q residual levels (ST)        | RVQ                |
+| `ae`   | z, no codebook, no KL                | w/o Discrete       |
+| `cont` | z ~ N(mu, sigma), KL to N(0, I)      | Cont. VAE (MLD)    |
+
+During training z_q + r / s equals z exactly, so a decoder trained only that way has never seen
+an imperfect residual, which is what a generator will produce. `residual_dropout` (replace r by
+0 for a random fraction of tokens: the decoder learns to decode z_q alone) and `residual_noise`
+(add Gaussian noise of that many residual standard deviations) make it robust; the validation
+metrics measure decode(z_q), decode(z_q + r / s) and decode(z_q + (r + noise) / s).
+
+Shapes: features (B, T, F) normalised; lengths (B,) frames; latent (B, N, D); tokens (B, N)
+(or (B, N, Q) for rvq).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from dcmotion.motion import Normalizer, feature_layout, features_to_joints
+from dcmotion.tokenizer.backbone import MotionDecoder, MotionEncoder
+from dcmotion.tokenizer.quantizer import ResidualVectorQuantizer, VectorQuantizer
+
+__all__ = ["TokenizerModelConfig", "Tokenizer", "Encoding", "TokenizerOutput", "KINDS"]
+
+KINDS = ("dc", "vq", "rvq", "ae", "cont")
+Kind = Literal["dc", "vq", "rvq", "ae", "cont"]
+
+
+@dataclass
+class TokenizerModelConfig:
+    """Sizes and losses of a tokenizer. Paper values in comments."""
+
+    kind: Kind = "dc"
+    num_tokens: int = 16  # N
+    dim: int = 256  # D
+    num_codes: int = 2048  # K
+    num_levels: int = 6  # Q, rvq only (MoMask)
+    num_layers: int = 9  # per encoder / decoder, odd (skip transformer)
+    num_heads: int = 4
+    ff_size: int = 1024
+    dropout: float = 0.1
+    skip: bool = True
+    token_mode: Literal["global", "temporal"] = "global"
+    max_len: int = 200  # frames
+    # codebook (structural tokens)
+    ema: bool = True  # EMA codebook with dead-code reset; else the codebook loss (λ)
+    decay: float = 0.99
+    dead_code_threshold: float = 1.0
+    commitment_weight: float = 0.02  # β (the paper gives none; MoMask's value)
+    codebook_weight: float = 1.0  # λ, used when ema is false
+    quantize_dropout_prob: float = 0.2  # rvq only (MoMask)
+    # residual (dc only)
+    residual_dropout: float = 0.1  # fraction of tokens decoded from z_q alone in training
+    residual_noise: float = 0.1  # noise std added to r (in residual std units) in training
+    # losses
+    joints_weight: float = 1.0  # SmoothL1 on recovered joints (MLD uses 1)
+    kl_weight: float = 1e-4  # cont only (MLD's VAE)
+
+    def validate(self) -> None:
+        if self.num_tokens < 1:
+            raise ValueError(f"num_tokens (N) must be at least 1, got {self.num_tokens}")
+        if self.num_codes < 2:
+            raise ValueError(f"num_codes (K) must be at least 2, got {self.num_codes}")
+        if self.dim < 1 or self.dim % self.num_heads:
+            raise ValueError(f"dim (D = {self.dim}) must be a positive multiple of num_heads "
+                             f"({self.num_heads})")  # fmt: skip
+        if self.num_layers < 1 or self.num_layers % 2 == 0:
+            raise ValueError(f"num_layers must be odd (skip transformer), got {self.num_layers}")
+        if self.num_levels < 1:
+            raise ValueError(f"num_levels must be at least 1, got {self.num_levels}")
+        for name in ("residual_dropout", "dropout", "quantize_dropout_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.residual_noise < 0:
+            raise ValueError(f"residual_noise must be >= 0, got {self.residual_noise}")
+
+
+@dataclass
+class Encoding:
+    """What the encoder side gives for a batch.
+
+    latent: (B, N, D) z (for `cont`, the mean mu).
+    tokens: (B, N) structural tokens y ((B, N, Q) for rvq), None for `ae`/`cont`.
+    prototype: (B, N, D) z_q = C[y], None for `ae`/`cont`.
+    residual: (B, N, D) r = s (z - z_q), `dc` only (None otherwise).
+    """
+
+    latent: Tensor
+    tokens: Tensor | None = None
+    prototype: Tensor | None = None
+    residual: Tensor | None = None
+
+
+@dataclass
+class TokenizerOutput:
+    reconstruction: Tensor  # (B, T, F) normalised features, 0 on padded frames
+    loss: Tensor
+    terms: dict[str, Tensor]
+    encoding: Encoding
+
+
+def _masked_smooth_l1(pred: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """SmoothL1 averaged over valid frames (mask (B, T)) and channels."""
+    err = F.smooth_l1_loss(pred, target, reduction="none")
+    while mask.dim() < err.dim():
+        mask = mask.unsqueeze(-1)
+    weight = mask.to(err.dtype).expand_as(err)
+    return (err * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+class Tokenizer(nn.Module):
+    """One tokenizer of the family; see the module docstring for the kinds.
+
+    Args:
+        config: sizes and losses.
+        normalizer: the feature statistics the model is trained with (saved with the weights,
+            needed to recover joints for the joint loss and for MPJPE).
+    """
+
+    def __init__(self, config: TokenizerModelConfig, normalizer: Normalizer) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.kind = config.kind
+        self.skeleton = normalizer.skeleton
+        num_features = feature_layout(normalizer.skeleton).dim
+        self.num_features = num_features
+        backbone = dict(num_tokens=config.num_tokens, d_model=config.dim,
+                        num_layers=config.num_layers, num_heads=config.num_heads,
+                        ff_size=config.ff_size, dropout=config.dropout, skip=config.skip,
+                        token_mode=config.token_mode, max_len=config.max_len)  # fmt: skip
+        self.encoder = MotionEncoder(num_features, **backbone)
+        self.decoder = MotionDecoder(num_features, **backbone)
+        vq = dict(decay=config.decay, ema=config.ema, dead_code_threshold=config.dead_code_threshold,
+                  commitment_weight=config.commitment_weight,
+                  codebook_weight=config.codebook_weight)  # fmt: skip
+        if config.kind in ("dc", "vq"):
+            self.quantizer = VectorQuantizer(config.num_codes, config.dim, **vq)
+        elif config.kind == "rvq":
+            self.quantizer = ResidualVectorQuantizer(
+                config.num_levels, config.num_codes, config.dim,
+                quantize_dropout_prob=config.quantize_dropout_prob, **vq)  # fmt: skip
+        else:
+            self.quantizer = None
+        if config.kind == "cont":
+            self.logvar_head = nn.Linear(config.dim, config.dim)
+        # s = 1 / std(z - z_q) over the training data (`estimate_residual_scale`); a buffer, so
+        # it is saved with the weights. Training does not use it: z_q + r / s = z for any s.
+        self.register_buffer("residual_scale", torch.tensor(1.0))
+        self.register_buffer("norm_mean", torch.from_numpy(normalizer.mean.copy()))
+        self.register_buffer("norm_std", torch.from_numpy(normalizer.effective_std.copy()))
+        self._normalizer_state = normalizer.state_dict()
+
+    # -- helpers ------------------------------------------------------------------------------
+    @property
+    def normalizer(self) -> Normalizer:
+        return Normalizer.from_state_dict(self._normalizer_state)
+
+    def joints(self, features: Tensor) -> Tensor:
+        """Normalised features (B, T, F) -> joints (B, T, J, 3) in the skeleton's units."""
+        raw = features * self.norm_std + self.norm_mean
+        return features_to_joints(raw, self.skeleton)
+
+    @staticmethod
+    def mask_from_lengths(lengths: Tensor, frames: int) -> Tensor:
+        return torch.arange(frames, device=lengths.device)[None] < lengths[:, None]
+
+    def prototype(self, tokens: Tensor) -> Tensor:
+        """Structural tokens -> prototypes z_q = C[y]: (B, N) or (B, N, Q) -> (B, N, D)."""
+        if self.quantizer is None:
+            raise ValueError(f"a {self.kind!r} tokenizer has no codebook")
+        return self.quantizer.lookup(tokens)
+
+    @torch.no_grad()
+    def estimate_residual_scale(self, batches) -> float:
+        """Set s = 1 / std(z - z_q) over `batches` of (features (B, T, F), lengths (B,)), so
+        that r = s (z - z_q) has unit variance over the data (eval mode, no updates)."""
+        if self.kind != "dc":
+            return float(self.residual_scale)
+        was_training = self.training
+        self.eval()
+        total, count = 0.0, 0
+        for features, lengths in batches:
+            z = self.encoder(features, lengths)
+            diff = z - self.quantizer(z).prototype
+            total += float(diff.double().pow(2).sum())
+            count += diff.numel()
+        self.train(was_training)
+        if count:
+            std = max((total / count) ** 0.5, 1e-8)
+            self.residual_scale.fill_(1.0 / std)
+        return float(self.residual_scale)
+
+    # -- the interface --------------------------------------------------------------------------
+    def encode(self, features: Tensor, lengths: Tensor) -> Encoding:
+        """features (B, T, F) normalised, lengths (B,) -> `Encoding` (no training updates in
+        eval mode). For `cont` the latent is the mean."""
+        z = self.encoder(features, lengths)
+        if self.kind in ("ae", "cont"):
+            return Encoding(latent=z)
+        q = self.quantizer(z)
+        tokens, proto = q.indices, q.prototype
+        residual = None
+        if self.kind == "dc":
+            residual = self.residual_scale * (z - proto.detach())
+        return Encoding(latent=z, tokens=tokens, prototype=proto, residual=residual)
+
+    def decode(self, latent: Tensor, lengths: Tensor) -> Tensor:
+        """Decoder input z~ (B, N, D), lengths (B,) -> features (B, T, F), T = max(lengths)."""
+        return self.decoder(latent, lengths)
+
+    def decode_tokens(self, tokens: Tensor, lengths: Tensor, residual: Tensor | None = None
+                      ) -> Tensor:  # fmt: skip
+        """Decode from structural tokens alone (z~ = z_q) or with a residual (z~ = z_q + r / s)."""
+        latent = self.prototype(tokens)
+        if residual is not None:
+            if self.kind != "dc":
+                raise ValueError(f"a {self.kind!r} tokenizer takes no residual")
+            latent = latent + residual / self.residual_scale
+        return self.decode(latent, lengths)
+
+    def forward(self, features: Tensor, lengths: Tensor) -> TokenizerOutput:
+        """Reconstruct a batch and compute the training loss.
+
+        Args:
+            features: (B, T, F) normalised, zero-padded.
+            lengths: (B,) valid frames.
+        """
+        cfg = self.config
+        mask = self.mask_from_lengths(lengths, features.shape[1])
+        z = self.encoder(features, lengths)
+        terms: dict[str, Tensor] = {}
+        tokens = proto = residual = None
+        if self.kind == "cont":
+            logvar = self.logvar_head(z).clamp(-20, 20)
+            std = torch.exp(0.5 * logvar)
+            latent = z + std * torch.randn_like(z) if self.training else z
+            terms["kl"] = 0.5 * (z.pow(2) + logvar.exp() - 1 - logvar).mean()
+        elif self.kind == "ae":
+            latent = z
+        else:
+            q = self.quantizer(z)
+            tokens, proto = q.indices, q.prototype
+            terms["codebook"] = q.loss
+            ppl = q.perplexity.detach().float().reshape(-1)
+            active = getattr(q, "num_active_levels", ppl.numel())
+            terms["perplexity"] = ppl[:active].mean()
+            if self.kind == "dc":
+                diff = z - proto.detach()  # r / s; z_q + r / s = z exactly
+                latent = proto.detach() + diff
+                if self.training and cfg.residual_noise > 0:
+                    # noise in units of the residual's own std (s only rescales it)
+                    std = diff.detach().pow(2).mean().sqrt()
+                    latent = latent + cfg.residual_noise * std * torch.randn_like(diff)
+                if self.training and cfg.residual_dropout > 0:
+                    drop = torch.rand(z.shape[:2], device=z.device) < cfg.residual_dropout
+                    latent = torch.where(drop[..., None], q.straight_through, latent)
+                residual = self.residual_scale * diff
+                terms["residual_rms"] = diff.detach().pow(2).mean().sqrt()  # before scaling
+            else:
+                latent = q.straight_through
+        recon = self.decode(latent, lengths)
+        terms["features"] = _masked_smooth_l1(recon, features, mask)
+        loss = terms["features"]
+        if cfg.joints_weight > 0:
+            terms["joints"] = _masked_smooth_l1(self.joints(recon), self.joints(features), mask)
+            loss = loss + cfg.joints_weight * terms["joints"]
+        if "codebook" in terms:
+            loss = loss + terms["codebook"]
+        if "kl" in terms:
+            loss = loss + cfg.kl_weight * terms["kl"]
+        encoding = Encoding(latent=z, tokens=tokens, prototype=proto, residual=residual)
+        return TokenizerOutput(reconstruction=recon, loss=loss, terms=terms, encoding=encoding)

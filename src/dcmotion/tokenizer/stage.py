@@ -1,0 +1,220 @@
+"""Training the tokenizer: the stage the shared loop runs for `dcmotion train tokenizer`.
+
+Data: the standard T2M loader (`Text2MotionDataset`: random crops of whole clips, multiples of 4
+frames, zero-padded; captions unused), as MLD trains its VAE, so the tokenizer learns to encode
+every clip length it will later be asked to generate. Validation: the validation split with fixed
+crops; MPJPE (mm, root-aligned, on joints recovered from the features), feature error, codebook
+usage and perplexity, the residual's norm, and for DC-VAE the reconstruction from z_q alone and
+from z_q + a perturbed residual (how robust the decoder is to an imperfect generated residual).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
+from dcmotion.motion import Normalizer, get_skeleton
+from dcmotion.tokenizer.model import Tokenizer, TokenizerModelConfig
+from dcmotion.training.checkpoint import Checkpoint, load_checkpoint
+from dcmotion.training.loop import TrainConfig
+
+__all__ = ["DataConfig", "TokenizerConfig", "TokenizerStage", "load_tokenizer", "mpjpe"]
+
+#: Noise (in residual standard deviations) for the robustness metric "noisy residual".
+ROBUSTNESS_NOISE = 0.5
+#: Training crops the residual scale s is estimated on at every checkpoint.
+RESIDUAL_SCALE_CLIPS = 512
+
+
+@dataclass
+class DataConfig:
+    """Where the training data is and how it is read."""
+
+    dir: str | None = None  # a HumanML3D-format folder (set by --data)
+    train_split: str = "train"
+    val_split: str = "val"
+    min_motion_len: int | None = None  # None: the folder's protocol, else 40 (t2m) / 24 (kit)
+    max_motion_length: int = 196
+    feat_bias: float = 1.0  # HumanML3D's Mean/Std as released
+
+    def validate(self) -> None:
+        if self.max_motion_length < 4:
+            raise ValueError(f"max_motion_length must be at least 4, got {self.max_motion_length}")
+
+
+@dataclass
+class TokenizerConfig:
+    model: TokenizerModelConfig = field(default_factory=TokenizerModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def mpjpe(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
+    """Sum of per-frame root-aligned mean joint errors and the frame count (MoMask's MPJPE).
+
+    pred, target: (B, T, J, 3); mask (B, T). Returns (sum over valid frames, frames).
+    """
+    pred = pred - pred[..., :1, :]
+    target = target - target[..., :1, :]
+    per_frame = (pred - target).norm(dim=-1).mean(-1)  # (B, T)
+    return float(per_frame[mask].sum()), int(mask.sum())
+
+
+def load_tokenizer(path: str | Path, map_location: str = "cpu") -> Tokenizer:
+    """A trained tokenizer from a checkpoint (or run folder), in eval mode."""
+    from dcmotion.training.config import from_dict
+
+    ckpt: Checkpoint = load_checkpoint(path, stage="tokenizer", map_location=map_location)
+    config = from_dict(TokenizerModelConfig, ckpt.config["model"], where=f"{ckpt.path} model")
+    state = ckpt.extra["normalizer"]
+    normalizer = Normalizer(np.asarray(state["mean"], dtype=np.float32),
+                            np.asarray(state["std"], dtype=np.float32),
+                            skeleton=state["skeleton"], feat_bias=state["feat_bias"])  # fmt: skip
+    model = Tokenizer(config, normalizer)
+    missing, unexpected = model.load_state_dict(ckpt.state_dict, strict=False)
+    if missing or unexpected:
+        from dcmotion.training.checkpoint import CheckpointError
+
+        raise CheckpointError(f"{ckpt.path}: weights do not fit a {config.kind!r} tokenizer "
+                              f"(missing {missing[:4]}, unexpected {unexpected[:4]})")  # fmt: skip
+    model.checkpoint = ckpt  # where it came from (path, hash) for the stages built on it
+    return model.eval()
+
+
+class TokenizerStage:
+    name = "tokenizer"
+    best_metric = "val/mpjpe_mm"
+    best_mode = "min"
+
+    def __init__(self, config: TokenizerConfig) -> None:
+        if config.data.dir is None:
+            raise ValueError("no training data: give --data DIR (a HumanML3D-format folder)")
+        self.config = config
+        self.folder = HumanML3DFolder(config.data.dir)
+        self.normalizer = self.folder.normalizer(feat_bias=config.data.feat_bias)
+        if self.folder.layout.dim != self.normalizer.layout.dim:
+            raise ValueError(f"{self.folder.root}: features of size {self.folder.layout.dim}")
+        self.metres = get_skeleton(self.folder.skeleton).unit_scale
+        if config.model.max_len < config.data.max_motion_length:
+            raise ValueError(
+                f"model.max_len ({config.model.max_len}) must cover data.max_motion_length "
+                f"({config.data.max_motion_length})"
+            )
+
+    # -- data -------------------------------------------------------------------------------------
+    def _dataset(self, split: str, seed: int) -> Text2MotionDataset:
+        d = self.config.data
+        return Text2MotionDataset(self.folder, split, self.normalizer,
+                                  min_motion_len=d.min_motion_len,
+                                  max_motion_length=d.max_motion_length, seed=seed)  # fmt: skip
+
+    def train_dataset(self):
+        return self._dataset(self.config.data.train_split, self.config.train.seed)
+
+    def val_dataset(self):
+        if not self.folder.split_path(self.config.data.val_split).is_file():
+            return None
+        ds = self._dataset(self.config.data.val_split, seed=12345)
+        ds.set_epoch(0)  # the same crops at every validation
+        return ds
+
+    def collate(self, items):
+        return collate(items, trim=True)
+
+    def frames(self, batch) -> int:
+        return int(batch.lengths.sum())
+
+    # -- model ------------------------------------------------------------------------------------
+    def build_model(self) -> Tokenizer:
+        return Tokenizer(self.config.model, self.normalizer)
+
+    def on_fit_start(self, model, dist) -> None:
+        pass
+
+    def loss(self, model, batch):
+        device = next(model.parameters()).device
+        out = model(batch.motion.to(device), batch.lengths.to(device))
+        metrics = {k: float(v.detach()) for k, v in out.terms.items()}
+        return out.loss, metrics
+
+    def _scale_batches(self, model: Tokenizer):
+        """A fixed sample of training crops (the same at every save) to estimate s on."""
+        ds = self._dataset(self.config.data.train_split, seed=54321)
+        ds.set_epoch(0)
+        device = next(model.parameters()).device
+        n = min(len(ds), RESIDUAL_SCALE_CLIPS)
+        step = self.config.train.batch_size
+        for start in range(0, n, step):
+            batch = collate([ds[i] for i in range(start, min(n, start + step))], trim=True)
+            yield batch.motion.to(device), batch.lengths.to(device)
+
+    def checkpoint_extra(self, model: Tokenizer) -> dict:
+        model.estimate_residual_scale(self._scale_batches(model))
+        norm = self.normalizer.state_dict()
+        return {
+            "normalizer": {"mean": norm["mean"].tolist(), "std": norm["std"].tolist(),
+                           "skeleton": norm["skeleton"], "feat_bias": norm["feat_bias"]},
+            "residual_scale": float(model.residual_scale),
+            "kind": model.kind,
+            "dataset": str(self.folder.root),
+        }
+
+    def parents(self) -> dict:
+        return {}
+
+    # -- validation -------------------------------------------------------------------------------
+    @torch.no_grad()
+    def validate(self, model: Tokenizer, loader) -> dict[str, float]:
+        device = next(model.parameters()).device
+        model.estimate_residual_scale(self._scale_batches(model))  # s for the current encoder
+        sums: dict[str, float] = {}
+        frames = 0
+        feature_err, feature_n = 0.0, 0
+        histogram = None
+        residual_sq, residual_n = 0.0, 0
+        gen = torch.Generator(device="cpu").manual_seed(0)
+        for batch in loader:
+            x, lengths = batch.motion.to(device), batch.lengths.to(device)
+            mask = model.mask_from_lengths(lengths, x.shape[1])
+            target = model.joints(x)
+            enc = model.encode(x, lengths)
+            variants = {"": model.decode(enc.latent, lengths)}
+            if enc.tokens is not None:
+                tokens = enc.tokens
+                flat = tokens.reshape(-1, tokens.shape[-1]) if tokens.dim() == 3 else tokens.reshape(-1, 1)
+                counts = torch.stack([torch.bincount(flat[:, q][flat[:, q] >= 0],
+                                                     minlength=model.config.num_codes)
+                                      for q in range(flat.shape[1])])  # fmt: skip
+                histogram = counts if histogram is None else histogram + counts
+            if model.kind == "dc":
+                r = enc.residual
+                residual_sq += float(r.pow(2).sum())
+                residual_n += r.numel()
+                noise = torch.randn(r.shape, generator=gen).to(device) * ROBUSTNESS_NOISE
+                variants["_prototype"] = model.decode_tokens(enc.tokens, lengths)
+                variants["_residual"] = model.decode_tokens(enc.tokens, lengths, r)
+                variants["_noisy_residual"] = model.decode_tokens(enc.tokens, lengths, r + noise)
+            for suffix, recon in variants.items():
+                s, n = mpjpe(model.joints(recon), target, mask)
+                sums[suffix] = sums.get(suffix, 0.0) + s
+            frames += n
+            err = (variants[""] - x).abs().mean(-1)
+            feature_err += float(err[mask].sum())
+            feature_n += int(mask.sum())
+        mm = 1000.0 * self.metres
+        out = {f"val/mpjpe_mm{k}": v / max(frames, 1) * mm for k, v in sums.items()}
+        out["val/feature_l1"] = feature_err / max(feature_n, 1)
+        if histogram is not None:
+            p = histogram.float() / histogram.sum(-1, keepdim=True).clamp_min(1)
+            entropy = -(p * p.clamp_min(1e-12).log()).sum(-1)
+            out["val/perplexity"] = float(entropy.exp().mean())
+            out["val/codebook_usage"] = float((histogram > 0).float().mean())
+        if residual_n:
+            out["val/residual_rms"] = math.sqrt(residual_sq / residual_n)
+            out["val/residual_scale"] = float(model.residual_scale)
+        return out
