@@ -1,0 +1,242 @@
+"""The tokenizer family: the paper's invariants, every variant trains, checkpoints, resume, DDP."""
+
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+from dcmotion.data import Caption, write_clip, write_split, write_statistics
+from dcmotion.motion import Normalizer, compute_statistics, joints_to_features
+from dcmotion.tokenizer.model import KINDS, Tokenizer, TokenizerModelConfig
+from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage, load_tokenizer
+from dcmotion.training import CheckpointError, ConfigError, fit, from_dict, load_checkpoint
+from tests.conftest import synthetic_motion
+
+TINY = dict(num_tokens=4, dim=16, num_codes=8, num_levels=2, num_layers=3, num_heads=2,
+            ff_size=32, dropout=0.0, max_len=64)  # fmt: skip
+
+
+def _normalizer():
+    return Normalizer(np.zeros(263, np.float32), np.ones(263, np.float32))
+
+
+def _model(kind="dc", **kw) -> Tokenizer:
+    torch.manual_seed(0)
+    return Tokenizer(TokenizerModelConfig(kind=kind, **{**TINY, **kw}), _normalizer())
+
+
+def _batch(lengths=(40, 28, 33), seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(len(lengths), max(lengths), 263, generator=g)
+    lengths = torch.tensor(lengths)
+    x = torch.where((torch.arange(x.shape[1])[None] < lengths[:, None])[..., None], x, 0.0)
+    return x, lengths
+
+
+def _trained(kind="dc", **kw) -> Tokenizer:
+    """A model after one training forward (the codebook is initialised from data)."""
+    model = _model(kind, **kw)
+    model.train()
+    model(*_batch())
+    return model.eval()
+
+
+def test_residual_is_scaled_quantisation_error_and_decodes_to_z():
+    model = _trained("dc")
+    model.residual_scale.fill_(3.7)
+    x, lengths = _batch(seed=1)
+    enc = model.encode(x, lengths)
+    # r = s (z - z_q), exactly
+    assert torch.equal(enc.residual, model.residual_scale * (enc.latent - enc.prototype))
+    # z_q + r / s decodes like z
+    a = model.decode_tokens(enc.tokens, lengths, enc.residual)
+    b = model.decode(enc.latent, lengths)
+    assert torch.allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["dc", "vq", "rvq"])
+def test_decoding_from_indices_equals_decoding_the_prototype(kind):
+    model = _trained(kind)
+    x, lengths = _batch(seed=2)
+    enc = model.encode(x, lengths)
+    assert torch.equal(model.prototype(enc.tokens), enc.prototype)
+    assert torch.equal(model.decode_tokens(enc.tokens, lengths),
+                       model.decode(enc.prototype, lengths))  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_padding_never_changes_valid_outputs(kind):
+    model = _trained(kind)
+    x, lengths = _batch((30, 21))
+    padded = torch.cat([x, torch.randn(2, 17, 263)], dim=1)  # garbage in the extra padding
+    with torch.no_grad():
+        a = model.decode(model.encode(x, lengths).latent, lengths)
+        b = model.decode(model.encode(padded, lengths).latent, lengths)
+        alone = model.decode(model.encode(x[1:, :21], lengths[1:]).latent, lengths[1:])
+    assert torch.allclose(a, b[:, : a.shape[1]], atol=1e-5)
+    assert torch.allclose(a[1:, :21], alone, atol=1e-5)
+    assert (a[1, 21:] == 0).all()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_every_variant_takes_two_training_steps(kind):
+    model = _model(kind)
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    x, lengths = _batch()
+    losses = []
+    for _ in range(2):
+        out = model(x, lengths)
+        opt.zero_grad()
+        out.loss.backward()
+        opt.step()
+        losses.append(float(out.loss.detach()))
+        assert out.reconstruction.shape == x.shape and torch.isfinite(out.loss)
+    assert "features" in out.terms and "joints" in out.terms
+
+
+def test_residual_dropout_and_noise_only_in_training():
+    model = _trained("dc", residual_dropout=0.5, residual_noise=1.0)
+    x, lengths = _batch(seed=3)
+    with torch.no_grad():
+        a = model(x, lengths).reconstruction
+        b = model(x, lengths).reconstruction
+    assert torch.equal(a, b)  # eval: deterministic, z_q + r / s = z
+    model.train()
+    with torch.no_grad():
+        c = model(x, lengths).reconstruction
+    assert not torch.allclose(a, c)
+
+
+def test_residual_scale_gives_unit_variance():
+    model = _trained("dc")
+    batches = [_batch(seed=s) for s in range(3)]
+    s = model.estimate_residual_scale(batches)
+    with torch.no_grad():
+        r = torch.cat([model.encode(x, l).residual.reshape(-1) for x, l in batches])
+    assert s > 0 and abs(float(r.pow(2).mean().sqrt()) - 1.0) < 1e-4
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"num_codes": 1}, "num_codes"),
+        ({"num_tokens": 0}, "num_tokens"),
+        ({"dim": 30, "num_heads": 4}, "multiple of num_heads"),
+        ({"num_layers": 4}, "odd"),
+        ({"kind": "vqgan"}, "kind"),
+    ],
+)
+def test_impossible_sizes_are_rejected(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        from_dict(TokenizerModelConfig, {**TINY, **changes})
+
+
+# --- the stage on a tiny synthetic dataset -------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_folder(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny_hml")
+    clips = []
+    for i in range(12):
+        joints = synthetic_motion("t2m", frames=30 + 3 * i, seed=i, turn_degrees=40 * i)
+        feats = joints_to_features(joints, fix_heading_wrap=True).astype(np.float32)
+        clips.append(feats)
+        write_clip(root, f"c{i:02d}", feats, [Caption("a person moves.", ("a/DET", "person/NOUN",
+                                                                         "move/VERB"))])  # fmt: skip
+    write_statistics(root, *compute_statistics(clips))
+    write_split(root, "train", [f"c{i:02d}" for i in range(9)])
+    write_split(root, "val", [f"c{i:02d}" for i in range(9, 12)])
+    return root
+
+
+def _stage_config(folder, **train):
+    base = dict(max_steps=6, batch_size=4, lr=1e-3, log_every=2, val_every=3, save_every=2,
+                progress=False, device="cpu")  # fmt: skip
+    base.update(train)
+    return from_dict(TokenizerConfig, {"model": {**TINY, "kind": "dc"},
+                                       "data": {"dir": str(folder), "min_motion_len": 24,
+                                                "max_motion_length": 64},
+                                       "train": base})  # fmt: skip
+
+
+def test_stage_trains_saves_and_loads_identically(tiny_folder, tmp_path):
+    cfg = _stage_config(tiny_folder)
+    result = fit(TokenizerStage(cfg), cfg, tmp_path / "run")
+    assert result.step == 6
+    metrics = load_checkpoint(tmp_path / "run" / "best").meta["metrics"]
+    for key in ("val/mpjpe_mm", "val/mpjpe_mm_prototype", "val/mpjpe_mm_noisy_residual",
+                "val/feature_l1", "val/perplexity", "val/codebook_usage", "val/residual_rms"):
+        assert key in metrics and np.isfinite(metrics[key]), key
+    model = load_tokenizer(tmp_path / "run" / "last")
+    again = load_tokenizer(tmp_path / "run" / "last")
+    x, lengths = _batch()
+    assert torch.equal(model.decode(model.encode(x, lengths).latent, lengths),
+                       again.decode(again.encode(x, lengths).latent, lengths))  # fmt: skip
+    ckpt = load_checkpoint(tmp_path / "run" / "last")
+    assert ckpt.extra["residual_scale"] == pytest.approx(float(model.residual_scale))
+    assert ckpt.extra["normalizer"]["skeleton"] == "t2m"
+
+
+def test_stage_resume_equals_unbroken_run(tiny_folder, tmp_path):
+    cfg = _stage_config(tiny_folder)
+    fit(TokenizerStage(cfg), cfg, tmp_path / "a")
+    fit(TokenizerStage(cfg), cfg, tmp_path / "b", stop_after=3)  # killed after step 3
+    fit(TokenizerStage(cfg), cfg, tmp_path / "b", resume=True)
+    a = load_checkpoint(tmp_path / "a" / "last").state_dict
+    b = load_checkpoint(tmp_path / "b" / "last").state_dict
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_stage_rejects_mismatched_data_and_foreign_checkpoints(tiny_folder, tmp_path):
+    cfg = _stage_config(tiny_folder)
+    fit(TokenizerStage(cfg), cfg, tmp_path / "run", stop_after=2)
+    other = _stage_config(tiny_folder)
+    other.model.dim = 32
+    with pytest.raises(CheckpointError, match="model.dim"):
+        fit(TokenizerStage(other), other, tmp_path / "run", resume=True)
+    with pytest.raises(CheckpointError, match="expected a 'tokenizer'"):
+        from tests.toy_stage import ToyConfig, ToyStage
+
+        toy = from_dict(ToyConfig, {"train": {"max_steps": 2, "batch_size": 4, "progress": False}})
+        fit(ToyStage(toy), toy, tmp_path / "toy")
+        load_tokenizer(tmp_path / "toy" / "last")
+    bad = _stage_config(tiny_folder)
+    bad.model.max_len = 40
+    with pytest.raises(ValueError, match="max_len"):
+        TokenizerStage(bad)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, folder, run_dir, out):
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))  # fmt: skip
+    torch.set_num_threads(1)
+    from dcmotion.training.distributed import shutdown_distributed
+
+    try:
+        cfg = _stage_config(folder, max_steps=2, batch_size=2, val_every=100, save_every=100)
+        stage = TokenizerStage(cfg)
+        built = {}
+        make = stage.build_model
+        stage.build_model = lambda: built.setdefault("m", make())
+        fit(stage, cfg, run_dir)
+        torch.save(built["m"].state_dict(), f"{out}/rank{rank}.pt")
+    finally:
+        shutdown_distributed()
+
+
+def test_ddp_two_processes_keep_identical_tokenizers(tiny_folder, tmp_path):
+    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tiny_folder), str(tmp_path / "run"),
+                                str(tmp_path)), nprocs=2, join=True)  # fmt: skip
+    w0, w1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
+    # s is estimated by rank 0 alone when it writes the checkpoint; everything trained is equal
+    assert all(torch.equal(w0[k], w1[k]) for k in w0 if k != "residual_scale")
+    assert load_checkpoint(tmp_path / "run" / "last").step == 2
