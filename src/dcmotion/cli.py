@@ -353,3 +353,48 @@ def train(args: argparse.Namespace) -> int:
                         if k.startswith("val/"))  # fmt: skip
     print(f"trained {args.stage}: {result.step} steps -> {args.out} (best {result.best}); {metrics}")
     return 0
+
+
+# --- ablate --------------------------------------------------------------------------------------
+@command(
+    "ablate",
+    "train and evaluate the paper's ablation rows (tokenizer: Table III) and write the table",
+    [
+        arg("what", choices=["tokenizer"], help="which table"),
+        arg("--data", required=True, metavar="DIR", help="HumanML3D-format dataset folder"),
+        arg("--runs", type=Path, default=Path("runs/ablate_tokenizer"), metavar="DIR",
+            help="one run folder per row (finished rows are reused)"),
+        arg("--table", type=Path, default=Path("docs/results/tokenizer_ablation.md"),
+            metavar="FILE.md", help="where the Markdown table goes"),
+        arg("--preset", default="cpu", help="preset every row starts from (default cpu)"),
+        arg("--steps", type=int, default=None, help="training steps per row (default: preset)"),
+        arg("--split", default="test", help="split to evaluate on (default test)"),
+        arg("--only", nargs="+", metavar="ROW", help="train only these rows (names as in the table)"),
+        arg("overrides", nargs="*", metavar="key=value", help="overrides applied to every row"),
+    ],
+)
+def ablate(args: argparse.Namespace) -> int:
+    """Every row is trained with the same preset and budget; see dcmotion.tokenizer.ablation."""
+    from dcmotion.io.files import atomic_write_text
+    from dcmotion.tokenizer.ablation import format_table, run_tokenizer_ablation
+
+    if args.steps is not None and args.steps < 1:
+        raise CommandError(f"--steps {args.steps}: expected at least 1")
+    if not Path(args.data).is_dir():
+        raise CommandError(f"{args.data}: no such dataset folder")
+    results = run_tokenizer_ablation(args.data, args.runs, preset=args.preset, steps=args.steps,
+                                     split=args.split, only=args.only,
+                                     extra=tuple(args.overrides))  # fmt: skip
+    parts = ["dcmotion ablate tokenizer", f"--data {args.data}", f"--preset {args.preset}"]
+    if args.steps:
+        parts.append(f"--steps {args.steps}")
+    if args.split != "test":
+        parts.append(f"--split {args.split}")
+    if args.only:
+        parts.append("--only " + " ".join(repr(r) for r in args.only))
+    command = " ".join(parts + list(args.overrides))
+    table = format_table(results, command, args.split, args.steps, args.preset)
+    atomic_write_text(args.table, table)
+    print(table)
+    print(f"table written to {args.table}")
+    return 0

@@ -26,7 +26,7 @@ data:
   val_split: val
   max_motion_length: 196
 train:
-  max_steps: 3000
+  max_steps: 2400  # 0.47 s/step measured (benchmarks/bench_train.py): about 19 minutes
   batch_size: 32
   lr: 2.0e-4
   weight_decay: 0.0
@@ -35,7 +35,7 @@ train:
   lr_schedule: cosine
   grad_clip: 1.0
   log_every: 25
-  val_every: 500
-  save_every: 500
+  val_every: 400
+  save_every: 400
   seed: 1234
   num_workers: 0

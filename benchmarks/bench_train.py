@@ -1,0 +1,67 @@
+"""Training throughput of a stage at a preset (frames per second, seconds per step).
+
+Usage:
+    .venv/bin/python benchmarks/bench_train.py --data ~/.cache/dcmotion/datasets/bandai-namco \
+        [--stage tokenizer] [--preset cpu] [--steps 60] [key=value ...]
+
+Runs `--steps` optimizer steps of the real training loop (a temporary run folder, no
+validation) after 10 warm-up steps and reports frames/s and s/step, plus peak resident memory.
+Results are recorded in docs/performance.md with the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from dcmotion.training.config import load_config  # noqa: E402
+from dcmotion.training.loop import fit  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--stage", default="tokenizer", choices=["tokenizer"])
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--steps", type=int, default=60)
+    args, overrides = parser.parse_known_args()
+    from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
+
+    warmup = 10
+    base = [f"train.max_steps={warmup + args.steps}", "train.val_every=100000",
+            "train.save_every=100000", "train.progress=false", f"train.log_every={args.steps}"]
+    config = load_config(TokenizerConfig, "tokenizer", args.preset, base + overrides)
+    config.data.dir = args.data
+    stage = TokenizerStage(config)
+    frames = {"n": 0, "t": None}
+    original = stage.loss
+
+    def timed_loss(model, batch):  # count frames and time only after the warm-up steps
+        frames["calls"] = frames.get("calls", 0) + 1
+        if frames["calls"] == warmup + 1:
+            frames["t"] = time.perf_counter()
+        if frames["calls"] > warmup:
+            frames["n"] += stage.frames(batch)
+        return original(model, batch)
+
+    stage.loss = timed_loss
+    with tempfile.TemporaryDirectory() as tmp:
+        fit(stage, config, Path(tmp) / "run")
+    elapsed = time.perf_counter() - frames["t"]
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"machine: {platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} "
+          f"threads; stage {args.stage}, preset {args.preset}, batch {config.train.batch_size}")
+    print(f"{args.steps} steps: {elapsed / args.steps:.3f} s/step, {frames['n'] / elapsed:,.0f} "
+          f"frames/s, peak RSS {peak:,.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+"""Table III of the paper (tokenizer ablation) as configuration: one row = overrides of a preset.
+
+`dcmotion ablate tokenizer --data DIR` trains every row with the same preset and step budget,
+evaluates each on the test split (MPJPE in mm, root-aligned; feature L1; codebook usage and
+perplexity; for DC-VAE also decoding from the prototype alone and from a perturbed residual) and
+writes a Markdown table with the command that produced it. Rows whose run already finished are
+not trained again, so an interrupted ablation continues where it stopped.
+
+What each row means here (the paper leaves them loosely defined; see docs/tokenizer.md):
+
+- DC-VAE: `kind=dc`, the preset as it is.
+- VQ-VAE: the classic VQ-VAE objective on the same backbone: `kind=vq`, codebook learned by
+  the codebook loss (no EMA, no dead-code reset), commitment 0.25 (van den Oord et al.). The
+  paper's 58 mm equals T2M-GPT's convolutional VQ-VAE, which is not built here.
+- w/o Residual: `kind=vq` with DC-VAE's codebook training (EMA, reset, commitment 0.02).
+- RVQ: `kind=rvq`, 6 levels (MoMask), quantize dropout 0.2.
+- Cont. VAE: `kind=cont`, MLD's VAE (Gaussian latent, KL weight 1e-4).
+- w/o Discrete: `kind=ae`, the same encoder and decoder with no codebook and no KL.
+- w/o Skip: DC-VAE with plain transformer stacks.
+- DC-VAE, temporal tokens (not in the paper): token i attends only to its own span of frames, so
+  the tokens form a temporal layout (what editing a time range needs).
+- D and K: the paper halves and doubles its D = 256 and K = 2048; rows here halve and double the
+  preset's D and K (the row label gives the values used).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from dcmotion.data import collate
+from dcmotion.training.checkpoint import load_checkpoint
+from dcmotion.training.config import load_config
+from dcmotion.training.loop import fit
+
+__all__ = ["AblationRow", "ablation_rows", "run_tokenizer_ablation", "format_table"]
+
+
+@dataclass(frozen=True)
+class AblationRow:
+    name: str  # the paper's row name
+    overrides: tuple[str, ...]
+    note: str = ""
+
+
+def ablation_rows(dim: int, codes: int) -> list[AblationRow]:
+    """Table III's rows relative to a preset with latent size `dim` and `codes` codes."""
+    return [
+        AblationRow("VQ-VAE", ("model.kind=vq", "model.ema=false", "model.dead_code_threshold=0",
+                               "model.commitment_weight=0.25", "model.codebook_weight=1.0"),
+                    "classic VQ-VAE objective, same backbone"),  # fmt: skip
+        AblationRow("RVQ", ("model.kind=rvq", "model.num_levels=6"), "6 levels"),
+        AblationRow("Cont. VAE", ("model.kind=cont",), "MLD VAE, KL 1e-4"),
+        AblationRow("w/o Discrete", ("model.kind=ae",), "no codebook, no KL"),
+        AblationRow("w/o Residual", ("model.kind=vq",), "z_q only, EMA codebook"),
+        AblationRow("w/o Skip", ("model.skip=false",)),
+        AblationRow(f"D={dim // 2}", (f"model.dim={dim // 2}",), "paper: D=128"),
+        AblationRow(f"D={dim * 2}", (f"model.dim={dim * 2}",), "paper: D=512"),
+        AblationRow(f"K={codes // 2}", (f"model.num_codes={codes // 2}",), "paper: K=1024"),
+        AblationRow(f"K={codes * 2}", (f"model.num_codes={codes * 2}",), "paper: K=4096"),
+        AblationRow("DC-VAE", (), f"D={dim}, K={codes}"),
+        # not in the paper: tokens that each summarise a span of frames (NOTES.md, section 3.7)
+        AblationRow("DC-VAE, temporal tokens", ("model.token_mode=temporal",),
+                    "token i reads its own window of frames"),
+    ]
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_")
+
+
+def _finished(run_dir: Path, steps: int) -> bool:
+    try:
+        return load_checkpoint(run_dir / "last", verify=False).step >= steps
+    except Exception:
+        return False
+
+
+def _evaluate(stage, run_dir: Path, split: str) -> dict:
+    """The stage's validation metrics on `split` for the best checkpoint of a run."""
+    from dcmotion.tokenizer.stage import load_tokenizer
+
+    model = load_tokenizer(run_dir)
+    ds = stage._dataset(split, seed=777)
+    ds.set_epoch(0)
+    loader = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=False,
+                                         collate_fn=lambda items: collate(items, trim=True))  # fmt: skip
+    with torch.no_grad():
+        metrics = stage.validate(model, loader)
+    metrics["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
+    return metrics
+
+
+def run_tokenizer_ablation(
+    data: str, runs: str | Path, *, preset: str = "cpu", steps: int | None = None,
+    split: str = "test", only: list[str] | None = None, extra: tuple[str, ...] = (),
+) -> list[tuple[AblationRow, dict]]:  # fmt: skip
+    """Train (or reuse) every row and evaluate it; returns (row, metrics) pairs."""
+    from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
+
+    base = load_config(TokenizerConfig, "tokenizer", preset, list(extra))
+    rows = ablation_rows(base.model.dim, base.model.num_codes)
+    if only:
+        unknown = sorted(set(only) - {r.name for r in rows})
+        if unknown:
+            raise ValueError(f"unknown ablation rows {unknown}; rows: {[r.name for r in rows]}")
+        rows = [r for r in rows if r.name in only]
+    runs = Path(runs)
+    results = []
+    # train the rows the paper's claims rest on first, so an interrupted ablation has them
+    priority = ["DC-VAE", "w/o Residual", "VQ-VAE", "Cont. VAE", "w/o Discrete", "RVQ"]
+    order = sorted(rows, key=lambda r: priority.index(r.name) if r.name in priority else 99)
+    for row in order:
+        overrides = list(extra) + list(row.overrides)
+        if steps is not None:
+            overrides.append(f"train.max_steps={steps}")
+        config = load_config(TokenizerConfig, "tokenizer", preset, overrides)
+        config.data.dir = str(data)
+        stage = TokenizerStage(config)
+        run_dir = runs / _slug(row.name)
+        if not _finished(run_dir, config.train.max_steps):
+            started = time.perf_counter()
+            fit(stage, config, run_dir, resume=(run_dir / "last").exists())
+            (run_dir / "train_seconds.txt").write_text(f"{time.perf_counter() - started:.1f}\n")
+        metrics = _evaluate(stage, run_dir, split)
+        (run_dir / f"eval_{split}.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        results.append((row, metrics))
+    return sorted(results, key=lambda rm: rows.index(rm[0]))
+
+
+def format_table(results, command: str, split: str, steps: int | None, preset: str) -> str:
+    lines = [
+        f"# Tokenizer ablation (Table III) on `{split}`",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Preset `{preset}`, {steps or 'preset'} training steps per row, the same for every row; "
+        f"machine: {platform.machine()} CPU, torch {torch.__version__}. MPJPE in mm "
+        "(root-aligned, joints recovered from features), best validation checkpoint of each row. "
+        "DC-VAE rows also decode from z_q alone and from z_q + (r + 0.5 noise) / s.",
+        "",
+        "| row | note | MPJPE mm | MPJPE z_q only | MPJPE noisy r | feature L1 | usage | "
+        "perplexity | params (M) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+
+    def fmt(m, k, spec=".1f"):
+        return format(m[k], spec) if k in m else "-"
+
+    for row, m in results:
+        lines.append(
+            f"| {row.name} | {row.note} | {fmt(m, 'val/mpjpe_mm')} | "
+            f"{fmt(m, 'val/mpjpe_mm_prototype')} | {fmt(m, 'val/mpjpe_mm_noisy_residual')} | "
+            f"{fmt(m, 'val/feature_l1', '.3f')} | {fmt(m, 'val/codebook_usage', '.2f')} | "
+            f"{fmt(m, 'val/perplexity', '.0f')} | {fmt(m, 'params_m', '.2f')} |"
+        )
+    lines.append("")
+    return "\n".join(lines)
