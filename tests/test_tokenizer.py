@@ -240,3 +240,24 @@ def test_ddp_two_processes_keep_identical_tokenizers(tiny_folder, tmp_path):
     # s is estimated by rank 0 alone when it writes the checkpoint; everything trained is equal
     assert all(torch.equal(w0[k], w1[k]) for k in w0 if k != "residual_scale")
     assert load_checkpoint(tmp_path / "run" / "last").step == 2
+
+
+def test_torchrun_runs_the_same_command_with_two_processes(tiny_folder, tmp_path):
+    """`torchrun --nproc_per_node 2 -m dcmotion train tokenizer ...` on CPU (gloo)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    torchrun = Path(sys.executable).with_name("torchrun")
+    overrides = [f"model.{k}={v}" for k, v in TINY.items()] + [
+        "data.max_motion_length=64", "data.min_motion_len=24", "train.max_steps=2",
+        "train.batch_size=2", "train.val_every=2", "train.save_every=2", "train.progress=false",
+        "train.device=cpu"]  # fmt: skip
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    result = subprocess.run(
+        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "dcmotion", "train",
+         "tokenizer", "--data", str(tiny_folder), "--out", str(tmp_path / "run"), *overrides],
+        capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert load_checkpoint(tmp_path / "run" / "last").step == 2
+    assert result.stdout.count("trained tokenizer") == 2  # both ranks finish; rank 0 wrote

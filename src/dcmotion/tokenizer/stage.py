@@ -97,8 +97,6 @@ class TokenizerStage:
         self.config = config
         self.folder = HumanML3DFolder(config.data.dir)
         self.normalizer = self.folder.normalizer(feat_bias=config.data.feat_bias)
-        if self.folder.layout.dim != self.normalizer.layout.dim:
-            raise ValueError(f"{self.folder.root}: features of size {self.folder.layout.dim}")
         self.metres = get_skeleton(self.folder.skeleton).unit_scale
         if config.model.max_len < config.data.max_motion_length:
             raise ValueError(

@@ -41,6 +41,7 @@ __all__ = ["TrainConfig", "Stage", "fit", "RunResult", "RESUME_MAY_CHANGE"]
 RESUME_MAY_CHANGE = {
     "train.max_steps", "train.log_every", "train.val_every", "train.save_every",
     "train.num_workers", "train.device", "train.progress",
+    "data.dir",  # the same data may have moved; its shape is checked when the weights load
 }
 
 
@@ -220,7 +221,13 @@ def fit(
     if resume:
         ckpt = load_checkpoint(run_dir / "last", stage=stage.name)
         _check_resume_config(ckpt.config, config_data, ckpt.path)
-        model.load_state_dict({k: v.to(dist.device) for k, v in ckpt.state_dict.items()})
+        try:
+            model.load_state_dict({k: v.to(dist.device) for k, v in ckpt.state_dict.items()})
+        except RuntimeError as exc:
+            raise CheckpointError(
+                f"{ckpt.path}: its weights do not fit this model and data ({str(exc)[:300]}); "
+                "was it trained on data with another feature size?"
+            ) from None
         tensors, meta = load_train_state(ckpt.path)
         restore_optimizer(optimizer, scheduler, tensors, meta)
         step, epoch, batch_in_epoch = meta["step"], meta["epoch"], meta["batch_in_epoch"]
