@@ -27,7 +27,10 @@ def test_ablate_writes_a_table_and_reuses_finished_rows(tiny_folder, tmp_path, c
     rows = [line for line in text.splitlines() if line.startswith("| DC-VAE") or
             line.startswith("| w/o Discrete")]  # fmt: skip
     assert len(rows) == 2
-    assert rows[0].split("|")[4].strip() != "-"  # DC-VAE has a prototype-only MPJPE
+    dc = next(r for r in rows if r.startswith("| DC-VAE"))
+    ae = next(r for r in rows if r.startswith("| w/o Discrete"))
+    assert dc.split("|")[4].strip() != "-"  # DC-VAE has a prototype-only MPJPE
+    assert ae.split("|")[4].strip() == "-"  # no codebook, no prototype
     first = (tmp_path / "runs" / "dc_vae" / "last" / "model.json").stat().st_mtime_ns
     assert main(args) == 0  # finished rows are evaluated again, not retrained
     assert (tmp_path / "runs" / "dc_vae" / "last" / "model.json").stat().st_mtime_ns == first

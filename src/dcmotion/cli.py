@@ -380,6 +380,13 @@ def ablate(args: argparse.Namespace) -> int:
 
     if args.steps is not None and args.steps < 1:
         raise CommandError(f"--steps {args.steps}: expected at least 1")
+    # `--only` is greedy: overrides (section.key=value) written after it belong to the overrides
+    def is_override(item: str) -> bool:
+        return "=" in item and "." in item.split("=", 1)[0]
+
+    if args.only:
+        args.overrides = list(args.overrides) + [o for o in args.only if is_override(o)]
+        args.only = [o for o in args.only if not is_override(o)]
     if not Path(args.data).is_dir():
         raise CommandError(f"{args.data}: no such dataset folder")
     results = run_tokenizer_ablation(args.data, args.runs, preset=args.preset, steps=args.steps,
