@@ -1,0 +1,164 @@
+"""The left-to-right baseline of Table VI: a causal transformer over the structural tokens.
+
+T2M-GPT's recipe (model-facts.md D.2) on our tokens and conditioning: the sequence
+[text token, length token, y_1, ..., y_{N-1}] predicts y_1, ..., y_N, each output seeing only
+what is to its left. N is fixed for every motion, so there is no end token and no padding: the
+target length is a condition (the same length token as the masked generator), not something the
+model decides by stopping.
+
+Training (`loss`): teacher forcing; each input token is kept with probability `pkeep` and
+otherwise replaced by a random code (T2M-GPT's corruption, which makes the model robust to its
+own mistakes at inference); condition dropout as in the masked generator; cross-entropy over
+all N positions. Inference (`generate`): N steps, one token each, with guidance, top-k,
+temperature and Gumbel-max sampling from a `torch.Generator`. There is no key/value cache: at
+N = 16 recomputing the prefix is cheap (measured in the report of issue 5).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from dcmotion.generators.length import check_lengths
+from dcmotion.generators.sampling import guide, sample_logits
+from dcmotion.generators.transformer import (
+    ConditionalTransformer, GeneratorConfig, check_condition, check_tokens, drop_condition,
+    init_weights, null_condition,
+)  # fmt: skip
+
+__all__ = ["AutoregressiveGeneratorConfig", "AutoregressiveGenerator"]
+
+
+@dataclass
+class AutoregressiveGeneratorConfig(GeneratorConfig):
+    """GeneratorConfig plus T2M-GPT's input corruption."""
+
+    pkeep: float = 0.5  # probability an input token is kept (T2M-GPT README); 1 disables
+
+    def validate(self) -> None:
+        super().validate()
+        if not 0.0 <= self.pkeep <= 1.0:
+            raise ValueError(f"pkeep must be in [0, 1], got {self.pkeep}")
+
+
+class AutoregressiveGenerator(nn.Module):
+    """Shapes: tokens (B, N) ids in [0, K); cond (B, C); lengths (B,) frames."""
+
+    def __init__(self, config: AutoregressiveGeneratorConfig) -> None:
+        super().__init__()
+        config.validate()
+        self.config = config
+        self.token_embedding = nn.Embedding(config.num_codes, config.d_model)
+        self.transformer = ConditionalTransformer(config)
+        self.head = nn.Linear(config.d_model, config.num_codes)
+        init_weights(self.token_embedding)
+        init_weights(self.head)
+
+    def _logits(self, prefix: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
+                word_mask: Tensor | None) -> Tensor:  # fmt: skip
+        hidden = self.transformer(self.token_embedding(prefix), cond, units, causal=True,
+                                  words=words, word_mask=word_mask)  # fmt: skip
+        # outputs at the length token and y_1..y_n predict y_1..y_{n+1}
+        return self.head(hidden[:, 1:])
+
+    def _guided_logits(self, prefix: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
+                       word_mask: Tensor | None, guidance: float) -> Tensor:  # fmt: skip
+        if guidance == 1.0:
+            return self._logits(prefix, cond, units, words, word_mask)
+        null_cond, null_mask = null_condition(cond, word_mask)
+        both = self._logits(
+            torch.cat([prefix, prefix]), torch.cat([cond, null_cond]), torch.cat([units, units]),
+            None if words is None else torch.cat([words, words]),
+            None if word_mask is None else torch.cat([word_mask, null_mask]),
+        )  # fmt: skip
+        cond_logits, uncond_logits = both.chunk(2)
+        return guide(cond_logits, uncond_logits, guidance)
+
+    def _check_prefix(self, prefix: Tensor, batch: int) -> None:
+        c = self.config
+        if prefix.dim() != 2 or prefix.shape[0] != batch or prefix.shape[1] > c.num_tokens - 1:
+            raise ValueError(f"prefix must be (B = {batch}, n) with n <= N - 1 = "
+                             f"{c.num_tokens - 1}, got {tuple(prefix.shape)}")  # fmt: skip
+        if prefix.is_floating_point() or prefix.dtype == torch.bool:
+            raise ValueError(f"prefix must be integer ids, got dtype {prefix.dtype}")
+        bad = (prefix < 0) | (prefix >= c.num_codes)
+        if bad.any():
+            raise ValueError(f"prefix holds id {int(prefix[bad][0])}, outside [0, K = "
+                             f"{c.num_codes})")  # fmt: skip
+
+    def logits(
+        self, prefix: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], *,
+        words: Tensor | None = None, word_mask: Tensor | None = None, guidance: float = 1.0,
+    ) -> Tensor:  # fmt: skip
+        """prefix (B, n) = y_1..y_n, 0 <= n <= N - 1 -> logits (B, n + 1, K) for y_1..y_{n+1}.
+
+        Teacher forcing is `logits(tokens[:, :-1], ...)` (B, N, K); the next token during
+        generation is the last row. guidance as in `MaskedStructuralGenerator.logits`.
+        """
+        c = self.config
+        cond, words, word_mask = check_condition(cond, words, word_mask, c)
+        self._check_prefix(prefix, cond.shape[0])
+        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
+                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        return self._guided_logits(prefix, cond, units, words, word_mask, guidance)
+
+    def loss(
+        self, tokens: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], *,
+        words: Tensor | None = None, word_mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> tuple[Tensor, dict[str, float]]:  # fmt: skip
+        """Next-token cross-entropy of tokens (B, N) given text and lengths (B,) frames.
+
+        Returns (loss, metrics): `ce` and `acc`, the teacher-forced argmax accuracy over all N
+        positions (on the corrupted inputs the model was given).
+        """
+        c = self.config
+        check_tokens(tokens, c)
+        cond, words, word_mask = check_condition(cond, words, word_mask, c)
+        if tokens.shape[0] != cond.shape[0]:
+            raise ValueError(f"tokens has batch {tokens.shape[0]}, cond {cond.shape[0]}")
+        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
+                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        prefix = tokens[:, :-1]
+        if c.pkeep < 1.0:
+            keep = torch.rand(prefix.shape, generator=generator, device=prefix.device) < c.pkeep
+            noise = torch.randint(0, c.num_codes, prefix.shape, generator=generator,
+                                  device=prefix.device)  # fmt: skip
+            prefix = torch.where(keep, prefix, noise)
+        cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob, generator)
+        logits = self._logits(prefix, cond, units, words, word_mask)  # (B, N, K)
+        loss = F.cross_entropy(logits.flatten(0, 1), tokens.flatten())
+        accuracy = (logits.detach().argmax(-1) == tokens).float().mean()
+        return loss, {"ce": float(loss.detach()), "acc": float(accuracy)}
+
+    @torch.no_grad()
+    def generate(
+        self, cond: Tensor, lengths: Tensor | Sequence[int], *, words: Tensor | None = None,
+        word_mask: Tensor | None = None, guidance: float = 1.0, temperature: float = 1.0,
+        topk: int | None = None, generator: torch.Generator | None = None,
+    ) -> Tensor:  # fmt: skip
+        """Tokens (B, N) int64 for text (B, C) and lengths (B,) frames, left to right.
+
+        Token i is drawn from the logits of the prefix y_1..y_{i-1} alone; sampling settings as
+        in `MaskedStructuralGenerator.generate` (T2M-GPT uses no guidance: the default 1).
+        Runs in eval mode (no dropout) and restores the previous mode.
+        """
+        c = self.config
+        cond, words, word_mask = check_condition(cond, words, word_mask, c)
+        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
+                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        tokens = torch.empty(cond.shape[0], 0, dtype=torch.long, device=cond.device)
+        was_training = self.training
+        self.eval()
+        try:
+            for _ in range(c.num_tokens):
+                logits = self._guided_logits(tokens, cond, units, words, word_mask, guidance)
+                ids, _ = sample_logits(logits[:, -1], temperature, topk, generator)
+                tokens = torch.cat([tokens, ids[:, None]], dim=1)
+        finally:
+            self.train(was_training)
+        return tokens

@@ -1,0 +1,57 @@
+"""Drawing token ids from logits: classifier-free guidance, top-k, temperature, Gumbel-max.
+
+Pure tensor functions shared by both generators. Sampling is Gumbel-max (argmax of logits / T
+plus Gumbel noise), which draws exactly from softmax(logits / T) and takes its randomness from a
+`torch.Generator`, so a seeded generator gives the same ids on every run. MoMask's evaluation
+samples the same way (its `gsample`).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["guide", "top_k_filter", "sample_logits"]
+
+
+def guide(cond_logits: Tensor, uncond_logits: Tensor, scale: float) -> Tensor:
+    """Classifier-free guidance: uncond + s (cond - uncond). s = 1 is the conditional model,
+    s = 0 the unconditional one, s > 1 sharpens towards the text."""
+    return uncond_logits + scale * (cond_logits - uncond_logits)
+
+
+def top_k_filter(logits: Tensor, k: int | None) -> Tensor:
+    """Keep the k largest logits of the last axis, set the others to -inf (None or k >= K: all).
+
+    MoMask's `topk_filter_thres = 0.9` keeps ceil(0.1 K) logits (52 of 512).
+    """
+    if k is None or k >= logits.shape[-1]:
+        return logits
+    if k < 1:
+        raise ValueError(f"topk must be at least 1 (or None for no filter), got {k}")
+    kth = logits.topk(k, dim=-1).values[..., -1:]
+    return logits.masked_fill(logits < kth, float("-inf"))
+
+
+def sample_logits(
+    logits: Tensor, temperature: float = 1.0, topk: int | None = None,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """Draw one id per row of `logits` (..., K).
+
+    Returns (ids (...) int64, confidence (...)): the confidence is the probability of the drawn
+    id under softmax(logits), i.e. before temperature and top-k (MoMask's rule), so the
+    sampling settings change what is drawn but not how sure the model was of it.
+    temperature 0 takes the argmax of the filtered logits (no randomness used).
+    """
+    if temperature < 0:
+        raise ValueError(f"temperature must be >= 0, got {temperature}")
+    filtered = top_k_filter(logits, topk)
+    if temperature == 0:
+        ids = filtered.argmax(dim=-1)
+    else:
+        u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
+        gumbel = -torch.log(-torch.log(u.clamp(min=torch.finfo(u.dtype).tiny)))
+        ids = (filtered / temperature + gumbel).argmax(dim=-1)
+    confidence = logits.softmax(dim=-1).gather(-1, ids.unsqueeze(-1)).squeeze(-1)
+    return ids, confidence
