@@ -314,18 +314,28 @@ def export(args: argparse.Namespace) -> int:
 
 
 # --- train ---------------------------------------------------------------------------------------
+TRAIN_STAGES = ["tokenizer", "generator", "ar", "length"]
+
+
 def _stage_registry():
-    """stage name -> (config class, stage class); imported lazily to keep --help fast."""
+    """stage name -> (config class, make(config) -> stage); imported lazily (fast --help)."""
+    from dcmotion.generators.stage import STAGES, GeneratorStage
     from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
 
-    return {"tokenizer": (TokenizerConfig, TokenizerStage)}
+    registry = {"tokenizer": (TokenizerConfig, TokenizerStage)}
+    for kind, (config_cls, _) in STAGES.items():
+        registry[kind] = (config_cls, lambda config, kind=kind: GeneratorStage(config, kind))
+    return registry
 
 
 @command(
     "train",
     "train a stage (tokenizer, ...) with a preset or config file; torchrun-ready",
     [
-        arg("stage", choices=["tokenizer"], help="what to train"),
+        arg("stage", choices=TRAIN_STAGES,
+            help="tokenizer (DC-VAE family), generator (masked structural tokens), ar "
+                 "(autoregressive baseline), length (length estimator)"),
+        arg("--tokenizer", metavar="RUN", help="generator/ar/length: the trained tokenizer run"),
         arg("--config", default="cpu", metavar="PRESET|FILE.yaml",
             help="a preset (paper, cpu) or a YAML file (default: cpu)"),
         arg("--data", metavar="DIR", help="HumanML3D-format dataset folder"),
@@ -346,6 +356,10 @@ def train(args: argparse.Namespace) -> int:
     config = load_config(config_cls, args.stage, args.config, list(args.overrides))
     if args.data is not None:  # a path, not parsed as YAML
         config.data.dir = str(args.data)
+    if args.tokenizer is not None:
+        if not hasattr(config, "tokenizer"):
+            raise CommandError("--tokenizer is for the generator, ar and length stages")
+        config.tokenizer = str(args.tokenizer)
     if config.data.dir is not None and not Path(config.data.dir).is_dir():
         raise CommandError(f"{config.data.dir}: no such dataset folder")
     result = fit(stage_cls(config), config, args.out, resume=args.resume)

@@ -129,7 +129,7 @@ class AutoregressiveGenerator(nn.Module):
             noise = torch.randint(0, c.num_codes, prefix.shape, generator=generator,
                                   device=prefix.device)  # fmt: skip
             prefix = torch.where(keep, prefix, noise)
-        cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob, generator)
+        cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob if self.training else 0.0, generator)
         logits = self._logits(prefix, cond, units, words, word_mask)  # (B, N, K)
         loss = F.cross_entropy(logits.flatten(0, 1), tokens.flatten())
         accuracy = (logits.detach().argmax(-1) == tokens).float().mean()

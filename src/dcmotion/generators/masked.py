@@ -160,7 +160,7 @@ class MaskedStructuralGenerator(nn.Module):
         units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
                               batch=cond.shape[0]).to(cond.device)  # fmt: skip
         inputs, masked = self.mask_tokens(tokens, generator)
-        cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob, generator)
+        cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob if self.training else 0.0, generator)
         logits = self._logits(inputs, cond, units, words, word_mask)
         target = tokens[masked]
         loss = F.cross_entropy(logits[masked], target)
