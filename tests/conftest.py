@@ -14,6 +14,15 @@ HUMANML3D_REF = SHARED_DATA / "humanml3d-reference"
 BANDAI_NAMCO = SHARED_DATA / "bandai-namco"
 
 
+def free_port() -> int:
+    """A free TCP port on localhost, for the process group of multi-process (DDP) tests."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def require(path: Path) -> Path:
     """Skip the calling test, naming the path, when a file from ../shared is absent."""
     if not path.exists():

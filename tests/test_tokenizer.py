@@ -1,7 +1,6 @@
 """The tokenizer family: the paper's invariants, every variant trains, checkpoints, resume, DDP."""
 
 import os
-import socket
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from dcmotion.motion import Normalizer, compute_statistics, joints_to_features
 from dcmotion.tokenizer.model import KINDS, Tokenizer, TokenizerModelConfig
 from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage, load_tokenizer
 from dcmotion.training import CheckpointError, ConfigError, fit, from_dict, load_checkpoint
-from tests.conftest import synthetic_motion
+from tests.conftest import free_port, synthetic_motion
 
 TINY = dict(num_tokens=4, dim=16, num_codes=8, num_levels=2, num_layers=3, num_heads=2,
             ff_size=32, dropout=0.0, max_len=64)  # fmt: skip
@@ -209,11 +208,6 @@ def test_stage_rejects_mismatched_data_and_foreign_checkpoints(tiny_folder, tmp_
         TokenizerStage(bad)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def _ddp_worker(rank, world, port, folder, run_dir, out):
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
@@ -234,7 +228,7 @@ def _ddp_worker(rank, world, port, folder, run_dir, out):
 
 
 def test_ddp_two_processes_keep_identical_tokenizers(tiny_folder, tmp_path):
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tiny_folder), str(tmp_path / "run"),
+    mp.spawn(_ddp_worker, args=(2, free_port(), str(tiny_folder), str(tmp_path / "run"),
                                 str(tmp_path)), nprocs=2, join=True)  # fmt: skip
     w0, w1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
     # s is estimated by rank 0 alone when it writes the checkpoint; everything trained is equal

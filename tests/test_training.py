@@ -2,7 +2,6 @@
 
 import json
 import os
-import socket
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -15,6 +14,7 @@ from dcmotion.training import (
     save_checkpoint, to_dict,
 )  # fmt: skip
 from dcmotion.training.config import apply_overrides
+from tests.conftest import free_port
 from tests.toy_stage import ToyConfig, ToyStage
 
 
@@ -184,11 +184,6 @@ def test_non_finite_loss_stops_with_a_clear_error(tmp_path):
 
 
 # --- DDP: two CPU processes on gloo --------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def _ddp_worker(rank: int, world: int, port: int, run_dir: str, out: str) -> None:
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
@@ -218,7 +213,7 @@ def _ddp_worker(rank: int, world: int, port: int, run_dir: str, out: str) -> Non
 
 def test_ddp_two_processes_same_weights_rank0_writes(tmp_path):
     run_dir = tmp_path / "run"
-    mp.spawn(_ddp_worker, args=(2, _free_port(), str(run_dir), str(tmp_path)), nprocs=2,
+    mp.spawn(_ddp_worker, args=(2, free_port(), str(run_dir), str(tmp_path)), nprocs=2,
              join=True)  # fmt: skip
     w0 = torch.load(tmp_path / "rank0.pt")
     w1 = torch.load(tmp_path / "rank1.pt")
