@@ -124,7 +124,7 @@ class AutoregressiveGenerator(nn.Module):
         units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
                               batch=cond.shape[0]).to(cond.device)  # fmt: skip
         prefix = tokens[:, :-1]
-        if c.pkeep < 1.0:
+        if self.training and c.pkeep < 1.0:  # corruption is a training regulariser only
             keep = torch.rand(prefix.shape, generator=generator, device=prefix.device) < c.pkeep
             noise = torch.randint(0, c.num_codes, prefix.shape, generator=generator,
                                   device=prefix.device)  # fmt: skip
