@@ -37,7 +37,8 @@ def test_stages_train_and_record_their_parents(stage, tiny_folder, tokenizer_run
             "--out", str(out), f"text.cache_dir={tmp_path / 'cache'}", *overrides]  # fmt: skip
     assert main(args) == 0
     ckpt = load_checkpoint(out / "last", stage=stage)
-    assert ckpt.meta["parents"]["tokenizer"]["sha256"] == load_checkpoint(tokenizer_run / "last").sha256
+    # the stage loads the run the way load_checkpoint resolves it (best/, else last/)
+    assert ckpt.meta["parents"]["tokenizer"]["sha256"] == load_checkpoint(tokenizer_run).sha256
     assert ckpt.meta["parents"]["text_encoder"]["name"] == "minilm"
     metrics = ckpt.meta["metrics"]
     assert "val/ce" in metrics and ("val/acc" in metrics)
