@@ -242,3 +242,11 @@ def test_epoch_indices_shard_bucket_and_cover():
     spread = lambda idx: np.mean([np.ptp(lengths[b]) for b in idx.reshape(-1, 8)])  # noqa: E731
     plain = epoch_indices(103, 2, 7, 0, 1, 8)
     assert spread(epoch_indices(103, 2, 7, 0, 1, 8, lengths=lengths)) < 0.5 * spread(plain)
+
+
+def test_same_weights_same_hash(tmp_path):
+    state = {"w": torch.arange(6.0), "b": torch.ones(3)}
+    a = save_checkpoint(tmp_path / "a", state, stage="toy", config={})
+    b = save_checkpoint(tmp_path / "b", dict(reversed(list(state.items()))), stage="toy", config={})
+    assert load_checkpoint(a).sha256 == load_checkpoint(b).sha256
+    assert (a / "model.safetensors").stat().st_mode & 0o044  # readable by others, as any file

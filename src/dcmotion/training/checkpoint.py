@@ -139,7 +139,9 @@ def save_checkpoint(
     tmp = _tmp_dir(dest)
     try:
         tensors = {k: v.detach().to("cpu").contiguous() for k, v in state_dict.items()}
-        save_file(tensors, str(tmp / WEIGHTS), metadata={"format": FORMAT, "stage": stage})
+        # no safetensors metadata: its key order is not stable between writes, and the file hash
+        # must depend on the tensors alone (the JSON beside it says what the file is)
+        save_file(tensors, str(tmp / WEIGHTS))
         meta = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -162,6 +164,11 @@ def save_checkpoint(
             t_meta = dict(t_meta, tensors_sha256=file_sha256(tmp / TRAIN_TENSORS))
             (tmp / TRAIN_META).write_text(json.dumps(t_meta, default=_json_default) + "\n")
         _fsync_dir_contents(tmp)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a checkpoint is an ordinary folder
+        for p in tmp.iterdir():
+            os.chmod(p, 0o666 & ~umask)
         _replace_dir(tmp, dest)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
