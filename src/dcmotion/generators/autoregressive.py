@@ -24,10 +24,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcmotion.generators.length import check_lengths
-from dcmotion.generators.sampling import guide, sample_logits
+from dcmotion.generators.sampling import sample_logits
 from dcmotion.generators.transformer import (
     ConditionalTransformer, GeneratorConfig, check_condition, check_tokens, drop_condition,
-    init_weights, null_condition,
+    guided_logits, init_weights,
 )  # fmt: skip
 
 __all__ = ["AutoregressiveGeneratorConfig", "AutoregressiveGenerator"]
@@ -67,16 +67,7 @@ class AutoregressiveGenerator(nn.Module):
 
     def _guided_logits(self, prefix: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
                        word_mask: Tensor | None, guidance: float) -> Tensor:  # fmt: skip
-        if guidance == 1.0:
-            return self._logits(prefix, cond, units, words, word_mask)
-        null_cond, null_mask = null_condition(cond, word_mask)
-        both = self._logits(
-            torch.cat([prefix, prefix]), torch.cat([cond, null_cond]), torch.cat([units, units]),
-            None if words is None else torch.cat([words, words]),
-            None if word_mask is None else torch.cat([word_mask, null_mask]),
-        )  # fmt: skip
-        cond_logits, uncond_logits = both.chunk(2)
-        return guide(cond_logits, uncond_logits, guidance)
+        return guided_logits(self._logits, prefix, cond, units, words, word_mask, guidance)
 
     def _check_prefix(self, prefix: Tensor, batch: int) -> None:
         c = self.config

@@ -36,11 +36,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcmotion.generators.length import check_lengths
-from dcmotion.generators.sampling import guide, sample_logits
+from dcmotion.generators.sampling import sample_logits
 from dcmotion.generators.schedule import Schedule, masked_counts, masking_ratio
 from dcmotion.generators.transformer import (
     ConditionalTransformer, GeneratorConfig, check_condition, check_tokens, drop_condition,
-    init_weights, null_condition,
+    guided_logits, init_weights,
 )  # fmt: skip
 
 __all__ = ["MaskedGeneratorConfig", "MaskedStructuralGenerator", "FREE"]
@@ -88,16 +88,7 @@ class MaskedStructuralGenerator(nn.Module):
 
     def _guided_logits(self, inputs: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
                        word_mask: Tensor | None, guidance: float) -> Tensor:  # fmt: skip
-        if guidance == 1.0:  # the conditional model itself: no unconditional pass
-            return self._logits(inputs, cond, units, words, word_mask)
-        null_cond, null_mask = null_condition(cond, word_mask)
-        both = self._logits(
-            torch.cat([inputs, inputs]), torch.cat([cond, null_cond]), torch.cat([units, units]),
-            None if words is None else torch.cat([words, words]),
-            None if word_mask is None else torch.cat([word_mask, null_mask]),
-        )  # fmt: skip
-        cond_logits, uncond_logits = both.chunk(2)
-        return guide(cond_logits, uncond_logits, guidance)
+        return guided_logits(self._logits, inputs, cond, units, words, word_mask, guidance)
 
     def logits(
         self, inputs: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], *,

@@ -132,6 +132,27 @@ def drop_condition(
     return cond, word_mask, dropped
 
 
+def guided_logits(logits_fn, inputs: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
+                  word_mask: Tensor | None, guidance: float) -> Tensor:
+    """Classifier-free guidance around `logits_fn(inputs, cond, units, words, word_mask)`.
+
+    Scale 1 is the conditional model itself (no unconditional pass); otherwise one doubled
+    batch gives uncond + s (cond - uncond) with the null condition (`null_condition`).
+    """
+    from dcmotion.generators.sampling import guide
+
+    if guidance == 1.0:
+        return logits_fn(inputs, cond, units, words, word_mask)
+    null_cond, null_mask = null_condition(cond, word_mask)
+    both = logits_fn(
+        torch.cat([inputs, inputs]), torch.cat([cond, null_cond]), torch.cat([units, units]),
+        None if words is None else torch.cat([words, words]),
+        None if word_mask is None else torch.cat([word_mask, null_mask]),
+    )  # fmt: skip
+    cond_logits, uncond_logits = both.chunk(2)
+    return guide(cond_logits, uncond_logits, guidance)
+
+
 def init_weights(module: nn.Module) -> None:
     """GPT / MoMask initialisation: N(0, 0.02) weights and zero biases keep the first logits
     near uniform, so training starts at a loss of about log K."""
