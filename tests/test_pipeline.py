@@ -371,3 +371,32 @@ def test_full_latent_and_raw_motion_variants_generate(runs, tiny_folder, tmp_pat
     assert res.tokens is None and "tokens" not in res.timings
     assert [f.shape for f in res.features] == [(40, 263), (24, 263)]
     assert all(np.isfinite(j).all() for j in res.joints)
+
+
+def test_rvq_base_level_structure_drives_latent_diffusion(tiny_folder, tmp_path):  # noqa: F811
+    """The MoMask-like stand-in: an RVQ tokenizer, the masked generator on its base level, and a
+    diffusion of z conditioned on text and the base level's vectors (not the sum of all levels,
+    which no generator predicts)."""
+    from tests.test_generator_stage import TINY_TOKENIZER
+
+    cache = f"text.cache_dir={tmp_path / 'cache'}"
+    tok = tmp_path / "tok"
+    assert main(["train", "tokenizer", "--data", str(tiny_folder), "--out", str(tok),
+                 *TINY_TOKENIZER, "model.kind=rvq", "model.num_levels=3",
+                 "train.max_steps=2"]) == 0  # fmt: skip
+    common = ["--tokenizer", str(tok), "--data", str(tiny_folder), cache]
+    assert main(["train", "generator", "--out", str(tmp_path / "gen"), *common, *SMALL]) == 0
+    assert main(["train", "diffusion", "--out", str(tmp_path / "diff"), "--generator",
+                 str(tmp_path / "gen"), *common, *DIFFUSION, "model.target=latent"]) == 0  # fmt: skip
+    tokenizer = load_tokenizer(tok)
+    x = torch.zeros(2, 40, 263)
+    enc = tokenizer.encode(x, torch.tensor([40, 32]))
+    assert enc.tokens.shape[-1] == 3
+    base = tokenizer.quantizer.level(0).lookup(enc.tokens[..., 0])
+    torch.testing.assert_close(tokenizer.structure(enc), base)
+    torch.testing.assert_close(tokenizer.prototype(enc.tokens[..., 0]), base)
+    assert not torch.allclose(tokenizer.prototype(enc.tokens), base)  # all levels differ
+    pipe = TextToMotion.from_pretrained(tmp_path / "diff")
+    res = pipe(["a person walks"], [40], seed=0, diffusion_steps=2)
+    assert res.tokens is not None and res.tokens.shape == (1, tokenizer.config.num_tokens)
+    assert res.features[0].shape == (40, 263) and np.isfinite(res.features[0]).all()

@@ -445,6 +445,73 @@ def ablate(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- tables --------------------------------------------------------------------------------------
+@command(
+    "tables",
+    "train and evaluate every row of the paper's comparison and ablation tables (I, IV, V, VI)",
+    [
+        arg("names", nargs="+", metavar="TABLE",
+            help="comparison (Table I stand-ins), target (IV), conditioning (V), generator (VI)"),
+        arg("--data", required=True, metavar="DIR", help="HumanML3D-format dataset folder"),
+        arg("--runs", type=Path, default=Path("runs/tables"), metavar="DIR",
+            help="one run folder per job (finished jobs are reused, stopped ones resumed)"),
+        arg("--out-dir", type=Path, default=Path("docs/results"), metavar="DIR",
+            help="where TABLE.md goes (default docs/results)"),
+        arg("--workers", type=int, default=2, help="jobs at once, one torch thread each"),
+        arg("--steps", nargs="+", default=[], metavar="STAGE=N",
+            help="steps per stage (default tokenizer=1000 generator=1000 ar=1000 diffusion=600)"),
+        arg("--preset", default="cpu", help="preset every job starts from (default cpu)"),
+        arg("--replications", type=int, default=5, help="protocol replications per row"),
+        arg("--mm-prompts", type=int, default=32, help="MultiModality prompts (T2M: 100)"),
+        arg("--mm-repeats", type=int, default=10, help="MultiModality samples each (T2M: 30)"),
+        arg("--mm-pairs", type=int, default=10, help="MultiModality pairs per prompt (T2M: 10)"),
+        arg("--diversity-pairs", type=int, default=None, help="Diversity pairs (T2M: 300)"),
+        arg("--evaluator", default=None, metavar="RUN", help="evaluator run (default: bundled)"),
+        arg("--split", default="test", help="split every row is evaluated on (default test)"),
+        arg("--dry-run", action="store_true", help="print the jobs and their state, run nothing"),
+        arg("overrides", nargs="*", metavar="[STAGE:]key=value",
+            help="overrides for every job, or for one stage's jobs"),
+    ],
+)
+def tables(args: argparse.Namespace) -> int:
+    """See dcmotion.evaluation.tables: the rows, the stand-ins and the shared budget."""
+    from dcmotion.evaluation.tables import parse_overrides, parse_steps, run_tables
+
+    try:
+        steps = parse_steps(args.steps)
+        overrides = parse_overrides(args.overrides)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    if not Path(args.data).is_dir():
+        raise CommandError(f"{args.data}: no such dataset folder")
+    for flag in ("replications", "mm_prompts", "mm_repeats", "mm_pairs"):
+        if getattr(args, flag) < 1:
+            raise CommandError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: expected >= 1")
+    protocol = {"replications": args.replications, "mm_prompts": args.mm_prompts,
+                "mm_repeats": args.mm_repeats, "mm_pairs": args.mm_pairs}  # fmt: skip
+    if args.diversity_pairs is not None:
+        protocol["diversity_pairs"] = args.diversity_pairs
+    parts = ["dcmotion tables", *args.names, f"--data {args.data}", f"--runs {args.runs}"]
+    if args.split != "test":
+        parts.append(f"--split {args.split}")
+    if args.steps:
+        parts.append("--steps " + " ".join(args.steps))
+    parts += [f"--replications {args.replications}", f"--mm-prompts {args.mm_prompts}",
+              f"--mm-repeats {args.mm_repeats}", f"--mm-pairs {args.mm_pairs}",
+              *args.overrides]  # fmt: skip
+    try:
+        written = run_tables(args.names, data=args.data, runs=args.runs, out_dir=args.out_dir,
+                             command=" ".join(parts), workers=args.workers, steps=steps,
+                             preset=args.preset, overrides=overrides, protocol=protocol,
+                             evaluator=args.evaluator, split=args.split,
+                             dry_run=args.dry_run)  # fmt: skip
+    except (ValueError, RuntimeError) as exc:
+        raise CommandError(str(exc)) from None
+    for name, path in written.items():
+        print(f"{name}: {path}")
+    return 0
+
+
 def _set_threads(threads: int | None) -> None:
     if threads is None:
         return

@@ -138,7 +138,7 @@ class DiffusionStage(FrozenTokenizerStage):
         if cond is not None and drop and c.cond_drop_prob > 0:
             dropped = torch.rand(cond.shape[0], generator=generator).to(device) < c.cond_drop_prob
             cond = cond.masked_fill(dropped[:, None], 0.0)
-        structure = enc.prototype if c.uses_structure else None
+        structure = self.tokenizer.structure(enc) if c.uses_structure else None
         units = lengths // c.unit_length
         frame_mask = mask if c.target == "motion" else None
         return x, lengths, enc, x0, cond, structure, units, frame_mask, mask
@@ -190,11 +190,11 @@ class DiffusionStage(FrozenTokenizerStage):
                     tuple(x0.shape), c.noise, steps=self.config.val_sampling_steps,
                     generator=generator, device=device,
                 ) * model.target_std  # fmt: skip
-                latent = (enc.prototype + sample / self.tokenizer.residual_scale
+                latent = (structure + sample / self.tokenizer.residual_scale
                           if c.target == "residual" else sample)  # fmt: skip
                 truth = self.tokenizer.joints(x)
                 variants = {"sampled": self.tokenizer.decode(latent, lengths),
-                            "prototype": self.tokenizer.decode(enc.prototype, lengths)}
+                            "prototype": self.tokenizer.decode(structure, lengths)}
                 for name, recon in variants.items():
                     s, k = mpjpe(self.tokenizer.joints(recon), truth, mask)
                     sums[name] = sums.get(name, 0.0) + s

@@ -185,10 +185,25 @@ class Tokenizer(nn.Module):
         return torch.arange(frames, device=lengths.device)[None] < lengths[:, None]
 
     def prototype(self, tokens: Tensor) -> Tensor:
-        """Structural tokens -> prototypes z_q = C[y]: (B, N) or (B, N, Q) -> (B, N, D)."""
+        """Structural tokens -> prototypes z_q = C[y]: (B, N) or (B, N, Q) -> (B, N, D).
+
+        For an RVQ tokenizer, (B, N, Q) tokens give the sum over all Q levels and (B, N) tokens
+        (the base level, what the generators predict) the base level's vectors alone.
+        """
         if self.quantizer is None:
             raise ValueError(f"a {self.kind!r} tokenizer has no codebook")
+        if self.kind == "rvq" and tokens.dim() == 2:
+            return self.quantizer.level(0).lookup(tokens)
         return self.quantizer.lookup(tokens)
+
+    def structure(self, encoding: Encoding) -> Tensor:
+        """The structure z_q a generator can predict, from an encoding: the prototype, or for
+        RVQ the base level's vectors (MoMask's base layer), (B, N, D)."""
+        if encoding.tokens is None:
+            raise ValueError(f"a {self.kind!r} tokenizer has no structure z_q")
+        if self.kind == "rvq":
+            return self.prototype(encoding.tokens[..., 0])
+        return encoding.prototype
 
     @torch.no_grad()
     def estimate_residual_scale(self, batches) -> float:

@@ -1,0 +1,415 @@
+"""The paper's comparison and ablation tables as recipes: `dcmotion tables NAME --data DIR`.
+
+A table is a list of rows; a row is one model, evaluated with the T2M protocol
+(`dcmotion evaluate`); a model is a chain of training jobs (tokenizer -> generator ->
+diffusion), each a preset plus overrides. Rows of different tables share jobs (DC-Motion's
+tokenizer, generator and residual diffusion appear in four tables), so the runner builds one
+graph of jobs, trains each once, in dependency order, `--workers` at a time, each in its own
+process (`python -m dcmotion train ...` with one torch thread), and skips every job whose run
+has already reached its step budget, resumes every one that stopped early: an interrupted
+`dcmotion tables` continues where it stopped.
+
+Every job of every table is trained with the same budget (steps per stage, `DEFAULT_STEPS`,
+changed with `--steps stage=N`) from the same preset: the rows differ only in what the paper's
+rows differ in. Stand-ins for the paper's baselines (section IV-A; built in this framework, not
+the original code; see docs/results.md):
+
+- MMM-like: DC-VAE without the residual (`kind=vq`, the EMA codebook) + the masked generator,
+  decoded from z_q alone.
+- MoMask-like: RVQ (6 levels) + the masked generator on the base level + a diffusion of the
+  full latent z conditioned on text and the base level (a continuous stand-in for MoMask's
+  residual transformer, which predicts the remaining levels).
+- MLD-like: the continuous VAE (`kind=cont`) + latent diffusion of z conditioned on text.
+- T2M-GPT-like: `kind=vq` + the autoregressive generator.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = [
+    "DEFAULT_STEPS", "JOBS", "TABLES", "Job", "Row", "Table", "plan", "run_tables", "write_table",
+]  # fmt: skip
+
+# steps per stage for every job of every table (the `cpu` presets' schedules, shortened so
+# that all tables train in about two hours on two CPU cores)
+DEFAULT_STEPS = {"tokenizer": 1000, "generator": 1000, "ar": 1000, "diffusion": 600}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training run: `dcmotion train STAGE --config cpu [parents] overrides`."""
+
+    name: str  # run folder name under --runs
+    stage: str  # tokenizer | generator | ar | diffusion
+    overrides: tuple[str, ...] = ()
+    tokenizer: str | None = None  # parent job names
+    generator: str | None = None
+
+    @property
+    def parents(self) -> tuple[str, ...]:
+        return tuple(p for p in (self.tokenizer, self.generator) if p)
+
+
+@dataclass(frozen=True)
+class Row:
+    name: str  # the row label
+    model: str  # the job whose run `dcmotion evaluate --model` takes
+    note: str = ""
+
+
+@dataclass(frozen=True)
+class Table:
+    name: str
+    title: str
+    rows: tuple[Row, ...]
+    paper: str  # what the paper reports, to read our numbers against
+    extra: tuple[str, ...] = field(default=())  # extra columns: "train_s_per_step", "params"
+
+
+_DIFF = dict(tokenizer="tok_dc", generator="gen_dc")
+JOBS: dict[str, Job] = {j.name: j for j in [
+    Job("tok_dc", "tokenizer"),
+    Job("tok_vq", "tokenizer", ("model.kind=vq",)),
+    Job("tok_rvq", "tokenizer", ("model.kind=rvq", "model.num_levels=6")),
+    Job("tok_cont", "tokenizer", ("model.kind=cont",)),
+    Job("gen_dc", "generator", tokenizer="tok_dc"),
+    Job("gen_vq", "generator", tokenizer="tok_vq"),
+    Job("gen_rvq", "generator", tokenizer="tok_rvq"),
+    Job("ar_dc", "ar", tokenizer="tok_dc"),
+    Job("ar_vq", "ar", tokenizer="tok_vq"),
+    Job("diff_residual", "diffusion", (), **_DIFF),
+    Job("diff_latent", "diffusion", ("model.target=latent",), **_DIFF),
+    Job("diff_motion", "diffusion", ("model.target=motion",), **_DIFF),
+    Job("diff_text", "diffusion", ("model.condition=text",), **_DIFF),
+    Job("diff_structure", "diffusion", ("model.condition=structure",), **_DIFF),
+    Job("diff_rvq", "diffusion", ("model.target=latent",), tokenizer="tok_rvq", generator="gen_rvq"),
+    Job("diff_cont", "diffusion", ("model.target=latent", "model.condition=text"),
+        tokenizer="tok_cont"),
+]}  # fmt: skip
+
+TABLES: dict[str, Table] = {t.name: t for t in [
+    Table("comparison", "DC-Motion against in-framework stand-ins for the paper's baselines (Table I)", (
+        Row("MLD-like (VAE + latent diffusion)", "diff_cont", "kind=cont, diffusion of z, text"),
+        Row("T2M-GPT-like (VQ + autoregressive)", "ar_vq", "kind=vq, AR generator, z_q"),
+        Row("MMM-like (VQ + masked)", "gen_vq", "kind=vq, masked generator, z_q"),
+        Row("MoMask-like (RVQ + masked + residual)", "diff_rvq",
+            "RVQ 6 levels, masked base level, diffusion of z | text, base z_q"),
+        Row("DC-Motion", "diff_residual", "DC-VAE, masked generator, residual diffusion"),
+    ), "HumanML3D FID: MLD 0.473, T2M-GPT 0.141, MMM 0.080, MoMask 0.045, DC-Motion 0.041; "
+       "R@1 0.481, 0.492, 0.504, 0.521, 0.528"),
+    Table("target", "Diffusion target space (Table IV)", (
+        Row("Raw motion x", "diff_motion", "one token per frame, N prototypes as prefix"),
+        Row("Full latent z", "diff_latent", "z | text, z_q"),
+        Row("Residual r", "diff_residual", "r | text, z_q (DC-Motion)"),
+    ), "HumanML3D FID 0.121 / 0.081 / 0.041, MM-Dist 3.25 / 3.089 / 2.945, time 2.87x / 1x / 1x",
+        ("train_s_per_step", "params")),
+    Table("conditioning", "Residual diffusion conditioning (Table V)", (
+        Row("Text only", "diff_text"),
+        Row("Structure only", "diff_structure"),
+        Row("Text + Structure", "diff_residual", "DC-Motion"),
+    ), "HumanML3D FID 0.062 / 0.058 / 0.041, MM-Dist 3.06 / 3.03 / 2.945, R@1 0.492 / 0.309 / 0.528"),
+    Table("generator", "Structural token generation (Table VI), decoded from z_q alone", (
+        Row("Autoregressive", "ar_dc", "left-to-right, T2M-GPT style"),
+        Row("Masked", "gen_dc", "DC-Motion's generator"),
+    ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 (their Table VI's R@1 column)"),
+]}  # fmt: skip
+
+
+# -- the job graph ----------------------------------------------------------------------------
+def plan(tables: list[str]) -> list[str]:
+    """Job names the tables need, parents before children (a stable topological order)."""
+    unknown = [t for t in tables if t not in TABLES]
+    if unknown:
+        raise ValueError(f"unknown table {unknown[0]!r}; expected one of {sorted(TABLES)}")
+    order: list[str] = []
+
+    def visit(name: str) -> None:
+        if name in order:
+            return
+        for parent in JOBS[name].parents:
+            visit(parent)
+        order.append(name)
+
+    for t in tables:
+        for row in TABLES[t].rows:
+            visit(row.model)
+    return order
+
+
+def _ancestors(name: str) -> set[str]:
+    """A job and every job it depends on."""
+    out = {name}
+    for parent in JOBS[name].parents:
+        out |= _ancestors(parent)
+    return out
+
+
+def parse_steps(items: list[str]) -> dict[str, int]:
+    """["diffusion=300", ...] -> DEFAULT_STEPS updated; bad entries raise ValueError."""
+    steps = dict(DEFAULT_STEPS)
+    for item in items:
+        stage, _, value = item.partition("=")
+        if stage not in steps or not value.isdigit() or int(value) < 1:
+            raise ValueError(f"--steps {item!r}: expected STAGE=N with STAGE one of "
+                             f"{sorted(steps)} and N a positive integer")  # fmt: skip
+        steps[stage] = int(value)
+    return steps
+
+
+def parse_overrides(items: list[str]) -> dict[str, list[str]]:
+    """["tokenizer:model.dim=32", "train.progress=false"] -> overrides per stage ("*": all)."""
+    out: dict[str, list[str]] = {}
+    for item in items:
+        head, sep, rest = item.partition(":")
+        stage, kv = (head, rest) if sep and "=" not in head else ("*", item)
+        if "=" not in kv or (stage != "*" and stage not in DEFAULT_STEPS):
+            raise ValueError(f"override {item!r}: expected [STAGE:]key=value with STAGE one of "
+                             f"{sorted(DEFAULT_STEPS)}")  # fmt: skip
+        out.setdefault(stage, []).append(kv)
+    return out
+
+
+def _run_step(run: Path) -> int:
+    """The step a run's last checkpoint reached (0 if there is none or it does not load)."""
+    from dcmotion.training.checkpoint import load_checkpoint
+
+    try:
+        return load_checkpoint(run / "last", weights=False).step
+    except Exception:  # noqa: BLE001 - a missing or broken run is one to (re)train
+        return 0
+
+
+def _train_command(job: Job, runs: Path, data: Path, steps: int, preset: str,
+                   overrides: dict[str, list[str]]) -> list[str]:  # fmt: skip
+    cmd = [sys.executable, "-m", "dcmotion", "train", job.stage, "--config", preset,
+           "--data", str(data), "--out", str(runs / job.name)]  # fmt: skip
+    if job.tokenizer:
+        cmd += ["--tokenizer", str(runs / job.tokenizer)]
+    if job.generator:
+        cmd += ["--generator", str(runs / job.generator)]
+    if (runs / job.name / "last").exists():
+        cmd.append("--resume")
+    return cmd + [*job.overrides, f"train.max_steps={steps}", "train.progress=false",
+                  *overrides.get("*", []), *overrides.get(job.stage, [])]  # fmt: skip
+
+
+def _eval_json(runs: Path, job: str) -> Path:
+    return runs / "evaluations" / f"{job}.json"
+
+
+def _eval_done(path: Path, replications: int) -> bool:
+    try:
+        return json.loads(path.read_text())["protocol"]["replications"] >= replications
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def _eval_command(job: str, runs: Path, data: Path, split: str, protocol: dict,
+                  evaluator: str | None) -> list[str]:  # fmt: skip
+    cmd = [sys.executable, "-m", "dcmotion", "evaluate", "--model", str(runs / job),
+           "--data", str(data), "--split", split, "--lengths", "gt", "--json", str(_eval_json(runs, job)),
+           "--name", job, "--threads", "1", "--force"]  # fmt: skip
+    for key, value in protocol.items():
+        cmd += [f"--{key.replace('_', '-')}", str(value)]
+    if evaluator:
+        cmd += ["--evaluator", evaluator]
+    return cmd
+
+
+@dataclass
+class _Task:
+    name: str  # job name, or "eval:" + job name
+    command: list[str]
+    needs: tuple[str, ...]
+    log: Path
+    proc: subprocess.Popen | None = None
+    status: str = "waiting"  # waiting | running | done | failed | skipped
+    started: float = 0.0
+
+
+def run_tables(
+    tables: list[str], *, data: str | os.PathLike, runs: str | os.PathLike, out_dir: str | os.PathLike,
+    command: str, workers: int = 2, steps: dict[str, int] | None = None, preset: str = "cpu",
+    overrides: dict[str, list[str]] | None = None, protocol: dict | None = None,
+    evaluator: str | None = None, split: str = "test", dry_run: bool = False, log=print, poll: float = 5.0,
+) -> dict[str, Path]:  # fmt: skip
+    """Train what the tables need, evaluate every row, write one Markdown file per table.
+
+    Returns {table name: path written}. A failed job fails its dependents; the tables are still
+    written with the rows that exist (the missing ones say "not run") and the function raises
+    RuntimeError at the end naming the failed jobs and their logs.
+    """
+    data, runs, out_dir = Path(data), Path(runs), Path(out_dir)
+    if not (data / "Mean.npy").is_file():
+        raise ValueError(f"{data}: not a prepared dataset (no Mean.npy); run `dcmotion prepare`")
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
+    steps = steps or dict(DEFAULT_STEPS)
+    overrides = overrides or {}
+    protocol = protocol or {}
+    replications = int(protocol.get("replications", 20))
+    order = plan(tables)
+    evals = list(dict.fromkeys(row.model for t in tables for row in TABLES[t].rows))
+    tasks: dict[str, _Task] = {}
+    logs = runs / "logs"
+    for name in order:
+        job = JOBS[name]
+        done = _run_step(runs / name) >= steps[job.stage]
+        tasks[name] = _Task(name, _train_command(job, runs, data, steps[job.stage], preset, overrides),
+                            job.parents, logs / f"{name}.log", status="done" if done else "waiting")  # fmt: skip
+    for name in evals:
+        key = f"eval:{name}"
+        done = _eval_done(_eval_json(runs, name), replications) and tasks[name].status == "done"
+        tasks[key] = _Task(key, _eval_command(name, runs, data, split, protocol, evaluator), (name,),
+                           logs / f"eval_{name}.log", status="done" if done else "waiting")  # fmt: skip
+    # evaluations first (a row's numbers as soon as they can exist), then the jobs most rows
+    # wait for (DC-Motion's tokenizer and generator), then the plan's order
+    needed_by = {n: sum(n in _ancestors(r) for r in evals) for n in order}
+    rank = {n: i for i, n in enumerate(order)}
+
+    def priority(t: _Task) -> tuple:
+        if t.name.startswith("eval:"):
+            return (0, 0, 0)
+        return (1, -needed_by[t.name], rank[t.name])
+
+    for t in tasks.values():
+        log(f"{t.status:8s} {t.name}" + ("" if t.status == "done" else
+                                          "  $ " + shlex.join(t.command[1:])))  # fmt: skip
+    if dry_run:
+        return {}
+    logs.mkdir(parents=True, exist_ok=True)
+    (runs / "evaluations").mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    while True:
+        for t in tasks.values():
+            if t.proc is not None and t.proc.poll() is not None:
+                ok = t.proc.returncode == 0
+                t.status, t.proc = ("done" if ok else "failed"), None
+                log(f"{t.status} {t.name} ({time.time() - t.started:.0f} s)"
+                    + ("" if ok else f"; see {t.log}"))  # fmt: skip
+        for t in tasks.values():
+            if t.status == "waiting" and any(tasks[n].status in ("failed", "skipped") for n in t.needs):
+                t.status = "skipped"
+                log(f"skipped {t.name}: a job it needs failed")
+        running = sum(t.status == "running" for t in tasks.values())
+        for t in sorted(tasks.values(), key=priority):
+            if running >= workers:
+                break
+            if t.status == "waiting" and all(tasks[n].status == "done" for n in t.needs):
+                if not t.name.startswith("eval:"):  # a parent may have just finished: resume flag
+                    t.command = _train_command(JOBS[t.name], runs, data, steps[JOBS[t.name].stage],
+                                               preset, overrides)  # fmt: skip
+                with open(t.log, "a") as fh:
+                    fh.write(f"$ {shlex.join(t.command)}\n")
+                    fh.flush()
+                    t.proc = subprocess.Popen(t.command, stdout=fh, stderr=subprocess.STDOUT, env=env)
+                t.status, t.started = "running", time.time()
+                running += 1
+                log(f"started {t.name} (log {t.log})")
+        if not any(t.status in ("waiting", "running") for t in tasks.values()):
+            break
+        time.sleep(poll)
+    written = {t: write_table(t, runs, out_dir / f"{t}.md", command=command, steps=steps,
+                              preset=preset) for t in tables}  # fmt: skip
+    failed = [t for t in tasks.values() if t.status == "failed"]
+    if failed:
+        raise RuntimeError("failed: " + ", ".join(f"{t.name} (log {t.log})" for t in failed))
+    return written
+
+
+# -- the Markdown -----------------------------------------------------------------------------
+def _train_seconds_per_step(run: Path) -> float | None:
+    """Median wall seconds per training step from RUN/metrics.jsonl (train records' times)."""
+    import numpy as np
+
+    points = []
+    try:
+        for line in (run / "metrics.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            if "time" in rec and "step" in rec and not any(k.startswith("val/") for k in rec):
+                points.append((rec["step"], rec["time"]))
+    except (OSError, ValueError):
+        return None
+    rates = [(t1 - t0) / (s1 - s0) for (s0, t0), (s1, t1) in zip(points, points[1:]) if s1 > s0]
+    return float(np.median(rates)) if rates else None
+
+
+def _params(run: Path) -> int | None:
+    from dcmotion.training.checkpoint import load_checkpoint
+
+    try:
+        ckpt = load_checkpoint(run / "best", verify=False)
+    except Exception:  # noqa: BLE001
+        return None
+    return sum(v.numel() for k, v in ckpt.state_dict.items() if not k.endswith("target_std"))
+
+
+def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, command: str,
+                steps: dict[str, int], preset: str = "cpu") -> Path:  # fmt: skip
+    """Write TABLES[name] from RUNS/evaluations/*.json to `dest` (atomically); rows without an
+    evaluation say "not run"."""
+    from dcmotion.evaluation.t2m import METRICS
+    from dcmotion.evaluation.protocol import format_mean_ci
+    from dcmotion.io.files import atomic_write_text
+
+    import torch
+
+    table, runs, dest = TABLES[name], Path(runs), Path(dest)
+    results, real, proto = {}, None, None
+    for row in table.rows:
+        try:
+            res = json.loads(_eval_json(runs, row.model).read_text())
+        except (OSError, ValueError):
+            continue
+        # `dcmotion evaluate --json`: rows "Real" and "<name> (GT lengths)"
+        model_rows = [v for k, v in res.get("rows", {}).items() if k != "Real"]
+        if not model_rows:
+            continue
+        results[row.name] = model_rows[0]
+        real = real or res["rows"].get("Real")
+        proto = proto or res["protocol"]
+    keys = list(METRICS)
+    cols = [METRICS[k][0] for k in keys] + [
+        {"train_s_per_step": "train s/step", "params": "params (M)"}[e] for e in table.extra]
+    lines = [f"# {table.title}", "", f"Command: `{command}`", "",
+             f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
+             f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job. "
+             "Ground-truth lengths; mean ± 95% CI over the protocol's replications"
+             + (f" ({proto['replications']} replications, split `{proto['split']}`, "
+                f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"
+                if proto else "") + ".", "",
+             "| Method | " + " | ".join(cols) + " | note |",
+             "| --- | " + " | ".join("---" for _ in cols) + " | --- |"]  # fmt: skip
+
+    def cells(summary):
+        return [("-" if summary.get(k) is None else
+                 format_mean_ci(summary[k]["mean"], summary[k]["ci95"], 3)) for k in keys]  # fmt: skip
+
+    if real:
+        lines.append("| Real | " + " | ".join(cells(real) + ["" for _ in table.extra]) + " | |")
+    for row in table.rows:
+        if row.name not in results:
+            lines.append(f"| {row.name} | " + " | ".join("not run" for _ in cols) + f" | {row.note} |")
+            continue
+        extra = []
+        for e in table.extra:
+            if e == "train_s_per_step":
+                v = _train_seconds_per_step(runs / row.model)
+                extra.append("-" if v is None else f"{v:.2f}")
+            else:
+                v = _params(runs / row.model)
+                extra.append("-" if v is None else f"{v / 1e6:.2f}")
+        lines.append(f"| {row.name} | " + " | ".join(cells(results[row.name]) + extra)
+                     + f" | {row.note} |")  # fmt: skip
+    lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
+    atomic_write_text(dest, "\n".join(lines))
+    return dest

@@ -1,0 +1,76 @@
+"""`dcmotion tables`: the paper's tables as job graphs, trained and evaluated end to end."""
+
+import json
+
+import pytest
+
+from dcmotion.cli import main
+from dcmotion.evaluation.tables import (DEFAULT_STEPS, JOBS, TABLES, parse_overrides,
+                                        parse_steps, plan)  # fmt: skip
+from tests.test_ablation import TINY as TINY_TOKENIZER
+from tests.test_evaluation_stage import toy_folder  # noqa: F401
+from tests.test_generator_stage import SMALL
+from tests.test_pipeline import DIFFUSION
+
+
+def test_plan_puts_parents_first_and_shares_jobs():
+    order = plan(list(TABLES))
+    assert len(order) == len(set(order)) == len(JOBS)  # every job once, none left out
+    for i, name in enumerate(order):
+        assert all(order.index(p) < i for p in JOBS[name].parents)
+    # DC-Motion's residual diffusion is a row of three tables but one job
+    assert sum(r.model == "diff_residual" for t in TABLES.values() for r in t.rows) == 3
+    assert plan(["conditioning"]) == ["tok_dc", "gen_dc", "diff_text", "diff_structure",
+                                      "diff_residual"]  # fmt: skip
+    # the rows of a table differ only in what the table is about
+    cond = {JOBS[r.model].overrides for r in TABLES["conditioning"].rows}
+    assert cond == {("model.condition=text",), ("model.condition=structure",), ()}
+
+
+def test_bad_arguments_are_refused(toy_folder, tmp_path, capsys):  # noqa: F811
+    with pytest.raises(ValueError, match="unknown table 'table9'"):
+        plan(["table9"])
+    with pytest.raises(ValueError, match="STAGE=N"):
+        parse_steps(["diffusion=0"])
+    with pytest.raises(ValueError, match="STAGE=N"):
+        parse_steps(["vae=10"])
+    assert parse_steps(["ar=7"]) == {**DEFAULT_STEPS, "ar": 7}
+    assert parse_overrides(["tokenizer:model.dim=8", "train.lr=1"]) == {
+        "tokenizer": ["model.dim=8"], "*": ["train.lr=1"]}
+    with pytest.raises(ValueError, match="STAGE"):
+        parse_overrides(["vae:model.dim=8"])
+    assert main(["tables", "comparison", "--data", str(tmp_path / "none")]) == 2
+    assert "no such dataset folder" in capsys.readouterr().err
+    assert main(["tables", "nope", "--data", str(toy_folder), "--runs", str(tmp_path)]) == 2
+    assert "unknown table 'nope'" in capsys.readouterr().err
+    assert main(["tables", "target", "--data", str(toy_folder), "--steps", "x=1"]) == 2
+    assert not (tmp_path / "logs").exists()
+
+
+def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, capsys):  # noqa: F811
+    """Tiny jobs in subprocesses, two at a time: every row trained, evaluated and written;
+    a second run reuses everything (no job starts)."""
+    runs, out = tmp_path / "runs", tmp_path / "docs"
+    cache = f"text.cache_dir={tmp_path / 'cache'}"
+    tiny = ([f"tokenizer:{o}" for o in TINY_TOKENIZER]
+            + [f"{s}:{o}" for s in ("generator", "ar") for o in SMALL + [cache]]
+            + [f"diffusion:{o}" for o in DIFFUSION + [cache]])  # fmt: skip
+    tiny = [o for o in tiny if "max_steps" not in o]
+    args = ["tables", "conditioning", "generator", "--data", str(toy_folder), "--runs", str(runs),
+            "--out-dir", str(out), "--split", "val", "--steps", "tokenizer=2", "generator=2",
+            "ar=2", "diffusion=2", "--replications", "2", "--mm-prompts", "2",
+            "--mm-repeats", "3", "--mm-pairs", "2", "--diversity-pairs", "8", *tiny]  # fmt: skip
+    assert main(args) == 0, capsys.readouterr()
+    first = capsys.readouterr().out
+    for table in ("conditioning", "generator"):
+        text = (out / f"{table}.md").read_text()
+        assert "Command: `dcmotion tables conditioning generator" in text
+        assert "| Real |" in text and "not run" not in text
+        for row in TABLES[table].rows:
+            assert f"| {row.name} |" in text
+    res = json.loads((runs / "evaluations" / "diff_text.json").read_text())
+    assert res["protocol"]["replications"] == 2 and res["protocol"]["split"] == "val"
+    assert "started diff_text" in first
+    assert main(args) == 0
+    again = capsys.readouterr().out
+    assert "started" not in again and again.count("done") >= 6
