@@ -512,6 +512,36 @@ def tables(args: argparse.Namespace) -> int:
     return 0
 
 
+# --- serve ---------------------------------------------------------------------------------------
+@command(
+    "serve",
+    "the web demo: generate and edit motions in a browser (Gradio, offline)",
+    [
+        arg("--host", default="127.0.0.1",
+            help="address to listen on (default 127.0.0.1, this machine only; 0.0.0.0 for the "
+                 "local network)"),
+        arg("--port", type=int, default=7860, help="port (default 7860)"),
+        arg("--model", type=Path, metavar="RUN",
+            help="a pipeline folder, diffusion run or generator run (default: the bundled model)"),
+        arg("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's)"),
+    ],
+)  # fmt: skip
+def serve(args: argparse.Namespace) -> int:
+    """Loads the model once, prints the URL and serves until Ctrl-C; nothing is fetched from
+    the internet. See dcmotion.serve."""
+    if not 1 <= args.port <= 65535:
+        raise CommandError(f"--port {args.port}: expected 1 to 65535")
+    model = args.model if args.model is not None else default_model()
+    if model is None:
+        raise CommandError("this installation has no bundled model; pass --model RUN (a pipeline "
+                           "folder or a trained diffusion run)")  # fmt: skip
+    _set_threads(args.threads)
+    from dcmotion.serve import serve as run_server
+
+    run_server(host=args.host, port=args.port, model=model)
+    return 0
+
+
 def _set_threads(threads: int | None) -> None:
     if threads is None:
         return
@@ -555,9 +585,13 @@ def default_model() -> Path | None:
     [
         arg("text", nargs="*", help="one or more prompts (or --prompts FILE)"),
         arg("--prompts", type=Path, metavar="FILE", help="a text file with one prompt per line"),
-        arg("--seconds", type=_positive_float, metavar="S",
-            help="duration (default: drawn from the length estimator)"),
+        arg("--seconds", type=_positive_float, nargs="+", metavar="S",
+            help="duration (default: drawn from the length estimator); with --sequence one "
+                 "duration per action"),
         arg("--frames", type=int, metavar="T", help="duration in frames (instead of --seconds)"),
+        arg("--sequence", nargs="+", metavar="TEXT",
+            help="one continuous motion of several actions in this order (with --seconds "
+                 "S1 S2 ...); see dcmotion.editing.compose"),
         arg("--num-samples", type=int, default=1, metavar="K", help="samples per prompt"),
         arg("--seed", type=int, default=0, help="sample k of a prompt uses seed + k"),
         arg("--guidance", type=float, default=4.0, help="token generator guidance scale"),
@@ -580,6 +614,13 @@ def generate(args: argparse.Namespace) -> int:
     """Each sample depends only on its prompt, length, settings and seed (it is generated on its
     own). All files appear together when every sample is done; an error or Ctrl-C leaves OUTDIR
     as it was."""
+    if args.sequence:
+        return _generate_sequence(args)
+    if args.seconds is not None:
+        if len(args.seconds) != 1:
+            raise CommandError(f"--seconds takes one duration without --sequence, got "
+                               f"{len(args.seconds)}")  # fmt: skip
+        args.seconds = args.seconds[0]
     prompts = list(args.text)
     if args.prompts is not None:
         prompts += _read_prompts(args.prompts)
@@ -595,10 +636,7 @@ def generate(args: argparse.Namespace) -> int:
         raise CommandError(f"--num-samples must be at least 1, got {args.num_samples}")
     if args.steps < 1:
         raise CommandError(f"--steps must be at least 1, got {args.steps}")
-    model = args.model if args.model is not None else default_model()
-    if model is None:
-        raise CommandError("this installation has no bundled model; pass --model RUN (a pipeline "
-                           "folder or a trained diffusion run)")  # fmt: skip
+    model = _model_arg(args)
 
     from dcmotion.io.outputs import StagedOutputs, motion_files, motion_stem, write_motion
 
@@ -608,17 +646,7 @@ def generate(args: argparse.Namespace) -> int:
     outputs.check([n for s in stems for n in motion_files(s, args.format).values()])
 
     start = time.perf_counter()
-    _set_threads(args.threads)
-    from dcmotion.pipeline import TextToMotion
-
-    try:
-        pipe = TextToMotion.from_pretrained(model)
-    except ValueError as exc:
-        if args.model is None:  # the bundled model is damaged
-            raise CommandError(f"{_one_line(exc)}; this is the model bundled with dcmotion: "
-                               "restore it with `git checkout -- src/dcmotion/assets/model` in a "
-                               "clone, or reinstall dcmotion") from None  # fmt: skip
-        raise
+    pipe = _load_pipeline(args, model)
     load_s = time.perf_counter() - start
     from dcmotion.motion.skeleton import get_skeleton
 
@@ -671,6 +699,164 @@ def generate(args: argparse.Namespace) -> int:
     print(f"wrote {written} motion(s) to {args.out}/ (model {model}, loaded in {load_s:.1f} s; "
           f"total {time.perf_counter() - start:.1f} s)")
     return 0
+
+
+def _model_arg(args: argparse.Namespace) -> Path:
+    model = args.model if args.model is not None else default_model()
+    if model is None:
+        raise CommandError("this installation has no bundled model; pass --model RUN (a pipeline "
+                           "folder or a trained diffusion run)")  # fmt: skip
+    return model
+
+
+def _load_pipeline(args: argparse.Namespace, model: Path):
+    """TextToMotion for --model (or the bundled one, with a restore hint when it is damaged)."""
+    _set_threads(args.threads)
+    from dcmotion.pipeline import TextToMotion
+
+    try:
+        return TextToMotion.from_pretrained(model)
+    except ValueError as exc:
+        if args.model is None:  # the bundled model is damaged
+            raise CommandError(f"{_one_line(exc)}; this is the model bundled with dcmotion: "
+                               "restore it with `git checkout -- src/dcmotion/assets/model` in a "
+                               "clone, or reinstall dcmotion") from None  # fmt: skip
+        raise
+
+
+def _sampling(args: argparse.Namespace) -> dict:
+    return {"guidance": args.guidance, "steps": args.steps,
+            "diffusion_steps": args.diffusion_steps, "diffusion_guidance": args.diffusion_guidance}
+
+
+def _write_edit(args: argparse.Namespace, pipe, model: Path, result, stem: str, start: float,
+                record: dict) -> int:  # fmt: skip
+    """Write one edited/composed motion like a generated one (staged, all or nothing)."""
+    from dcmotion.io.outputs import StagedOutputs, motion_files, write_motion
+
+    outputs = StagedOutputs(args.out, force=args.force)
+    outputs.check(list(motion_files(stem, args.format).values()))
+    record = {"text": result.text, "frames": int(result.joints.shape[0]),
+              "seconds": result.joints.shape[0] / result.fps, "fps": result.fps,
+              "skeleton": pipe.skeleton, "settings": result.settings, "segments": result.segments,
+              "kept_frames": int(result.kept.sum()), "model": str(model), "hashes": pipe.hashes(),
+              **record}  # fmt: skip
+    with outputs:
+        write_motion(outputs, stem, result.features, result.joints, pipe.skeleton, result.fps,
+                     result.text, record, video=args.format)  # fmt: skip
+    for seg in result.segments:
+        print(f"  {seg['start'] / result.fps:5.2f}-{seg['end'] / result.fps:5.2f} s  "
+              f"{seg['text']!r}")  # fmt: skip
+    for kind, name in motion_files(stem, args.format).items():
+        print(f"  {kind:<10} {args.out / name}")
+    print(f"wrote {result.joints.shape[0]} frames ({result.joints.shape[0] / result.fps:.1f} s) to "
+          f"{args.out}/ in {time.perf_counter() - start:.1f} s")  # fmt: skip
+    return 0
+
+
+def _generate_sequence(args: argparse.Namespace) -> int:
+    from dcmotion.editing import EditError, compose
+    from dcmotion.io.outputs import motion_stem
+
+    if args.text or args.prompts is not None or args.frames is not None:
+        raise CommandError("--sequence takes the actions itself; give no other prompt, --prompts "
+                           "or --frames")  # fmt: skip
+    if args.seconds is None or len(args.seconds) != len(args.sequence):
+        got = 0 if args.seconds is None else len(args.seconds)
+        raise CommandError(f"--sequence has {len(args.sequence)} actions but --seconds has {got} "
+                           "durations; give one duration per action")  # fmt: skip
+    for i, text in enumerate(args.sequence):
+        if not text.strip():
+            raise CommandError(f"action {i + 1} of --sequence is empty")
+    model = _model_arg(args)
+    start = time.perf_counter()
+    stem = motion_stem(0, args.sequence[0]) + "_sequence"
+    from dcmotion.io.outputs import StagedOutputs, motion_files
+
+    StagedOutputs(args.out, force=args.force).check(list(motion_files(stem, args.format).values()))
+    pipe = _load_pipeline(args, model)
+    try:
+        result = compose(pipe, list(args.sequence), list(args.seconds), seed=args.seed,
+                         **_sampling(args))  # fmt: skip
+    except EditError as exc:
+        raise CommandError(str(exc)) from None
+    return _write_edit(args, pipe, model, result, stem, start, {"sequence": list(args.sequence)})
+
+
+# --- edit ----------------------------------------------------------------------------------------
+@command(
+    "edit",
+    "edit a motion with text: regenerate time ranges, continue it, lead into it, fill the gap "
+    "between two motions, or change the upper body",
+    [
+        arg("inputs", nargs="+", metavar="SOURCE TEXT",
+            help="the source motion (features or joints .npy, or a t2m .bvh) and the text; with "
+                 "--between only the text"),
+        arg("--regenerate", nargs="+", metavar="A-B", default=[],
+            help="time ranges in seconds to regenerate, e.g. 1.5-3.0 (several allowed)"),
+        arg("--prefix", type=float, metavar="S", help="keep the first S seconds, generate the rest"),
+        arg("--suffix", type=float, metavar="S", help="keep the last S seconds, generate before"),
+        arg("--upper-body", action="store_true",
+            help="regenerate spine, arms and head; legs and root trajectory follow the source"),
+        arg("--between", nargs=2, type=Path, metavar=("A", "B"),
+            help="in-betweening from the end of motion A to the start of motion B"),
+        arg("--seconds", type=_positive_float, metavar="S",
+            help="--between: the in-between's duration; --prefix/--suffix: the result's"),
+        arg("--seed", type=int, default=0),
+        arg("--candidates", type=int, default=8, help="generated candidates per edited span"),
+        arg("--blend", type=float, default=0.5, metavar="S",
+            help="seconds of blending inside each edited span at each seam"),
+        arg("--guidance", type=float, default=4.0, help="token generator guidance scale"),
+        arg("--steps", type=int, default=10, help="masked generation steps S"),
+        arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
+        arg("--diffusion-guidance", type=float, default=2.5, help="residual diffusion guidance"),
+        arg("--model", type=Path, metavar="RUN", help="pipeline folder (default: the bundled one)"),
+        arg("-o", "--out", type=Path, default=Path("edited"), metavar="OUTDIR",
+            help="output folder (default ./edited)"),
+        arg("--format", choices=["gif", "mp4"], default="gif", help="animation format"),
+        arg("--threads", type=int, metavar="N", help="CPU threads for torch"),
+        arg("--force", action="store_true", help="overwrite existing outputs"),
+    ],
+)  # fmt: skip
+def edit(args: argparse.Namespace) -> int:
+    """How edits work with DC-Motion's global tokens: dcmotion.editing (module docstring)."""
+    from dcmotion.editing import EditError, edit as edit_motion, inbetween, load_source
+    from dcmotion.io.outputs import StagedOutputs, motion_files, motion_stem
+
+    modes = [bool(args.regenerate), args.prefix is not None, args.suffix is not None,
+             args.upper_body, args.between is not None]  # fmt: skip
+    if sum(modes) != 1:
+        raise CommandError("choose one edit: --regenerate A-B, --prefix S, --suffix S, "
+                           "--upper-body or --between A B")  # fmt: skip
+    want = 1 if args.between is not None else 2
+    if len(args.inputs) != want:
+        usage = ('dcmotion edit --between A.npy B.npy "TEXT" --seconds S' if want == 1 else
+                 'dcmotion edit SOURCE "TEXT" ...')  # fmt: skip
+        raise CommandError(f"expected {want} positional argument(s) ({usage}), got "
+                           f"{len(args.inputs)}: {args.inputs}")  # fmt: skip
+    text = args.inputs[-1]
+    if args.between is not None and args.seconds is None:
+        raise CommandError("--between needs --seconds (the in-between's duration)")
+    model = _model_arg(args)
+    start = time.perf_counter()
+    stem = motion_stem(0, text) + ("_between" if args.between is not None else "_edit")
+    StagedOutputs(args.out, force=args.force).check(list(motion_files(stem, args.format).values()))
+    try:
+        sources = args.between if args.between is not None else [Path(args.inputs[0])]
+        loaded = [load_source(p) for p in sources]
+        pipe = _load_pipeline(args, model)
+        common = dict(seed=args.seed, candidates=args.candidates, blend=args.blend,
+                      **_sampling(args))  # fmt: skip
+        if args.between is not None:
+            result = inbetween(pipe, loaded[0], loaded[1], text, args.seconds, **common)
+        else:
+            result = edit_motion(pipe, loaded[0], text, regenerate=args.regenerate,
+                                 prefix=args.prefix, suffix=args.suffix,
+                                 upper_body=args.upper_body, seconds=args.seconds, **common)  # fmt: skip
+    except EditError as exc:
+        raise CommandError(str(exc)) from None
+    return _write_edit(args, pipe, model, result, stem, start,
+                       {"sources": [str(p) for p in sources]})
 
 
 # --- bundle --------------------------------------------------------------------------------------
