@@ -342,3 +342,28 @@ def test_bad_inputs(call, match: str) -> None:
     enc, dec = make(MotionEncoder, "temporal"), make(MotionDecoder, "temporal")
     with pytest.raises(ValueError, match=match):
         call(enc, dec)
+
+
+def test_sine_positions_are_smooth_in_time_and_train():
+    """position="sine": frame codes of neighbouring frames are close (cosine similarity
+    falls with the frame distance), the learned tables start at zero, and gradients reach
+    them."""
+    from dcmotion.tokenizer.backbone import MotionDecoder, MotionEncoder, frame_sinusoids
+
+    pe = frame_sinusoids(60, 32)
+    assert pe.shape == (60, 32) and torch.allclose(pe[0, 1::2], torch.ones(16))
+    sim = torch.nn.functional.cosine_similarity(pe[10:11], pe, dim=-1)
+    assert sim[11] > sim[14] > sim[20] and float(sim[10]) == pytest.approx(1.0)
+    enc = MotionEncoder(263, 4, 32, num_layers=3, num_heads=2, ff_size=32, max_len=64,
+                        position="sine")  # fmt: skip
+    dec = MotionDecoder(263, 4, 32, num_layers=3, num_heads=2, ff_size=32, max_len=64,
+                        position="sine")  # fmt: skip
+    assert float(dec.frame_position.abs().max()) == 0.0
+    assert float(enc.position[4:].abs().max()) == 0.0 and float(enc.position[:4].abs().max()) > 0
+    x = torch.randn(2, 40, 263)
+    out = dec(enc(x, torch.tensor([40, 30])), torch.tensor([40, 30]))
+    out.pow(2).mean().backward()
+    assert dec.frame_position.grad.abs().sum() > 0 and enc.position.grad.abs().sum() > 0
+    assert "frame_sine" not in dec.state_dict()  # a fixed function of the sizes, not saved
+    with pytest.raises(ValueError, match="position must be 'learned' or 'sine'"):
+        MotionDecoder(263, 4, 32, position="rope")

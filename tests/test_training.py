@@ -169,6 +169,27 @@ def test_resume_refuses_another_configuration(tmp_path):
     assert fit(ToyStage(longer), longer, tmp_path / "run", resume=True).step == 16
 
 
+def test_resume_of_a_checkpoint_older_than_a_setting_takes_its_default(tmp_path):
+    """A setting added after a run was checkpointed is not "another configuration" when the
+    run is resumed with its default value."""
+    fit(ToyStage(_config()), _config(), tmp_path / "run", stop_after=5)
+    meta_path = tmp_path / "run" / "last" / "model.json"
+    meta = json.loads(meta_path.read_text())
+    assert "grad_clip" in meta["config"]["train"]
+    del meta["config"]["train"]["grad_clip"]  # as if written before grad_clip existed
+    meta_path.write_text(json.dumps(meta))
+    assert fit(ToyStage(_config()), _config(), tmp_path / "run", resume=True).step == 12
+    # a non-default value for the new setting is another configuration
+    fit(ToyStage(_config()), _config(), tmp_path / "run2", stop_after=5)
+    meta_path = tmp_path / "run2" / "last" / "model.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["config"]["train"]["grad_clip"]
+    meta_path.write_text(json.dumps(meta))
+    other = _config(grad_clip=0.123)
+    with pytest.raises(CheckpointError, match="train.grad_clip"):
+        fit(ToyStage(other), other, tmp_path / "run2", resume=True)
+
+
 def test_fresh_run_refuses_to_overwrite_and_resume_needs_a_run(tmp_path):
     fit(ToyStage(_config()), _config(), tmp_path / "run", stop_after=5)
     with pytest.raises(CheckpointError, match="--resume"):

@@ -333,6 +333,20 @@ def temporal_attention_allowed(lengths: Tensor, num_tokens: int, num_frames: int
     return allowed
 
 
+def frame_sinusoids(frames: int, dim: int) -> Tensor:
+    """The fixed sinusoidal position encoding of frame indices 0..frames-1, (frames, dim):
+    PE(t, 2i) = sin(t / 10000^(2i/dim)), PE(t, 2i+1) = cos(...) (Vaswani et al. 2017), so
+    neighbouring frames have similar codes and periodic motion (a gait cycle) is easy to
+    express; an odd dim gets a zero last column."""
+    t = torch.arange(frames, dtype=torch.float32)[:, None]
+    i = torch.arange(0, dim - dim % 2, 2, dtype=torch.float32)
+    angles = t / torch.pow(10000.0, i / max(dim, 1))
+    out = torch.zeros(frames, dim)
+    out[:, 0: dim - dim % 2: 2] = angles.sin()
+    out[:, 1: dim - dim % 2: 2] = angles.cos()
+    return out
+
+
 def relative_time_embedding(u: Tensor, dim: int, num_tokens: int) -> Tensor:
     """Sinusoidal features of normalised time u in [0, 1], shape (...,) -> (..., dim).
 
@@ -362,6 +376,14 @@ def relative_time_embedding(u: Tensor, dim: int, num_tokens: int) -> Tensor:
 # --------------------------------------------------------------------------------------------
 # Motion encoder and decoder
 # --------------------------------------------------------------------------------------------
+
+
+PositionMode = Literal["learned", "sine"]
+
+
+def _check_position(position: str) -> None:
+    if position not in ("learned", "sine"):
+        raise ValueError(f"position must be 'learned' or 'sine', got {position!r}")
 
 
 def _check_motion_sizes(num_features: int, num_tokens: int, max_len: int, token_mode: str
@@ -451,18 +473,26 @@ class MotionEncoder(nn.Module):
         token_mode: TokenMode = "global",
         max_len: int = 512,
         activation: Activation = "gelu",
+        position: PositionMode = "learned",
     ) -> None:
         super().__init__()
         _check_motion_sizes(num_features, num_tokens, max_len, token_mode)
+        _check_position(position)
         self.num_features, self.num_tokens, self.d_model = num_features, num_tokens, d_model
-        self.token_mode, self.max_len = token_mode, max_len
+        self.token_mode, self.max_len, self.position_mode = token_mode, max_len, position
         self.transformer = SkipTransformerEncoder(d_model, num_layers, num_heads, ff_size,
                                                   dropout, activation, skip)  # fmt: skip
         self.frame_embedding = nn.Linear(num_features, d_model)  # MLD's skel_embedding
         # MLD's global_motion_token is randn-initialised; its learned position table is
         # uniform in [0, 1) (PositionEmbeddingLearned1D).
         self.latent_tokens = nn.Parameter(torch.randn(num_tokens, d_model))
-        self.position = nn.Parameter(torch.rand(num_tokens + max_len, d_model))
+        # "sine": frames get the fixed sinusoids plus a learned table that starts at zero
+        table = torch.rand(num_tokens + max_len, d_model)
+        if position == "sine":
+            table[num_tokens:] = 0.0
+        self.position = nn.Parameter(table)
+        self.register_buffer("frame_sine", frame_sinusoids(max_len, d_model) if position == "sine"
+                             else torch.zeros(0), persistent=False)  # fmt: skip
 
     def forward(
         self,
@@ -487,6 +517,8 @@ class MotionEncoder(nn.Module):
         x = self.frame_embedding(torch.where(mask[..., None], features, 0.0))
         x = torch.cat([self.latent_tokens.expand(batch, n, -1), x], dim=1)
         x = x + self.position[: n + frames]
+        if self.position_mode == "sine":
+            x = torch.cat([x[:, :n], x[:, n:] + self.frame_sine[:frames].to(x.dtype)], dim=1)
         valid = torch.cat([mask.new_ones(batch, n), mask], dim=1)
         attn_mask = None
         if self.token_mode == "temporal":
@@ -523,14 +555,20 @@ class MotionDecoder(nn.Module):
         token_mode: TokenMode = "global",
         max_len: int = 512,
         activation: Activation = "gelu",
+        position: PositionMode = "learned",
     ) -> None:
         super().__init__()
         _check_motion_sizes(num_features, num_tokens, max_len, token_mode)
+        _check_position(position)
         self.num_features, self.num_tokens, self.d_model = num_features, num_tokens, d_model
-        self.token_mode, self.max_len = token_mode, max_len
+        self.token_mode, self.max_len, self.position_mode = token_mode, max_len, position
         self.transformer = SkipTransformerDecoder(d_model, num_layers, num_heads, ff_size,
                                                   dropout, activation, skip)  # fmt: skip
-        self.frame_position = nn.Parameter(torch.rand(max_len, d_model))  # as MLD, U[0, 1)
+        # "learned": as MLD, U[0, 1); "sine": fixed sinusoids plus a learned table from zero
+        self.frame_position = nn.Parameter(torch.rand(max_len, d_model) if position == "learned"
+                                           else torch.zeros(max_len, d_model))  # fmt: skip
+        self.register_buffer("frame_sine", frame_sinusoids(max_len, d_model) if position == "sine"
+                             else torch.zeros(0), persistent=False)  # fmt: skip
         self.token_position = nn.Parameter(torch.rand(num_tokens, d_model))
         self.final_layer = nn.Linear(d_model, num_features)
         centres = (torch.arange(num_tokens, dtype=torch.float32) + 0.5) / num_tokens
@@ -557,6 +595,8 @@ class MotionDecoder(nn.Module):
         lengths, mask = lengths.to(latent.device), mask.to(latent.device)
         frames = mask.shape[1]
         queries = self.frame_position[:frames].expand(batch, -1, -1)  # zeros + position
+        if self.position_mode == "sine":
+            queries = queries + self.frame_sine[:frames].to(latent.dtype)
         memory = latent + self.token_position
         if self.token_mode == "temporal":
             t = torch.arange(frames, device=latent.device, dtype=latent.dtype)

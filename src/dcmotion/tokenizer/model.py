@@ -61,6 +61,9 @@ class TokenizerModelConfig:
     skip: bool = True
     token_mode: Literal["global", "temporal"] = "global"
     max_len: int = 200  # frames
+    # frame positions: "learned" (MLD's U[0, 1) table) or "sine" (fixed sinusoids + a learned
+    # table from zero); see docs/tokenizer.md for what it changes
+    position: Literal["learned", "sine"] = "learned"
     # codebook (structural tokens)
     ema: bool = True  # EMA codebook with dead-code reset; else the codebook loss (λ)
     decay: float = 0.99
@@ -147,7 +150,8 @@ class Tokenizer(nn.Module):
         backbone = dict(num_tokens=config.num_tokens, d_model=config.dim,
                         num_layers=config.num_layers, num_heads=config.num_heads,
                         ff_size=config.ff_size, dropout=config.dropout, skip=config.skip,
-                        token_mode=config.token_mode, max_len=config.max_len)  # fmt: skip
+                        token_mode=config.token_mode, max_len=config.max_len,
+                        position=config.position)  # fmt: skip
         self.encoder = MotionEncoder(num_features, **backbone)
         self.decoder = MotionDecoder(num_features, **backbone)
         vq = dict(decay=config.decay, ema=config.ema, dead_code_threshold=config.dead_code_threshold,

@@ -31,6 +31,16 @@ ROBUSTNESS_NOISE = 0.5
 RESIDUAL_SCALE_CLIPS = 512
 
 
+def _foot_lift(joints: torch.Tensor, mask: torch.Tensor, feet: list[int]) -> float:
+    """Sum over clips and foot joints of the height range (max - min of y over valid frames)
+    of joints (B, T, J, 3) with mask (B, T)."""
+    y = joints[..., feet, 1]  # (B, T, 4)
+    big = torch.finfo(y.dtype).max
+    hi = torch.where(mask[..., None], y, -big).amax(1)
+    lo = torch.where(mask[..., None], y, big).amin(1)
+    return float((hi - lo).clamp_min(0).sum())
+
+
 @dataclass
 class DataConfig:
     """Where the training data is and how it is read."""
@@ -176,6 +186,11 @@ class TokenizerStage:
         histogram = None
         residual_sq, residual_n = 0.0, 0
         gen = torch.Generator(device="cpu").manual_seed(0)
+        from dcmotion.motion.skeleton import get_skeleton
+
+        skel = get_skeleton(model.skeleton)
+        feet = list(skel.foot_joints_left) + list(skel.foot_joints_right)
+        lift_rec, lift_real = 0.0, 0.0
         for batch in loader:
             x, lengths = batch.motion.to(device), batch.lengths.to(device)
             mask = model.mask_from_lengths(lengths, x.shape[1])
@@ -198,8 +213,12 @@ class TokenizerStage:
                 variants["_residual"] = model.decode_tokens(enc.tokens, lengths, r)
                 variants["_noisy_residual"] = model.decode_tokens(enc.tokens, lengths, r + noise)
             for suffix, recon in variants.items():
-                s, n = mpjpe(model.joints(recon), target, mask)
+                joints = model.joints(recon)
+                s, n = mpjpe(joints, target, mask)
                 sums[suffix] = sums.get(suffix, 0.0) + s
+                if suffix == "":
+                    lift_rec += _foot_lift(joints, mask, feet)
+                    lift_real += _foot_lift(target, mask, feet)
             frames += n
             err = (variants[""] - x).abs().mean(-1)
             feature_err += float(err[mask].sum())
@@ -207,6 +226,9 @@ class TokenizerStage:
         mm = 1000.0 * self.metres
         out = {f"val/mpjpe_mm{k}": v / max(frames, 1) * mm for k, v in sums.items()}
         out["val/feature_l1"] = feature_err / max(feature_n, 1)
+        # how far the feet rise and fall compared with the data: ~1 for a model that steps,
+        # near 0 for one whose feet glide at a constant height (the mean-pose failure)
+        out["val/foot_lift_ratio"] = lift_rec / max(lift_real, 1e-9)
         if histogram is not None:
             p = histogram.float() / histogram.sum(-1, keepdim=True).clamp_min(1)
             entropy = -(p * p.clamp_min(1e-12).log()).sum(-1)

@@ -30,7 +30,7 @@ from dcmotion.training.checkpoint import (
     CheckpointError, load_checkpoint, load_train_state, restore_optimizer, save_checkpoint,
     save_train_state,
 )  # fmt: skip
-from dcmotion.training.config import to_dict
+from dcmotion.training.config import ConfigError, from_dict, to_dict
 from dcmotion.training.distributed import (
     DistInfo, barrier, broadcast_object, epoch_indices, init_distributed,
 )  # fmt: skip
@@ -220,7 +220,12 @@ def fit(
     train_ds = stage.train_dataset()
     if resume:
         ckpt = load_checkpoint(run_dir / "last", stage=stage.name)
-        _check_resume_config(ckpt.config, config_data, ckpt.path)
+        saved = ckpt.config
+        try:  # settings added since the checkpoint was written take their defaults
+            saved = to_dict(from_dict(type(config), saved, where=str(ckpt.path)))
+        except ConfigError:
+            pass  # a removed or retyped key: compare as saved (and refuse)
+        _check_resume_config(saved, config_data, ckpt.path)
         try:
             model.load_state_dict({k: v.to(dist.device) for k, v in ckpt.state_dict.items()})
         except RuntimeError as exc:
