@@ -358,8 +358,9 @@ def test_sine_positions_are_smooth_in_time_and_train():
                         position="sine")  # fmt: skip
     dec = MotionDecoder(263, 4, 32, num_layers=3, num_heads=2, ff_size=32, max_len=64,
                         position="sine")  # fmt: skip
-    assert float(dec.frame_position.abs().max()) == 0.0
-    assert float(enc.position[4:].abs().max()) == 0.0 and float(enc.position[:4].abs().max()) > 0
+    assert float(dec.frame_position.detach().abs().max()) == 0.0
+    assert float(enc.position.detach()[4:].abs().max()) == 0.0
+    assert float(enc.position.detach()[:4].abs().max()) > 0
     x = torch.randn(2, 40, 263)
     out = dec(enc(x, torch.tensor([40, 30])), torch.tensor([40, 30]))
     out.pow(2).mean().backward()
