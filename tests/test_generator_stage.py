@@ -54,6 +54,40 @@ def test_stages_train_and_record_their_parents(stage, tiny_folder, tokenizer_run
         assert decoded.shape == (2, 60, 263)
 
 
+@pytest.mark.parametrize("stage", ["generator", "ar"])
+def test_cross_attention_to_word_features_trains_and_generates(stage, tiny_folder, tokenizer_run,
+                                                               tmp_path):  # noqa: F811
+    """model.cross_attention=true: the stage caches per-word features, the model reads them in
+    training, and the pipeline passes them at generation (the words change the tokens)."""
+    from dcmotion.pipeline import TextToMotion
+
+    out = tmp_path / stage
+    args = ["train", stage, "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder),
+            "--out", str(out), f"text.cache_dir={tmp_path / 'cache'}", *SMALL,
+            "model.cross_attention=true"]  # fmt: skip
+    assert main(args) == 0
+    ckpt = load_checkpoint(out / "last", stage=stage)
+    assert ckpt.config["model"]["cross_attention"] is True
+    assert ckpt.config["model"]["word_dim"] == load_text_encoder("minilm").token_dim
+    assert any("cross" in k or "word" in k for k in ckpt.state_dict), sorted(ckpt.state_dict)[:8]
+    pipe = TextToMotion.from_pretrained(out)
+    res = pipe(["a person walks forward", "a person walks forward"], [40, 40], seed=0, steps=3)
+    assert res.tokens.shape == (2, load_tokenizer(tokenizer_run).config.num_tokens)
+    # the same pooled vector with other words must be able to change the logits
+    model = pipe.generator
+    tokens = torch.as_tensor(res.tokens)
+    text = pipe.text_encoder.encode(["a person walks forward", "someone jumps high"])
+    cond = text.pooled[:1].expand(2, -1)
+    lengths = torch.tensor([40, 40])
+    with torch.no_grad():
+        if stage == "generator":
+            inputs = torch.full_like(tokens, model.config.num_codes)  # all masked
+            logits = model._logits(inputs, cond, lengths // 4, text.tokens, text.mask)
+        else:
+            logits = model._logits(tokens, cond, lengths // 4, text.tokens, text.mask)
+    assert not torch.allclose(logits[0], logits[1])
+
+
 def test_generator_refuses_another_tokenizer(tiny_folder, tokenizer_run, tmp_path):  # noqa: F811
     out = tmp_path / "gen"
     assert main(["train", "generator", "--tokenizer", str(tokenizer_run), "--data",

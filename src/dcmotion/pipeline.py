@@ -230,7 +230,13 @@ class TextToMotion:
         dev = self.device
 
         with timer("text"):
-            cond = self.text_encoder.encode(texts).pooled.to(dev)
+            text = self.text_encoder.encode(texts)
+            cond = text.pooled.to(dev)
+            # per-word features for a generator with cross-attention
+            words = {}
+            if self.generator is not None and getattr(self.generator.config, "cross_attention",
+                                                      False):  # fmt: skip
+                words = {"words": text.tokens.to(dev), "word_mask": text.mask.to(dev)}
         lo, hi = self.length_range
         with timer("length"):
             if lengths is None:
@@ -260,7 +266,8 @@ class TextToMotion:
             with timer("tokens"):
                 from dcmotion.generators.masked import MaskedStructuralGenerator
 
-                kwargs = dict(guidance=guidance, temperature=temperature, topk=topk, generator=rng)
+                kwargs = dict(guidance=guidance, temperature=temperature, topk=topk, generator=rng,
+                              **words)  # fmt: skip
                 if isinstance(self.generator, MaskedStructuralGenerator):  # AR has no steps
                     kwargs["steps"] = steps
                 tokens = self.generator.generate(cond, frames_dev, **kwargs)

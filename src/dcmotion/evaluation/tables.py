@@ -84,6 +84,7 @@ JOBS: dict[str, Job] = {j.name: j for j in [
     Job("gen_dc", "generator", tokenizer="tok_dc"),
     Job("gen_vq", "generator", tokenizer="tok_vq"),
     Job("gen_rvq", "generator", tokenizer="tok_rvq"),
+    Job("gen_dc_words", "generator", ("model.cross_attention=true",), tokenizer="tok_dc"),
     Job("ar_dc", "ar", tokenizer="tok_dc"),
     Job("ar_vq", "ar", tokenizer="tok_vq"),
     Job("diff_residual", "diffusion", (), **_DIFF),
@@ -120,7 +121,10 @@ TABLES: dict[str, Table] = {t.name: t for t in [
     Table("generator", "Structural token generation (Table VI), decoded from z_q alone", (
         Row("Autoregressive", "ar_dc", "left-to-right, T2M-GPT style"),
         Row("Masked", "gen_dc", "DC-Motion's generator"),
-    ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 (their Table VI's R@1 column)"),
+        Row("Masked + cross-attention to words", "gen_dc_words",
+            "not in the paper: every layer also attends to the per-word features"),
+    ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 (their Table VI's R@1 column); the "
+       "cross-attention row is ours (issue 5: measure whether it helps)"),
 ]}  # fmt: skip
 
 

@@ -102,12 +102,23 @@ class FrozenTokenizerStage:
             self._encoder = load_text_encoder(self.config.text.encoder, self.config.text.path)
         return self._encoder
 
-    def _texts(self, captions: list[str]) -> torch.Tensor:
+    @property
+    def _uses_words(self) -> bool:
+        """Whether the model reads per-word features (cross-attention), so the cache keeps them."""
+        return bool(getattr(self.config.model, "cross_attention", False))
+
+    def _text_features(self, captions: list[str]):
+        """`TextFeatures` of the captions from the cache: pooled (B, C), and with
+        cross-attention tokens (B, L, C') and mask (B, L)."""
         if self._cache is None:
             from dcmotion.text import TextFeatureCache
 
-            self._cache = TextFeatureCache(_cache_root(self.config.text), self.text_encoder)
-        return self._cache.encode(captions).pooled
+            self._cache = TextFeatureCache(_cache_root(self.config.text), self.text_encoder,
+                                           tokens=self._uses_words)  # fmt: skip
+        return self._cache.encode(captions)
+
+    def _texts(self, captions: list[str]) -> torch.Tensor:
+        return self._text_features(captions).pooled
 
     def on_fit_start(self, model, dist) -> None:
         self.device = dist.device
@@ -119,7 +130,8 @@ class FrozenTokenizerStage:
                                                        self.config.data.val_split)
                                if self._has_split(split)
                                for e in self._dataset(split, 0).entries for c in e.captions})  # fmt: skip
-            with TextFeatureCache(_cache_root(self.config.text), self.text_encoder) as cache:
+            with TextFeatureCache(_cache_root(self.config.text), self.text_encoder,
+                                  tokens=self._uses_words) as cache:  # fmt: skip
                 cache.build(captions)
         barrier()
 
@@ -185,6 +197,8 @@ class GeneratorStage(FrozenTokenizerStage):
                                  "structural tokens to generate")  # fmt: skip
             m.num_codes, m.num_tokens = tk.num_codes, tk.num_tokens
         m.cond_dim = self.text_encoder.dim
+        if getattr(m, "cross_attention", False) and m.word_dim is None:
+            m.word_dim = self.text_encoder.token_dim
 
     # -- model ------------------------------------------------------------------------------------
     def build_model(self):
@@ -199,11 +213,16 @@ class GeneratorStage(FrozenTokenizerStage):
 
     def _step(self, model, batch, generator=None):
         device = next(model.parameters()).device
-        cond = self._texts(list(batch.captions)).to(device)
+        text = self._text_features(list(batch.captions))
+        cond = text.pooled.to(device)
         lengths = batch.lengths.to(device)
         if self.name == "length":
             return model.loss(cond, lengths)
-        return model.loss(self._tokens(batch, device), cond, lengths, generator=generator)
+        words = {}
+        if self._uses_words:  # per-word features for the cross-attention
+            words = {"words": text.tokens.to(device), "word_mask": text.mask.to(device)}
+        return model.loss(self._tokens(batch, device), cond, lengths, generator=generator,
+                          **words)  # fmt: skip
 
     def loss(self, model, batch):
         return self._step(model, batch)
