@@ -255,3 +255,39 @@ def test_torchrun_runs_the_same_command_with_two_processes(tiny_folder, tmp_path
     assert result.returncode == 0, result.stderr[-2000:]
     assert load_checkpoint(tmp_path / "run" / "last").step == 2
     assert result.stdout.count("trained tokenizer") == 2  # both ranks finish; rank 0 wrote
+
+
+def test_joint_loss_in_root_space_ignores_the_integrated_root_path():
+    """joints_space="root": the joint term is SmoothL1 of root-relative joints (the model's own
+    term equals the formula), so a reconstruction that differs from the target only in where
+    the root has drifted to (root x/z velocity) costs nothing there; the global term charges
+    the drift (which kept the cpu models on their mean-pose plateau, docs/tokenizer.md)."""
+    from dcmotion.motion import feature_layout
+
+    def term(model, pred_feats, true_feats, mask, space):
+        a, b = model.joints(pred_feats), model.joints(true_feats)
+        if space == "root":
+            a, b = a - a[..., :1, :], b - b[..., :1, :]
+        err = torch.nn.functional.smooth_l1_loss(a, b, reduction="none")
+        w = mask[..., None, None].to(err.dtype).expand_as(err)
+        return float((err * w).sum() / w.sum())
+
+    x, lengths = _batch((30, 24))
+    x = x * 0.1
+    root_vel = feature_layout("t2m")["root_linear_velocity"]
+    for space in ("global", "root"):
+        model = _model("ae", joints_space=space).eval()
+        with torch.no_grad():
+            out = model(x, lengths)
+        mask = model.mask_from_lengths(lengths, x.shape[1])
+        assert float(out.terms["joints"]) == pytest.approx(
+            term(model, out.reconstruction, x, mask, space), rel=1e-5)
+        shifted = out.reconstruction.detach().clone()
+        shifted[..., root_vel] += 0.3  # the root drifts; every frame's pose is unchanged
+        drift = term(model, shifted, out.reconstruction.detach(), mask, space)
+        if space == "root":
+            assert drift < 1e-10
+        else:
+            assert drift > 1e-3
+    with pytest.raises(ConfigError, match="joints_space"):
+        from_dict(TokenizerModelConfig, {**TINY, "joints_space": "local"})

@@ -76,6 +76,9 @@ class TokenizerModelConfig:
     residual_noise: float = 0.1  # noise std added to r (in residual std units) in training
     # losses
     joints_weight: float = 1.0  # SmoothL1 on recovered joints (MLD uses 1)
+    # "global": the recovered joints with the integrated root path (MLD); "root": relative to
+    # the root joint per frame, so root-velocity drift does not dominate (docs/tokenizer.md)
+    joints_space: Literal["global", "root"] = "global"
     kl_weight: float = 1e-4  # cont only (MLD's VAE)
 
     def validate(self) -> None:
@@ -301,7 +304,10 @@ class Tokenizer(nn.Module):
         terms["features"] = _masked_smooth_l1(recon, features, mask)
         loss = terms["features"]
         if cfg.joints_weight > 0:
-            terms["joints"] = _masked_smooth_l1(self.joints(recon), self.joints(features), mask)
+            pred, true = self.joints(recon), self.joints(features)
+            if cfg.joints_space == "root":  # relative to the root joint, frame by frame
+                pred, true = pred - pred[..., :1, :], true - true[..., :1, :]
+            terms["joints"] = _masked_smooth_l1(pred, true, mask)
             loss = loss + cfg.joints_weight * terms["joints"]
         if "codebook" in terms:
             loss = loss + terms["codebook"]
