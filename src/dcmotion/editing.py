@@ -222,10 +222,12 @@ def _fps(pipe) -> float:
     return float(get_skeleton(pipe.skeleton).fps)
 
 
-def _generate(pipe, text: str, frames: int, count: int, seed: int, sampling: dict) -> np.ndarray:
-    """(count, L, J, 3) candidates of L >= frames frames (a multiple of 4 in the model's range)."""
+def _generate(pipe, text: str, frames: int, count: int, seed: int, sampling: dict,
+              extra: int = 0) -> np.ndarray:  # fmt: skip
+    """(count, L, J, 3) candidates of L >= frames frames, `extra` more when the model's range
+    allows (room to choose the window's start); L a multiple of 4 in the model's range."""
     lo, hi = pipe.length_range
-    length = int(math.ceil(max(frames, lo) / 4.0)) * 4
+    length = int(math.ceil(max(frames + extra, lo) / 4.0)) * 4
     if length > hi:
         if frames > hi:
             raise EditError(f"a span of {frames} frames ({frames / _fps(pipe):.2f} s) is longer "
@@ -332,7 +334,7 @@ def edit(
             end = src[b] if b < T else None
             # the window includes the kept frames on either side (its seams)
             n = (b - a) + (start is not None) + (end is not None)
-            cands = _generate(pipe, text, n + SEARCH_SLACK, candidates, seed + i, sampling)
+            cands = _generate(pipe, text, n, candidates, seed + i, sampling, SEARCH_SLACK)
             seams = _Seams(start, end,
                            None if start is None or a < 2 else src[a - 1] - src[a - 2],
                            None if end is None or b + 1 >= T else src[b + 1] - src[b])  # fmt: skip
@@ -353,7 +355,7 @@ def edit(
     settings[which] = keep_s
     gap = total - keep
     n = gap + 1
-    cands = _generate(pipe, text, n + SEARCH_SLACK, candidates, seed, sampling)
+    cands = _generate(pipe, text, n, candidates, seed, sampling, SEARCH_SLACK)
     if prefix is not None:
         start = src[keep - 1]
         seams = _Seams(start=start, start_vel=src[keep - 1] - src[keep - 2] if keep >= 2 else None)
@@ -435,7 +437,7 @@ def inbetween(pipe, a, b, text: str, seconds: float, *, seed: int = 0,
     if n < 3:
         raise EditError(f"--seconds {seconds}: the in-between needs at least 3 frames "
                         f"({3 / fps:.2f} s)")  # fmt: skip
-    cands = _generate(pipe, text, n + SEARCH_SLACK, candidates, seed, sampling)
+    cands = _generate(pipe, text, n, candidates, seed, sampling, SEARCH_SLACK)
     seams = _Seams(a[-1], b[0], a[-1] - a[-2], b[1] - b[0])
     window, info = _fit(cands, n, seams, seconds_to_frames(blend, fps))
     out = np.concatenate([a[:-1], window, b[1:]])
@@ -469,7 +471,7 @@ def compose(pipe, texts: list[str], seconds: list[float], *, seed: int = 0,
     segments = [{"start": 0, "end": frames[0], "text": texts[0], "candidate": 0, "offset": 0}]
     for i in range(1, len(texts)):
         n = frames[i] + 1
-        cands = _generate(pipe, texts[i], n + SEARCH_SLACK, candidates, seed + i, sampling)
+        cands = _generate(pipe, texts[i], n, candidates, seed + i, sampling, SEARCH_SLACK)
         start = out[-1]
         window, info = _fit(cands, n, _Seams(start=start, start_vel=out[-1] - out[-2]), width)
         segments.append({"start": len(out), "end": len(out) + frames[i], "text": texts[i], **info})
