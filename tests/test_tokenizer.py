@@ -291,3 +291,20 @@ def test_joint_loss_in_root_space_ignores_the_integrated_root_path():
             assert drift > 1e-3
     with pytest.raises(ConfigError, match="joints_space"):
         from_dict(TokenizerModelConfig, {**TINY, "joints_space": "local"})
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_reconstruction_reads_what_the_tokenizer_transmits(kind):
+    """Validation and the latent diffusion target decode z_q for VQ and RVQ (not the encoder's
+    unquantised z, which those tokenizers never send), z = z_q + r / s for DC-VAE."""
+    from dcmotion.tokenizer.stage import reconstruction_latent
+
+    model = _trained(kind)
+    x, lengths = _batch()
+    with torch.no_grad():
+        enc = model.encode(x, lengths)
+    latent = reconstruction_latent(enc)
+    if kind in ("vq", "rvq"):
+        assert torch.equal(latent, enc.prototype) and not torch.allclose(latent, enc.latent)
+    else:
+        assert torch.equal(latent, enc.latent)

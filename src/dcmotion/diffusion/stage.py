@@ -64,8 +64,10 @@ def diffusion_target(config: DenoiserConfig, encoding, features: torch.Tensor) -
         if encoding.residual is None:
             raise ValueError("the residual target needs a 'dc' tokenizer")
         return encoding.residual
-    if config.target == "latent":
-        return encoding.latent
+    if config.target == "latent":  # the latent the decoder reads (z_q for VQ / RVQ)
+        from dcmotion.tokenizer.stage import reconstruction_latent
+
+        return reconstruction_latent(encoding)
     return features
 
 

@@ -31,6 +31,15 @@ ROBUSTNESS_NOISE = 0.5
 RESIDUAL_SCALE_CLIPS = 512
 
 
+def reconstruction_latent(encoding) -> torch.Tensor:
+    """What the decoder reads to reconstruct an encoded clip: z_q for a codebook without a
+    residual (VQ, RVQ: what those tokenizers transmit), z otherwise (DC-VAE: z = z_q + r / s;
+    the continuous kinds: z or the mean)."""
+    if encoding.prototype is not None and encoding.residual is None:
+        return encoding.prototype
+    return encoding.latent
+
+
 def _foot_lift(joints: torch.Tensor, mask: torch.Tensor, feet: list[int]) -> float:
     """Sum over clips and foot joints of the height range (max - min of y over valid frames)
     of joints (B, T, J, 3) with mask (B, T)."""
@@ -196,7 +205,7 @@ class TokenizerStage:
             mask = model.mask_from_lengths(lengths, x.shape[1])
             target = model.joints(x)
             enc = model.encode(x, lengths)
-            variants = {"": model.decode(enc.latent, lengths)}
+            variants = {"": model.decode(reconstruction_latent(enc), lengths)}
             if enc.tokens is not None:
                 tokens = enc.tokens
                 flat = tokens.reshape(-1, tokens.shape[-1]) if tokens.dim() == 3 else tokens.reshape(-1, 1)
