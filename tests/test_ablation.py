@@ -31,6 +31,7 @@ def test_ablate_writes_a_table_and_reuses_finished_rows(tiny_folder, tmp_path, c
     ae = next(r for r in rows if r.startswith("| w/o Discrete"))
     assert dc.split("|")[4].strip() != "-"  # DC-VAE has a prototype-only MPJPE
     assert ae.split("|")[4].strip() == "-"  # no codebook, no prototype
+    assert float(dc.split("|")[6]) >= 0 and float(ae.split("|")[6]) >= 0  # recon FID (bundled)
     first = (tmp_path / "runs" / "dc_vae" / "last" / "model.json").stat().st_mtime_ns
     assert main(args) == 0  # finished rows are evaluated again, not retrained
     assert (tmp_path / "runs" / "dc_vae" / "last" / "model.json").stat().st_mtime_ns == first
@@ -39,3 +40,37 @@ def test_ablate_writes_a_table_and_reuses_finished_rows(tiny_folder, tmp_path, c
 def test_ablate_unknown_row(tiny_folder, tmp_path):  # noqa: F811
     assert main(["ablate", "tokenizer", "--data", str(tiny_folder), "--runs", str(tmp_path),
                  "--table", str(tmp_path / "t.md"), "--only", "VQ-GAN", *TINY]) == 2
+
+
+def test_reconstruction_fid_is_zero_for_a_perfect_tokenizer_and_grows_with_error():
+    """The known answers: a tokenizer that gives its input back has reconstruction FID 0; one
+    that adds noise has a larger FID the more noise it adds."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from dcmotion.cli import default_evaluator
+    from dcmotion.evaluation.stage import load_evaluator
+    from dcmotion.motion import Normalizer
+    from dcmotion.tokenizer.ablation import reconstruction_fid
+    from dcmotion.tokenizer.model import Encoding
+
+    evaluator = load_evaluator(default_evaluator())
+    g = torch.Generator().manual_seed(0)
+    batches = [SimpleNamespace(motion=torch.randn(32, 48, 263, generator=g) * 0.5,
+                               lengths=torch.full((32,), 48)) for _ in range(3)]  # fmt: skip
+
+    class Echo:
+        normalizer = Normalizer(evaluator.normalizer.mean, evaluator.normalizer.std)
+
+        def __init__(self, noise):
+            self.noise = noise
+
+        def encode(self, x, lengths):
+            return Encoding(latent=x)
+
+        def decode(self, latent, lengths):
+            return latent + self.noise * torch.randn(latent.shape, generator=g)
+
+    fids = [reconstruction_fid(Echo(s), batches, evaluator) for s in (0.0, 0.3, 1.0)]
+    assert abs(fids[0]) < 1e-3 and fids[0] < fids[1] < fids[2], fids

@@ -408,6 +408,8 @@ def train(args: argparse.Namespace) -> int:
         arg("--steps", type=int, default=None, help="training steps per row (default: preset)"),
         arg("--split", default="test", help="split to evaluate on (default test)"),
         arg("--only", nargs="+", metavar="ROW", help="train only these rows (names as in the table)"),
+        arg("--evaluator", default=None, metavar="RUN",
+            help="evaluator for the reconstruction FID (default: the bundled one; 'none' skips)"),
         arg("overrides", nargs="*", metavar="key=value", help="overrides applied to every row"),
     ],
 )
@@ -427,9 +429,15 @@ def ablate(args: argparse.Namespace) -> int:
         args.only = [o for o in args.only if not is_override(o)]
     if not Path(args.data).is_dir():
         raise CommandError(f"{args.data}: no such dataset folder")
+    evaluator = None
+    source = args.evaluator if args.evaluator is not None else default_evaluator()
+    if source is not None and str(source) != "none":
+        from dcmotion.evaluation.stage import load_evaluator
+
+        evaluator = load_evaluator(source)
     results = run_tokenizer_ablation(args.data, args.runs, preset=args.preset, steps=args.steps,
                                      split=args.split, only=args.only,
-                                     extra=tuple(args.overrides))  # fmt: skip
+                                     extra=tuple(args.overrides), evaluator=evaluator)  # fmt: skip
     parts = ["dcmotion ablate tokenizer", f"--data {args.data}", f"--preset {args.preset}"]
     if args.steps:
         parts.append(f"--steps {args.steps}")

@@ -81,8 +81,31 @@ def _finished(run_dir: Path, steps: int) -> bool:
         return False
 
 
-def _evaluate(stage, run_dir: Path, split: str) -> dict:
-    """The stage's validation metrics on `split` for the best checkpoint of a run."""
+def reconstruction_fid(model, loader, evaluator) -> float:
+    """FID between the evaluator's embeddings of real clips and of their reconstructions
+    (MoMask's reconstruction FID: the same crops, decoded from what the tokenizer transmits)."""
+    from dcmotion.evaluation.metrics import fid_from_embeddings
+    from dcmotion.evaluation.t2m import _embed_motions
+    from dcmotion.tokenizer.stage import reconstruction_latent
+
+    norm = model.normalizer
+    real, recon = [], []
+    with torch.no_grad():
+        for batch in loader:
+            x, lengths = batch.motion, batch.lengths
+            out = model.decode(reconstruction_latent(model.encode(x, lengths)), lengths)
+            for i, n in enumerate(lengths.tolist()):
+                real.append(norm.denormalize(x[i, :n]).numpy())
+                recon.append(norm.denormalize(out[i, :n]).numpy())
+    def embed(clips):
+        return torch.cat([_embed_motions(evaluator, clips[k: k + 64], "cpu")
+                          for k in range(0, len(clips), 64)]).numpy()  # fmt: skip
+    return fid_from_embeddings(embed(recon), embed(real))
+
+
+def _evaluate(stage, run_dir: Path, split: str, evaluator=None) -> dict:
+    """The stage's validation metrics on `split` for the best checkpoint of a run, and with an
+    evaluator the reconstruction FID."""
     from dcmotion.tokenizer.stage import load_tokenizer
 
     model = load_tokenizer(run_dir)
@@ -93,14 +116,18 @@ def _evaluate(stage, run_dir: Path, split: str) -> dict:
     with torch.no_grad():
         metrics = stage.validate(model, loader)
     metrics["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
+    if evaluator is not None:
+        metrics["recon_fid"] = reconstruction_fid(model, loader, evaluator)
     return metrics
 
 
 def run_tokenizer_ablation(
     data: str, runs: str | Path, *, preset: str = "cpu", steps: int | None = None,
     split: str = "test", only: list[str] | None = None, extra: tuple[str, ...] = (),
+    evaluator=None,
 ) -> list[tuple[AblationRow, dict]]:  # fmt: skip
-    """Train (or reuse) every row and evaluate it; returns (row, metrics) pairs."""
+    """Train (or reuse) every row and evaluate it; returns (row, metrics) pairs. With an
+    `Evaluator` each row also gets its reconstruction FID."""
     from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
 
     base = load_config(TokenizerConfig, "tokenizer", preset, list(extra))
@@ -127,7 +154,7 @@ def run_tokenizer_ablation(
             started = time.perf_counter()
             fit(stage, config, run_dir, resume=(run_dir / "last").exists())
             (run_dir / "train_seconds.txt").write_text(f"{time.perf_counter() - started:.1f}\n")
-        metrics = _evaluate(stage, run_dir, split)
+        metrics = _evaluate(stage, run_dir, split, evaluator)
         (run_dir / f"eval_{split}.json").write_text(json.dumps(metrics, indent=2) + "\n")
         results.append((row, metrics))
     return sorted(results, key=lambda rm: rows.index(rm[0]))
@@ -142,11 +169,12 @@ def format_table(results, command: str, split: str, steps: int | None, preset: s
         f"Preset `{preset}`, {steps or 'preset'} training steps per row, the same for every row; "
         f"machine: {platform.machine()} CPU, torch {torch.__version__}. MPJPE in mm "
         "(root-aligned, joints recovered from features), best validation checkpoint of each row. "
-        "DC-VAE rows also decode from z_q alone and from z_q + (r + 0.5 noise) / s.",
+        "DC-VAE rows also decode from z_q alone and from z_q + (r + 0.5 noise) / s. Reconstruction "
+        "FID: the evaluator's embeddings of the reconstructed against the real test crops (MoMask's).",
         "",
-        "| row | note | MPJPE mm | MPJPE z_q only | MPJPE noisy r | feature L1 | usage | "
-        "perplexity | params (M) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| row | note | MPJPE mm | MPJPE z_q only | MPJPE noisy r | recon FID | feature L1 | "
+        "usage | perplexity | params (M) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
     def fmt(m, k, spec=".1f"):
@@ -156,7 +184,7 @@ def format_table(results, command: str, split: str, steps: int | None, preset: s
         lines.append(
             f"| {row.name} | {row.note} | {fmt(m, 'val/mpjpe_mm')} | "
             f"{fmt(m, 'val/mpjpe_mm_prototype')} | {fmt(m, 'val/mpjpe_mm_noisy_residual')} | "
-            f"{fmt(m, 'val/feature_l1', '.3f')} | {fmt(m, 'val/codebook_usage', '.2f')} | "
+            f"{fmt(m, 'recon_fid', '.3f')} | {fmt(m, 'val/feature_l1', '.3f')} | {fmt(m, 'val/codebook_usage', '.2f')} | "
             f"{fmt(m, 'val/perplexity', '.0f')} | {fmt(m, 'params_m', '.2f')} |"
         )
     lines.append("")
