@@ -59,7 +59,8 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     args = ["tables", "conditioning", "generator", "--data", str(toy_folder), "--runs", str(runs),
             "--out-dir", str(out), "--split", "val", "--steps", "tokenizer=2", "generator=2",
             "ar=2", "diffusion=2", "--replications", "2", "--mm-prompts", "2",
-            "--mm-repeats", "3", "--mm-pairs", "2", "--diversity-pairs", "8", *tiny]  # fmt: skip
+            "--mm-repeats", "3", "--mm-pairs", "2", "--diversity-pairs", "8",
+            "--held-out", "train", *tiny]  # fmt: skip
     assert main(args) == 0, capsys.readouterr()
     first = capsys.readouterr().out
     for table in ("conditioning", "generator"):
@@ -67,10 +68,13 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
         assert "Command: `dcmotion tables conditioning generator" in text
         assert "| Real |" in text and "not run" not in text
         for row in TABLES[table].rows:
-            assert f"| {row.name} |" in text
+            assert text.count(f"| {row.name} |") == 2  # the table's split and the held-out one
+        assert "Held-out content-style combinations (split `train`" in text
     res = json.loads((runs / "evaluations" / "diff_text.json").read_text())
     assert res["protocol"]["replications"] == 2 and res["protocol"]["split"] == "val"
-    assert "started diff_text" in first
+    assert "started diff_text" in first and "started eval:diff_text@train" in first
+    held = json.loads((runs / "evaluations" / "diff_text@train.json").read_text())
+    assert held["protocol"]["split"] == "train" and held["protocol"]["diversity_pairs"] == 8
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "started" not in again and again.count("done") >= 6

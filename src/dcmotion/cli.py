@@ -476,6 +476,9 @@ def ablate(args: argparse.Namespace) -> int:
         arg("--diversity-pairs", type=int, default=None, help="Diversity pairs (T2M: 300)"),
         arg("--evaluator", default=None, metavar="RUN", help="evaluator run (default: bundled)"),
         arg("--split", default="test", help="split every row is evaluated on (default test)"),
+        arg("--held-out", default="test_unseen", metavar="SPLIT",
+            help="also evaluate every row on this split when the dataset has it (default "
+                 "test_unseen, the held-out content-style combinations; 'none' skips)"),
         arg("--dry-run", action="store_true", help="print the jobs and their state, run nothing"),
         arg("overrides", nargs="*", metavar="[STAGE:]key=value",
             help="overrides for every job, or for one stage's jobs"),
@@ -499,6 +502,9 @@ def tables(args: argparse.Namespace) -> int:
                 "mm_repeats": args.mm_repeats, "mm_pairs": args.mm_pairs}  # fmt: skip
     if args.diversity_pairs is not None:
         protocol["diversity_pairs"] = args.diversity_pairs
+    held_out = None
+    if args.held_out != "none" and (Path(args.data) / f"{args.held_out}.txt").is_file():
+        held_out = args.held_out
     parts = ["dcmotion tables", *args.names, f"--data {args.data}", f"--runs {args.runs}"]
     if args.split != "test":
         parts.append(f"--split {args.split}")
@@ -511,7 +517,7 @@ def tables(args: argparse.Namespace) -> int:
         written = run_tables(args.names, data=args.data, runs=args.runs, out_dir=args.out_dir,
                              command=" ".join(parts), workers=args.workers, steps=steps,
                              preset=args.preset, overrides=overrides, protocol=protocol,
-                             evaluator=args.evaluator, split=args.split,
+                             evaluator=args.evaluator, split=args.split, held_out=held_out,
                              dry_run=args.dry_run)  # fmt: skip
     except (ValueError, RuntimeError) as exc:
         raise CommandError(str(exc)) from None

@@ -206,8 +206,9 @@ def _train_command(job: Job, runs: Path, data: Path, steps: int, preset: str,
                   *overrides.get("*", []), *overrides.get(job.stage, [])]  # fmt: skip
 
 
-def _eval_json(runs: Path, job: str) -> Path:
-    return runs / "evaluations" / f"{job}.json"
+def _eval_json(runs: Path, job: str, split: str | None = None) -> Path:
+    """RUNS/evaluations/JOB.json (the table's split) or JOB@SPLIT.json (the held-out split)."""
+    return runs / "evaluations" / (f"{job}.json" if split is None else f"{job}@{split}.json")
 
 
 def _eval_done(path: Path, replications: int) -> bool:
@@ -218,9 +219,10 @@ def _eval_done(path: Path, replications: int) -> bool:
 
 
 def _eval_command(job: str, runs: Path, data: Path, split: str, protocol: dict,
-                  evaluator: str | None) -> list[str]:  # fmt: skip
+                  evaluator: str | None, held_out: bool = False) -> list[str]:  # fmt: skip
+    dest = _eval_json(runs, job, split if held_out else None)
     cmd = [sys.executable, "-m", "dcmotion", "evaluate", "--model", str(runs / job),
-           "--data", str(data), "--split", split, "--lengths", "gt", "--json", str(_eval_json(runs, job)),
+           "--data", str(data), "--split", split, "--lengths", "gt", "--json", str(dest),
            "--name", job, "--threads", "1", "--force"]  # fmt: skip
     for key, value in protocol.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
@@ -244,7 +246,8 @@ def run_tables(
     tables: list[str], *, data: str | os.PathLike, runs: str | os.PathLike, out_dir: str | os.PathLike,
     command: str, workers: int = 2, steps: dict[str, int] | None = None, preset: str = "cpu",
     overrides: dict[str, list[str]] | None = None, protocol: dict | None = None,
-    evaluator: str | None = None, split: str = "test", dry_run: bool = False, log=print, poll: float = 5.0,
+    evaluator: str | None = None, split: str = "test", held_out: str | None = None,
+    dry_run: bool = False, log=print, poll: float = 5.0,
 ) -> dict[str, Path]:  # fmt: skip
     """Train what the tables need, evaluate every row, write one Markdown file per table.
 
@@ -275,6 +278,22 @@ def run_tables(
         done = _eval_done(_eval_json(runs, name), replications) and tasks[name].status == "done"
         tasks[key] = _Task(key, _eval_command(name, runs, data, split, protocol, evaluator), (name,),
                            logs / f"eval_{name}.log", status="done" if done else "waiting")  # fmt: skip
+    if held_out:  # the same rows on the held-out content-style combinations
+        clips = len((data / f"{held_out}.txt").read_text().split())
+        usable = clips // 32 * 32
+        if usable < 32:
+            raise ValueError(f"{data}: split {held_out!r} has {clips} clips; the protocol needs "
+                             "at least 32 (one R-precision batch)")  # fmt: skip
+        small = {**protocol, "diversity_pairs": min(protocol.get("diversity_pairs", 300), usable),
+                 "mm_prompts": min(protocol.get("mm_prompts", 32), clips)}  # fmt: skip
+        for name in evals:
+            key = f"eval:{name}@{held_out}"
+            done = (_eval_done(_eval_json(runs, name, held_out), replications)
+                    and tasks[name].status == "done")  # fmt: skip
+            tasks[key] = _Task(key, _eval_command(name, runs, data, held_out, small, evaluator,
+                                                  held_out=True), (name,),
+                               logs / f"eval_{name}@{held_out}.log",
+                               status="done" if done else "waiting")  # fmt: skip
     # evaluations first (a row's numbers as soon as they can exist), then the jobs most rows
     # wait for (DC-Motion's tokenizer and generator), then the plan's order
     needed_by = {n: sum(n in _ancestors(r) for r in evals) for n in order}
@@ -323,7 +342,7 @@ def run_tables(
             break
         time.sleep(poll)
     written = {t: write_table(t, runs, out_dir / f"{t}.md", command=command, steps=steps,
-                              preset=preset) for t in tables}  # fmt: skip
+                              preset=preset, held_out=held_out) for t in tables}  # fmt: skip
     failed = [t for t in tasks.values() if t.status == "failed"]
     if failed:
         raise RuntimeError("failed: " + ", ".join(f"{t.name} (log {t.log})" for t in failed))
@@ -358,7 +377,8 @@ def _params(run: Path) -> int | None:
 
 
 def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, command: str,
-                steps: dict[str, int], preset: str = "cpu") -> Path:  # fmt: skip
+                steps: dict[str, int], preset: str = "cpu", held_out: str | None = None
+                ) -> Path:  # fmt: skip
     """Write TABLES[name] from RUNS/evaluations/*.json to `dest` (atomically); rows without an
     evaluation say "not run"."""
     from dcmotion.evaluation.t2m import METRICS
@@ -414,6 +434,25 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
                 extra.append("-" if v is None else f"{v / 1e6:.2f}")
         lines.append(f"| {row.name} | " + " | ".join(cells(results[row.name]) + extra)
                      + f" | {row.note} |")  # fmt: skip
+    if held_out:
+        lines += ["", f"Held-out content-style combinations (split `{held_out}`, never trained on; "
+                  "Diversity and MultiModality over the smaller split):", "",
+                  "| Method | " + " | ".join(METRICS[k][0] for k in keys) + " |",
+                  "| --- | " + " | ".join("---" for _ in keys) + " |"]  # fmt: skip
+        real_h = None
+        rows_h = []
+        for row in table.rows:
+            try:
+                res = json.loads(_eval_json(runs, row.model, held_out).read_text())
+            except (OSError, ValueError):
+                rows_h.append(f"| {row.name} | " + " | ".join("not run" for _ in keys) + " |")
+                continue
+            model_rows = [v for k, v in res.get("rows", {}).items() if k != "Real"]
+            real_h = real_h or res["rows"].get("Real")
+            rows_h.append(f"| {row.name} | " + " | ".join(cells(model_rows[0])) + " |")
+        if real_h:
+            lines.append("| Real | " + " | ".join(cells(real_h)) + " |")
+        lines += rows_h
     lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
     atomic_write_text(dest, "\n".join(lines))
     return dest
