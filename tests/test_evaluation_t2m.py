@@ -131,3 +131,21 @@ def test_evaluator_of_another_feature_size_is_refused(folder):
                                     dim_movement_latent=8))  # fmt: skip
     with pytest.raises(ValueError, match="251-d"):
         evaluate_model(None, kit, HashVectorizer(), folder, "test", ProtocolConfig(**SMALL))
+
+
+def test_table_six_subsets_pick_long_entries_and_complex_captions():
+    from dcmotion.data import Caption
+    from dcmotion.data.dataset import Entry
+    from dcmotion.evaluation.t2m import subset_entries
+
+    feats = np.zeros((200, 263), np.float32)
+    simple = Caption("a person walks.", ("a/DET", "person/NOUN", "walk/VERB"))
+    two = Caption("a person walks and waves.", ("a/DET", "person/NOUN", "walk/VERB", "and/CCONJ",
+                                                "wave/VERB"))  # fmt: skip
+    short = Entry("s", "s", (0, 100), feats[:100], (simple, two))
+    long = Entry("l", "l", (0, 120), feats[:120], (simple,))
+    assert [e.name for e in subset_entries([short, long], "long", 20.0)] == ["l"]
+    picked = subset_entries([short, long], "complex", 20.0)
+    assert [e.name for e in picked] == ["s"] and list(picked[0].captions) == [two]
+    with pytest.raises(ValueError, match="unknown subset"):
+        subset_entries([short], "hard", 20.0)

@@ -27,6 +27,19 @@ def test_plan_puts_parents_first_and_shares_jobs():
     assert cond == {("model.condition=text",), ("model.condition=structure",), ()}
 
 
+def test_generator_table_scores_the_subsets_too(toy_folder, tmp_path, capsys):  # noqa: F811
+    assert main(["tables", "generator", "--data", str(toy_folder), "--runs", str(tmp_path),
+                 "--dry-run"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    for row in TABLES["generator"].rows:
+        for subset in ("long", "complex"):
+            assert f"eval:{row.model}#{subset}" in out
+    assert "--subset long" in out
+    assert main(["tables", "generator", "--data", str(toy_folder), "--runs", str(tmp_path),
+                 "--dry-run", "--no-subsets"]) == 0  # fmt: skip
+    assert "#long" not in capsys.readouterr().out
+
+
 def test_bad_arguments_are_refused(toy_folder, tmp_path, capsys):  # noqa: F811
     with pytest.raises(ValueError, match="unknown table 'table9'"):
         plan(["table9"])
@@ -60,7 +73,7 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
             "--out-dir", str(out), "--split", "val", "--steps", "tokenizer=2", "generator=2",
             "ar=2", "diffusion=2", "--replications", "2", "--mm-prompts", "2",
             "--mm-repeats", "3", "--mm-pairs", "2", "--diversity-pairs", "8",
-            "--held-out", "train", *tiny]  # fmt: skip
+            "--held-out", "train", "--no-subsets", *tiny]  # fmt: skip
     assert main(args) == 0, capsys.readouterr()
     first = capsys.readouterr().out
     for table in ("conditioning", "generator"):

@@ -479,6 +479,8 @@ def ablate(args: argparse.Namespace) -> int:
         arg("--held-out", default="test_unseen", metavar="SPLIT",
             help="also evaluate every row on this split when the dataset has it (default "
                  "test_unseen, the held-out content-style combinations; 'none' skips)"),
+        arg("--no-subsets", action="store_true",
+            help="skip Table VI's long / complex subset evaluations"),
         arg("--dry-run", action="store_true", help="print the jobs and their state, run nothing"),
         arg("overrides", nargs="*", metavar="[STAGE:]key=value",
             help="overrides for every job, or for one stage's jobs"),
@@ -518,7 +520,7 @@ def tables(args: argparse.Namespace) -> int:
                              command=" ".join(parts), workers=args.workers, steps=steps,
                              preset=args.preset, overrides=overrides, protocol=protocol,
                              evaluator=args.evaluator, split=args.split, held_out=held_out,
-                             dry_run=args.dry_run)  # fmt: skip
+                             subsets=not args.no_subsets, dry_run=args.dry_run)  # fmt: skip
     except (ValueError, RuntimeError) as exc:
         raise CommandError(str(exc)) from None
     for name, path in written.items():
@@ -946,6 +948,9 @@ def default_evaluator() -> Path | None:
         arg("--diffusion-guidance", type=float, default=2.5),
         arg("--name", default="DC-Motion", help="row name in the table"),
         arg("--real-only", action="store_true", help="score the real data alone (no model)"),
+        arg("--subset", choices=["long", "complex"], default=None,
+            help="score only long entries (>= 6 s) or complex ones (a caption with >= 2 verbs), "
+                 "Table VI's subsets"),
         arg("--seed", type=int, default=0),
         arg("--json", type=Path, metavar="OUT.json", help="write the full result here"),
         arg("--table", type=Path, metavar="OUT.md", help="write the Markdown table here"),
@@ -1014,6 +1019,7 @@ def evaluate(args: argparse.Namespace) -> int:
             lengths=mode,
             seed=args.seed, guidance=args.guidance, steps=args.steps,
             diffusion_steps=args.diffusion_steps, diffusion_guidance=args.diffusion_guidance,
+            subset=args.subset,
         )  # fmt: skip
         result = evaluate_model(generate, evaluator, vectorizer, args.data, args.split, config,
                                 progress=lambda msg: print(msg, flush=True))  # fmt: skip
@@ -1023,7 +1029,8 @@ def evaluate(args: argparse.Namespace) -> int:
             label = "GT lengths" if mode == "gt" else "predicted lengths"
             rows[f"{args.name} ({label})"] = result["summary"]["Model"]
     protocol = results[modes[0]]["protocol"]
-    title = (f"{args.split} split of {args.data.name}, {args.replications} replications, "
+    subset = f" ({args.subset} subset)" if args.subset else ""
+    title = (f"{args.split} split{subset} of {args.data.name}, {args.replications} replications, "
              f"{evaluator_name}")  # fmt: skip
     table = format_table(rows, title) + "\n" + format_table(rows, "Physical plausibility",
                                                               physical=True)  # fmt: skip

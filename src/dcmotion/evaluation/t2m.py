@@ -44,6 +44,34 @@ METRICS = {
 PHYSICAL = ("skate_ratio", "penetration_m", "floating_m", "jerk")
 
 
+#: Table VI's subsets (the paper names "long" and "complex" without defining them; ours):
+#: entries of at least 6 seconds; entries with a caption of two or more verbs.
+LONG_SECONDS = 6.0
+SUBSETS = ("long", "complex")
+
+
+def _complex(caption) -> bool:
+    return sum(t.endswith("/VERB") for t in caption.tokens) >= 2
+
+
+def subset_entries(entries: list, subset: str, fps: float) -> list:
+    """The dataset entries of a Table VI subset: "long" keeps entries of at least
+    LONG_SECONDS; "complex" keeps entries with a caption of two or more verbs, and only those
+    captions (so the caption drawn for an item is a complex one)."""
+    from dataclasses import replace
+
+    if subset == "long":
+        return [e for e in entries if e.length / fps >= LONG_SECONDS]
+    if subset == "complex":
+        out = []
+        for e in entries:
+            caps = [c for c in e.captions if _complex(c)]
+            if caps:
+                out.append(replace(e, captions=tuple(caps) if isinstance(e.captions, tuple) else caps))
+        return out
+    raise ValueError(f"unknown subset {subset!r}; expected one of {SUBSETS}")
+
+
 @dataclass
 class ProtocolConfig:
     """The protocol's numbers; T2M's defaults except where a CPU needs fewer (named in results)."""
@@ -61,6 +89,7 @@ class ProtocolConfig:
     steps: int = 10
     diffusion_steps: int | None = None
     diffusion_guidance: float = 2.5
+    subset: str | None = None  # "long" | "complex": score only those entries (Table VI)
 
     def validate(self, num_clips: int) -> None:
         if self.replications < 1:
@@ -152,6 +181,8 @@ def evaluate_model(
     for rep in range(config.replications):
         seed = config.seed * 1000 + rep
         ds = Text2MotionDataset(folder, split, None, seed=seed)
+        if config.subset is not None:
+            ds.entries = subset_entries(ds.entries, config.subset, fps)
         ds.set_epoch(0)
         if rep == 0:
             config.validate(len(ds))
@@ -186,6 +217,8 @@ def evaluate_model(
         real_emb = torch.cat([r[1] for r in real])
         # the Real row: another pass with its own crops and captions
         ds2 = Text2MotionDataset(folder, split, None, seed=seed + 500_000)
+        if config.subset is not None:
+            ds2.entries = subset_entries(ds2.entries, config.subset, fps)
         ds2.set_epoch(0)
         again = _pass(ds2, order, config.batch_size, lambda items: score(items, real_motion))
         rows = {"Real": (torch.cat([a[0] for a in again]), torch.cat([a[1] for a in again]),

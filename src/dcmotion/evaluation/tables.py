@@ -73,6 +73,7 @@ class Table:
     rows: tuple[Row, ...]
     paper: str  # what the paper reports, to read our numbers against
     extra: tuple[str, ...] = field(default=())  # extra columns: "train_s_per_step", "params"
+    subsets: tuple[str, ...] = field(default=())  # Table VI: also score "long", "complex"
 
 
 _DIFF = dict(tokenizer="tok_dc", generator="gen_dc")
@@ -123,8 +124,9 @@ TABLES: dict[str, Table] = {t.name: t for t in [
         Row("Masked", "gen_dc", "DC-Motion's generator"),
         Row("Masked + cross-attention to words", "gen_dc_words",
             "not in the paper: every layer also attends to the per-word features"),
-    ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 (their Table VI's R@1 column); the "
-       "cross-attention row is ours (issue 5: measure whether it helps)"),
+    ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 overall, 0.574 / 0.623 long, "
+       "0.552 / 0.601 complex; the cross-attention row is ours (issue 5: measure whether it "
+       "helps)", subsets=("long", "complex")),
 ]}  # fmt: skip
 
 
@@ -206,9 +208,12 @@ def _train_command(job: Job, runs: Path, data: Path, steps: int, preset: str,
                   *overrides.get("*", []), *overrides.get(job.stage, [])]  # fmt: skip
 
 
-def _eval_json(runs: Path, job: str, split: str | None = None) -> Path:
-    """RUNS/evaluations/JOB.json (the table's split) or JOB@SPLIT.json (the held-out split)."""
-    return runs / "evaluations" / (f"{job}.json" if split is None else f"{job}@{split}.json")
+def _eval_json(runs: Path, job: str, split: str | None = None, subset: str | None = None
+               ) -> Path:  # fmt: skip
+    """RUNS/evaluations/JOB.json (the table's split), JOB@SPLIT.json (the held-out split) or
+    JOB#SUBSET.json (a Table VI subset of the table's split)."""
+    name = job + (f"@{split}" if split else "") + (f"#{subset}" if subset else "")
+    return runs / "evaluations" / f"{name}.json"
 
 
 def _eval_done(path: Path, replications: int) -> bool:
@@ -219,8 +224,9 @@ def _eval_done(path: Path, replications: int) -> bool:
 
 
 def _eval_command(job: str, runs: Path, data: Path, split: str, protocol: dict,
-                  evaluator: str | None, held_out: bool = False) -> list[str]:  # fmt: skip
-    dest = _eval_json(runs, job, split if held_out else None)
+                  evaluator: str | None, held_out: bool = False, subset: str | None = None
+                  ) -> list[str]:  # fmt: skip
+    dest = _eval_json(runs, job, split if held_out else None, subset)
     cmd = [sys.executable, "-m", "dcmotion", "evaluate", "--model", str(runs / job),
            "--data", str(data), "--split", split, "--lengths", "gt", "--json", str(dest),
            "--name", job, "--threads", "1", "--force"]  # fmt: skip
@@ -228,6 +234,8 @@ def _eval_command(job: str, runs: Path, data: Path, split: str, protocol: dict,
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     if evaluator:
         cmd += ["--evaluator", evaluator]
+    if subset:
+        cmd += ["--subset", subset]
     return cmd
 
 
@@ -247,7 +255,7 @@ def run_tables(
     command: str, workers: int = 2, steps: dict[str, int] | None = None, preset: str = "cpu",
     overrides: dict[str, list[str]] | None = None, protocol: dict | None = None,
     evaluator: str | None = None, split: str = "test", held_out: str | None = None,
-    dry_run: bool = False, log=print, poll: float = 5.0,
+    subsets: bool = True, dry_run: bool = False, log=print, poll: float = 5.0,
 ) -> dict[str, Path]:  # fmt: skip
     """Train what the tables need, evaluate every row, write one Markdown file per table.
 
@@ -278,6 +286,18 @@ def run_tables(
         done = _eval_done(_eval_json(runs, name), replications) and tasks[name].status == "done"
         tasks[key] = _Task(key, _eval_command(name, runs, data, split, protocol, evaluator), (name,),
                            logs / f"eval_{name}.log", status="done" if done else "waiting")  # fmt: skip
+    # Table VI's subsets (smaller: Diversity over at most 64 pairs)
+    sub_protocol = {**protocol, "diversity_pairs": min(protocol.get("diversity_pairs", 300), 64)}
+    for t in tables if subsets else []:
+        for subset in TABLES[t].subsets:
+            for row in TABLES[t].rows:
+                key = f"eval:{row.model}#{subset}"
+                done = (_eval_done(_eval_json(runs, row.model, subset=subset), replications)
+                        and tasks[row.model].status == "done")  # fmt: skip
+                tasks[key] = _Task(key, _eval_command(row.model, runs, data, split, sub_protocol,
+                                                      evaluator, subset=subset), (row.model,),
+                                   logs / f"eval_{row.model}#{subset}.log",
+                                   status="done" if done else "waiting")  # fmt: skip
     if held_out:  # the same rows on the held-out content-style combinations
         clips = len((data / f"{held_out}.txt").read_text().split())
         usable = clips // 32 * 32
@@ -342,7 +362,8 @@ def run_tables(
             break
         time.sleep(poll)
     written = {t: write_table(t, runs, out_dir / f"{t}.md", command=command, steps=steps,
-                              preset=preset, held_out=held_out) for t in tables}  # fmt: skip
+                              preset=preset, held_out=held_out, subsets=subsets)
+               for t in tables}  # fmt: skip
     failed = [t for t in tasks.values() if t.status == "failed"]
     if failed:
         raise RuntimeError("failed: " + ", ".join(f"{t.name} (log {t.log})" for t in failed))
@@ -377,8 +398,8 @@ def _params(run: Path) -> int | None:
 
 
 def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, command: str,
-                steps: dict[str, int], preset: str = "cpu", held_out: str | None = None
-                ) -> Path:  # fmt: skip
+                steps: dict[str, int], preset: str = "cpu", held_out: str | None = None,
+                subsets: bool = True) -> Path:  # fmt: skip
     """Write TABLES[name] from RUNS/evaluations/*.json to `dest` (atomically); rows without an
     evaluation say "not run"."""
     from dcmotion.evaluation.t2m import METRICS
@@ -453,6 +474,23 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
         if real_h:
             lines.append("| Real | " + " | ".join(cells(real_h)) + " |")
         lines += rows_h
+    if table.subsets and subsets:
+        heads = ["overall"] + list(table.subsets)
+        lines += ["", "R@1 and FID on the subsets (ours: long = entries of at least 6 s, complex = "
+                  "entries whose caption has two or more verbs, only those captions):", "",
+                  "| Method | " + " | ".join(f"R@1 {h} | FID {h}" for h in heads) + " |",
+                  "| --- | " + " | ".join("--- | ---" for _ in heads) + " |"]  # fmt: skip
+        for row in table.rows:
+            cells_s = []
+            for subset in [None, *table.subsets]:
+                try:
+                    res = json.loads(_eval_json(runs, row.model, subset=subset).read_text())
+                    m = [v for k, v in res["rows"].items() if k != "Real"][0]
+                    cells_s += [format_mean_ci(m[k]["mean"], m[k]["ci95"], 3)
+                                for k in ("r_precision_top1", "fid")]  # fmt: skip
+                except (OSError, ValueError, KeyError, IndexError):
+                    cells_s += ["not run", "not run"]
+            lines.append(f"| {row.name} | " + " | ".join(cells_s) + " |")
     lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
     atomic_write_text(dest, "\n".join(lines))
     return dest
