@@ -332,6 +332,12 @@ def run_tables(
     logs.mkdir(parents=True, exist_ok=True)
     (runs / "evaluations").mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def write_all() -> dict[str, Path]:
+        return {t: write_table(t, runs, out_dir / f"{t}.md", command=command, steps=steps,
+                               preset=preset, held_out=held_out, subsets=subsets)
+                for t in tables}  # fmt: skip
+
     while True:
         for t in tasks.values():
             if t.proc is not None and t.proc.poll() is not None:
@@ -339,6 +345,8 @@ def run_tables(
                 t.status, t.proc = ("done" if ok else "failed"), None
                 log(f"{t.status} {t.name} ({time.time() - t.started:.0f} s)"
                     + ("" if ok else f"; see {t.log}"))  # fmt: skip
+                if ok and t.name.startswith("eval:"):  # the tables grow row by row
+                    write_all()
         for t in tasks.values():
             if t.status == "waiting" and any(tasks[n].status in ("failed", "skipped") for n in t.needs):
                 t.status = "skipped"
@@ -361,9 +369,7 @@ def run_tables(
         if not any(t.status in ("waiting", "running") for t in tasks.values()):
             break
         time.sleep(poll)
-    written = {t: write_table(t, runs, out_dir / f"{t}.md", command=command, steps=steps,
-                              preset=preset, held_out=held_out, subsets=subsets)
-               for t in tables}  # fmt: skip
+    written = write_all()
     failed = [t for t in tasks.values() if t.status == "failed"]
     if failed:
         raise RuntimeError("failed: " + ", ".join(f"{t.name} (log {t.log})" for t in failed))
