@@ -162,6 +162,8 @@ def test_compose_makes_one_continuous_motion(pipe):
         assert steps[seam - 1] < 0.1, (seam, steps[seam - 1])
     with pytest.raises(EditError, match="3 actions but 2 durations"):
         compose(pipe, texts, [3.0, 3.0])
+    with pytest.raises(EditError, match="action 2; the model generates at most 196 frames"):
+        compose(pipe, texts[:2], [3.0, 9.8])
 
 
 @pytest.mark.parametrize("kwargs, message", [

@@ -462,9 +462,12 @@ def compose(pipe, texts: list[str], seconds: list[float], *, seed: int = 0,
     fps = _fps(pipe)
     lo, hi = pipe.length_range
     frames = [seconds_to_frames(s, fps) for s in seconds]
-    for t, s, f in zip(texts, seconds, frames):
-        if f < 4 or f > hi:
-            raise EditError(f"{t!r}: {s} s ({f} frames) is outside 0.2-{hi / fps:.1f} s")
+    for i, (t, s, f) in enumerate(zip(texts, seconds, frames)):
+        # an action after the first also generates the frame it starts from
+        top = hi if i == 0 else hi - 1
+        if f < 4 or f > top:
+            raise EditError(f"{t!r}: {s} s ({f} frames) is outside 0.2-{top / fps:.2f} s "
+                            f"(action {i + 1}; the model generates at most {hi} frames)")  # fmt: skip
     width = seconds_to_frames(blend, fps)
     first = _generate(pipe, texts[0], frames[0], 1, seed, sampling)[0]
     out = first[: frames[0]]
