@@ -32,12 +32,34 @@ def test_feature_sizes(skeleton, dim):
     skeleton=st.sampled_from(["t2m", "kit"]),
 )
 def test_round_trip_equals_canonical_input(seed, frames, turn, skeleton):
-    """joints -> features -> joints reproduces the canonicalised joints within 1 mm."""
+    """joints -> features -> joints reproduces the canonicalised joints within 1 mm: always with
+    fix_heading_wrap, and in HumanML3D's compatibility mode whenever the IK heading does not
+    cross ±180° (when it does, quirk Q5 rotates what follows and a HeadingWrapWarning says so;
+    e.g. seed 43, 7 frames, a -82° turn)."""
     joints = synthetic_motion(skeleton, frames=frames, seed=seed, turn_degrees=turn)
     canonical = canonicalize_joints(joints, skeleton)
-    recovered = features_to_joints(joints_to_features(joints, skeleton), skeleton)
     metres = get_skeleton(skeleton).unit_scale
-    assert np.abs(recovered - canonical[:-1]).max() * metres < 1e-3
+    fixed = features_to_joints(joints_to_features(joints, skeleton, fix_heading_wrap=True),
+                               skeleton)  # fmt: skip
+    assert np.abs(fixed - canonical[:-1]).max() * metres < 1e-3
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        compat = features_to_joints(joints_to_features(joints, skeleton), skeleton)
+    if not any(issubclass(w.category, HeadingWrapWarning) for w in caught):
+        assert np.abs(compat - canonical[:-1]).max() * metres < 1e-3
+
+
+def test_compat_mode_round_trip_breaks_exactly_where_the_heading_wraps():
+    """The example hypothesis found: the compatibility-mode error is zero up to the wrap frame
+    and large after it; fixed mode is exact."""
+    joints = synthetic_motion("t2m", frames=7, seed=43, turn_degrees=-82.0)
+    canonical = canonicalize_joints(joints)
+    with pytest.warns(HeadingWrapWarning, match=r"frame\(s\) \[4\]"):
+        compat = features_to_joints(joints_to_features(joints))
+    err = np.abs(compat - canonical[:-1]).max(axis=(1, 2))
+    assert err[:5].max() < 1e-9 and err[5] > 0.1
+    fixed = features_to_joints(joints_to_features(joints, fix_heading_wrap=True))
+    assert np.abs(fixed - canonical[:-1]).max() < 1e-9
 
 
 def test_rot_recovery_agrees_with_ric_recovery():
