@@ -664,15 +664,12 @@ def generate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     pipe = _load_pipeline(args, model)
     load_s = time.perf_counter() - start
-    from dcmotion.motion.skeleton import get_skeleton
-
-    pipe_fps = float(get_skeleton(pipe.skeleton).fps)
+    pipe_fps = pipe.fps
     lo, hi = pipe.length_range
     frames = None
     if args.seconds is not None or args.frames is not None:
-        # the generators were trained on multiples of 4 frames (the T2M crops)
         raw = args.frames if args.frames is not None else args.seconds * pipe_fps
-        frames = int(round(raw / 4.0)) * 4
+        frames = pipe.round_frames(raw)
         if not lo <= frames <= hi:
             what = f"{args.frames} frames" if args.frames is not None else f"{args.seconds} s"
             raise CommandError(f"duration {what} is outside the model's range {lo}..{hi} frames "

@@ -42,15 +42,35 @@ from pathlib import Path
 
 import numpy as np
 
+from dcmotion.motion.skeleton import get_skeleton
+
 __all__ = [
     "EditError", "EditResult", "edit", "inbetween", "compose", "load_source", "parse_range",
     "seconds_to_frames", "UPPER_BODY_JOINTS",
 ]  # fmt: skip
 
-# t2m joints above the pelvis (HumanML3D's 22-joint SMPL subset): spine1-3, neck, head,
-# collars, shoulders, elbows, wrists
-UPPER_BODY_JOINTS = (3, 6, 9, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21)
-ROOT = 0
+def upper_body_joints(skeleton: str = "t2m") -> tuple[int, ...]:
+    """The joints above the pelvis: every descendant of the root's child that leads to the
+    shoulders (for t2m: spine1-3, neck, head, collars, shoulders, elbows, wrists)."""
+    skel = get_skeleton(skeleton)
+    parents = skel.parents
+
+    def ancestors(j: int) -> list[int]:
+        out = []
+        while j != skel.root:
+            out.append(j)
+            j = parents[j]
+        return out
+
+    spine = ancestors(skel.face_joints[2])[-1]  # the root's child on the way to a shoulder
+    return tuple(j for j in range(len(parents)) if spine in ancestors(j))
+
+
+UPPER_BODY_JOINTS = upper_body_joints("t2m")
+
+
+_T2M = get_skeleton("t2m")
+ROOT = _T2M.root
 DEFAULT_CANDIDATES = 8
 DEFAULT_BLEND_S = 0.5  # seconds of pose blending inside the edited range, at each seam
 SEARCH_SLACK = 12  # extra generated frames, so the window's start can be chosen
@@ -82,9 +102,10 @@ class EditResult:
 
 
 # -- small geometry ---------------------------------------------------------------------------
-def _heading(joints: np.ndarray, face=(2, 1, 17, 16)) -> np.ndarray:
-    """Facing angle about +Y (radians; 0 = +Z, positive towards +X) of (..., J, 3)."""
-    a, b, c, d = face
+def _heading(joints: np.ndarray) -> np.ndarray:
+    """Facing angle about +Y (radians; 0 = +Z, positive towards +X) of t2m joints (..., J, 3),
+    from the skeleton's hips and shoulders as `dcmotion.motion.kinematics.facing_direction`."""
+    a, b, c, d = _T2M.face_joints
     across = (joints[..., a, :] - joints[..., b, :]) + (joints[..., c, :] - joints[..., d, :])
     # forward = +Y x across = (across_z, 0, -across_x)
     return np.arctan2(across[..., 2], -across[..., 0])
@@ -178,6 +199,8 @@ def _fit(candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int 
     the candidate's frame before it (as `start_vel`), its end velocity the candidate's frame
     after it minus its last (as `end_vel`)."""
     s = seams
+    start_local = None if s.start is None else _local(s.start)  # the same for every window
+    end_local = None if s.end is None else _local(s.end)
     best = None
     for k, cand in enumerate(candidates):
         length = cand.shape[0]
@@ -190,11 +213,11 @@ def _fit(candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int 
             v1 = ext[i0 + n] - win[-1] if i0 + n < len(ext) else win[-1] - win[-2]
             cost = 0.1 * correction
             if s.start is not None:
-                cost += float(np.linalg.norm(_local(win[0]) - _local(s.start), axis=-1).mean())
+                cost += float(np.linalg.norm(_local(win[0]) - start_local, axis=-1).mean())
                 if s.start_vel is not None:
                     cost += 10 * float(np.linalg.norm(v0 - s.start_vel, axis=-1).mean())
             if s.end is not None:
-                cost += float(np.linalg.norm(_local(win[-1]) - _local(s.end), axis=-1).mean())
+                cost += float(np.linalg.norm(_local(win[-1]) - end_local, axis=-1).mean())
                 if s.end_vel is not None:
                     cost += 10 * float(np.linalg.norm(v1 - s.end_vel, axis=-1).mean())
             if best is None or cost < best[0]:
@@ -216,12 +239,6 @@ def _fit(candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int 
 
 
 # -- generation -------------------------------------------------------------------------------
-def _fps(pipe) -> float:
-    from dcmotion.motion.skeleton import get_skeleton
-
-    return float(get_skeleton(pipe.skeleton).fps)
-
-
 def _generate(pipe, text: str, frames: int, count: int, seed: int, sampling: dict,
               extra: int = 0) -> np.ndarray:  # fmt: skip
     """(count, L, J, 3) candidates of L >= frames frames, `extra` more when the model's range
@@ -230,8 +247,8 @@ def _generate(pipe, text: str, frames: int, count: int, seed: int, sampling: dic
     length = int(math.ceil(max(frames + extra, lo) / 4.0)) * 4
     if length > hi:
         if frames > hi:
-            raise EditError(f"a span of {frames} frames ({frames / _fps(pipe):.2f} s) is longer "
-                            f"than the model generates ({hi} frames, {hi / _fps(pipe):.1f} s); "
+            raise EditError(f"a span of {frames} frames ({frames / pipe.fps:.2f} s) is longer "
+                            f"than the model generates ({hi} frames, {hi / pipe.fps:.1f} s); "
                             "split it into shorter ranges")  # fmt: skip
         length = hi
     out = pipe([text] * count, [length] * count, seed=seed, **sampling)
@@ -251,7 +268,7 @@ def _finish(pipe, joints: np.ndarray, kept: np.ndarray, text: str, segments, set
     joints = joints.astype(np.float32)
     features = joints_to_features(joints.astype(np.float64), pipe.skeleton, fix_heading_wrap=True)
     return EditResult(joints=joints, features=np.asarray(features, dtype=np.float32),
-                      fps=_fps(pipe), text=text, kept=kept, segments=segments,
+                      fps=pipe.fps, text=text, kept=kept, segments=segments,
                       settings=settings)  # fmt: skip
 
 
@@ -312,7 +329,7 @@ def edit(
     """
     text = _check_text(text)
     src = _check_source(source)
-    fps = _fps(pipe)
+    fps = pipe.fps
     modes = [bool(regenerate), prefix is not None, suffix is not None, bool(upper_body)]
     if sum(modes) != 1:
         raise EditError("choose one edit: regenerate ranges, prefix, suffix or upper body")
@@ -432,7 +449,7 @@ def inbetween(pipe, a, b, text: str, seconds: float, *, seed: int = 0,
     text = _check_text(text)
     a = _check_source(a, name="A")
     b = _check_source(b, name="B")
-    fps = _fps(pipe)
+    fps = pipe.fps
     n = seconds_to_frames(seconds, fps)
     if n < 3:
         raise EditError(f"--seconds {seconds}: the in-between needs at least 3 frames "
@@ -459,7 +476,7 @@ def compose(pipe, texts: list[str], seconds: list[float], *, seed: int = 0,
     if len(seconds) != len(texts):
         raise EditError(f"{len(texts)} actions but {len(seconds)} durations; give one duration "
                         "per action")  # fmt: skip
-    fps = _fps(pipe)
+    fps = pipe.fps
     lo, hi = pipe.length_range
     frames = [seconds_to_frames(s, fps) for s in seconds]
     for i, (t, s, f) in enumerate(zip(texts, seconds, frames)):

@@ -38,6 +38,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from dcmotion.motion.skeleton import get_skeleton
+
 __all__ = ["TextToMotion", "MotionBatch", "PipelineError", "PIPELINE_FILE", "bundle_pipeline",
            "resolve_stages"]
 
@@ -184,6 +186,23 @@ class TextToMotion:
         return self.tokenizer.normalizer.skeleton
 
     @property
+    def fps(self) -> float:
+        """Frames per second of the pipeline's skeleton (20 for t2m)."""
+        return float(get_skeleton(self.skeleton).fps)
+
+    @property
+    def frame_unit(self) -> int:
+        """Lengths are multiples of this many frames (4: the T2M crops the generators saw)."""
+        configs = [m.config for m in (self.generator, self.diffusion) if m is not None]
+        return max((c.unit_length for c in configs), default=1)
+
+    def round_frames(self, frames: float) -> int:
+        """A duration in frames rounded to a multiple of `frame_unit`; the range is not checked
+        (see `length_range`)."""
+        unit = self.frame_unit
+        return int(round(float(frames) / unit)) * unit
+
+    @property
     def length_range(self) -> tuple[int, int]:
         """(min, max) frames every stage accepts (the decoder's max_len included)."""
         configs = [m.config for m in (self.generator, self.diffusion) if m is not None]
@@ -217,7 +236,6 @@ class TextToMotion:
         """
         from dcmotion.diffusion.schedule import ddim_sample
         from dcmotion.motion import features_to_joints
-        from dcmotion.motion.skeleton import get_skeleton
 
         if isinstance(texts, str):
             texts = [texts]
@@ -322,7 +340,7 @@ class TextToMotion:
         return MotionBatch(
             texts=texts, lengths=frames.tolist(), features=out_feats, joints=out_joints,
             tokens=None if tokens is None else tokens.cpu().numpy(), timings=timer.times,
-            settings=settings, skeleton=self.skeleton, fps=float(get_skeleton(self.skeleton).fps),
+            settings=settings, skeleton=self.skeleton, fps=self.fps,
         )  # fmt: skip
 
 

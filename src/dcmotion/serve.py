@@ -49,9 +49,6 @@ __all__ = ["build_app", "serve", "launch", "wait", "DemoHandlers", "SessionMotio
 
 log = logging.getLogger(__name__)
 
-#: The generators were trained on multiples of 4 frames (the T2M crops); `dcmotion generate`
-#: rounds durations the same way.
-FRAME_MULTIPLE = 4
 #: Request folders older than this are removed when a new request comes (Gradio has copied
 #: their files into its own cache by then, which `delete_cache` empties on the same schedule).
 KEEP_FILES_S = 3600
@@ -122,11 +119,9 @@ class DemoHandlers:
 
     def __init__(self, pipe, model: str | os.PathLike = "",
                  workdir: str | os.PathLike | None = None) -> None:  # fmt: skip
-        from dcmotion.motion.skeleton import get_skeleton
-
         self.pipe = pipe
         self.model = str(model)
-        self.fps = float(get_skeleton(pipe.skeleton).fps)
+        self.fps = pipe.fps
         self.length_range = pipe.length_range  # (min, max) frames
         self.hashes = pipe.hashes()
         if workdir is None:
@@ -153,7 +148,7 @@ class DemoHandlers:
         seconds = float(seconds)
         if not math.isfinite(seconds):
             raise ValueError(f"duration {seconds} s is not a number; {expected}")
-        frames = int(round(seconds * self.fps / FRAME_MULTIPLE)) * FRAME_MULTIPLE
+        frames = self.pipe.round_frames(seconds * self.fps)
         if not lo <= frames <= hi:
             raise ValueError(f"duration {seconds:g} s ({frames} frames) is outside the model's "
                              f"range; {expected}")  # fmt: skip
@@ -331,7 +326,7 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
     """
     handlers = DemoHandlers(pipe, model=model, workdir=workdir)
     lo_s, hi_s = handlers.seconds_range
-    step_s = FRAME_MULTIPLE / handlers.fps
+    step_s = handlers.pipe.frame_unit / handlers.fps
 
     with gr.Blocks(title="dcmotion: text to motion", analytics_enabled=False,
                    delete_cache=(KEEP_FILES_S, KEEP_FILES_S)) as demo:  # fmt: skip
@@ -352,7 +347,7 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
                     seconds = gr.Number(
                         label="Duration (seconds)", value=min(max(4.0, lo_s), hi_s), step=step_s,
                         info=f"{lo_s:.1f} to {hi_s:.1f} s, rounded to multiples of "
-                             f"{FRAME_MULTIPLE} frames ({step_s:g} s)",
+                             f"{handlers.pipe.frame_unit} frames ({step_s:g} s)",
                         elem_id="seconds",
                     )  # fmt: skip
                     seed = gr.Number(label="Seed", value=0, precision=0,

@@ -403,6 +403,17 @@ def _params(run: Path) -> int | None:
     return sum(v.numel() for k, v in ckpt.state_dict.items() if not k.endswith("target_std"))
 
 
+def _read_evaluation(path: Path) -> tuple[dict, dict | None, dict] | None:
+    """(model row, Real row, protocol) of a `dcmotion evaluate --json` file (rows "Real" and
+    "<name> (GT lengths)"); None when it is missing, unreadable or holds no model row."""
+    try:
+        res = json.loads(path.read_text())
+        model = next(v for k, v in res["rows"].items() if k != "Real")
+        return model, res["rows"].get("Real"), res["protocol"]
+    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        return None
+
+
 def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, command: str,
                 steps: dict[str, int], preset: str = "cpu", held_out: str | None = None,
                 subsets: bool = True) -> Path:  # fmt: skip
@@ -417,17 +428,10 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
     table, runs, dest = TABLES[name], Path(runs), Path(dest)
     results, real, proto = {}, None, None
     for row in table.rows:
-        try:
-            res = json.loads(_eval_json(runs, row.model).read_text())
-        except (OSError, ValueError):
-            continue
-        # `dcmotion evaluate --json`: rows "Real" and "<name> (GT lengths)"
-        model_rows = [v for k, v in res.get("rows", {}).items() if k != "Real"]
-        if not model_rows:
-            continue
-        results[row.name] = model_rows[0]
-        real = real or res["rows"].get("Real")
-        proto = proto or res["protocol"]
+        found = _read_evaluation(_eval_json(runs, row.model))
+        if found is not None:
+            results[row.name] = found[0]
+            real, proto = real or found[1], proto or found[2]
     keys = list(METRICS)
     cols = [METRICS[k][0] for k in keys] + [
         {"train_s_per_step": "train s/step", "params": "params (M)"}[e] for e in table.extra]
@@ -469,14 +473,12 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
         real_h = None
         rows_h = []
         for row in table.rows:
-            try:
-                res = json.loads(_eval_json(runs, row.model, held_out).read_text())
-            except (OSError, ValueError):
+            found = _read_evaluation(_eval_json(runs, row.model, held_out))
+            if found is None:
                 rows_h.append(f"| {row.name} | " + " | ".join("not run" for _ in keys) + " |")
                 continue
-            model_rows = [v for k, v in res.get("rows", {}).items() if k != "Real"]
-            real_h = real_h or res["rows"].get("Real")
-            rows_h.append(f"| {row.name} | " + " | ".join(cells(model_rows[0])) + " |")
+            real_h = real_h or found[1]
+            rows_h.append(f"| {row.name} | " + " | ".join(cells(found[0])) + " |")
         if real_h:
             lines.append("| Real | " + " | ".join(cells(real_h)) + " |")
         lines += rows_h
@@ -489,13 +491,12 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
         for row in table.rows:
             cells_s = []
             for subset in [None, *table.subsets]:
-                try:
-                    res = json.loads(_eval_json(runs, row.model, subset=subset).read_text())
-                    m = [v for k, v in res["rows"].items() if k != "Real"][0]
-                    cells_s += [format_mean_ci(m[k]["mean"], m[k]["ci95"], 3)
-                                for k in ("r_precision_top1", "fid")]  # fmt: skip
-                except (OSError, ValueError, KeyError, IndexError):
+                found = _read_evaluation(_eval_json(runs, row.model, subset=subset))
+                if found is None:
                     cells_s += ["not run", "not run"]
+                    continue
+                cells_s += [format_mean_ci(found[0][k]["mean"], found[0][k]["ci95"], 3)
+                            for k in ("r_precision_top1", "fid")]  # fmt: skip
             lines.append(f"| {row.name} | " + " | ".join(cells_s) + " |")
     lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
     atomic_write_text(dest, "\n".join(lines))
