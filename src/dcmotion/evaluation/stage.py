@@ -65,7 +65,7 @@ import copy
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, make_dataclass
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
@@ -84,7 +84,7 @@ from dcmotion.evaluation.models import (
     Evaluator, EvaluatorConfig, MovementConvDecoder, MovementConvEncoder,
 )  # fmt: skip
 from dcmotion.evaluation.words import (
-    MAX_TEXT_LEN, CaptionBatch, GloveVectorizer, MiniLMVectorizer, WordVectorizer,
+    CaptionBatch, GloveVectorizer, MiniLMVectorizer, WordVectorizer,
     process_caption_batch,
 )  # fmt: skip
 from dcmotion.motion.layout import feature_layout
@@ -128,26 +128,28 @@ class WordsConfig:
     prefix: str = "our_vab"  # glove: the files' common prefix
 
 
-@dataclass
-class EvaluatorModelConfig:
-    """The free sizes of `EvaluatorConfig` (T2M's option names; defaults: the released ones).
+#: EvaluatorConfig fields a run does not choose: `dataset` follows from the data folder,
+#: `dim_word` from the vectorizer, `dim_pos_ohot` from the POS tag set, `max_motion_length` from
+#: `data.max_motion_length`.
+DERIVED_EVALUATOR_FIELDS = ("dataset", "dim_word", "dim_pos_ohot", "max_motion_length")
 
-    `dataset` follows from the data folder, `dim_word` from the vectorizer, `max_motion_length`
-    from `data.max_motion_length`.
-    """
 
-    dim_text_hidden: int = 512
-    dim_coemb_hidden: int = 512  # size of both embeddings
-    dim_motion_hidden: int = 1024
-    dim_movement_enc_hidden: int = 512
-    dim_movement_dec_hidden: int = 512
-    dim_movement_latent: int = 512
-    max_text_len: int = MAX_TEXT_LEN
+def _validate_sizes(self) -> None:
+    for name, value in asdict(self).items():
+        if value < 1:
+            raise ValueError(f"{name} must be a positive int, got {value}")
 
-    def validate(self) -> None:
-        for name, value in asdict(self).items():
-            if value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value}")
+
+#: The free sizes of `EvaluatorConfig` (T2M's option names; defaults: the released ones), made
+#: from EvaluatorConfig's own fields so the two cannot drift apart.
+EvaluatorModelConfig = make_dataclass(
+    "EvaluatorModelConfig",
+    [(f.name, int, field(default=f.default)) for f in fields(EvaluatorConfig)
+     if f.name not in DERIVED_EVALUATOR_FIELDS],
+    namespace={"validate": _validate_sizes,
+               "__doc__": "The free sizes of `EvaluatorConfig` (see DERIVED_EVALUATOR_FIELDS)."},
+)  # fmt: skip
+EvaluatorModelConfig.__module__ = __name__
 
 
 @dataclass
@@ -424,12 +426,7 @@ class EvaluatorStage:
         self.vectorizer: WordVectorizer | None = None
         self._parents: dict = {}
         m, d = config.model, config.data
-        sizes = dict(dim_text_hidden=m.dim_text_hidden, dim_coemb_hidden=m.dim_coemb_hidden,
-                     dim_motion_hidden=m.dim_motion_hidden,
-                     dim_movement_enc_hidden=m.dim_movement_enc_hidden,
-                     dim_movement_dec_hidden=m.dim_movement_dec_hidden,
-                     dim_movement_latent=m.dim_movement_latent, max_text_len=m.max_text_len,
-                     max_motion_length=d.max_motion_length)  # fmt: skip
+        sizes = asdict(m) | {"max_motion_length": d.max_motion_length}
         if self.phase == "movement":
             self.best_metric, self.best_mode = "val/rec_l1", "min"
             self.normalizer = self.folder.normalizer(feat_bias=d.feat_bias)

@@ -1,0 +1,51 @@
+#!/usr/bin/env bash
+# The chain that builds the bundled model (src/dcmotion/assets/model), every stage at its `cpu`
+# preset on a prepared HumanML3D-format folder, then bundles it in float16 and evaluates it.
+#
+#   tools/train_bundled.sh DATA RUNS [BUNDLE_DIR]
+#
+# DATA: the prepared folder (e.g. ~/.cache/dcmotion/datasets/bandai-namco, from `dcmotion
+# prepare bandai-namco`); RUNS: where the runs go (one sub-folder per stage); BUNDLE_DIR: where
+# the bundle is written (default RUNS/bundle; copy it over src/dcmotion/assets/model to ship it).
+# Each stage resumes where a killed run stopped (`--resume`), so the script can be re-run.
+# Overrides per stage: TOKENIZER_ARGS, GENERATOR_ARGS, LENGTH_ARGS, DIFFUSION_ARGS (key=value
+# lists). Measured times on the 2-core machine are in docs/performance.md.
+set -euo pipefail
+if [ $# -lt 2 ]; then
+    echo "usage: $0 DATA RUNS [BUNDLE_DIR]" >&2
+    exit 2
+fi
+DATA=$1
+RUNS=$2
+BUNDLE=${3:-$RUNS/bundle}
+DCMOTION=${DCMOTION:-dcmotion}
+if [ ! -f "$DATA/Mean.npy" ]; then
+    echo "$0: $DATA is not a prepared HumanML3D-format folder (no Mean.npy); run" \
+         "'dcmotion prepare bandai-namco' first" >&2
+    exit 2
+fi
+mkdir -p "$RUNS"
+
+stage() {  # stage NAME OUT ARGS...: train, resuming a run that has a checkpoint
+    local name=$1 out=$2
+    shift 2
+    local resume=()
+    [ -d "$out/last" ] && resume=(--resume)
+    echo "== $name -> $out $(date -u +%FT%TZ)"
+    "$DCMOTION" train "$name" --config cpu --data "$DATA" --out "$out" "${resume[@]}" "$@" \
+        train.progress=false
+}
+
+# shellcheck disable=SC2086  # the *_ARGS are word lists on purpose
+stage tokenizer "$RUNS/tok" ${TOKENIZER_ARGS:-}
+stage generator "$RUNS/gen" --tokenizer "$RUNS/tok" ${GENERATOR_ARGS:-}
+stage length "$RUNS/len" --tokenizer "$RUNS/tok" ${LENGTH_ARGS:-}
+stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" \
+    --length "$RUNS/len" ${DIFFUSION_ARGS:-}
+echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"
+"$DCMOTION" bundle --model "$RUNS/diff" --out "$BUNDLE" --half --sampling-steps 10 --force
+echo "== evaluate $(date -u +%FT%TZ)"
+"$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test --replications 20 \
+    --lengths both --mm-prompts 32 --mm-repeats 10 --json "$RUNS/eval_test.json" \
+    --table "$RUNS/eval_test.md" --force
+echo "== done $(date -u +%FT%TZ)"
