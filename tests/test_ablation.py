@@ -14,6 +14,18 @@ def test_rows_cover_table_three():
     names = [r.name for r in ablation_rows(128, 512)]
     assert names == ["VQ-VAE", "RVQ", "Cont. VAE", "w/o Discrete", "w/o Residual", "w/o Skip",
                      "D=64", "D=256", "K=256", "K=1024", "DC-VAE", "DC-VAE, temporal tokens"]  # fmt: skip
+    # a preset with temporal tokens (the `cpu` one) gets the paper's global tokens as its extra row
+    extra = ablation_rows(128, 512, "temporal")[-1]
+    assert extra.name == "DC-VAE, global tokens" and "model.token_mode=global" in extra.overrides
+
+
+def test_every_row_of_the_cpu_preset_is_a_valid_config():
+    from dcmotion.tokenizer.stage import TokenizerConfig
+    from dcmotion.training.config import load_config
+
+    base = load_config(TokenizerConfig, "tokenizer", "cpu", [])
+    for row in ablation_rows(base.model.dim, base.model.num_codes, base.model.token_mode):
+        load_config(TokenizerConfig, "tokenizer", "cpu", list(row.overrides))  # ConfigError if not
 
 
 def test_ablate_writes_a_table_and_reuses_finished_rows(tiny_folder, tmp_path, capsys):  # noqa: F811

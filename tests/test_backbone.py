@@ -13,7 +13,7 @@ import torch
 
 from dcmotion.tokenizer.backbone import (
     MotionDecoder, MotionEncoder, SkipTransformerDecoder, SkipTransformerEncoder,
-    relative_time_embedding, temporal_attention_allowed, temporal_windows,
+    relative_time_embedding, temporal_attention_allowed, temporal_memory_allowed, temporal_windows,
 )  # fmt: skip
 
 F = 263
@@ -173,6 +173,54 @@ def test_one_layer_token_reads_only_its_window_in_temporal_mode(mode: str) -> No
     else:
         assert not torch.allclose(enc(outside, lengths)[0, token], z[0, token], atol=1e-4)
     assert not torch.allclose(enc(inside, lengths)[0, token], z[0, token], atol=1e-4)
+
+
+@pytest.mark.parametrize("reach", [0, 1, 2])
+def test_decoder_local_read_pattern(reach: int) -> None:
+    n, frames, lengths = 5, 14, torch.tensor([14, 9, 3])
+    allowed = temporal_memory_allowed(lengths, n, frames, reach)
+    start, end = temporal_windows(lengths, n)
+    assert allowed.shape == (3, frames, n) and allowed.dtype == torch.bool
+    for b, length in enumerate(lengths.tolist()):
+        for t in range(frames):
+            if t >= length:  # padded rows read everything (never an empty softmax row)
+                assert allowed[b, t].all()
+                continue
+            own = [i for i in range(n) if start[b, i] <= t < end[b, i]]
+            assert own, "every valid frame lies in some token's window"
+            expect = [i for i in range(n) if any(abs(i - j) <= reach for j in own)]
+            assert allowed[b, t].nonzero().flatten().tolist() == expect
+
+
+def test_one_layer_decoder_frame_reads_only_nearby_tokens() -> None:
+    # one layer: self-attention among the queries, then the (local) read of the tokens
+    dec = make(MotionDecoder, "temporal", num_layers=1, reach=0).eval()
+    z, lengths = torch.randn(1, 4, 32, generator=torch.Generator().manual_seed(5)), [12]
+    out = dec(z, lengths)
+    moved = z.clone()
+    moved[0, 3] += 1.0  # token 3's window is frames 9..11
+    diff = (dec(moved, lengths) - out).abs().amax(-1)[0]
+    assert float(diff[:9].max()) < 1e-6 and float(diff[9:].min()) > 1e-4
+    wide = make(MotionDecoder, "temporal", num_layers=1).eval()  # no reach: every frame reads all
+    assert float((wide(moved, lengths) - wide(z, lengths)).abs().amax(-1)[0, :9].min()) > 1e-4
+
+
+@pytest.mark.parametrize("grad", [True, False], ids=["grad", "no_grad"])
+def test_decoder_with_local_read_is_padding_invariant(grad: bool) -> None:
+    dec = make(MotionDecoder, "temporal", reach=1).eval()
+    lengths = [11, 2, 7, 5]
+    z = torch.randn(4, 4, 32, generator=torch.Generator().manual_seed(3))
+    with torch.set_grad_enabled(grad):
+        tight = dec(z, lengths)
+        padded = dec(z, mask=prefix_mask(lengths, 20))
+        torch.testing.assert_close(padded[:, :11], tight, rtol=0, atol=1e-5)
+        assert torch.isfinite(padded).all()
+
+
+@pytest.mark.parametrize("mode, reach", [("global", 1), ("temporal", -1)])
+def test_local_read_needs_temporal_tokens(mode: str, reach: int) -> None:
+    with pytest.raises(ValueError, match="reach"):
+        make(MotionDecoder, mode, reach=reach)
 
 
 @pytest.mark.parametrize("dim", [32, 256])

@@ -91,3 +91,9 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "started" not in again and again.count("done") >= 6
+    # a finished run must match today's configuration: a changed preset or override is refused
+    changed = [a.replace("tokenizer:model.dim=16", "tokenizer:model.dim=8") for a in args]
+    assert changed != args
+    assert main(changed) == 2
+    err = capsys.readouterr().err
+    assert "finished with another configuration" in err and "model.dim: 16 in the run, 8 now" in err

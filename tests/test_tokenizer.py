@@ -127,6 +127,8 @@ def test_residual_scale_gives_unit_variance():
         ({"dim": 30, "num_heads": 4}, "multiple of num_heads"),
         ({"num_layers": 4}, "odd"),
         ({"kind": "vqgan"}, "kind"),
+        ({"decoder_reach": 1}, "decoder_reach needs token_mode 'temporal'"),
+        ({"decoder_reach": -1, "token_mode": "temporal"}, "decoder_reach"),
     ],
 )
 def test_impossible_sizes_are_rejected(changes, message):

@@ -194,6 +194,28 @@ def _run_step(run: Path) -> int:
         return 0
 
 
+def _model_mismatch(run: Path, stage: str, preset: str, overrides: list[str]) -> list[str]:
+    """The `model` settings in which finished run `run` differs from what the job would train
+    now (the preset as it is today plus the job's overrides): ["key: run value != now"]. Only the
+    settings the preset or the overrides name are compared (the rest are code defaults)."""
+    import yaml
+
+    from dcmotion.training.config import apply_overrides, preset_path
+
+    want = apply_overrides(yaml.safe_load(preset_path(stage, preset).read_text()) or {}, overrides)
+    try:
+        have = yaml.safe_load((run / "config.yaml").read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return []  # no readable config: the training command's own checks decide
+    out = []
+    for key, value in (want.get("model") or {}).items():
+        if isinstance(value, dict):
+            continue  # nested groups (noise schedules) are compared by the training command
+        if key in (have.get("model") or {}) and have["model"][key] != value:
+            out.append(f"model.{key}: {have['model'][key]!r} in the run, {value!r} now")
+    return out
+
+
 def _train_command(job: Job, runs: Path, data: Path, steps: int, preset: str,
                    overrides: dict[str, list[str]]) -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "dcmotion", "train", job.stage, "--config", preset,
@@ -279,6 +301,14 @@ def run_tables(
     for name in order:
         job = JOBS[name]
         done = _run_step(runs / name) >= steps[job.stage]
+        if done:  # a finished run trained under an older preset must not stand in for this row
+            changed = _model_mismatch(runs / name, job.stage, preset,
+                                      [*job.overrides, *overrides.get("*", []),
+                                       *overrides.get(job.stage, [])])  # fmt: skip
+            if changed:
+                raise ValueError(f"{runs / name}: finished with another configuration than the "
+                                 f"{preset!r} preset gives now ({'; '.join(changed)}); move it "
+                                 "away or give another --runs folder")  # fmt: skip
         tasks[name] = _Task(name, _train_command(job, runs, data, steps[job.stage], preset, overrides),
                             job.parents, logs / f"{name}.log", status="done" if done else "waiting")  # fmt: skip
     for name in evals:

@@ -48,8 +48,16 @@ class AblationRow:
     note: str = ""
 
 
-def ablation_rows(dim: int, codes: int) -> list[AblationRow]:
-    """Table III's rows relative to a preset with latent size `dim` and `codes` codes."""
+def ablation_rows(dim: int, codes: int, token_mode: str = "global") -> list[AblationRow]:
+    """Table III's rows relative to a preset with latent size `dim`, `codes` codes and tokens
+    laid out as `token_mode`; the last row is the other layout (NOTES.md, section 3.7)."""
+    if token_mode == "temporal":  # the `cpu` preset: the paper's 16 global tokens as the extra row
+        layout = AblationRow("DC-VAE, global tokens", (
+            "model.token_mode=global", "model.num_tokens=16", "model.decoder_reach=null"),
+            "the paper's N=16 tokens that each read the whole clip")  # fmt: skip
+    else:
+        layout = AblationRow("DC-VAE, temporal tokens", ("model.token_mode=temporal",),
+                             "token i reads its own window of frames")  # fmt: skip
     return [
         AblationRow("VQ-VAE", ("model.kind=vq", "model.ema=false", "model.dead_code_threshold=0",
                                "model.commitment_weight=0.25", "model.codebook_weight=1.0"),
@@ -64,9 +72,7 @@ def ablation_rows(dim: int, codes: int) -> list[AblationRow]:
         AblationRow(f"K={codes // 2}", (f"model.num_codes={codes // 2}",), "paper: K=1024"),
         AblationRow(f"K={codes * 2}", (f"model.num_codes={codes * 2}",), "paper: K=4096"),
         AblationRow("DC-VAE", (), f"D={dim}, K={codes}"),
-        # not in the paper: tokens that each summarise a span of frames (NOTES.md, section 3.7)
-        AblationRow("DC-VAE, temporal tokens", ("model.token_mode=temporal",),
-                    "token i reads its own window of frames"),
+        layout,  # not in the paper
     ]
 
 
@@ -131,7 +137,7 @@ def run_tokenizer_ablation(
     from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
 
     base = load_config(TokenizerConfig, "tokenizer", preset, list(extra))
-    rows = ablation_rows(base.model.dim, base.model.num_codes)
+    rows = ablation_rows(base.model.dim, base.model.num_codes, base.model.token_mode)
     if only:
         unknown = sorted(set(only) - {r.name for r in rows})
         if unknown:

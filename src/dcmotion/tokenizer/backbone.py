@@ -33,7 +33,7 @@ from torch import Tensor, nn
 __all__ = [
     "TOKEN_MODES", "MotionDecoder", "MotionEncoder", "SkipTransformerDecoder",
     "SkipTransformerEncoder", "TokenMode", "relative_time_embedding",
-    "temporal_attention_allowed", "temporal_windows",
+    "temporal_attention_allowed", "temporal_memory_allowed", "temporal_windows",
 ]  # fmt: skip
 
 TokenMode = Literal["global", "temporal"]
@@ -333,6 +333,44 @@ def temporal_attention_allowed(lengths: Tensor, num_tokens: int, num_frames: int
     return allowed
 
 
+def temporal_memory_allowed(lengths: Tensor, num_tokens: int, num_frames: int, reach: int
+                            ) -> Tensor:
+    """The decoder's local read in temporal mode: which tokens output frame t may attend to.
+
+    Frame t of a clip with L valid frames reads token i when t lies in the windows of tokens
+    i - reach .. i + reach (`temporal_windows`): with reach 0 only the token(s) whose window
+    holds t, with reach 1 also their neighbours. Every valid frame reads at least one token
+    (the windows cover 0..L-1). Padded frames read every token, so no attention row is empty
+    (their outputs are set to 0 anyway).
+
+    Why: with every token visible, the decoder's cross-attention stays spread over the whole
+    clip early in training (each token moves every output frame about equally), so frames
+    average the tokens and get the clip's mean pose, and the legs do not step (docs/tokenizer.md,
+    "Do the feet step?"). A local read makes frame t depend on the tokens of its own time.
+
+    Args:
+        lengths: (B,) valid lengths L >= 1, each <= num_frames.
+        num_tokens: N.
+        num_frames: T, the padded length of the decoder's queries.
+        reach: neighbouring windows on each side, >= 0.
+
+    Returns:
+        (B, T, N) bool, True where frame t may read token i.
+    """
+    if reach < 0:
+        raise ValueError(f"reach must be >= 0, got {reach}")
+    if (lengths > num_frames).any():
+        raise ValueError(f"lengths {lengths.tolist()} exceed num_frames {num_frames}")
+    start, end = temporal_windows(lengths, num_tokens)  # (B, N)
+    i = torch.arange(num_tokens, device=lengths.device)
+    lo = start[:, (i - reach).clamp_min(0)]  # first frame of token i - reach's window
+    hi = end[:, (i + reach).clamp_max(num_tokens - 1)]  # one past token i + reach's window
+    frames = torch.arange(num_frames, device=lengths.device)[None, :, None]  # (1, T, 1)
+    allowed = (frames >= lo[:, None, :]) & (frames < hi[:, None, :])  # (B, T, N)
+    padded = frames[..., 0] >= lengths[:, None]  # (B, T)
+    return allowed | padded[..., None]
+
+
 def frame_sinusoids(frames: int, dim: int) -> Tensor:
     """The fixed sinusoidal position encoding of frame indices 0..frames-1, (frames, dim):
     PE(t, 2i) = sin(t / 10000^(2i/dim)), PE(t, 2i+1) = cos(...) (Vaswani et al. 2017), so
@@ -556,10 +594,15 @@ class MotionDecoder(nn.Module):
         max_len: int = 512,
         activation: Activation = "gelu",
         position: PositionMode = "learned",
+        reach: int | None = None,
     ) -> None:
         super().__init__()
         _check_motion_sizes(num_features, num_tokens, max_len, token_mode)
         _check_position(position)
+        if reach is not None and (token_mode != "temporal" or reach < 0):
+            raise ValueError(f"reach (the decoder's local read) needs token_mode 'temporal' and "
+                             f"reach >= 0, got reach={reach} with token_mode {token_mode!r}")
+        self.reach = reach
         self.num_features, self.num_tokens, self.d_model = num_features, num_tokens, d_model
         self.token_mode, self.max_len, self.position_mode = token_mode, max_len, position
         self.transformer = SkipTransformerDecoder(d_model, num_layers, num_heads, ff_size,
@@ -603,5 +646,9 @@ class MotionDecoder(nn.Module):
             u = t[None, :] / lengths[:, None].to(latent.dtype)  # (B, T)
             queries = queries + relative_time_embedding(u, self.d_model, self.num_tokens)
             memory = memory + self.token_time.to(latent.dtype)
-        out = self.final_layer(self.transformer(queries, memory, tgt_key_padding_mask=~mask))
+        blocked = None
+        if self.reach is not None:
+            blocked = ~temporal_memory_allowed(lengths, self.num_tokens, frames, self.reach)
+        out = self.final_layer(self.transformer(queries, memory, tgt_key_padding_mask=~mask,
+                                                memory_mask=blocked))
         return torch.where(mask[..., None], out, 0.0)

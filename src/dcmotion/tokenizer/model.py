@@ -64,6 +64,9 @@ class TokenizerModelConfig:
     # frame positions: "learned" (MLD's U[0, 1) table) or "sine" (fixed sinusoids + a learned
     # table from zero); see docs/tokenizer.md for what it changes
     position: Literal["learned", "sine"] = "learned"
+    # temporal mode only: frame t of the decoder reads only the tokens within `decoder_reach`
+    # windows of its own (None: every token, as in global mode); see docs/tokenizer.md
+    decoder_reach: int | None = None
     # codebook (structural tokens)
     ema: bool = True  # EMA codebook with dead-code reset; else the codebook loss (λ)
     decay: float = 0.99
@@ -96,6 +99,10 @@ class TokenizerModelConfig:
         for name in ("residual_dropout", "dropout", "quantize_dropout_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.decoder_reach is not None and (self.token_mode != "temporal"
+                                               or self.decoder_reach < 0):
+            raise ValueError(f"decoder_reach needs token_mode 'temporal' and a value >= 0, got "
+                             f"{self.decoder_reach} with token_mode {self.token_mode!r}")
         if self.residual_noise < 0:
             raise ValueError(f"residual_noise must be >= 0, got {self.residual_noise}")
 
@@ -156,7 +163,7 @@ class Tokenizer(nn.Module):
                         token_mode=config.token_mode, max_len=config.max_len,
                         position=config.position)  # fmt: skip
         self.encoder = MotionEncoder(num_features, **backbone)
-        self.decoder = MotionDecoder(num_features, **backbone)
+        self.decoder = MotionDecoder(num_features, reach=config.decoder_reach, **backbone)
         vq = dict(decay=config.decay, ema=config.ema, dead_code_threshold=config.dead_code_threshold,
                   commitment_weight=config.commitment_weight,
                   codebook_weight=config.codebook_weight)  # fmt: skip

@@ -15,7 +15,7 @@ data:
   val_split: val
   max_motion_length: 196
 train:
-  max_steps: 3000
+  max_steps: 2000  # with the 49 temporal tokens of the `cpu` tokenizer; measured in docs/generators.md
   batch_size: 64
   lr: 2.0e-4
   betas: [0.9, 0.99]

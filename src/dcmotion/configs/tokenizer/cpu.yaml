@@ -1,8 +1,17 @@
 # DC-VAE small enough to train on a 2-core CPU in under 20 minutes (measured in
-# docs/performance.md). Same method as `paper`, smaller sizes and a short schedule.
+# docs/performance.md). Same method as `paper`, smaller sizes and a short schedule, and one
+# deliberate difference: temporal tokens. With `paper`'s 16 global tokens the short CPU schedule
+# never learns the legs' cycle (walks glide, docs/tokenizer.md "Do the feet step?"); 49 tokens,
+# each reading its own quarter-second of the clip (token_mode temporal, 4 frames per token at
+# 196 frames, in normalised time so the tokens still carry no length), a decoder in which frame t
+# reads only the tokens near its own (decoder_reach), and the joint term relative to the root
+# learn it within 400 steps (measured there).
 model:
   kind: dc
-  num_tokens: 16
+  num_tokens: 49
+  token_mode: temporal
+  decoder_reach: 2
+  joints_space: root
   dim: 128
   num_codes: 512
   num_layers: 5
@@ -10,12 +19,11 @@ model:
   ff_size: 256
   dropout: 0.0  # dropout is about 40% of a CPU step (its bernoulli masks); residual dropout and noise stay
   skip: true
-  token_mode: global
   max_len: 200
   ema: true
   decay: 0.99
-  # a batch has 32 x 16 = 512 tokens, about one per code and step: MoMask's threshold of 1
-  # (for ~25 tokens per code and step) would reset half the codebook every step
+  # a batch has 32 x 49 = 1568 tokens, about three per code and step: MoMask's threshold of 1
+  # (for ~25 tokens per code and step) would reset a large part of the codebook every step
   dead_code_threshold: 0.1
   commitment_weight: 0.02
   residual_dropout: 0.1
@@ -26,7 +34,7 @@ data:
   val_split: val
   max_motion_length: 196
 train:
-  max_steps: 2400  # 0.47 s/step (benchmarks/bench_train.py); 17 min 37 s end to end, measured
+  max_steps: 1200  # the legs step from ~400 steps; time per step in docs/performance.md
   batch_size: 32
   lr: 2.0e-4
   weight_decay: 0.0
