@@ -13,7 +13,8 @@ import torch
 
 from dcmotion.tokenizer.backbone import (
     MotionDecoder, MotionEncoder, SkipTransformerDecoder, SkipTransformerEncoder,
-    relative_time_embedding, temporal_attention_allowed, temporal_memory_allowed, temporal_windows,
+    relative_time_embedding, smooth_in_time, temporal_attention_allowed, temporal_memory_allowed,
+    temporal_windows,
 )  # fmt: skip
 
 F = 263
@@ -221,6 +222,40 @@ def test_decoder_with_local_read_is_padding_invariant(grad: bool) -> None:
 def test_local_read_needs_temporal_tokens(mode: str, reach: int) -> None:
     with pytest.raises(ValueError, match="reach"):
         make(MotionDecoder, mode, reach=reach)
+
+
+def test_smoothing_keeps_constants_and_padding_and_damps_jitter() -> None:
+    lengths = torch.tensor([12, 7])
+    mask = prefix_mask(lengths.tolist(), 12)
+    const = torch.full((2, 12, 3), 2.5)
+    torch.testing.assert_close(smooth_in_time(const, mask, 1.0)[1, :7], const[1, :7])
+    assert (smooth_in_time(const, mask, 1.0)[1, 7:] == 0).all()  # padded frames stay 0
+    x = torch.randn(2, 12, 3, generator=torch.Generator().manual_seed(0))
+    x[1, 7:] = 1e3  # garbage in padding changes nothing
+    y = smooth_in_time(x, mask, 1.0)
+    torch.testing.assert_close(y[1, :7], smooth_in_time(x[1:, :7], mask[1:, :7], 1.0)[0])
+    torch.testing.assert_close(smooth_in_time(x, mask, 0.0), x)  # sigma 0: unchanged
+    # an alternating +-1 signal (period 2 frames) loses almost all of its amplitude; a slow
+    # ramp is kept away from the ends
+    t = torch.arange(12, dtype=torch.float32)
+    jitter = ((-1.0) ** t)[None, :, None]
+    ramp = (t / 11)[None, :, None]
+    full = torch.ones(1, 12, dtype=torch.bool)
+    assert float(smooth_in_time(jitter, full, 1.0)[0, 3:-3].abs().max()) < 0.05
+    torch.testing.assert_close(smooth_in_time(ramp, full, 1.0)[0, 3:-3], ramp[0, 3:-3])
+    with pytest.raises(ValueError, match="sigma"):
+        smooth_in_time(x, mask, -1.0)
+
+
+def test_decoder_smoothing_is_padding_invariant() -> None:
+    dec = make(MotionDecoder, "temporal", reach=1, smoothing=1.0).eval()
+    lengths = [11, 2, 7, 5]
+    z = torch.randn(4, 4, 32, generator=torch.Generator().manual_seed(3))
+    tight = dec(z, lengths)
+    torch.testing.assert_close(dec(z, mask=prefix_mask(lengths, 20))[:, :11], tight, rtol=0,
+                               atol=1e-5)  # fmt: skip
+    for b, n in enumerate(lengths):
+        torch.testing.assert_close(dec(z[b : b + 1], [n])[0], tight[b, :n], rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("dim", [32, 256])

@@ -294,6 +294,24 @@ def test_bundle_command_makes_a_loadable_pipeline(runs, tmp_path, half):
     assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out)]) == 2  # exists
 
 
+def test_bundle_sets_the_tokenizer_output_smoothing(runs, tmp_path):
+    out = tmp_path / "smoothed"
+    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
+                 "--smoothing", "1.5"]) == 0  # fmt: skip
+    assert json.loads((out / PIPELINE_FILE).read_text())["output_smoothing"] == 1.5
+    smoothed = TextToMotion.from_pretrained(out)
+    assert smoothed.tokenizer.decoder.smoothing == 1.5
+    plain = TextToMotion.from_pretrained(runs["diffusion"])
+    kw = dict(seed=1, steps=2, diffusion_steps=3)
+    a, b = plain(["a person walks"], [40], **kw), smoothed(["a person walks"], [40], **kw)
+    # the same motion, low-passed: jerk (third differences) shrinks
+    jerk = [np.abs(np.diff(m.joints[0], 3, axis=0)).mean() for m in (a, b)]
+    assert jerk[1] < jerk[0]
+    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(tmp_path / "bad"),
+                 "--smoothing", "-1"]) == 2  # fmt: skip
+    assert not (tmp_path / "bad").exists()
+
+
 def test_diffusion_resumes_where_it_stopped(runs, tiny_folder, tmp_path):  # noqa: F811
     out = tmp_path / "diff"
     args = ["train", "diffusion", "--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder),
@@ -400,3 +418,28 @@ def test_rvq_base_level_structure_drives_latent_diffusion(tiny_folder, tmp_path)
     res = pipe(["a person walks"], [40], seed=0, diffusion_steps=2)
     assert res.tokens is not None and res.tokens.shape == (1, tokenizer.config.num_tokens)
     assert res.features[0].shape == (40, 263) and np.isfinite(res.features[0]).all()
+
+
+#: Toe joints' height range (m) a generated walk must reach on both feet. Real Bandai-Namco walks:
+#: 9.5-18.6 cm; the previous bundle (16 global tokens) glided at 1-2 cm (docs/tokenizer.md).
+MIN_TOE_LIFT = 0.05
+
+
+def test_bundled_model_walks_with_steps():
+    """The shipped model's walks lift their feet, for prompts in and outside the training
+    captions' wording (three seeds each); a gliding model fails."""
+    from dcmotion.cli import default_model
+    from dcmotion.motion.skeleton import get_skeleton
+
+    bundled = default_model()
+    if bundled is None:
+        pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
+    pipe = TextToMotion.from_pretrained(bundled)
+    skel = get_skeleton("t2m")
+    toes = [skel.foot_joints_left[-1], skel.foot_joints_right[-1]]
+    prompts = ["a person walks forward.", "someone walks slowly in a straight line."]
+    for seed in range(3):
+        out = pipe(prompts, [120, 120], seed=seed)
+        for text, joints in zip(prompts, out.joints):
+            lift = np.ptp(joints[:, toes, 1], axis=0)  # (2,) metres
+            assert (lift >= MIN_TOE_LIFT).all(), f"{text!r} seed {seed}: toe lift {lift} m"

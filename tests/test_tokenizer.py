@@ -129,6 +129,7 @@ def test_residual_scale_gives_unit_variance():
         ({"kind": "vqgan"}, "kind"),
         ({"decoder_reach": 1}, "decoder_reach needs token_mode 'temporal'"),
         ({"decoder_reach": -1, "token_mode": "temporal"}, "decoder_reach"),
+        ({"output_smoothing": -0.5}, "output_smoothing"),
     ],
 )
 def test_impossible_sizes_are_rejected(changes, message):

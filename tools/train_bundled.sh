@@ -7,7 +7,9 @@
 # DATA: the prepared folder (e.g. ~/.cache/dcmotion/datasets/bandai-namco, from `dcmotion
 # prepare bandai-namco`); RUNS: where the runs go (one sub-folder per stage); BUNDLE_DIR: where
 # the bundle is written (default RUNS/bundle; copy it over src/dcmotion/assets/model to ship it).
-# Each stage resumes where a killed run stopped (`--resume`), so the script can be re-run.
+# Each stage resumes where a killed run stopped (`--resume`), so the script can be re-run. The
+# diffusion does not need the generator to train (it learns on the true z_q), so the two may also
+# be run side by side by hand, as for the shipped model (docs/performance.md).
 # Overrides per stage: TOKENIZER_ARGS, GENERATOR_ARGS, LENGTH_ARGS, DIFFUSION_ARGS (key=value
 # lists). Measured times on the 2-core machine are in docs/performance.md.
 set -euo pipefail
@@ -40,12 +42,16 @@ stage() {  # stage NAME OUT ARGS...: train, resuming a run that has a checkpoint
 stage tokenizer "$RUNS/tok" ${TOKENIZER_ARGS:-}
 stage generator "$RUNS/gen" --tokenizer "$RUNS/tok" ${GENERATOR_ARGS:-}
 stage length "$RUNS/len" --tokenizer "$RUNS/tok" ${LENGTH_ARGS:-}
-stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" \
+stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" \
     --length "$RUNS/len" ${DIFFUSION_ARGS:-}
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"
-"$DCMOTION" bundle --model "$RUNS/diff" --out "$BUNDLE" --half --sampling-steps 10 --force
+"$DCMOTION" bundle --model "$RUNS/diff" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
+    --half --sampling-steps 10 --smoothing 1 --force
 echo "== evaluate $(date -u +%FT%TZ)"
 "$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test --replications 20 \
     --lengths both --mm-prompts 32 --mm-repeats 10 --json "$RUNS/eval_test.json" \
     --table "$RUNS/eval_test.md" --force
+"$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test_unseen --replications 20 \
+    --lengths gt --diversity-pairs 60 --mm-prompts 0 --json "$RUNS/eval_unseen.json" \
+    --table "$RUNS/eval_unseen.md" --force
 echo "== done $(date -u +%FT%TZ)"

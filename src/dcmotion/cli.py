@@ -888,6 +888,9 @@ def edit(args: argparse.Namespace) -> int:
         arg("--half", action="store_true", help="store weights in float16 (half the size)"),
         arg("--sampling-steps", type=int, metavar="S",
             help="the bundled diffusion's default DDIM steps (default: as trained)"),
+        arg("--smoothing", type=float, metavar="SIGMA",
+            help="the bundled tokenizer's Gaussian filter on decoded motion, in frames "
+                 "(default: as trained; the shipped model uses 1)"),
         arg("--force", action="store_true", help="replace DIR if it exists"),
     ],
 )  # fmt: skip
@@ -906,7 +909,8 @@ def bundle(args: argparse.Namespace) -> int:
     card = load_checkpoint(stages["tokenizer"], weights=False).extra.get("dataset")
     card = card if card and Path(card).is_dir() else None
     out = bundle_pipeline(args.out, stages, half=args.half, dataset_card=card, force=args.force,
-                          sampling_steps=args.sampling_steps)
+                          sampling_steps=args.sampling_steps,
+                          output_smoothing=args.smoothing)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"bundled {', '.join(stages)} -> {out} ({size / 2**20:.1f} MiB"
           f"{', float16' if args.half else ''})")

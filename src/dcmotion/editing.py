@@ -1,10 +1,11 @@
 """Editing and composing motions with a text-to-motion pipeline: time ranges, continuation,
 in-betweening, the upper body, and sequences of actions.
 
-DC-Motion's structural tokens are global (each of the N tokens reads the whole clip, see
+The paper's structural tokens are global (each of the N tokens reads the whole clip, see
 docs/tokenizer.md), so a time range cannot be edited by re-masking the tokens that cover it, as
-MoMask and MMM do with their temporal tokens. Editing here works on joint positions instead, in
-three steps, all of them measured in tests/test_editing.py:
+MoMask and MMM do with their temporal tokens. Editing here works on joint positions instead, for
+any tokenizer (the `cpu` preset's temporal tokens included), in three steps, all of them measured
+in tests/test_editing.py:
 
 1. Generate K candidates for the text (one batch, seeds fixed by `seed`), a little longer than the
    gap to fill.

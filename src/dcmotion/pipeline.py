@@ -412,7 +412,8 @@ def resolve_stages(path: str | Path) -> dict[str, Path]:
 # -- assembling a pipeline folder -------------------------------------------------------------------
 def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: bool = False,
                     dataset_card: str | Path | None = None, force: bool = False,
-                    sampling_steps: int | None = None) -> Path:  # fmt: skip
+                    sampling_steps: int | None = None,
+                    output_smoothing: float | None = None) -> Path:  # fmt: skip
     """Write a self-contained pipeline folder: one checkpoint folder per stage, `pipeline.json`.
 
     Args:
@@ -424,6 +425,8 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
         dataset_card: a dataset folder whose README.md and dataset.json are copied to
             `dataset/` (what the model was trained on).
         sampling_steps: the bundled diffusion's default DDIM steps (None: as trained).
+        output_smoothing: the bundled tokenizer's Gaussian filter on decoded motion, sigma in
+            frames (`TokenizerModelConfig.output_smoothing`; None: as trained).
     The folder is written beside `out` and renamed into place, so a failed bundle leaves
     nothing half-written.
     """
@@ -437,6 +440,8 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
     if unknown or "tokenizer" not in stages:
         raise PipelineError(f"bundle: stages must include 'tokenizer' and be among "
                             f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
+    if output_smoothing is not None and output_smoothing < 0:
+        raise PipelineError(f"bundle: output smoothing must be >= 0 frames, got {output_smoothing}")
     if out.exists() and not force:
         raise PipelineError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -465,6 +470,9 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
                 check_steps(sampling_steps, config["model"]["noise"]["num_train_timesteps"])
                 config = json.loads(json.dumps(config))
                 config["model"]["noise"]["sampling_steps"] = sampling_steps
+            if output_smoothing is not None and name == "tokenizer":
+                config = json.loads(json.dumps(config))
+                config["model"]["output_smoothing"] = float(output_smoothing)
             save_checkpoint(tmp / name, state, stage=meta["stage"], config=config,
                             kind=meta.get("kind"), step=meta.get("step", 0),
                             epoch=meta.get("epoch", 0), metrics=meta.get("metrics"),
@@ -481,7 +489,7 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
                 if src.is_file():
                     shutil.copy2(src, tmp / "dataset" / fname)
         spec = {"format": PIPELINE_FORMAT, "half": half, "sampling_steps": sampling_steps,
-                "stages": entries}
+                "output_smoothing": output_smoothing, "stages": entries}
         (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
         if out.exists():
             shutil.rmtree(out)

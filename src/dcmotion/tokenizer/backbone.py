@@ -33,7 +33,7 @@ from torch import Tensor, nn
 __all__ = [
     "TOKEN_MODES", "MotionDecoder", "MotionEncoder", "SkipTransformerDecoder",
     "SkipTransformerEncoder", "TokenMode", "relative_time_embedding",
-    "temporal_attention_allowed", "temporal_memory_allowed", "temporal_windows",
+    "smooth_in_time", "temporal_attention_allowed", "temporal_memory_allowed", "temporal_windows",
 ]  # fmt: skip
 
 TokenMode = Literal["global", "temporal"]
@@ -371,6 +371,36 @@ def temporal_memory_allowed(lengths: Tensor, num_tokens: int, num_frames: int, r
     return allowed | padded[..., None]
 
 
+def smooth_in_time(x: Tensor, mask: Tensor, sigma: float) -> Tensor:
+    """A Gaussian low-pass filter along time over each clip's valid frames.
+
+    y[t] = sum_k g(k) m[t+k] x[t+k] / sum_k g(k) m[t+k], g(k) = exp(-k^2 / (2 sigma^2)) for
+    |k| <= ceil(3 sigma): padded frames neither contribute nor change (they stay 0), and a
+    clip's first and last frames average only the frames that exist, so a constant clip stays
+    constant. sigma 0 returns x unchanged.
+
+    Args:
+        x: (B, T, F) features.
+        mask: (B, T) bool, True on valid frames.
+        sigma: the filter's standard deviation in frames, >= 0.
+    """
+    if sigma < 0:
+        raise ValueError(f"sigma must be >= 0, got {sigma}")
+    if sigma == 0:
+        return x
+    radius = int(math.ceil(3 * sigma))
+    k = torch.arange(-radius, radius + 1, device=x.device, dtype=x.dtype)
+    kernel = torch.exp(-0.5 * (k / sigma) ** 2)  # (K,)
+    m = mask.to(x.dtype)[:, None, :]  # (B, 1, T)
+    channels = x.shape[-1]
+    xm = (x * mask[..., None].to(x.dtype)).transpose(1, 2)  # (B, F, T)
+    num = nn.functional.conv1d(xm, kernel.expand(channels, 1, -1), padding=radius,
+                               groups=channels)  # fmt: skip
+    den = nn.functional.conv1d(m, kernel.view(1, 1, -1), padding=radius)
+    out = (num / den.clamp_min(torch.finfo(x.dtype).tiny)).transpose(1, 2)
+    return torch.where(mask[..., None], out, 0.0)
+
+
 def frame_sinusoids(frames: int, dim: int) -> Tensor:
     """The fixed sinusoidal position encoding of frame indices 0..frames-1, (frames, dim):
     PE(t, 2i) = sin(t / 10000^(2i/dim)), PE(t, 2i+1) = cos(...) (Vaswani et al. 2017), so
@@ -595,6 +625,7 @@ class MotionDecoder(nn.Module):
         activation: Activation = "gelu",
         position: PositionMode = "learned",
         reach: int | None = None,
+        smoothing: float = 0.0,
     ) -> None:
         super().__init__()
         _check_motion_sizes(num_features, num_tokens, max_len, token_mode)
@@ -603,6 +634,9 @@ class MotionDecoder(nn.Module):
             raise ValueError(f"reach (the decoder's local read) needs token_mode 'temporal' and "
                              f"reach >= 0, got reach={reach} with token_mode {token_mode!r}")
         self.reach = reach
+        if smoothing < 0:
+            raise ValueError(f"smoothing (sigma in frames) must be >= 0, got {smoothing}")
+        self.smoothing = smoothing
         self.num_features, self.num_tokens, self.d_model = num_features, num_tokens, d_model
         self.token_mode, self.max_len, self.position_mode = token_mode, max_len, position
         self.transformer = SkipTransformerDecoder(d_model, num_layers, num_heads, ff_size,
@@ -651,4 +685,6 @@ class MotionDecoder(nn.Module):
             blocked = ~temporal_memory_allowed(lengths, self.num_tokens, frames, self.reach)
         out = self.final_layer(self.transformer(queries, memory, tgt_key_padding_mask=~mask,
                                                 memory_mask=blocked))
+        if self.smoothing:  # the local read's token-boundary steps, filtered (docs/tokenizer.md)
+            return smooth_in_time(out, mask, self.smoothing)
         return torch.where(mask[..., None], out, 0.0)

@@ -67,6 +67,9 @@ class TokenizerModelConfig:
     # temporal mode only: frame t of the decoder reads only the tokens within `decoder_reach`
     # windows of its own (None: every token, as in global mode); see docs/tokenizer.md
     decoder_reach: int | None = None
+    # a Gaussian filter along time on the decoder's output (sigma in frames; 0: none): the local
+    # read switches tokens at window boundaries, which shows as jitter (docs/tokenizer.md)
+    output_smoothing: float = 0.0
     # codebook (structural tokens)
     ema: bool = True  # EMA codebook with dead-code reset; else the codebook loss (λ)
     decay: float = 0.99
@@ -103,6 +106,8 @@ class TokenizerModelConfig:
                                                or self.decoder_reach < 0):
             raise ValueError(f"decoder_reach needs token_mode 'temporal' and a value >= 0, got "
                              f"{self.decoder_reach} with token_mode {self.token_mode!r}")
+        if self.output_smoothing < 0:
+            raise ValueError(f"output_smoothing must be >= 0 (frames), got {self.output_smoothing}")
         if self.residual_noise < 0:
             raise ValueError(f"residual_noise must be >= 0, got {self.residual_noise}")
 
@@ -163,7 +168,8 @@ class Tokenizer(nn.Module):
                         token_mode=config.token_mode, max_len=config.max_len,
                         position=config.position)  # fmt: skip
         self.encoder = MotionEncoder(num_features, **backbone)
-        self.decoder = MotionDecoder(num_features, reach=config.decoder_reach, **backbone)
+        self.decoder = MotionDecoder(num_features, reach=config.decoder_reach,
+                                     smoothing=config.output_smoothing, **backbone)
         vq = dict(decay=config.decay, ema=config.ema, dead_code_threshold=config.dead_code_threshold,
                   commitment_weight=config.commitment_weight,
                   codebook_weight=config.codebook_weight)  # fmt: skip
