@@ -102,10 +102,15 @@ def test_encoder_padding_invariance(mode: str, grad: bool) -> None:
             torch.testing.assert_close(alone[0], tight[b], rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("mode", MODES)
+DECODER_VARIANTS = [("global", {}), ("temporal", {}), ("temporal", {"reach": 1}),
+                    ("temporal", {"reach": 1, "smoothing": 1.0})]  # fmt: skip
+
+
+@pytest.mark.parametrize("mode, extra", DECODER_VARIANTS, ids=["global", "temporal", "local-read",
+                                                               "local-read-smoothed"])
 @pytest.mark.parametrize("grad", [True, False], ids=["grad", "no_grad"])
-def test_decoder_padding_invariance(mode: str, grad: bool) -> None:
-    dec = make(MotionDecoder, mode).eval()
+def test_decoder_padding_invariance(mode: str, extra: dict, grad: bool) -> None:
+    dec = make(MotionDecoder, mode, **extra).eval()
     lengths = [11, 2, 7, 5]
     z = torch.randn(4, 4, 32, generator=torch.Generator().manual_seed(3))
     with torch.set_grad_enabled(grad):
@@ -206,18 +211,6 @@ def test_one_layer_decoder_frame_reads_only_nearby_tokens() -> None:
     assert float((wide(moved, lengths) - wide(z, lengths)).abs().amax(-1)[0, :9].min()) > 1e-4
 
 
-@pytest.mark.parametrize("grad", [True, False], ids=["grad", "no_grad"])
-def test_decoder_with_local_read_is_padding_invariant(grad: bool) -> None:
-    dec = make(MotionDecoder, "temporal", reach=1).eval()
-    lengths = [11, 2, 7, 5]
-    z = torch.randn(4, 4, 32, generator=torch.Generator().manual_seed(3))
-    with torch.set_grad_enabled(grad):
-        tight = dec(z, lengths)
-        padded = dec(z, mask=prefix_mask(lengths, 20))
-        torch.testing.assert_close(padded[:, :11], tight, rtol=0, atol=1e-5)
-        assert torch.isfinite(padded).all()
-
-
 @pytest.mark.parametrize("mode, reach", [("global", 1), ("temporal", -1)])
 def test_local_read_needs_temporal_tokens(mode: str, reach: int) -> None:
     with pytest.raises(ValueError, match="reach"):
@@ -245,17 +238,6 @@ def test_smoothing_keeps_constants_and_padding_and_damps_jitter() -> None:
     torch.testing.assert_close(smooth_in_time(ramp, full, 1.0)[0, 3:-3], ramp[0, 3:-3])
     with pytest.raises(ValueError, match="sigma"):
         smooth_in_time(x, mask, -1.0)
-
-
-def test_decoder_smoothing_is_padding_invariant() -> None:
-    dec = make(MotionDecoder, "temporal", reach=1, smoothing=1.0).eval()
-    lengths = [11, 2, 7, 5]
-    z = torch.randn(4, 4, 32, generator=torch.Generator().manual_seed(3))
-    tight = dec(z, lengths)
-    torch.testing.assert_close(dec(z, mask=prefix_mask(lengths, 20))[:, :11], tight, rtol=0,
-                               atol=1e-5)  # fmt: skip
-    for b, n in enumerate(lengths):
-        torch.testing.assert_close(dec(z[b : b + 1], [n])[0], tight[b, :n], rtol=0, atol=1e-5)
 
 
 @pytest.mark.parametrize("dim", [32, 256])
