@@ -205,10 +205,10 @@ def test_one_layer_decoder_frame_reads_only_nearby_tokens() -> None:
     out = dec(z, lengths)
     moved = z.clone()
     moved[0, 3] += 1.0  # token 3's window is frames 9..11
-    diff = (dec(moved, lengths) - out).abs().amax(-1)[0]
+    diff = (dec(moved, lengths) - out).abs().amax(-1)[0].detach()
     assert float(diff[:9].max()) < 1e-6 and float(diff[9:].min()) > 1e-4
     wide = make(MotionDecoder, "temporal", num_layers=1).eval()  # no reach: every frame reads all
-    assert float((wide(moved, lengths) - wide(z, lengths)).abs().amax(-1)[0, :9].min()) > 1e-4
+    assert float((wide(moved, lengths) - wide(z, lengths)).abs().amax(-1)[0, :9].min().detach()) > 1e-4
 
 
 @pytest.mark.parametrize("mode, reach", [("global", 1), ("temporal", -1)])

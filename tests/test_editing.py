@@ -158,9 +158,13 @@ def test_compose_makes_one_continuous_motion(pipe):
     texts = ["a person walks forward.", "a person waves with the right hand.", "a person bows."]
     res = compose(pipe, texts, [3.0, 3.0, 2.0], seed=0, **FAST)
     assert res.joints.shape[0] == 160 and [s["start"] for s in res.segments] == [0, 60, 120]
+    # the largest joint displacement per frame (m); a walk's swinging foot moves up to ~0.2 m a
+    # frame, so a seam must be no jump: within what the actions themselves do (95th percentile;
+    # concatenating without placing would jump by metres: the walk ends ~3 m from the origin)
     steps = np.linalg.norm(np.diff(res.joints, axis=0), axis=-1).max(-1)
+    inside = np.percentile(np.delete(steps, [59, 119]), 95)
     for seam in (60, 120):
-        assert steps[seam - 1] < 0.1, (seam, steps[seam - 1])
+        assert steps[seam - 1] <= inside, (seam, steps[seam - 1], inside)
     with pytest.raises(EditError, match="3 actions but 2 durations"):
         compose(pipe, texts, [3.0, 3.0])
     with pytest.raises(EditError, match="action 2; the model generates at most 196 frames"):
