@@ -216,6 +216,11 @@ def _model_mismatch(run: Path, stage: str, preset: str, overrides: list[str]) ->
     return out
 
 
+def _job_overrides(job: Job, overrides: dict[str, list[str]]) -> list[str]:
+    """The key=value overrides a job trains with: its own, then every stage's, then its stage's."""
+    return [*job.overrides, *overrides.get("*", []), *overrides.get(job.stage, [])]
+
+
 def _train_command(job: Job, runs: Path, data: Path, steps: int, preset: str,
                    overrides: dict[str, list[str]]) -> list[str]:  # fmt: skip
     cmd = [sys.executable, "-m", "dcmotion", "train", job.stage, "--config", preset,
@@ -226,8 +231,8 @@ def _train_command(job: Job, runs: Path, data: Path, steps: int, preset: str,
         cmd += ["--generator", str(runs / job.generator)]
     if (runs / job.name / "last").exists():
         cmd.append("--resume")
-    return cmd + [*job.overrides, f"train.max_steps={steps}", "train.progress=false",
-                  *overrides.get("*", []), *overrides.get(job.stage, [])]  # fmt: skip
+    own, shared = list(job.overrides), _job_overrides(job, overrides)[len(job.overrides):]
+    return cmd + [*own, f"train.max_steps={steps}", "train.progress=false", *shared]
 
 
 def _eval_json(runs: Path, job: str, split: str | None = None, subset: str | None = None
@@ -303,8 +308,7 @@ def run_tables(
         done = _run_step(runs / name) >= steps[job.stage]
         if done:  # a finished run trained under an older preset must not stand in for this row
             changed = _model_mismatch(runs / name, job.stage, preset,
-                                      [*job.overrides, *overrides.get("*", []),
-                                       *overrides.get(job.stage, [])])  # fmt: skip
+                                      _job_overrides(job, overrides))
             if changed:
                 raise ValueError(f"{runs / name}: finished with another configuration than the "
                                  f"{preset!r} preset gives now ({'; '.join(changed)}); move it "
