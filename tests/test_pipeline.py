@@ -86,6 +86,23 @@ def test_pipeline_same_seed_same_motion_and_shapes(runs):
     assert not np.allclose(proto.features[0], a.features[0])
 
 
+def test_foot_cleanup_changes_only_the_root_trajectory(runs):
+    """foot_cleanup=True is remove_foot_sliding applied to the sample the pipeline would
+    otherwise return: same pose, same tokens, the setting recorded."""
+    from dcmotion.motion.contact import remove_foot_sliding
+
+    pipe = TextToMotion.from_pretrained(runs["diffusion"])
+    kw = dict(seed=3, steps=3, diffusion_steps=4)
+    raw = pipe(["a person walks", "a person jumps"], [40, 24], **kw)
+    clean = pipe(["a person walks", "a person jumps"], [40, 24], foot_cleanup=True, **kw)
+    assert raw.settings["foot_cleanup"] is False and clean.settings["foot_cleanup"] is True
+    np.testing.assert_array_equal(raw.tokens, clean.tokens)
+    for f_raw, f_clean, j_clean in zip(raw.features, clean.features, clean.joints):
+        np.testing.assert_allclose(f_clean, remove_foot_sliding(f_raw), atol=1e-5)
+        assert j_clean.shape == (len(f_raw), 22, 3)
+    assert "feet" in clean.timings and "feet" not in raw.timings
+
+
 def test_lengths_are_estimated_when_absent(runs):
     pipe = TextToMotion.from_pretrained(runs["diffusion"])
     out = pipe(["a person walks"], seed=0, steps=2, diffusion_steps=2)
@@ -149,6 +166,19 @@ def test_generate_writes_every_file_and_a_record(runs, tmp_path):
     assert _generate(runs, again, "a person walks forward", "--frames", "40", "--seed", "6") == 0
     np.testing.assert_array_equal(np.load(again / "000_a_person_walks_forward.npy"),
                                   np.load(out / "000_a_person_walks_forward_s1.npy"))  # fmt: skip
+
+
+def test_generate_foot_cleanup_flag_is_applied_and_recorded(runs, tmp_path):
+    out = tmp_path / "out"
+    assert _generate(runs, out, "a person walks forward", "--seconds", "2",
+                     "--foot-cleanup") == 0  # fmt: skip
+    record = json.loads((out / "000_a_person_walks_forward.json").read_text())
+    assert record["settings"]["foot_cleanup"] is True and "feet" in record["timings_s"]
+    pipe = TextToMotion.from_pretrained(runs["diffusion"])
+    want = pipe("a person walks forward", 40, seed=0, steps=2, diffusion_steps=2,
+                foot_cleanup=True)  # fmt: skip
+    np.testing.assert_allclose(np.load(out / "000_a_person_walks_forward.npy"),
+                               want.features[0], atol=1e-5)  # fmt: skip
 
 
 def test_generate_never_overwrites_without_force(runs, tmp_path, capsys):

@@ -615,6 +615,9 @@ def default_model() -> Path | None:
         arg("--temperature", type=float, default=1.0, help="token sampling temperature"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
         arg("--diffusion-guidance", type=float, default=2.5, help="residual diffusion guidance"),
+        arg("--foot-cleanup", action="store_true",
+            help="move the root so that planted feet do not slide (the pose is kept; the "
+                 "distance travelled can shrink; docs/diffusion.md, 'Sliding feet')"),
         arg("--model", type=Path, metavar="RUN",
             help="a pipeline folder, diffusion run or generator run (default: the bundled model)"),
         arg("-o", "--out", type=Path, default=Path("generated"), metavar="OUTDIR",
@@ -687,7 +690,8 @@ def generate(args: argparse.Namespace) -> int:
             t0 = time.perf_counter()
             result = pipe(prompt, frames, seed=seed, guidance=args.guidance, steps=args.steps,
                           temperature=args.temperature, diffusion_steps=args.diffusion_steps,
-                          diffusion_guidance=args.diffusion_guidance)  # fmt: skip
+                          diffusion_guidance=args.diffusion_guidance,
+                          foot_cleanup=args.foot_cleanup)  # fmt: skip
             gen_s = time.perf_counter() - t0
             record = {
                 "text": prompt, "frames": result.lengths[0],
@@ -739,7 +743,8 @@ def _load_pipeline(args: argparse.Namespace, model: Path):
 
 def _sampling(args: argparse.Namespace) -> dict:
     return {"guidance": args.guidance, "steps": args.steps,
-            "diffusion_steps": args.diffusion_steps, "diffusion_guidance": args.diffusion_guidance}
+            "diffusion_steps": args.diffusion_steps, "diffusion_guidance": args.diffusion_guidance,
+            "foot_cleanup": getattr(args, "foot_cleanup", False)}
 
 
 def _write_edit(args: argparse.Namespace, pipe, model: Path, result, stem: str, start: float,
@@ -947,6 +952,9 @@ def default_evaluator() -> Path | None:
         arg("--guidance", type=float, default=4.0), arg("--steps", type=int, default=10),
         arg("--diffusion-steps", type=int, default=None),
         arg("--diffusion-guidance", type=float, default=2.5),
+        arg("--foot-cleanup", action="store_true",
+            help="score the motion after the planted-feet root correction (generate's "
+                 "--foot-cleanup)"),
         arg("--name", default="DC-Motion", help="row name in the table"),
         arg("--real-only", action="store_true", help="score the real data alone (no model)"),
         arg("--subset", choices=["long", "complex"], default=None,
@@ -1008,7 +1016,8 @@ def evaluate(args: argparse.Namespace) -> int:
         def generate(captions, lengths, seed):
             out = pipe(captions, lengths, seed=seed, guidance=args.guidance, steps=args.steps,
                        diffusion_steps=args.diffusion_steps,
-                       diffusion_guidance=args.diffusion_guidance)  # fmt: skip
+                       diffusion_guidance=args.diffusion_guidance,
+                       foot_cleanup=args.foot_cleanup)  # fmt: skip
             return out.features, out.joints
 
     modes = ["gt", "predicted"] if args.lengths == "both" else [args.lengths]
@@ -1020,7 +1029,7 @@ def evaluate(args: argparse.Namespace) -> int:
             lengths=mode,
             seed=args.seed, guidance=args.guidance, steps=args.steps,
             diffusion_steps=args.diffusion_steps, diffusion_guidance=args.diffusion_guidance,
-            subset=args.subset,
+            subset=args.subset, foot_cleanup=args.foot_cleanup,
         )  # fmt: skip
         result = evaluate_model(generate, evaluator, vectorizer, args.data, args.split, config,
                                 progress=lambda msg: print(msg, flush=True))  # fmt: skip

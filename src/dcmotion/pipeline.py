@@ -219,7 +219,7 @@ class TextToMotion:
         self, texts: str | list[str], lengths: int | list[int] | None = None, *, seed: int = 0,
         guidance: float = 4.0, steps: int = 10, temperature: float = 1.0, topk: int | None = None,
         diffusion_steps: int | None = None, diffusion_guidance: float = 2.5,
-        length_mode: Literal["sample", "argmax"] = "sample",
+        length_mode: Literal["sample", "argmax"] = "sample", foot_cleanup: bool = False,
     ) -> MotionBatch:  # fmt: skip
         """Generate one motion per text.
 
@@ -233,6 +233,9 @@ class TextToMotion:
                 masked steps S, sampling temperature and top-k.
             diffusion_steps: DDIM steps (None: the model's default, 50 in the paper).
             diffusion_guidance: classifier-free guidance of the denoiser on the text.
+            foot_cleanup: move the root so that feet the motion marks as planted do not slide
+                (`dcmotion.motion.contact.remove_foot_sliding`; the pose is unchanged, the
+                distance travelled can shrink: docs/diffusion.md, "Sliding feet").
         """
         from dcmotion.diffusion.schedule import ddim_sample
         from dcmotion.motion import features_to_joints
@@ -326,17 +329,24 @@ class TextToMotion:
             elif features_norm is None:
                 features_norm = self.tokenizer.decode(latent, frames_dev)
             feats = self.tokenizer.normalizer.denormalize(features_norm.float().cpu())
+        if foot_cleanup:
+            from dcmotion.motion.contact import remove_foot_sliding
+
+            with timer("feet"):
+                feats = [remove_foot_sliding(feats[i, :n], self.skeleton)
+                         for i, n in enumerate(frames.tolist())]  # fmt: skip
         with timer("joints"):
             out_feats, out_joints = [], []
             for i, n in enumerate(frames.tolist()):
-                f = feats[i, :n]
+                f = feats[i][:n]
                 out_feats.append(f.numpy().astype(np.float32))
                 out_joints.append(features_to_joints(f, self.skeleton).numpy().astype(np.float32))
         settings = dict(seed=int(seed), guidance=guidance, steps=steps, temperature=temperature,
                         topk=topk, diffusion_steps=diffusion_steps or (
                             self.diffusion.config.noise.sampling_steps if self.diffusion else None),
                         diffusion_guidance=diffusion_guidance if self.diffusion else None,
-                        length_mode=length_mode if lengths is None else "given")  # fmt: skip
+                        length_mode=length_mode if lengths is None else "given",
+                        foot_cleanup=bool(foot_cleanup))  # fmt: skip
         return MotionBatch(
             texts=texts, lengths=frames.tolist(), features=out_feats, joints=out_joints,
             tokens=None if tokens is None else tokens.cpu().numpy(), timings=timer.times,

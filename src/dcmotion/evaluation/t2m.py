@@ -90,6 +90,7 @@ class ProtocolConfig:
     diffusion_steps: int | None = None
     diffusion_guidance: float = 2.5
     subset: str | None = None  # "long" | "complex": score only those entries (Table VI)
+    foot_cleanup: bool = False  # the planted-feet root correction (dcmotion.motion.contact)
 
     def validate(self, num_clips: int) -> None:
         if self.replications < 1:
