@@ -103,6 +103,21 @@ def test_foot_cleanup_changes_only_the_root_trajectory(runs):
     assert "feet" in clean.timings and "feet" not in raw.timings
 
 
+def test_bfloat16_precision_generates_and_is_recorded(runs):
+    pipe = TextToMotion.from_pretrained(runs["diffusion"])
+    kw = dict(seed=3, steps=3, diffusion_steps=4)
+    full = pipe(["a person walks", "a person jumps"], [40, 24], **kw)
+    half = pipe(["a person walks", "a person jumps"], [40, 24], precision="bfloat16", **kw)
+    assert full.settings["precision"] == "float32" and half.settings["precision"] == "bfloat16"
+    for f, j, g in zip(half.features, half.joints, full.features):
+        assert f.dtype == np.float32 and f.shape == g.shape and np.isfinite(f).all()
+        assert j.shape == (len(f), 22, 3) and np.isfinite(j).all()
+    # the same networks: outputs of the same scale (not garbage), though not the same samples
+    assert 0.5 < np.abs(half.features[0]).mean() / np.abs(full.features[0]).mean() < 2.0
+    with pytest.raises(PipelineError, match="precision 'float16'"):
+        pipe(["a person walks"], [40], precision="float16")
+
+
 def test_lengths_are_estimated_when_absent(runs):
     pipe = TextToMotion.from_pretrained(runs["diffusion"])
     out = pipe(["a person walks"], seed=0, steps=2, diffusion_steps=2)

@@ -130,6 +130,7 @@ def test_residual_scale_gives_unit_variance():
         ({"decoder_reach": 1}, "decoder_reach needs token_mode 'temporal'"),
         ({"decoder_reach": -1, "token_mode": "temporal"}, "decoder_reach"),
         ({"output_smoothing": -0.5}, "output_smoothing"),
+        ({"foot_weight": -1.0}, "foot_weight"),
     ],
 )
 def test_impossible_sizes_are_rejected(changes, message):
@@ -294,6 +295,35 @@ def test_joint_loss_in_root_space_ignores_the_integrated_root_path():
             assert drift > 1e-3
     with pytest.raises(ConfigError, match="joints_space"):
         from_dict(TokenizerModelConfig, {**TINY, "joints_space": "local"})
+
+
+def test_foot_contact_loss_known_answer():
+    """MDM's foot term: a left toe sliding at 1 m/s along x on planted frames costs SmoothL1
+    (0.5 for x, 0 for y and z) averaged over the planted entries' 3 coordinates; unplanted or
+    padded frames cost nothing; the term enters the loss with its weight."""
+    from dcmotion.motion import feature_layout, get_skeleton
+
+    skel = get_skeleton("t2m")
+    toe = skel.foot_joints.index(skel.foot_joints_left[1])
+    model = _model("ae", foot_weight=2.0)
+    frames = 6
+    joints = torch.zeros(1, frames, 22, 3)
+    joints[0, :, skel.foot_joints_left[1], 0] = torch.arange(frames) * 0.05  # 1 m/s at 20 fps
+    feats = torch.zeros(1, frames, 263)
+    contact = feature_layout("t2m")["foot_contact"]
+    mask = torch.ones(1, frames, dtype=torch.bool)
+    assert float(model._foot_contact_loss(joints, feats, mask)) == 0.0  # nothing planted
+    feats[0, :, contact.start + toe] = 1.0
+    assert float(model._foot_contact_loss(joints, feats, mask)) == pytest.approx(0.5 / 3)
+    mask[0, 3:] = False  # padding: the speed there is not charged, the rest is the same
+    joints[0, 3:, skel.foot_joints_left[1], 0] = 100.0
+    assert float(model._foot_contact_loss(joints, feats, mask)) == pytest.approx(0.5 / 3)
+    x, lengths = _batch((30, 24))
+    out = model.eval()(x * 0.1, lengths)
+    assert "foot" in out.terms
+    assert float(out.loss) == pytest.approx(float(out.terms["features"] + out.terms["joints"]
+                                                  + 2.0 * out.terms["foot"]), rel=1e-5)  # fmt: skip
+    assert "foot" not in _model("ae")(x * 0.1, lengths).terms
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -618,6 +618,9 @@ def default_model() -> Path | None:
         arg("--foot-cleanup", action="store_true",
             help="move the root so that planted feet do not slide (the pose is kept; the "
                  "distance travelled can shrink; docs/diffusion.md, 'Sliding feet')"),
+        arg("--precision", choices=["float32", "bfloat16"], default="float32",
+            help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX (other CPUs "
+                 "not measured; docs/performance.md)"),
         arg("--model", type=Path, metavar="RUN",
             help="a pipeline folder, diffusion run or generator run (default: the bundled model)"),
         arg("-o", "--out", type=Path, default=Path("generated"), metavar="OUTDIR",
@@ -691,7 +694,7 @@ def generate(args: argparse.Namespace) -> int:
             result = pipe(prompt, frames, seed=seed, guidance=args.guidance, steps=args.steps,
                           temperature=args.temperature, diffusion_steps=args.diffusion_steps,
                           diffusion_guidance=args.diffusion_guidance,
-                          foot_cleanup=args.foot_cleanup)  # fmt: skip
+                          foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
             gen_s = time.perf_counter() - t0
             record = {
                 "text": prompt, "frames": result.lengths[0],
@@ -744,7 +747,8 @@ def _load_pipeline(args: argparse.Namespace, model: Path):
 def _sampling(args: argparse.Namespace) -> dict:
     return {"guidance": args.guidance, "steps": args.steps,
             "diffusion_steps": args.diffusion_steps, "diffusion_guidance": args.diffusion_guidance,
-            "foot_cleanup": getattr(args, "foot_cleanup", False)}
+            "foot_cleanup": getattr(args, "foot_cleanup", False),
+            "precision": getattr(args, "precision", "float32")}
 
 
 def _write_edit(args: argparse.Namespace, pipe, model: Path, result, stem: str, start: float,
@@ -955,6 +959,9 @@ def default_evaluator() -> Path | None:
         arg("--foot-cleanup", action="store_true",
             help="score the motion after the planted-feet root correction (generate's "
                  "--foot-cleanup)"),
+        arg("--precision", choices=["float32", "bfloat16"], default="float32",
+            help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX (other CPUs "
+                 "not measured; docs/performance.md)"),
         arg("--name", default="DC-Motion", help="row name in the table"),
         arg("--real-only", action="store_true", help="score the real data alone (no model)"),
         arg("--subset", choices=["long", "complex"], default=None,
@@ -1017,7 +1024,7 @@ def evaluate(args: argparse.Namespace) -> int:
             out = pipe(captions, lengths, seed=seed, guidance=args.guidance, steps=args.steps,
                        diffusion_steps=args.diffusion_steps,
                        diffusion_guidance=args.diffusion_guidance,
-                       foot_cleanup=args.foot_cleanup)  # fmt: skip
+                       foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
             return out.features, out.joints
 
     modes = ["gt", "predicted"] if args.lengths == "both" else [args.lengths]
@@ -1029,7 +1036,7 @@ def evaluate(args: argparse.Namespace) -> int:
             lengths=mode,
             seed=args.seed, guidance=args.guidance, steps=args.steps,
             diffusion_steps=args.diffusion_steps, diffusion_guidance=args.diffusion_guidance,
-            subset=args.subset, foot_cleanup=args.foot_cleanup,
+            subset=args.subset, foot_cleanup=args.foot_cleanup, precision=args.precision,
         )  # fmt: skip
         result = evaluate_model(generate, evaluator, vectorizer, args.data, args.split, config,
                                 progress=lambda msg: print(msg, flush=True))  # fmt: skip

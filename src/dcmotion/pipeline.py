@@ -47,6 +47,8 @@ __all__ = ["TextToMotion", "MotionBatch", "PipelineError", "PIPELINE_FILE", "bun
 PIPELINE_FILE = "pipeline.json"
 PIPELINE_FORMAT = "dcmotion-pipeline"
 STAGE_ORDER = ("tokenizer", "generator", "diffusion", "length")
+#: Arithmetic the networks can run in (`TextToMotion.__call__`).
+PRECISIONS = ("float32", "bfloat16")
 
 
 class PipelineError(ValueError):
@@ -214,8 +216,25 @@ class TextToMotion:
         return lo, hi
 
     # -- generation -----------------------------------------------------------------------------
+    def __call__(self, texts: str | list[str], lengths: int | list[int] | None = None, *,
+                 precision: Literal["float32", "bfloat16"] = "float32", **settings) -> MotionBatch:
+        """Generate one motion per text (`generate` has the arguments and settings).
+
+        precision: "float32", or "bfloat16" to run the networks under `torch.autocast` in
+            bfloat16 (2.4x faster on the development machine's Xeon, which has AMX; CPUs
+            without bfloat16 units were not measured; the samples differ from float32 ones:
+            docs/performance.md compares the protocol's metrics).
+        """
+        if precision not in PRECISIONS:
+            raise PipelineError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
+        with torch.autocast(self.device.type, dtype=torch.bfloat16,
+                            enabled=precision == "bfloat16"):  # fmt: skip
+            out = self.generate(texts, lengths, **settings)
+        out.settings["precision"] = precision
+        return out
+
     @torch.no_grad()
-    def __call__(
+    def generate(
         self, texts: str | list[str], lengths: int | list[int] | None = None, *, seed: int = 0,
         guidance: float = 4.0, steps: int = 10, temperature: float = 1.0, topk: int | None = None,
         diffusion_steps: int | None = None, diffusion_guidance: float = 2.5,

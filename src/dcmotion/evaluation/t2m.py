@@ -91,6 +91,7 @@ class ProtocolConfig:
     diffusion_guidance: float = 2.5
     subset: str | None = None  # "long" | "complex": score only those entries (Table VI)
     foot_cleanup: bool = False  # the planted-feet root correction (dcmotion.motion.contact)
+    precision: str = "float32"  # the networks' arithmetic (TextToMotion.__call__)
 
     def validate(self, num_clips: int) -> None:
         if self.replications < 1:

@@ -85,6 +85,10 @@ class TokenizerModelConfig:
     # "global": the recovered joints with the integrated root path (MLD); "root": relative to
     # the root joint per frame, so root-velocity drift does not dominate (docs/tokenizer.md)
     joints_space: Literal["global", "root"] = "global"
+    # MDM's foot-contact loss (Tevet et al. 2022, "Human Motion Diffusion Model", Sec. 3): the
+    # decoded feet's world velocity (m/s) on the frames where the real foot is in contact, as a
+    # SmoothL1 to zero; 0 turns it off (docs/diffusion.md, "Sliding feet")
+    foot_weight: float = 0.0
     kl_weight: float = 1e-4  # cont only (MLD's VAE)
 
     def validate(self) -> None:
@@ -110,6 +114,8 @@ class TokenizerModelConfig:
             raise ValueError(f"output_smoothing must be >= 0 (frames), got {self.output_smoothing}")
         if self.residual_noise < 0:
             raise ValueError(f"residual_noise must be >= 0, got {self.residual_noise}")
+        if self.foot_weight < 0:
+            raise ValueError(f"foot_weight must be >= 0, got {self.foot_weight}")
 
 
 @dataclass
@@ -199,6 +205,25 @@ class Tokenizer(nn.Module):
         """Normalised features (B, T, F) -> joints (B, T, J, 3) in the skeleton's units."""
         raw = features * self.norm_std + self.norm_mean
         return features_to_joints(raw, self.skeleton)
+
+    def _foot_contact_loss(self, joints: Tensor, features: Tensor, mask: Tensor) -> Tensor:
+        """SmoothL1 to zero of the decoded feet's world speed (m/s) where the real motion's
+        contact label is on; joints (B, T, J, 3) decoded, features (B, T, F) the normalised
+        input, mask (B, T) valid frames. Row t's label belongs to the step t -> t+1."""
+        from dcmotion.motion import get_skeleton
+
+        skel = get_skeleton(self.skeleton)
+        feet = list(skel.foot_joints)
+        contact_slice = feature_layout(skel)["foot_contact"]
+        raw = features[..., contact_slice] * self.norm_std[contact_slice] + self.norm_mean[
+            contact_slice]  # fmt: skip
+        planted = (raw[:, :-1] > 0.5) & mask[:, :-1, None] & mask[:, 1:, None]  # (B, T-1, 4)
+        speed = (joints[:, 1:, feet] - joints[:, :-1, feet]) * (skel.fps * skel.unit_scale)
+        count = planted.sum() * 3
+        if count == 0:
+            return joints.new_zeros(())
+        loss = F.smooth_l1_loss(speed, torch.zeros_like(speed), reduction="none")
+        return (loss * planted[..., None]).sum() / count
 
     @staticmethod
     def mask_from_lengths(lengths: Tensor, frames: int) -> Tensor:
@@ -316,12 +341,17 @@ class Tokenizer(nn.Module):
         recon = self.decode(latent, lengths)
         terms["features"] = _masked_smooth_l1(recon, features, mask)
         loss = terms["features"]
+        if cfg.joints_weight > 0 or cfg.foot_weight > 0:
+            pred_world, true_world = self.joints(recon), self.joints(features)
         if cfg.joints_weight > 0:
-            pred, true = self.joints(recon), self.joints(features)
+            pred, true = pred_world, true_world
             if cfg.joints_space == "root":  # relative to the root joint, frame by frame
                 pred, true = pred - pred[..., :1, :], true - true[..., :1, :]
             terms["joints"] = _masked_smooth_l1(pred, true, mask)
             loss = loss + cfg.joints_weight * terms["joints"]
+        if cfg.foot_weight > 0:
+            terms["foot"] = self._foot_contact_loss(pred_world, features, mask)
+            loss = loss + cfg.foot_weight * terms["foot"]
         if "codebook" in terms:
             loss = loss + terms["codebook"]
         if "kl" in terms:
