@@ -65,13 +65,13 @@ def _pipeline(variant: str):
     return TextToMotion(tokenizer, enc, generator, diffusion)
 
 
-def _time(pipe, batch: int, steps: int | None, repeats: int) -> dict:
+def _time(pipe, batch: int, steps: int | None, repeats: int, precision: str = "float32") -> dict:
     texts = ["a person walks forward and waves with the right hand"] * batch
-    pipe(texts, [196] * batch, seed=0, diffusion_steps=steps)  # warm-up
+    pipe(texts, [196] * batch, seed=0, diffusion_steps=steps, precision=precision)  # warm-up
     totals, stages = [], []
     for r in range(repeats):
         t0 = time.perf_counter()
-        out = pipe(texts, [196] * batch, seed=r, diffusion_steps=steps)
+        out = pipe(texts, [196] * batch, seed=r, diffusion_steps=steps, precision=precision)
         totals.append(time.perf_counter() - t0)
         stages.append(out.timings)
     keys = stages[0].keys()
@@ -79,7 +79,8 @@ def _time(pipe, batch: int, steps: int | None, repeats: int) -> dict:
             **{k: statistics.median(s[k] for s in stages) for k in keys}}  # fmt: skip
 
 
-def run_variant(variant: str, threads: int, model: str | None) -> dict:
+def run_variant(variant: str, threads: int, model: str | None,
+                precision: str = "float32") -> dict:  # fmt: skip
     torch.set_num_threads(threads)
     if variant == "trained":
         from dcmotion.pipeline import TextToMotion
@@ -87,11 +88,11 @@ def run_variant(variant: str, threads: int, model: str | None) -> dict:
         pipe = TextToMotion.from_pretrained(model)
     else:
         pipe = _pipeline(variant)
-    result = {"variant": variant, "threads": threads}
+    result = {"variant": variant, "threads": threads, "precision": precision}
     for steps in ((50, 10) if pipe.diffusion is not None else (None,)):
         tag = f"ddim{steps}" if steps else "no-diffusion"
-        result[f"b1_{tag}"] = _time(pipe, 1, steps, 7)
-        result[f"b32_{tag}"] = _time(pipe, 32, steps, 3)
+        result[f"b1_{tag}"] = _time(pipe, 1, steps, 7, precision)
+        result[f"b32_{tag}"] = _time(pipe, 32, steps, 3, precision)
     result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     params = {name: sum(p.numel() for p in m.parameters())
               for name, m in (("tokenizer", pipe.tokenizer), ("generator", pipe.generator),
@@ -146,6 +147,10 @@ def main() -> None:
     ap.add_argument("--model")
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
     ap.add_argument("--variant", help=argparse.SUPPRESS)
+    ap.add_argument("--precision", choices=["float32", "bfloat16"], default="float32",
+                    help="the pipeline's network arithmetic (TextToMotion.__call__)")
+    ap.add_argument("--only", metavar="VARIANT", help="time this variant alone ('trained' with "
+                    "--model)")
     ap.add_argument("--steps-sweep", metavar="RUN")
     ap.add_argument("--data")
     args = ap.parse_args()
@@ -153,12 +158,15 @@ def main() -> None:
         steps_sweep(args.steps_sweep, args.data)
         return
     if args.variant:
-        print(json.dumps(run_variant(args.variant, args.threads, args.model)))
+        print(json.dumps(run_variant(args.variant, args.threads, args.model, args.precision)))
         return
     variants = VARIANTS + (["trained"] if args.model else [])
-    print(f"threads {args.threads}; 196 frames; medians (s)")
+    if args.only:
+        variants = [args.only]
+    print(f"threads {args.threads}; 196 frames; {args.precision}; medians (s)")
     for v in variants:
-        cmd = [sys.executable, __file__, "--variant", v, "--threads", str(args.threads)]
+        cmd = [sys.executable, __file__, "--variant", v, "--threads", str(args.threads),
+               "--precision", args.precision]
         if args.model:
             cmd += ["--model", args.model]
         res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)

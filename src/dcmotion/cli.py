@@ -595,6 +595,12 @@ def default_model() -> Path | None:
     return _bundled("model")
 
 
+#: --precision of generate and evaluate (TextToMotion.__call__)
+PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="float32",
+                    help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX "
+                         "(other CPUs not measured; docs/performance.md)")  # fmt: skip
+
+
 @command(
     "generate",
     "generate motion from text: features and joints .npy, a GIF/MP4, a BVH and a JSON record",
@@ -618,9 +624,7 @@ def default_model() -> Path | None:
         arg("--foot-cleanup", action="store_true",
             help="move the root so that planted feet do not slide (the pose is kept; the "
                  "distance travelled can shrink; docs/diffusion.md, 'Sliding feet')"),
-        arg("--precision", choices=["float32", "bfloat16"], default="float32",
-            help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX (other CPUs "
-                 "not measured; docs/performance.md)"),
+        PRECISION_ARG,
         arg("--model", type=Path, metavar="RUN",
             help="a pipeline folder, diffusion run or generator run (default: the bundled model)"),
         arg("-o", "--out", type=Path, default=Path("generated"), metavar="OUTDIR",
@@ -959,9 +963,7 @@ def default_evaluator() -> Path | None:
         arg("--foot-cleanup", action="store_true",
             help="score the motion after the planted-feet root correction (generate's "
                  "--foot-cleanup)"),
-        arg("--precision", choices=["float32", "bfloat16"], default="float32",
-            help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX (other CPUs "
-                 "not measured; docs/performance.md)"),
+        PRECISION_ARG,
         arg("--name", default="DC-Motion", help="row name in the table"),
         arg("--real-only", action="store_true", help="score the real data alone (no model)"),
         arg("--subset", choices=["long", "complex"], default=None,
