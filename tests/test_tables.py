@@ -27,6 +27,26 @@ def test_plan_puts_parents_first_and_shares_jobs():
     assert cond == {("model.condition=text",), ("model.condition=structure",), ()}
 
 
+@pytest.mark.parametrize("name", sorted(TABLES))
+def test_every_row_of_a_written_table_has_the_header_s_cells(name, tmp_path):
+    """A note such as "diffusion of z | text" must not add a column: every table line of the
+    Markdown has as many unescaped '|' as its header."""
+    import re
+
+    from dcmotion.evaluation.tables import write_table
+
+    dest = write_table(name, tmp_path / "runs", tmp_path / f"{name}.md", command="x",
+                       steps=dict(DEFAULT_STEPS), held_out="test_unseen")  # fmt: skip
+    width = None
+    for line in dest.read_text().splitlines():
+        if not line.startswith("|"):
+            width = None
+            continue
+        bars = len(re.findall(r"(?<!\\)\|", line))
+        width = width or bars
+        assert bars == width, line
+
+
 def test_generator_table_scores_the_subsets_too(toy_folder, tmp_path, capsys):  # noqa: F811
     assert main(["tables", "generator", "--data", str(toy_folder), "--runs", str(tmp_path),
                  "--dry-run"]) == 0  # fmt: skip

@@ -194,6 +194,12 @@ def _run_step(run: Path) -> int:
         return 0
 
 
+def _cell(text: str) -> str:
+    """Text for a Markdown table cell: a '|' (as in "z | text", diffusion of z given the text)
+    would end the cell, so it is escaped."""
+    return text.replace("|", "\\|")
+
+
 def _model_mismatch(run: Path, stage: str, preset: str, overrides: list[str]) -> list[str]:
     """The `model` settings in which finished run `run` differs from what the job would train
     now (the preset as it is today plus the job's overrides): ["key: run value != now"]. Only the
@@ -487,7 +493,8 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
         lines.append("| Real | " + " | ".join(cells(real) + ["" for _ in table.extra]) + " | |")
     for row in table.rows:
         if row.name not in results:
-            lines.append(f"| {row.name} | " + " | ".join("not run" for _ in cols) + f" | {row.note} |")
+            lines.append(f"| {row.name} | " + " | ".join("not run" for _ in cols)
+                         + f" | {_cell(row.note)} |")  # fmt: skip
             continue
         extra = []
         for e in table.extra:
@@ -498,7 +505,7 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
                 v = _params(runs / row.model)
                 extra.append("-" if v is None else f"{v / 1e6:.2f}")
         lines.append(f"| {row.name} | " + " | ".join(cells(results[row.name]) + extra)
-                     + f" | {row.note} |")  # fmt: skip
+                     + f" | {_cell(row.note)} |")  # fmt: skip
     if held_out:
         lines += ["", f"Held-out content-style combinations (split `{held_out}`, never trained on; "
                   "Diversity and MultiModality over the smaller split):", "",
