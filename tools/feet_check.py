@@ -6,7 +6,7 @@ account for) over its path length before: about 1 for real walking, lower when t
 further than the legs step.
 
     python tools/feet_check.py --data ~/.cache/dcmotion/datasets/bandai-namco \
-        [--model RUN] [--plots docs/clips] [--seeds 4]
+        [--model RUN] [--plots docs/clips] [--seeds 4] [--tokenizers RUN ...] [--no-generate]
 """
 
 from __future__ import annotations
@@ -83,19 +83,30 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--plots", type=Path, default=None, help="folder for the toe plots")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--tokenizers", type=Path, nargs="*", default=[],
+                        help="more tokenizer runs whose reconstructions to measure")
+    parser.add_argument("--no-generate", action="store_true", help="reconstructions only")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     pipe = TextToMotion.from_pretrained(args.model or default_model())
     tokenizer = pipe.tokenizer.float()
 
     walks = [i for i in (args.data / "test.txt").read_text().split() if "_walk" in i]
-    real, recon = [], []
-    for clip in walks:
-        f = np.load(args.data / "new_joint_vecs" / f"{clip}.npy")[: tokenizer.config.max_len - 4]
-        real.append(stride_ratio(f))
-        recon.append(stride_ratio(reconstruct(tokenizer, f)))
-    print(f"| real test walks ({len(walks)}) | {np.mean(real):.2f} | | |")
-    print(f"| their tokenizer reconstruction | {np.mean(recon):.2f} | | |")
+    clips = [np.load(args.data / "new_joint_vecs" / f"{c}.npy")[: tokenizer.config.max_len - 4]
+             for c in walks]  # fmt: skip
+    skate = [foot_skating(features_to_joints(f), fps=pipe.fps)["skate_ratio"] for f in clips]
+    print(f"| real test walks ({len(walks)}) | {np.mean([stride_ratio(f) for f in clips]):.2f} "
+          f"| {np.mean(skate):.2f} | |")  # fmt: skip
+    from dcmotion.tokenizer.stage import load_tokenizer
+
+    for name, tok in [("the model's tokenizer", tokenizer)] + [
+            (str(run), load_tokenizer(run).eval()) for run in args.tokenizers]:  # fmt: skip
+        recon = [reconstruct(tok, f) for f in clips]
+        skate = [foot_skating(features_to_joints(r), fps=pipe.fps)["skate_ratio"] for r in recon]
+        print(f"| reconstruction by {name} | {np.mean([stride_ratio(r) for r in recon]):.2f} | "
+              f"{np.mean(skate):.2f} | |", flush=True)  # fmt: skip
+    if args.no_generate:
+        return
 
     print("| generated, setting | stride / root | skate ratio | smaller toe lift (cm) |")
     for label, kw in SETTINGS.items():
