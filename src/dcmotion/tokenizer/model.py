@@ -87,7 +87,8 @@ class TokenizerModelConfig:
     joints_space: Literal["global", "root"] = "global"
     # MDM's foot-contact loss (Tevet et al. 2022, "Human Motion Diffusion Model", Sec. 3): the
     # decoded feet's world velocity (m/s) on the frames where the real foot is in contact, as a
-    # SmoothL1 to zero; 0 turns it off (docs/diffusion.md, "Sliding feet")
+    # SmoothL1 to zero; 0 turns it off. Tried at 1 and 10 on the cpu preset: it slows the
+    # whole body instead of planting the feet (docs/tokenizer.md, "Planted feet")
     foot_weight: float = 0.0
     kl_weight: float = 1e-4  # cont only (MLD's VAE)
 
