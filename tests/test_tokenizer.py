@@ -131,6 +131,7 @@ def test_residual_scale_gives_unit_variance():
         ({"decoder_reach": -1, "token_mode": "temporal"}, "decoder_reach"),
         ({"output_smoothing": -0.5}, "output_smoothing"),
         ({"foot_weight": -1.0}, "foot_weight"),
+        ({"foot_space": "local"}, "foot_space"),
     ],
 )
 def test_impossible_sizes_are_rejected(changes, message):
@@ -324,6 +325,29 @@ def test_foot_contact_loss_known_answer():
     assert float(out.loss) == pytest.approx(float(out.terms["features"] + out.terms["joints"]
                                                   + 2.0 * out.terms["foot"]), rel=1e-5)  # fmt: skip
     assert "foot" not in _model("ae")(x * 0.1, lengths).terms
+
+
+def test_foot_term_in_pose_space_leaves_the_root_trajectory_alone():
+    """foot_space="pose": the foot term sends no gradient into the root channels (root
+    velocity, height, yaw velocity) of the reconstruction; "world" does."""
+    from dcmotion.motion import feature_layout
+
+    root = feature_layout("t2m")["root"]
+    x, lengths = _batch((30, 24))
+    x = x * 0.1
+    x[..., feature_layout("t2m")["foot_contact"]] = 1.0  # every foot planted
+    grads = {}
+    for space in ("world", "pose"):
+        model = _model("ae", foot_weight=1.0, joints_weight=0.0, foot_space=space).eval()
+        recon = {}
+        model.decode = lambda z, n, m=model, r=recon: r.setdefault(
+            "x", type(m).decode(m, z, n).detach().requires_grad_())  # fmt: skip
+        out = model(x, lengths)
+        (out.terms["foot"]).backward()
+        grads[space] = recon["x"].grad
+    assert grads["world"][..., root].abs().sum() > 0
+    assert grads["pose"][..., root].abs().sum() == 0
+    assert grads["pose"].abs().sum() > 0  # the pose still gets the term
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -90,6 +90,9 @@ class TokenizerModelConfig:
     # SmoothL1 to zero; 0 turns it off. Tried at 1 and 10 on the cpu preset: it slows the
     # whole body instead of planting the feet (docs/tokenizer.md, "Planted feet")
     foot_weight: float = 0.0
+    # "world": MDM's form (the gradient reaches the root trajectory too); "pose": the root
+    # channels are detached in this term, so only the pose can plant the foot
+    foot_space: Literal["world", "pose"] = "world"
     kl_weight: float = 1e-4  # cont only (MLD's VAE)
 
     def validate(self) -> None:
@@ -117,6 +120,8 @@ class TokenizerModelConfig:
             raise ValueError(f"residual_noise must be >= 0, got {self.residual_noise}")
         if self.foot_weight < 0:
             raise ValueError(f"foot_weight must be >= 0, got {self.foot_weight}")
+        if self.foot_space not in ("world", "pose"):
+            raise ValueError(f"foot_space must be 'world' or 'pose', got {self.foot_space!r}")
 
 
 @dataclass
@@ -351,6 +356,11 @@ class Tokenizer(nn.Module):
             terms["joints"] = _masked_smooth_l1(pred, true, mask)
             loss = loss + cfg.joints_weight * terms["joints"]
         if cfg.foot_weight > 0:
+            if cfg.foot_space == "pose":
+                root = feature_layout(self.skeleton)["root"]
+                kept = recon.clone()
+                kept[..., root] = recon[..., root].detach()
+                pred_world = self.joints(kept)
             terms["foot"] = self._foot_contact_loss(pred_world, features, mask)
             loss = loss + cfg.foot_weight * terms["foot"]
         if "codebook" in terms:
