@@ -87,8 +87,8 @@ class TokenizerModelConfig:
     joints_space: Literal["global", "root"] = "global"
     # MDM's foot-contact loss (Tevet et al. 2022, "Human Motion Diffusion Model", Sec. 3): the
     # decoded feet's world velocity (m/s) on the frames where the real foot is in contact, as a
-    # SmoothL1 to zero; 0 turns it off. Tried at 1 and 10 on the cpu preset: it slows the
-    # whole body instead of planting the feet (docs/tokenizer.md, "Planted feet")
+    # SmoothL1 to zero; 0 turns it off. Tried on the cpu preset (docs/tokenizer.md, "Planted
+    # feet"): in world space it slows the whole body, in pose space it damps the legs' swing
     foot_weight: float = 0.0
     # "world": MDM's form (the gradient reaches the root trajectory too); "pose": the root
     # channels are detached in this term, so only the pose can plant the foot
