@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from dcmotion.motion import Normalizer, feature_layout, features_to_joints
+from dcmotion.motion import Normalizer, feature_layout, features_to_joints, get_skeleton
 from dcmotion.tokenizer.backbone import MotionDecoder, MotionEncoder
 from dcmotion.tokenizer.quantizer import ResidualVectorQuantizer, VectorQuantizer
 
@@ -216,8 +216,6 @@ class Tokenizer(nn.Module):
         """SmoothL1 to zero of the decoded feet's world speed (m/s) where the real motion's
         contact label is on; joints (B, T, J, 3) decoded, features (B, T, F) the normalised
         input, mask (B, T) valid frames. Row t's label belongs to the step t -> t+1."""
-        from dcmotion.motion import get_skeleton
-
         skel = get_skeleton(self.skeleton)
         feet = list(skel.foot_joints)
         contact_slice = feature_layout(skel)["foot_contact"]
@@ -347,10 +345,11 @@ class Tokenizer(nn.Module):
         recon = self.decode(latent, lengths)
         terms["features"] = _masked_smooth_l1(recon, features, mask)
         loss = terms["features"]
-        if cfg.joints_weight > 0 or cfg.foot_weight > 0:
-            pred_world, true_world = self.joints(recon), self.joints(features)
+        # the decoded joints, recovered once for both terms that read them
+        world_foot = cfg.foot_weight > 0 and cfg.foot_space == "world"
+        pred_world = self.joints(recon) if cfg.joints_weight > 0 or world_foot else None
         if cfg.joints_weight > 0:
-            pred, true = pred_world, true_world
+            pred, true = pred_world, self.joints(features)
             if cfg.joints_space == "root":  # relative to the root joint, frame by frame
                 pred, true = pred - pred[..., :1, :], true - true[..., :1, :]
             terms["joints"] = _masked_smooth_l1(pred, true, mask)
