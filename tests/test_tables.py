@@ -108,9 +108,22 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     assert "started diff_text" in first and "started eval:diff_text@train" in first
     held = json.loads((runs / "evaluations" / "diff_text@train.json").read_text())
     assert held["protocol"]["split"] == "train" and held["protocol"]["diversity_pairs"] == 8
+    assert res["protocol"]["diffusion_steps"] == 10  # the default, as the bundled model
+    gen = json.loads((runs / "evaluations" / "gen_dc.json").read_text())
+    assert gen["protocol"]["diffusion_steps"] is None  # no diffusion in that row
+    assert "Diffusion rows sampled with 10 DDIM steps." in (out / "conditioning.md").read_text()
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "started" not in again and again.count("done") >= 6
+    # other DDIM steps: the diffusion rows are evaluated again, nothing else, nothing retrained
+    assert main(args + ["--diffusion-steps", "3"]) == 0
+    third = capsys.readouterr().out
+    assert "started eval:diff_text" in third and "started eval:diff_residual@train" in third
+    assert "started eval:gen_dc" not in third and "started eval:ar_dc" not in third
+    assert "started diff_" not in third and "started gen_" not in third
+    res = json.loads((runs / "evaluations" / "diff_text.json").read_text())
+    assert res["protocol"]["diffusion_steps"] == 3
+    assert "Diffusion rows sampled with 3 DDIM steps." in (out / "conditioning.md").read_text()
     # a finished run must match today's configuration: a changed preset or override is refused
     changed = [a.replace("tokenizer:model.dim=16", "tokenizer:model.dim=8") for a in args]
     assert changed != args

@@ -474,6 +474,9 @@ def ablate(args: argparse.Namespace) -> int:
         arg("--mm-repeats", type=int, default=10, help="MultiModality samples each (T2M: 30)"),
         arg("--mm-pairs", type=int, default=10, help="MultiModality pairs per prompt (T2M: 10)"),
         arg("--diversity-pairs", type=int, default=None, help="Diversity pairs (T2M: 300)"),
+        arg("--diffusion-steps", type=int, default=10,
+            help="DDIM steps of every diffusion row (default 10, as the bundled model; the "
+                 "paper samples 50)"),
         arg("--evaluator", default=None, metavar="RUN", help="evaluator run (default: bundled)"),
         arg("--split", default="test", help="split every row is evaluated on (default test)"),
         arg("--held-out", default="test_unseen", metavar="SPLIT",
@@ -497,11 +500,12 @@ def tables(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     if not Path(args.data).is_dir():
         raise CommandError(f"{args.data}: no such dataset folder")
-    for flag in ("replications", "mm_prompts", "mm_repeats", "mm_pairs"):
+    for flag in ("replications", "mm_prompts", "mm_repeats", "mm_pairs", "diffusion_steps"):
         if getattr(args, flag) < 1:
             raise CommandError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: expected >= 1")
     protocol = {"replications": args.replications, "mm_prompts": args.mm_prompts,
-                "mm_repeats": args.mm_repeats, "mm_pairs": args.mm_pairs}  # fmt: skip
+                "mm_repeats": args.mm_repeats, "mm_pairs": args.mm_pairs,
+                "diffusion_steps": args.diffusion_steps}  # fmt: skip
     if args.diversity_pairs is not None:
         protocol["diversity_pairs"] = args.diversity_pairs
     held_out = None
@@ -514,7 +518,7 @@ def tables(args: argparse.Namespace) -> int:
         parts.append("--steps " + " ".join(args.steps))
     parts += [f"--replications {args.replications}", f"--mm-prompts {args.mm_prompts}",
               f"--mm-repeats {args.mm_repeats}", f"--mm-pairs {args.mm_pairs}",
-              *args.overrides]  # fmt: skip
+              f"--diffusion-steps {args.diffusion_steps}", *args.overrides]  # fmt: skip
     try:
         written = run_tables(args.names, data=args.data, runs=args.runs, out_dir=args.out_dir,
                              command=" ".join(parts), workers=args.workers, steps=steps,

@@ -249,11 +249,23 @@ def _eval_json(runs: Path, job: str, split: str | None = None, subset: str | Non
     return runs / "evaluations" / f"{name}.json"
 
 
-def _eval_done(path: Path, replications: int) -> bool:
+def _eval_done(path: Path, protocol: dict) -> bool:
+    """Whether PATH holds an evaluation under `protocol`: at least its replications, and every
+    other setting it names (DDIM steps, MultiModality counts, ...) as recorded."""
     try:
-        return json.loads(path.read_text())["protocol"]["replications"] >= replications
+        recorded = json.loads(path.read_text())["protocol"]
+        return (recorded["replications"] >= protocol.get("replications", 20)
+                and all(recorded.get(k) == v for k, v in protocol.items() if k != "replications"))
     except (OSError, ValueError, KeyError, TypeError):
         return False
+
+
+def _row_protocol(job: str, protocol: dict) -> dict:
+    """The protocol one row is evaluated under: DDIM steps only for models with a diffusion
+    (the others record none)."""
+    if JOBS[job].stage == "diffusion":
+        return protocol
+    return {k: v for k, v in protocol.items() if k != "diffusion_steps"}
 
 
 def _eval_command(job: str, runs: Path, data: Path, split: str, protocol: dict,
@@ -304,7 +316,6 @@ def run_tables(
     steps = steps or dict(DEFAULT_STEPS)
     overrides = overrides or {}
     protocol = protocol or {}
-    replications = int(protocol.get("replications", 20))
     order = plan(tables)
     evals = list(dict.fromkeys(row.model for t in tables for row in TABLES[t].rows))
     tasks: dict[str, _Task] = {}
@@ -323,8 +334,9 @@ def run_tables(
                             job.parents, logs / f"{name}.log", status="done" if done else "waiting")  # fmt: skip
     for name in evals:
         key = f"eval:{name}"
-        done = _eval_done(_eval_json(runs, name), replications) and tasks[name].status == "done"
-        tasks[key] = _Task(key, _eval_command(name, runs, data, split, protocol, evaluator), (name,),
+        row = _row_protocol(name, protocol)
+        done = _eval_done(_eval_json(runs, name), row) and tasks[name].status == "done"
+        tasks[key] = _Task(key, _eval_command(name, runs, data, split, row, evaluator), (name,),
                            logs / f"eval_{name}.log", status="done" if done else "waiting")  # fmt: skip
     # Table VI's subsets (smaller: Diversity over at most 64 pairs)
     sub_protocol = {**protocol, "diversity_pairs": min(protocol.get("diversity_pairs", 300), 64)}
@@ -332,9 +344,10 @@ def run_tables(
         for subset in TABLES[t].subsets:
             for row in TABLES[t].rows:
                 key = f"eval:{row.model}#{subset}"
-                done = (_eval_done(_eval_json(runs, row.model, subset=subset), replications)
+                sub = _row_protocol(row.model, sub_protocol)
+                done = (_eval_done(_eval_json(runs, row.model, subset=subset), sub)
                         and tasks[row.model].status == "done")  # fmt: skip
-                tasks[key] = _Task(key, _eval_command(row.model, runs, data, split, sub_protocol,
+                tasks[key] = _Task(key, _eval_command(row.model, runs, data, split, sub,
                                                       evaluator, subset=subset), (row.model,),
                                    logs / f"eval_{row.model}#{subset}.log",
                                    status="done" if done else "waiting")  # fmt: skip
@@ -348,9 +361,10 @@ def run_tables(
                  "mm_prompts": min(protocol.get("mm_prompts", 32), clips)}  # fmt: skip
         for name in evals:
             key = f"eval:{name}@{held_out}"
-            done = (_eval_done(_eval_json(runs, name, held_out), replications)
+            row = _row_protocol(name, small)
+            done = (_eval_done(_eval_json(runs, name, held_out), row)
                     and tasks[name].status == "done")  # fmt: skip
-            tasks[key] = _Task(key, _eval_command(name, runs, data, held_out, small, evaluator,
+            tasks[key] = _Task(key, _eval_command(name, runs, data, held_out, row, evaluator,
                                                   held_out=True), (name,),
                                logs / f"eval_{name}@{held_out}.log",
                                status="done" if done else "waiting")  # fmt: skip
@@ -466,12 +480,14 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
     import torch
 
     table, runs, dest = TABLES[name], Path(runs), Path(dest)
-    results, real, proto = {}, None, None
+    results, real, proto, ddim = {}, None, None, set()
     for row in table.rows:
         found = _read_evaluation(_eval_json(runs, row.model))
         if found is not None:
             results[row.name] = found[0]
             real, proto = real or found[1], proto or found[2]
+            if found[2].get("diffusion_steps") is not None:
+                ddim.add(found[2]["diffusion_steps"])
     keys = list(METRICS)
     cols = [METRICS[k][0] for k in keys] + [
         {"train_s_per_step": "train s/step", "params": "params (M)"}[e] for e in table.extra]
@@ -481,7 +497,9 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
              "Ground-truth lengths; mean ± 95% CI over the protocol's replications"
              + (f" ({proto['replications']} replications, split `{proto['split']}`, "
                 f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"
-                if proto else "") + ".", "",
+                if proto else "") + "."
+             + (f" Diffusion rows sampled with {' / '.join(map(str, sorted(ddim)))} DDIM steps."
+                if ddim else ""), "",
              "| Method | " + " | ".join(cols) + " | note |",
              "| --- | " + " | ".join("---" for _ in cols) + " | --- |"]  # fmt: skip
 
