@@ -357,6 +357,31 @@ def test_bundle_sets_the_tokenizer_output_smoothing(runs, tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+def test_bundle_sets_the_diffusion_guidance_default(runs, tmp_path):
+    """`--diffusion-guidance G` becomes the bundle's default: generating without the argument
+    equals generating with G, and the record names G; an explicit value still wins."""
+    out = tmp_path / "guided"
+    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
+                 "--diffusion-guidance", "1"]) == 0  # fmt: skip
+    assert json.loads((out / PIPELINE_FILE).read_text())["sampling_guidance"] == 1.0
+    bundled, plain = TextToMotion.from_pretrained(out), TextToMotion.from_pretrained(runs["diffusion"])
+    assert bundled.diffusion.config.noise.sampling_guidance == 1.0
+    assert plain.diffusion.config.noise.sampling_guidance == 2.5  # as trained
+    kw = dict(seed=1, steps=2, diffusion_steps=3)
+    default = bundled(["a person walks"], [40], **kw)
+    assert default.settings["diffusion_guidance"] == 1.0
+    np.testing.assert_array_equal(
+        default.joints[0], plain(["a person walks"], [40], diffusion_guidance=1.0, **kw).joints[0])
+    other = bundled(["a person walks"], [40], diffusion_guidance=2.5, **kw)
+    assert other.settings["diffusion_guidance"] == 2.5
+    np.testing.assert_array_equal(
+        other.joints[0], plain(["a person walks"], [40], **kw).joints[0])
+    assert not np.array_equal(other.joints[0], default.joints[0])
+    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(tmp_path / "bad"),
+                 "--diffusion-guidance", "-1"]) == 2  # fmt: skip
+    assert not (tmp_path / "bad").exists()
+
+
 def test_diffusion_resumes_where_it_stopped(runs, tiny_folder, tmp_path):  # noqa: F811
     out = tmp_path / "diff"
     args = ["train", "diffusion", "--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder),

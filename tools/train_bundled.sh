@@ -46,7 +46,7 @@ stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" \
     --length "$RUNS/len" ${DIFFUSION_ARGS:-}
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"
 "$DCMOTION" bundle --model "$RUNS/diff" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
-    --half --sampling-steps 10 --smoothing 1 --force
+    --half --sampling-steps 10 --diffusion-guidance 1 --smoothing 1 --force
 echo "== evaluate $(date -u +%FT%TZ)"
 "$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test --replications 20 \
     --lengths both --mm-prompts 32 --mm-repeats 10 --json "$RUNS/eval_test.json" \

@@ -624,7 +624,8 @@ PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="flo
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg("--temperature", type=float, default=1.0, help="token sampling temperature"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
-        arg("--diffusion-guidance", type=float, default=2.5, help="residual diffusion guidance"),
+        arg("--diffusion-guidance", type=float, default=None,
+            help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
         arg("--foot-cleanup", action="store_true",
             help="move the root so that planted feet do not slide (the pose is kept; the "
                  "distance travelled can shrink; docs/diffusion.md, 'Sliding feet')"),
@@ -839,7 +840,8 @@ def _generate_sequence(args: argparse.Namespace) -> int:
         arg("--guidance", type=float, default=4.0, help="token generator guidance scale"),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
-        arg("--diffusion-guidance", type=float, default=2.5, help="residual diffusion guidance"),
+        arg("--diffusion-guidance", type=float, default=None,
+            help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
         arg("--model", type=Path, metavar="RUN", help="pipeline folder (default: the bundled one)"),
         arg("-o", "--out", type=Path, default=Path("edited"), metavar="OUTDIR",
             help="output folder (default ./edited)"),
@@ -905,6 +907,9 @@ def edit(args: argparse.Namespace) -> int:
         arg("--half", action="store_true", help="store weights in float16 (half the size)"),
         arg("--sampling-steps", type=int, metavar="S",
             help="the bundled diffusion's default DDIM steps (default: as trained)"),
+        arg("--diffusion-guidance", type=float, metavar="G",
+            help="the bundled diffusion's default guidance on the text (default: as trained, "
+                 "2.5; the shipped model uses 1)"),
         arg("--smoothing", type=float, metavar="SIGMA",
             help="the bundled tokenizer's Gaussian filter on decoded motion, in frames "
                  "(default: as trained; the shipped model uses 1)"),
@@ -927,6 +932,7 @@ def bundle(args: argparse.Namespace) -> int:
     card = card if card and Path(card).is_dir() else None
     out = bundle_pipeline(args.out, stages, half=args.half, dataset_card=card, force=args.force,
                           sampling_steps=args.sampling_steps,
+                          sampling_guidance=args.diffusion_guidance,
                           output_smoothing=args.smoothing)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"bundled {', '.join(stages)} -> {out} ({size / 2**20:.1f} MiB"
@@ -963,7 +969,8 @@ def default_evaluator() -> Path | None:
         arg("--diversity-pairs", type=int, default=300, help="Diversity pairs (T2M: 300)"),
         arg("--guidance", type=float, default=4.0), arg("--steps", type=int, default=10),
         arg("--diffusion-steps", type=int, default=None),
-        arg("--diffusion-guidance", type=float, default=2.5),
+        arg("--diffusion-guidance", type=float, default=None,
+            help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
         arg("--foot-cleanup", action="store_true",
             help="score the motion after the planted-feet root correction (generate's "
                  "--foot-cleanup)"),
@@ -1025,6 +1032,12 @@ def evaluate(args: argparse.Namespace) -> int:
         if model is None:
             raise CommandError("pass --model RUN (no bundled model in this installation)")
         pipe = TextToMotion.from_pretrained(model)
+        if pipe.diffusion is not None:  # the model's defaults, named in the record
+            noise = pipe.diffusion.config.noise
+            if args.diffusion_steps is None:
+                args.diffusion_steps = noise.sampling_steps
+            if args.diffusion_guidance is None:
+                args.diffusion_guidance = noise.sampling_guidance
 
         def generate(captions, lengths, seed):
             out = pipe(captions, lengths, seed=seed, guidance=args.guidance, steps=args.steps,

@@ -237,7 +237,7 @@ class TextToMotion:
     def generate(
         self, texts: str | list[str], lengths: int | list[int] | None = None, *, seed: int = 0,
         guidance: float = 4.0, steps: int = 10, temperature: float = 1.0, topk: int | None = None,
-        diffusion_steps: int | None = None, diffusion_guidance: float = 2.5,
+        diffusion_steps: int | None = None, diffusion_guidance: float | None = None,
         length_mode: Literal["sample", "argmax"] = "sample", foot_cleanup: bool = False,
     ) -> MotionBatch:  # fmt: skip
         """Generate one motion per text.
@@ -251,7 +251,8 @@ class TextToMotion:
             guidance, steps, temperature, topk: the token generator's classifier-free guidance,
                 masked steps S, sampling temperature and top-k.
             diffusion_steps: DDIM steps (None: the model's default, 50 in the paper).
-            diffusion_guidance: classifier-free guidance of the denoiser on the text.
+            diffusion_guidance: classifier-free guidance of the denoiser on the text (None:
+                the model's default, `noise.sampling_guidance`; 1 bundled, 2.5 trained).
             foot_cleanup: move the root so that feet the motion marks as planted do not slide
                 (`dcmotion.motion.contact.remove_foot_sliding`; the pose is unchanged, the
                 distance travelled can shrink: docs/diffusion.md, "Sliding feet").
@@ -328,6 +329,8 @@ class TextToMotion:
                 else:
                     shape = (batch, c.num_tokens, c.in_dim)
                 structure = prototype if c.uses_structure else None
+                if diffusion_guidance is None:
+                    diffusion_guidance = c.noise.sampling_guidance
 
                 def eps_fn(x_t, t):
                     return d.guided_eps(x_t, t, cond, structure, units, frame_mask,
@@ -363,7 +366,10 @@ class TextToMotion:
         settings = dict(seed=int(seed), guidance=guidance, steps=steps, temperature=temperature,
                         topk=topk, diffusion_steps=diffusion_steps or (
                             self.diffusion.config.noise.sampling_steps if self.diffusion else None),
-                        diffusion_guidance=diffusion_guidance if self.diffusion else None,
+                        diffusion_guidance=(
+                            None if self.diffusion is None else diffusion_guidance
+                            if diffusion_guidance is not None else
+                            self.diffusion.config.noise.sampling_guidance),
                         length_mode=length_mode if lengths is None else "given",
                         foot_cleanup=bool(foot_cleanup))  # fmt: skip
         return MotionBatch(
@@ -441,7 +447,7 @@ def resolve_stages(path: str | Path) -> dict[str, Path]:
 # -- assembling a pipeline folder -------------------------------------------------------------------
 def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: bool = False,
                     dataset_card: str | Path | None = None, force: bool = False,
-                    sampling_steps: int | None = None,
+                    sampling_steps: int | None = None, sampling_guidance: float | None = None,
                     output_smoothing: float | None = None) -> Path:  # fmt: skip
     """Write a self-contained pipeline folder: one checkpoint folder per stage, `pipeline.json`.
 
@@ -454,6 +460,8 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
         dataset_card: a dataset folder whose README.md and dataset.json are copied to
             `dataset/` (what the model was trained on).
         sampling_steps: the bundled diffusion's default DDIM steps (None: as trained).
+        sampling_guidance: the bundled diffusion's default guidance on the text (None: as
+            trained).
         output_smoothing: the bundled tokenizer's Gaussian filter on decoded motion, sigma in
             frames (`TokenizerModelConfig.output_smoothing`; None: as trained).
     The folder is written beside `out` and renamed into place, so a failed bundle leaves
@@ -499,6 +507,12 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
                 check_steps(sampling_steps, config["model"]["noise"]["num_train_timesteps"])
                 config = json.loads(json.dumps(config))
                 config["model"]["noise"]["sampling_steps"] = sampling_steps
+            if sampling_guidance is not None and name == "diffusion":
+                from dcmotion.diffusion.schedule import check_guidance
+
+                check_guidance(sampling_guidance)
+                config = json.loads(json.dumps(config))
+                config["model"]["noise"]["sampling_guidance"] = float(sampling_guidance)
             if output_smoothing is not None and name == "tokenizer":
                 config = json.loads(json.dumps(config))
                 config["model"]["output_smoothing"] = float(output_smoothing)
@@ -518,7 +532,8 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
                 if src.is_file():
                     shutil.copy2(src, tmp / "dataset" / fname)
         spec = {"format": PIPELINE_FORMAT, "half": half, "sampling_steps": sampling_steps,
-                "output_smoothing": output_smoothing, "stages": entries}
+                "sampling_guidance": sampling_guidance, "output_smoothing": output_smoothing,
+                "stages": entries}
         (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
         if out.exists():
             shutil.rmtree(out)

@@ -36,6 +36,9 @@ class NoiseScheduleConfig:
     beta_end: float = 0.012  # paper / MLD
     beta_schedule: BetaSchedule = "linear"  # the paper's words; MLD runs "scaled_linear"
     sampling_steps: int = 50  # T_infer (paper); generate's default
+    # classifier-free guidance scale on the text, generate's default (the paper gives none;
+    # 1 is the conditional model alone, one network pass per step)
+    sampling_guidance: float = 2.5
     eta: float = 0.0  # DDIM eta (MLD: 0, deterministic given the start noise)
 
     def validate(self) -> None:
@@ -51,6 +54,12 @@ class NoiseScheduleConfig:
         check_steps(self.sampling_steps, self.num_train_timesteps)
         if not 0.0 <= self.eta <= 1.0:
             raise ValueError(f"eta must be in [0, 1], got {self.eta}")
+        check_guidance(self.sampling_guidance)
+
+
+def check_guidance(scale: float) -> None:
+    if isinstance(scale, bool) or not isinstance(scale, int | float) or not scale >= 0.0:
+        raise ValueError(f"diffusion guidance must be a number >= 0, got {scale!r}")
 
 
 def check_steps(steps: int, num_train_timesteps: int) -> None:

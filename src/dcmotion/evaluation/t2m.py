@@ -88,7 +88,7 @@ class ProtocolConfig:
     guidance: float = 4.0
     steps: int = 10
     diffusion_steps: int | None = None
-    diffusion_guidance: float = 2.5
+    diffusion_guidance: float | None = None  # None: the model's default
     subset: str | None = None  # "long" | "complex": score only those entries (Table VI)
     foot_cleanup: bool = False  # the planted-feet root correction (dcmotion.motion.contact)
     precision: str = "float32"  # the networks' arithmetic (TextToMotion.__call__)
