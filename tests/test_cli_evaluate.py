@@ -55,6 +55,44 @@ def test_model_evaluation_with_both_length_modes(evaluator_run, toy_folder, tmp_
     assert "multimodality" in rows["DC (GT lengths)"]
 
 
+def test_workers_share_the_replications_and_give_one_process_s_result(
+        evaluator_run, toy_folder, tmp_path):  # noqa: F811
+    """--workers 2: replications 0, 2 in one process and 1 in another, each seeded by its index,
+    so every per-replication figure and the summary equal the single process's (one thread
+    each); a worker's error reaches the caller."""
+    model = default_model()
+    if model is None:
+        pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
+    common = ["evaluate", "--model", str(model), "--evaluator", str(evaluator_run), "--data",
+              str(toy_folder), "--split", "train", "--replications", "3", "--diversity-pairs",
+              "20", "--mm-prompts", "2", "--mm-repeats", "2", "--mm-pairs", "2",
+              "--diffusion-steps", "2", "--threads", "1"]  # fmt: skip
+    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    assert main([*common, "--json", str(one)]) == 0
+    assert main([*common, "--workers", "2", "--json", str(two)]) == 0
+    a, b = json.loads(one.read_text()), json.loads(two.read_text())
+    assert b["workers"] == 2 and a["workers"] == 1
+    assert a["runs"] == b["runs"] and a["rows"] == b["rows"] and a["protocol"] == b["protocol"]
+    assert len(b["runs"]["gt"]["Model"]) == 3
+    bad = [*common, "--workers", "2", "--split", "nope", "--json", str(tmp_path / "bad.json")]
+    assert main(bad) == 2
+    assert not (tmp_path / "bad.json").exists()
+
+
+def test_merging_refuses_parts_that_do_not_fit():
+    from dcmotion.evaluation.t2m import merge_results
+
+    part = {"protocol": {"replications": 3}, "replication_indices": [0, 1],
+            "replications": {"Real": [{}, {}]}, "physical_replications": {"Real": [{}, {}]},
+            "seconds": 1.0}  # fmt: skip
+    with pytest.raises(ValueError, match=r"cover replications \[0, 1\], expected each of 0..2"):
+        merge_results([part])
+    with pytest.raises(ValueError, match="different protocols"):
+        merge_results([part, {**part, "protocol": {"replications": 4}}])
+    with pytest.raises(ValueError, match="no evaluation parts"):
+        merge_results([])
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [

@@ -111,7 +111,8 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     assert res["protocol"]["diffusion_steps"] == 10  # the default, as the bundled model
     gen = json.loads((runs / "evaluations" / "gen_dc.json").read_text())
     assert gen["protocol"]["diffusion_steps"] is None  # no diffusion in that row
-    assert "Diffusion rows sampled with 10 DDIM steps." in (out / "conditioning.md").read_text()
+    assert ("Diffusion rows sampled with 10 DDIM steps, text guidance 2.5."
+            in (out / "conditioning.md").read_text())
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "started" not in again and again.count("done") >= 6
@@ -123,7 +124,8 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     assert "started diff_" not in third and "started gen_" not in third
     res = json.loads((runs / "evaluations" / "diff_text.json").read_text())
     assert res["protocol"]["diffusion_steps"] == 3
-    assert "Diffusion rows sampled with 3 DDIM steps." in (out / "conditioning.md").read_text()
+    assert ("Diffusion rows sampled with 3 DDIM steps, text guidance 2.5."
+            in (out / "conditioning.md").read_text())
     # a finished run must match today's configuration: a changed preset or override is refused
     changed = [a.replace("tokenizer:model.dim=16", "tokenizer:model.dim=8") for a in args]
     assert changed != args

@@ -983,7 +983,11 @@ def default_evaluator() -> Path | None:
         arg("--seed", type=int, default=0),
         arg("--json", type=Path, metavar="OUT.json", help="write the full result here"),
         arg("--table", type=Path, metavar="OUT.md", help="write the Markdown table here"),
-        arg("--threads", type=int, metavar="N", help="CPU threads for torch"),
+        arg("--threads", type=int, metavar="N",
+            help="CPU threads for torch (per worker; with --workers, default 1)"),
+        arg("--workers", type=int, default=1, metavar="W",
+            help="processes the replications are shared among (each loads the model; the "
+                 "result is the same as one process's)"),
         arg("--force", action="store_true", help="overwrite --json / --table"),
     ],
 )  # fmt: skip
@@ -991,8 +995,9 @@ def evaluate(args: argparse.Namespace) -> int:
     """Mean +- 95% confidence interval over the replications, a Real row, in the layout of the
     paper's Table I; the protocol's numbers are recorded in the JSON."""
     import json
+    import time
 
-    from dcmotion.evaluation.t2m import ProtocolConfig, evaluate_model, format_table
+    from dcmotion.evaluation.t2m import format_table, merge_results
     from dcmotion.io.files import atomic_write_text
 
     for path, suffix in ((args.json, (".json",)), (args.table, (".md",))):
@@ -1000,7 +1005,60 @@ def evaluate(args: argparse.Namespace) -> int:
             _check_output(path, args.force, suffix)
     if not args.data.is_dir():
         raise CommandError(f"{args.data}: no such dataset folder")
-    _set_threads(args.threads)
+    if args.workers < 1:
+        raise CommandError(f"--workers must be at least 1, got {args.workers}")
+    if args.replications < 1:
+        raise CommandError(f"--replications must be at least 1, got {args.replications}")
+    start = time.perf_counter()
+    workers = min(args.workers, args.replications)
+    if workers == 1:
+        parts = [_evaluate_part(vars(args), None)]
+    else:  # replications w, w + W, w + 2W, ... in worker w: each replication has its own seed
+        import multiprocessing
+
+        plain = {k: v for k, v in vars(args).items() if k != "handler"}
+        jobs = [(plain, list(range(w, args.replications, workers))) for w in range(workers)]
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            parts = pool.starmap(_evaluate_part, jobs)
+    seconds = time.perf_counter() - start
+    model, evaluator_name = parts[0]["model"], parts[0]["evaluator"]
+    results = {mode: merge_results([p["results"][mode] for p in parts],
+                                   seconds=None if workers == 1 else seconds)
+               for mode in parts[0]["results"]}  # fmt: skip
+    rows = {}
+    for mode, result in results.items():
+        rows.setdefault("Real", result["summary"]["Real"])
+        if "Model" in result["summary"]:
+            label = "GT lengths" if mode == "gt" else "predicted lengths"
+            rows[f"{args.name} ({label})"] = result["summary"]["Model"]
+    protocol = next(iter(results.values()))["protocol"]
+    subset = f" ({args.subset} subset)" if args.subset else ""
+    title = (f"{args.split} split{subset} of {args.data.name}, {args.replications} replications, "
+             f"{evaluator_name}")  # fmt: skip
+    table = format_table(rows, title) + "\n" + format_table(rows, "Physical plausibility",
+                                                              physical=True)  # fmt: skip
+    print(table)
+    if workers > 1:
+        print(f"{args.replications} replications in {workers} processes: {seconds:.0f} s")
+    if args.json is not None:
+        data = {"model": model, "evaluator": evaluator_name, "protocol": protocol, "rows": rows,
+                "runs": {m: r["replications"] for m, r in results.items()},
+                "seconds": sum(r["seconds"] for r in results.values()) if workers == 1
+                else seconds, "workers": workers}  # fmt: skip
+        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
+    if args.table is not None:
+        atomic_write_text(args.table, table)
+    return 0
+
+
+def _evaluate_part(options: dict, only: list[int] | None) -> dict:
+    """Load the evaluator and the model and run the protocol's replications `only` (None: all)
+    for every length mode: {"model", "evaluator", "results": {mode: evaluate_model result}}.
+    A module-level function of plain arguments, so that `--workers` processes can run it."""
+    from dcmotion.evaluation.t2m import ProtocolConfig, evaluate_model
+
+    args = argparse.Namespace(**options)
+    _set_threads(1 if args.threads is None and only is not None else args.threads)
     if args.official_evaluator is not None:
         from dcmotion.evaluation.models import load_official_evaluator
         from dcmotion.evaluation.words import GloveVectorizer
@@ -1025,6 +1083,7 @@ def evaluate(args: argparse.Namespace) -> int:
 
     generate = None
     model = None
+    diffusion_steps, diffusion_guidance = args.diffusion_steps, args.diffusion_guidance
     if not args.real_only:
         from dcmotion.pipeline import TextToMotion
 
@@ -1034,52 +1093,32 @@ def evaluate(args: argparse.Namespace) -> int:
         pipe = TextToMotion.from_pretrained(model)
         if pipe.diffusion is not None:  # the model's defaults, named in the record
             noise = pipe.diffusion.config.noise
-            if args.diffusion_steps is None:
-                args.diffusion_steps = noise.sampling_steps
-            if args.diffusion_guidance is None:
-                args.diffusion_guidance = noise.sampling_guidance
+            diffusion_steps = noise.sampling_steps if diffusion_steps is None else diffusion_steps
+            if diffusion_guidance is None:
+                diffusion_guidance = noise.sampling_guidance
 
         def generate(captions, lengths, seed):
             out = pipe(captions, lengths, seed=seed, guidance=args.guidance, steps=args.steps,
-                       diffusion_steps=args.diffusion_steps,
-                       diffusion_guidance=args.diffusion_guidance,
+                       diffusion_steps=diffusion_steps, diffusion_guidance=diffusion_guidance,
                        foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
             return out.features, out.joints
 
     modes = ["gt", "predicted"] if args.lengths == "both" else [args.lengths]
-    rows, results = {}, {}
+    results = {}
     for mode in modes:
         config = ProtocolConfig(
             replications=args.replications, diversity_pairs=args.diversity_pairs,
             mm_prompts=args.mm_prompts, mm_repeats=args.mm_repeats, mm_pairs=args.mm_pairs,
             lengths=mode,
             seed=args.seed, guidance=args.guidance, steps=args.steps,
-            diffusion_steps=args.diffusion_steps, diffusion_guidance=args.diffusion_guidance,
+            diffusion_steps=diffusion_steps, diffusion_guidance=diffusion_guidance,
             subset=args.subset, foot_cleanup=args.foot_cleanup, precision=args.precision,
         )  # fmt: skip
-        result = evaluate_model(generate, evaluator, vectorizer, args.data, args.split, config,
-                                progress=lambda msg: print(msg, flush=True))  # fmt: skip
-        results[mode] = result
-        rows.setdefault("Real", result["summary"]["Real"])
-        if "Model" in result["summary"]:
-            label = "GT lengths" if mode == "gt" else "predicted lengths"
-            rows[f"{args.name} ({label})"] = result["summary"]["Model"]
-    protocol = results[modes[0]]["protocol"]
-    subset = f" ({args.subset} subset)" if args.subset else ""
-    title = (f"{args.split} split{subset} of {args.data.name}, {args.replications} replications, "
-             f"{evaluator_name}")  # fmt: skip
-    table = format_table(rows, title) + "\n" + format_table(rows, "Physical plausibility",
-                                                              physical=True)  # fmt: skip
-    print(table)
-    if args.json is not None:
-        data = {"model": None if model is None else str(model), "evaluator": evaluator_name,
-                "protocol": protocol, "rows": rows,
-                "runs": {m: r["replications"] for m, r in results.items()},
-                "seconds": sum(r["seconds"] for r in results.values())}  # fmt: skip
-        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
-    if args.table is not None:
-        atomic_write_text(args.table, table)
-    return 0
+        results[mode] = evaluate_model(generate, evaluator, vectorizer, args.data, args.split,
+                                       config, progress=lambda msg: print(msg, flush=True),
+                                       only=only)  # fmt: skip
+    return {"model": None if model is None else str(model), "evaluator": evaluator_name,
+            "results": results}
 
 
 if __name__ == "__main__":

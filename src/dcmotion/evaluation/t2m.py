@@ -22,7 +22,7 @@ reported beside it; it needs no evaluator.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -32,7 +32,7 @@ import torch
 from dcmotion.evaluation.metrics import diversity, fid_from_embeddings, multimodality, text_motion_matching
 from dcmotion.evaluation.protocol import format_mean_ci, mean_confidence_interval
 
-__all__ = ["ProtocolConfig", "evaluate_model", "format_table", "METRICS"]
+__all__ = ["ProtocolConfig", "evaluate_model", "merge_results", "format_table", "METRICS"]
 
 #: metric key -> (column title, better)
 METRICS = {
@@ -156,6 +156,7 @@ def _pass(dataset, order, batch_size, fn):
 def evaluate_model(
     generate: Callable | None, evaluator, vectorizer, data_dir, split: str, config: ProtocolConfig,
     *, progress: Callable[[str], None] | None = None, device: str = "cpu",
+    only: Sequence[int] | None = None,
 ) -> dict:  # fmt: skip
     """Run the protocol (module docstring) and return a JSON-able result.
 
@@ -164,6 +165,9 @@ def evaluate_model(
             joints list of (T_i, J, 3)); None scores the real data alone.
         evaluator: an `Evaluator` with its `normalizer`; vectorizer: its word vectors.
         data_dir, split: the dataset folder and split (raw features are read).
+        only: run just these replication indices (of range(config.replications)). Every
+            replication draws from its own seed, so parts run in separate processes and joined
+            by `merge_results` give the result of one run (`dcmotion evaluate --workers`).
     """
     from dcmotion.data import HumanML3DFolder, Text2MotionDataset
     from dcmotion.motion.skeleton import get_skeleton
@@ -180,13 +184,17 @@ def evaluate_model(
         per_rep["Model"] = []
     physical: dict[str, list] = {"Real": [], "Model": []}
     t_start = time.perf_counter()
-    for rep in range(config.replications):
+    reps = list(range(config.replications)) if only is None else sorted(set(only))
+    if not reps or not all(0 <= r < config.replications for r in reps):
+        raise ValueError(f"replications to run must be among 0..{config.replications - 1}, "
+                         f"got {list(only or [])}")  # fmt: skip
+    for rep in reps:
         seed = config.seed * 1000 + rep
         ds = Text2MotionDataset(folder, split, None, seed=seed)
         if config.subset is not None:
             ds.entries = subset_entries(ds.entries, config.subset, fps)
         ds.set_epoch(0)
-        if rep == 0:
+        if rep == reps[0]:
             config.validate(len(ds))
             if ds[0].motion.shape[-1] != feature_dim:
                 raise ValueError(f"the evaluator takes {feature_dim}-d features, {data_dir} has "
@@ -252,6 +260,19 @@ def evaluate_model(
             f"{name} FID {v[-1]['fid']:.3f} R@3 {v[-1]['r_precision_top3']:.3f}"
             for name, v in per_rep.items()) + f" ({time.perf_counter() - t_start:.0f} s)")  # fmt: skip
 
+    if generate is None:
+        physical.pop("Model")
+    return {
+        "protocol": {**asdict(config), "split": split, "data": str(data_dir),
+                     "name": "T2M final_evaluations (dcmotion.evaluation.t2m)"},
+        "summary": _summarize(per_rep, physical), "replications": per_rep,
+        "physical_replications": physical, "replication_indices": reps,
+        "seconds": time.perf_counter() - t_start,
+    }  # fmt: skip
+
+
+def _summarize(per_rep: dict[str, list[dict]], physical: dict[str, list[dict]]) -> dict:
+    """{row: {metric: {"mean", "ci95"}}} over the replications (METRICS, then PHYSICAL)."""
     summary = {}
     for name, reps in per_rep.items():
         summary[name] = {}
@@ -264,12 +285,31 @@ def evaluate_model(
             values = np.asarray([p[key] for p in physical[name]])
             mean, ci = mean_confidence_interval(values)
             summary[name][key] = {"mean": float(mean), "ci95": float(ci)}
-    return {
-        "protocol": {**asdict(config), "split": split, "data": str(data_dir),
-                     "name": "T2M final_evaluations (dcmotion.evaluation.t2m)"},
-        "summary": summary, "replications": per_rep,
-        "seconds": time.perf_counter() - t_start,
-    }  # fmt: skip
+    return summary
+
+
+def merge_results(parts: list[dict], seconds: float | None = None) -> dict:
+    """Join `evaluate_model` results over disjoint replications of one protocol (in replication
+    order) into the result one run over all of them gives. `seconds`: the wall clock of the
+    whole (default: the slowest part's). Raises ValueError when the parts do not fit together."""
+    if not parts:
+        raise ValueError("no evaluation parts to merge")
+    protocol = parts[0]["protocol"]
+    if any(p["protocol"] != protocol for p in parts):
+        raise ValueError("evaluation parts ran under different protocols")
+    entries = sorted(((r, p, i) for p in parts for i, r in enumerate(p["replication_indices"])),
+                     key=lambda e: e[0])  # fmt: skip
+    indices = [r for r, _, _ in entries]
+    if indices != list(range(protocol["replications"])):
+        raise ValueError(f"evaluation parts cover replications {indices}, expected each of "
+                         f"0..{protocol['replications'] - 1} once")  # fmt: skip
+    rows = list(parts[0]["replications"])
+    per_rep = {n: [p["replications"][n][i] for _, p, i in entries] for n in rows}
+    physical = {n: [p["physical_replications"][n][i] for _, p, i in entries] for n in rows}
+    return {"protocol": protocol, "summary": _summarize(per_rep, physical),
+            "replications": per_rep, "physical_replications": physical,
+            "replication_indices": indices,
+            "seconds": max(p["seconds"] for p in parts) if seconds is None else seconds}
 
 
 def format_table(results: dict[str, dict], title: str | None = None, physical: bool = False) -> str:

@@ -487,7 +487,7 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
             results[row.name] = found[0]
             real, proto = real or found[1], proto or found[2]
             if found[2].get("diffusion_steps") is not None:
-                ddim.add(found[2]["diffusion_steps"])
+                ddim.add((found[2]["diffusion_steps"], found[2].get("diffusion_guidance")))
     keys = list(METRICS)
     cols = [METRICS[k][0] for k in keys] + [
         {"train_s_per_step": "train s/step", "params": "params (M)"}[e] for e in table.extra]
@@ -498,8 +498,9 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
              + (f" ({proto['replications']} replications, split `{proto['split']}`, "
                 f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"
                 if proto else "") + "."
-             + (f" Diffusion rows sampled with {' / '.join(map(str, sorted(ddim)))} DDIM steps."
-                if ddim else ""), "",
+             + (" Diffusion rows sampled with " + " / ".join(
+                 f"{n} DDIM steps" + ("" if g is None else f", text guidance {g:g}")
+                 for n, g in sorted(ddim, key=str)) + "." if ddim else ""), "",
              "| Method | " + " | ".join(cols) + " | note |",
              "| --- | " + " | ".join("---" for _ in cols) + " | --- |"]  # fmt: skip
 
