@@ -322,8 +322,8 @@ def test_foot_contact_loss_known_answer():
     x, lengths = _batch((30, 24))
     out = model.eval()(x * 0.1, lengths)
     assert "foot" in out.terms
-    assert float(out.loss) == pytest.approx(float(out.terms["features"] + out.terms["joints"]
-                                                  + 2.0 * out.terms["foot"]), rel=1e-5)  # fmt: skip
+    assert out.loss.item() == pytest.approx((out.terms["features"] + out.terms["joints"]
+                                             + 2.0 * out.terms["foot"]).item(), rel=1e-5)  # fmt: skip
     assert "foot" not in _model("ae")(x * 0.1, lengths).terms
 
 
