@@ -99,6 +99,8 @@ def test_merging_refuses_parts_that_do_not_fit():
         (["--split", "nope"], "no split 'nope'"),
         (["--split", "train", "--diversity-pairs", "300"], "diversity pairs"),
         (["--official-evaluator", "x"], "needs --glove"),
+        (["--workers", "0"], "--workers must be at least 1, got 0"),
+        (["--replications", "0"], "--replications must be at least 1, got 0"),
     ],
 )
 def test_evaluate_bad_input(evaluator_run, toy_folder, capsys, extra, message):  # noqa: F811
