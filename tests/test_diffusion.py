@@ -179,3 +179,28 @@ def test_bad_inputs_are_named():
         model(x[:, :3], t, cond, structure, units)
     with pytest.raises(ValueError, match="target"):
         _config(target="noise").validate()
+
+
+# --- does the denoiser use its text? ----------------------------------------------------------------
+def test_text_sensitivity_is_zero_for_a_denoiser_blind_to_text_and_positive_otherwise():
+    from dcmotion.diffusion.diagnostics import text_sensitivity
+
+    torch.manual_seed(0)
+    cond = torch.randn(4, 6)
+    for target in ("residual", "motion"):
+        model = ResidualDenoiser(_config(target=target)).eval()
+        rows = text_sensitivity(model, cond, [900, 100], frames=24)
+        assert [t for t, _, _ in rows] == [900, 100]
+        assert all(null > 0 and other > 0 for _, null, other in rows)  # random weights use it
+        with torch.no_grad():  # the text token's projection zeroed: the text cannot reach eps
+            model.text_proj[1].weight.zero_()
+            model.text_proj[1].bias.zero_()
+        assert all(null == 0 and other == 0 for _, null, other in
+                   text_sensitivity(model, cond, [900, 100], frames=24))  # fmt: skip
+    # one sentence repeated: "another sentence" is the same one
+    same = ResidualDenoiser(_config()).eval()
+    assert all(other == 0 for _, _, other in text_sensitivity(same, cond[:1].repeat(3, 1), [500]))
+    with pytest.raises(ValueError, match="not conditioned on text"):
+        text_sensitivity(ResidualDenoiser(_config(condition="structure")), cond, [500])
+    with pytest.raises(ValueError, match="B >= 2"):
+        text_sensitivity(same, cond[:1], [500])

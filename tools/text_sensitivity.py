@@ -10,9 +10,10 @@ timestep t it prints
     null  = |eps(x_t, t, c) - eps(x_t, t, 0)| / |eps(x_t, t, c)|     (the text against none)
     other = |eps(x_t, t, c) - eps(x_t, t, c')| / |eps(x_t, t, c)|    (c' = another sentence)
 
-(Frobenius norms over the batch). A model that ignores its text gives about 0 for both; the
-bundled residual denoiser gives about 0.04 and 0.02 (docs/results.md, "the tables"). Only the
-denoiser runs: no tokens are generated, nothing is decoded.
+(Frobenius norms over the batch; `dcmotion.diffusion.diagnostics.text_sensitivity`). A model
+that ignores its text gives about 0 for both; the bundled residual denoiser gives about 0.04 and
+0.02 (docs/results.md, "the tables"). Only the denoiser runs: no tokens are generated, nothing
+is decoded.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ SENTENCES = ["a person walks forward.", "a person dances happily.",
              "a person kicks with the right leg.", "a person raises both hands."]  # fmt: skip
 
 
-def sensitivity(run: str | Path, timesteps: list[int], seed: int = 0) -> list[tuple[int, float, float]]:
-    """[(t, null, other)] for the diffusion checkpoint of `run` (module docstring)."""
+def sensitivity(run: str | Path, timesteps: list[int]) -> list[tuple[int, float, float]] | None:
+    """[(t, null, other)] for the diffusion checkpoint of `run`; None without a text condition."""
+    from dcmotion.diffusion.diagnostics import text_sensitivity
     from dcmotion.diffusion.stage import load_diffusion
     from dcmotion.pipeline import resolve_stages
     from dcmotion.text import load_text_encoder
@@ -39,29 +41,9 @@ def sensitivity(run: str | Path, timesteps: list[int], seed: int = 0) -> list[tu
     text_cfg = load_checkpoint(stages["diffusion"], weights=False).config.get("text", {})
     encoder = load_text_encoder(text_cfg.get("encoder", "minilm"), text_cfg.get("path"))
     den = load_diffusion(stages["diffusion"], text_encoder=encoder).float()
-    c = den.config
-    if not c.uses_text:
-        return []
-    cond = encoder.encode(SENTENCES).pooled.float()
-    batch = len(SENTENCES)
-    g = torch.Generator().manual_seed(seed)
-    frames = 120  # a 6-second motion at 20 fps
-    length = c.num_tokens if c.target != "motion" else frames
-    x = torch.randn(batch, length, c.in_dim, generator=g)
-    structure = (torch.randn(batch, c.num_tokens, c.latent_dim, generator=g)
-                 if c.uses_structure else None)  # fmt: skip
-    units = torch.full((batch,), frames // c.unit_length)
-    mask = torch.ones(batch, length, dtype=torch.bool) if c.target == "motion" else None
-    out = []
-    with torch.no_grad():
-        for t in timesteps:
-            tt = torch.full((batch,), t)
-            eps = den(x, tt, cond, structure, units, mask)
-            null = den(x, tt, torch.zeros_like(cond), structure, units, mask)
-            other = den(x, tt, cond.roll(1, 0), structure, units, mask)
-            norm = eps.norm()
-            out.append((t, float((eps - null).norm() / norm), float((eps - other).norm() / norm)))
-    return out
+    if not den.config.uses_text:
+        return None
+    return text_sensitivity(den, encoder.encode(SENTENCES).pooled, timesteps)
 
 
 def main() -> None:
@@ -74,9 +56,9 @@ def main() -> None:
     print("| --- | --- | --- | --- |")
     for run in args.runs:
         rows = sensitivity(run, args.timesteps)
-        if not rows:
+        if rows is None:
             print(f"| {run} | - | no text condition | |")
-        for t, null, other in rows:
+        for t, null, other in rows or []:
             print(f"| {run} | {t} | {null:.4f} | {other:.4f} |")
 
 
