@@ -299,6 +299,8 @@ class TextToMotion:
                                         f"model's range [{lo}, {hi}] frames")  # fmt: skip
         frames_dev = frames.to(dev)
 
+        if self.diffusion is not None and diffusion_guidance is None:  # the model's default
+            diffusion_guidance = self.diffusion.config.noise.sampling_guidance
         tokens = prototype = None
         # a diffusion of z or x without structure needs no tokens (full-latent / raw-motion)
         needs_tokens = self.diffusion is None or self.diffusion.config.uses_structure or (
@@ -329,8 +331,6 @@ class TextToMotion:
                 else:
                     shape = (batch, c.num_tokens, c.in_dim)
                 structure = prototype if c.uses_structure else None
-                if diffusion_guidance is None:
-                    diffusion_guidance = c.noise.sampling_guidance
 
                 def eps_fn(x_t, t):
                     return d.guided_eps(x_t, t, cond, structure, units, frame_mask,
@@ -366,10 +366,7 @@ class TextToMotion:
         settings = dict(seed=int(seed), guidance=guidance, steps=steps, temperature=temperature,
                         topk=topk, diffusion_steps=diffusion_steps or (
                             self.diffusion.config.noise.sampling_steps if self.diffusion else None),
-                        diffusion_guidance=(
-                            None if self.diffusion is None else diffusion_guidance
-                            if diffusion_guidance is not None else
-                            self.diffusion.config.noise.sampling_guidance),
+                        diffusion_guidance=diffusion_guidance if self.diffusion else None,
                         length_mode=length_mode if lengths is None else "given",
                         foot_cleanup=bool(foot_cleanup))  # fmt: skip
         return MotionBatch(
