@@ -1,5 +1,7 @@
 """The tokenizer ablation command: rows as overrides, same budget, a table, reuse of finished rows."""
 
+import numpy as np
+
 from dcmotion.cli import main
 from dcmotion.tokenizer.ablation import ablation_rows
 from tests.test_tokenizer import tiny_folder  # noqa: F401  (module-scoped fixture)
@@ -86,3 +88,44 @@ def test_reconstruction_fid_is_zero_for_a_perfect_tokenizer_and_grows_with_error
 
     fids = [reconstruction_fid(Echo(s), batches, evaluator) for s in (0.0, 0.3, 1.0)]
     assert abs(fids[0]) < 1e-3 and fids[0] < fids[1] < fids[2], fids
+
+
+def test_evaluate_reconstruction_scores_one_tokenizer_run(tiny_folder, tmp_path, capsys):  # noqa: F811
+    """`dcmotion evaluate --reconstruction`: the same numbers as the ablation's row (fixed
+    crops), a JSON naming its protocol; a missing split or a run of another stage exits 2 with
+    nothing written. A latent diffusion trains on the codebook-free tokenizer (Table III's
+    w/o Discrete generation row)."""
+    import json
+
+    from tests.test_pipeline import DIFFUSION
+
+    runs = tmp_path / "runs"
+    assert main(["ablate", "tokenizer", "--data", str(tiny_folder), "--runs", str(runs),
+                 "--table", str(tmp_path / "t.md"), "--steps", "2", "--split", "val",
+                 "--only", "w/o Discrete", *TINY]) == 0  # fmt: skip
+    ablated = json.loads((runs / "w_o_discrete" / "eval_val.json").read_text())
+    out = tmp_path / "recon.json"
+    args = ["evaluate", "--reconstruction", "--model", str(runs / "w_o_discrete"),
+            "--data", str(tiny_folder), "--split", "val", "--json", str(out)]  # fmt: skip
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "| MPJPE mm | recon FID |" in capsys.readouterr().out
+    record = json.loads(out.read_text())
+    assert record["protocol"] == {"kind": "reconstruction", "split": "val"}
+    assert record["reconstruction"]["val/mpjpe_mm"] == ablated["val/mpjpe_mm"]
+    assert record["reconstruction"]["recon_fid"] == ablated["recon_fid"]
+    assert "val/codebook_usage" not in record["reconstruction"]  # no codebook
+    bad = tmp_path / "bad.json"
+    assert main([*args[:-1], str(bad), "--split", "test_unseen"]) == 2
+    assert "no split 'test_unseen'" in capsys.readouterr().err and not bad.exists()
+    cache = f"text.cache_dir={tmp_path / 'cache'}"
+    assert main(["train", "diffusion", "--out", str(runs / "diff"), "--tokenizer",
+                 str(runs / "w_o_discrete"), "--data", str(tiny_folder), "model.target=latent",
+                 "model.condition=text", *DIFFUSION, cache]) == 0  # fmt: skip
+    assert main([*args[:-1], str(bad), "--model", str(runs / "diff")]) == 2
+    assert "diffusion" in capsys.readouterr().err and not bad.exists()
+    from dcmotion.pipeline import TextToMotion
+
+    motion = TextToMotion.from_pretrained(runs / "diff")(["a person walks"], [40], seed=0,
+                                                         diffusion_steps=2)  # fmt: skip
+    assert motion.features[0].shape == (40, 263) and np.isfinite(motion.features[0]).all()

@@ -19,7 +19,7 @@ def test_plan_puts_parents_first_and_shares_jobs():
     for i, name in enumerate(order):
         assert all(order.index(p) < i for p in JOBS[name].parents)
     # DC-Motion's residual diffusion is a row of three tables but one job
-    assert sum(r.model == "diff_residual" for t in TABLES.values() for r in t.rows) == 3
+    assert sum(r.model == "diff_residual" for t in TABLES.values() for r in t.rows) == 4
     assert plan(["conditioning"]) == ["tok_dc", "gen_dc", "diff_text", "diff_structure",
                                       "diff_residual"]  # fmt: skip
     # the rows of a table differ only in what the table is about
@@ -58,6 +58,36 @@ def test_generator_table_scores_the_subsets_too(toy_folder, tmp_path, capsys):  
     assert main(["tables", "generator", "--data", str(toy_folder), "--runs", str(tmp_path),
                  "--dry-run", "--no-subsets"]) == 0  # fmt: skip
     assert "#long" not in capsys.readouterr().out
+
+
+def test_tokenizer_table_adds_each_row_s_reconstruction(toy_folder, tmp_path, capsys):  # noqa: F811
+    """Table III: one reconstruction evaluation per tokenizer (shared by the rows on it), its
+    MPJPE and FID in the row beside the generation scores; the classic VQ-VAE row trains the
+    ablation's VQ-VAE overrides."""
+    from dcmotion.evaluation.tables import write_table
+    from dcmotion.tokenizer.ablation import CLASSIC_VQ, ablation_rows
+
+    assert CLASSIC_VQ == next(r.overrides for r in ablation_rows(8, 8) if r.name == "VQ-VAE")
+    assert JOBS["tok_vq_classic"].overrides == CLASSIC_VQ
+    assert main(["tables", "tokenizer", "--data", str(toy_folder), "--runs", str(tmp_path),
+                 "--dry-run"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    for tok in ("tok_vq_classic", "tok_rvq", "tok_cont", "tok_ae", "tok_vq", "tok_dc"):
+        assert out.count(f"recon:{tok} ") == 1
+        assert f"--reconstruction --model {tmp_path / tok} " in out
+    evals = tmp_path / "evaluations"
+    evals.mkdir()
+    (evals / "tok_dc.reconstruction.json").write_text(json.dumps(
+        {"protocol": {"kind": "reconstruction", "split": "test"},
+         "reconstruction": {"val/mpjpe_mm": 72.25, "recon_fid": 17.5931}}))  # fmt: skip
+    text = write_table("tokenizer", tmp_path, tmp_path / "t.md", command="x",
+                       steps=dict(DEFAULT_STEPS)).read_text()  # fmt: skip
+    assert "| recon MPJPE mm | recon FID | note |" in text
+    dc = next(line for line in text.splitlines() if line.startswith("| DC-VAE |"))
+    assert dc.split(" | ")[-3:-1] == ["72.2", "17.593"]  # generation not run, recon in
+    assert "not run" in dc
+    vq = next(line for line in text.splitlines() if line.startswith("| VQ-VAE |"))
+    assert vq.split(" | ")[-3:-1] == ["not run", "not run"]
 
 
 def test_bad_arguments_are_refused(toy_folder, tmp_path, capsys):  # noqa: F811

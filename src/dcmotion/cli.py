@@ -456,10 +456,11 @@ def ablate(args: argparse.Namespace) -> int:
 # --- tables --------------------------------------------------------------------------------------
 @command(
     "tables",
-    "train and evaluate every row of the paper's comparison and ablation tables (I, IV, V, VI)",
+    "train and evaluate every row of the paper's comparison and ablation tables (I, III-VI)",
     [
         arg("names", nargs="+", metavar="TABLE",
-            help="comparison (Table I stand-ins), target (IV), conditioning (V), generator (VI)"),
+            help="comparison (Table I stand-ins), tokenizer (III: reconstruction and generation), "
+                 "target (IV), conditioning (V), generator (VI)"),
         arg("--data", required=True, metavar="DIR", help="HumanML3D-format dataset folder"),
         arg("--runs", type=Path, default=Path("runs/tables"), metavar="DIR",
             help="one run folder per job (finished jobs are reused, stopped ones resumed)"),
@@ -977,6 +978,9 @@ def default_evaluator() -> Path | None:
         PRECISION_ARG,
         arg("--name", default="DC-Motion", help="row name in the table"),
         arg("--real-only", action="store_true", help="score the real data alone (no model)"),
+        arg("--reconstruction", action="store_true",
+            help="score a tokenizer run's reconstruction instead (MPJPE in mm, reconstruction "
+                 "FID, feature L1, codebook usage: Table III's columns); --model is the run"),
         arg("--subset", choices=["long", "complex"], default=None,
             help="score only long entries (>= 6 s) or complex ones (a caption with >= 2 verbs), "
                  "Table VI's subsets"),
@@ -1009,6 +1013,8 @@ def evaluate(args: argparse.Namespace) -> int:
         raise CommandError(f"--workers must be at least 1, got {args.workers}")
     if args.replications < 1:
         raise CommandError(f"--replications must be at least 1, got {args.replications}")
+    if args.reconstruction:
+        return _evaluate_reconstruction(args)
     start = time.perf_counter()
     workers = min(args.workers, args.replications)
     if workers == 1:
@@ -1048,6 +1054,39 @@ def evaluate(args: argparse.Namespace) -> int:
         atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
     if args.table is not None:
         atomic_write_text(args.table, table)
+    return 0
+
+
+def _evaluate_reconstruction(args: argparse.Namespace) -> int:
+    """`evaluate --reconstruction`: one tokenizer run's Table III numbers, printed as a one-row
+    table and written to --json {"model", "evaluator", "protocol", "reconstruction"}."""
+    import json
+
+    from dcmotion.io.files import atomic_write_text
+    from dcmotion.tokenizer.ablation import RECONSTRUCTION_COLUMNS, evaluate_reconstruction
+
+    if args.model is None:
+        raise CommandError("--reconstruction needs --model RUN (a `dcmotion train tokenizer` run)")
+    _set_threads(args.threads)
+    evaluator, name = None, "none"
+    source = args.evaluator if args.evaluator is not None else default_evaluator()
+    if source is not None:
+        from dcmotion.evaluation.stage import load_evaluator
+
+        evaluator, name = load_evaluator(source), f"dcmotion evaluator {source}"
+    try:
+        metrics = evaluate_reconstruction(args.model, args.data, args.split, evaluator)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    present = [c for c in RECONSTRUCTION_COLUMNS if c[0] in metrics]
+    print("| tokenizer | " + " | ".join(c[1] for c in present) + " |")
+    print("| --- |" + " --- |" * len(present))
+    print(f"| {args.model} | " + " | ".join(format(metrics[k], f) for k, _, f in present) + " |")
+    if args.json is not None:
+        record = {"model": str(args.model), "evaluator": name,
+                  "protocol": {"kind": "reconstruction", "split": args.split},
+                  "reconstruction": metrics}  # fmt: skip
+        atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
     return 0
 
 

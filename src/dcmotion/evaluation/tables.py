@@ -35,6 +35,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from dcmotion.tokenizer.ablation import CLASSIC_VQ
+
 __all__ = [
     "DEFAULT_STEPS", "JOBS", "TABLES", "Job", "Row", "Table", "plan", "run_tables", "write_table",
 ]  # fmt: skip
@@ -72,7 +74,9 @@ class Table:
     title: str
     rows: tuple[Row, ...]
     paper: str  # what the paper reports, to read our numbers against
-    extra: tuple[str, ...] = field(default=())  # extra columns: "train_s_per_step", "params"
+    # extra columns: "train_s_per_step", "params", and the reconstruction of the row's
+    # tokenizer (`dcmotion evaluate --reconstruction`): "recon_mpjpe", "recon_fid"
+    extra: tuple[str, ...] = field(default=())
     subsets: tuple[str, ...] = field(default=())  # Table VI: also score "long", "complex"
 
 
@@ -82,9 +86,12 @@ JOBS: dict[str, Job] = {j.name: j for j in [
     Job("tok_vq", "tokenizer", ("model.kind=vq",)),
     Job("tok_rvq", "tokenizer", ("model.kind=rvq", "model.num_levels=6")),
     Job("tok_cont", "tokenizer", ("model.kind=cont",)),
+    Job("tok_vq_classic", "tokenizer", CLASSIC_VQ),
+    Job("tok_ae", "tokenizer", ("model.kind=ae",)),
     Job("gen_dc", "generator", tokenizer="tok_dc"),
     Job("gen_vq", "generator", tokenizer="tok_vq"),
     Job("gen_rvq", "generator", tokenizer="tok_rvq"),
+    Job("gen_vq_classic", "generator", tokenizer="tok_vq_classic"),
     Job("gen_dc_words", "generator", ("model.cross_attention=true",), tokenizer="tok_dc"),
     Job("ar_dc", "ar", tokenizer="tok_dc"),
     Job("ar_vq", "ar", tokenizer="tok_vq"),
@@ -96,6 +103,8 @@ JOBS: dict[str, Job] = {j.name: j for j in [
     Job("diff_rvq", "diffusion", ("model.target=latent",), tokenizer="tok_rvq", generator="gen_rvq"),
     Job("diff_cont", "diffusion", ("model.target=latent", "model.condition=text"),
         tokenizer="tok_cont"),
+    Job("diff_ae", "diffusion", ("model.target=latent", "model.condition=text"),
+        tokenizer="tok_ae"),
 ]}  # fmt: skip
 
 TABLES: dict[str, Table] = {t.name: t for t in [
@@ -127,7 +136,24 @@ TABLES: dict[str, Table] = {t.name: t for t in [
     ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 overall, 0.574 / 0.623 long, "
        "0.552 / 0.601 complex; the cross-attention row is ours (issue 5: measure whether it "
        "helps)", subsets=("long", "complex")),
+    Table("tokenizer", "Tokenizers: reconstruction and generation (Table III)", (
+        Row("VQ-VAE", "gen_vq_classic", "classic VQ objective; masked generator, z_q"),
+        Row("RVQ", "diff_rvq", "6 levels; the MoMask-like row of the comparison"),
+        Row("Cont. VAE", "diff_cont", "MLD VAE; diffusion of z | text (MLD-like)"),
+        Row("w/o Discrete", "diff_ae", "no codebook, no KL; diffusion of z | text"),
+        Row("w/o Residual", "gen_vq", "EMA codebook, z_q only; masked generator (MMM-like)"),
+        Row("DC-VAE", "diff_residual", "masked generator + residual diffusion (DC-Motion)"),
+    ), "HumanML3D recon FID / MPJPE mm / generation FID / MM-Dist: VQ-VAE 0.141 / 58.0 / 0.151 / "
+       "3.121, RVQ 0.051 / 29.5 / 0.059 / 2.957, Cont. VAE 0.083 / 22.3 / 0.083 / 3.102, "
+       "w/o Discrete 0.012 / 23.1 / 0.081 / 3.089, w/o Residual 0.041 / 41.7 / 0.072 / 2.991, "
+       "DC-VAE 0.014 / 25.8 / 0.041 / 2.945. The internal variants (w/o Skip, D, K) are "
+       "reconstruction rows here: `dcmotion ablate tokenizer` (docs/results/tokenizer_ablation.md)",
+        ("recon_mpjpe", "recon_fid")),
 ]}  # fmt: skip
+
+# Table.extra columns: heading of each
+_EXTRA = {"train_s_per_step": "train s/step", "params": "params (M)",
+          "recon_mpjpe": "recon MPJPE mm", "recon_fid": "recon FID"}  # fmt: skip
 
 
 # -- the job graph ----------------------------------------------------------------------------
@@ -149,6 +175,16 @@ def plan(tables: list[str]) -> list[str]:
         for row in TABLES[t].rows:
             visit(row.model)
     return order
+
+
+def _tokenizer_job(name: str) -> str:
+    """The tokenizer job at the root of job `name`'s chain."""
+    job = JOBS[name]
+    return name if job.stage == "tokenizer" else _tokenizer_job(job.tokenizer)
+
+
+def _is_evaluation(task: str) -> bool:
+    return task.startswith(("eval:", "recon:"))
 
 
 def _ancestors(name: str) -> set[str]:
@@ -249,6 +285,27 @@ def _eval_json(runs: Path, job: str, split: str | None = None, subset: str | Non
     return runs / "evaluations" / f"{name}.json"
 
 
+def _recon_json(runs: Path, tokenizer: str) -> Path:
+    """RUNS/evaluations/TOKENIZER.reconstruction.json (`dcmotion evaluate --reconstruction`)."""
+    return runs / "evaluations" / f"{tokenizer}.reconstruction.json"
+
+
+def _recon_done(path: Path, split: str) -> bool:
+    try:
+        return json.loads(path.read_text())["protocol"] == {"kind": "reconstruction",
+                                                            "split": split}  # fmt: skip
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
+def _recon_command(tokenizer: str, runs: Path, data: Path, split: str, evaluator: str | None
+                   ) -> list[str]:  # fmt: skip
+    cmd = [sys.executable, "-m", "dcmotion", "evaluate", "--reconstruction",
+           "--model", str(runs / tokenizer), "--data", str(data), "--split", split,
+           "--json", str(_recon_json(runs, tokenizer)), "--threads", "1", "--force"]  # fmt: skip
+    return cmd + (["--evaluator", evaluator] if evaluator else [])
+
+
 def _eval_done(path: Path, protocol: dict) -> bool:
     """Whether PATH holds an evaluation under `protocol`: at least its replications, and every
     other setting it names (DDIM steps, MultiModality counts, ...) as recorded."""
@@ -338,6 +395,13 @@ def run_tables(
         done = _eval_done(_eval_json(runs, name), row) and tasks[name].status == "done"
         tasks[key] = _Task(key, _eval_command(name, runs, data, split, row, evaluator), (name,),
                            logs / f"eval_{name}.log", status="done" if done else "waiting")  # fmt: skip
+    # Table III: the reconstruction of each row's tokenizer
+    for name in dict.fromkeys(_tokenizer_job(row.model) for t in tables for row in TABLES[t].rows
+                              if {"recon_mpjpe", "recon_fid"} & set(TABLES[t].extra)):
+        key = f"recon:{name}"
+        done = _recon_done(_recon_json(runs, name), split) and tasks[name].status == "done"
+        tasks[key] = _Task(key, _recon_command(name, runs, data, split, evaluator), (name,),
+                           logs / f"recon_{name}.log", status="done" if done else "waiting")  # fmt: skip
     # Table VI's subsets (smaller: Diversity over at most 64 pairs)
     sub_protocol = {**protocol, "diversity_pairs": min(protocol.get("diversity_pairs", 300), 64)}
     for t in tables if subsets else []:
@@ -374,7 +438,7 @@ def run_tables(
     rank = {n: i for i, n in enumerate(order)}
 
     def priority(t: _Task) -> tuple:
-        if t.name.startswith("eval:"):
+        if _is_evaluation(t.name):
             return (0, 0, 0)
         return (1, -needed_by[t.name], rank[t.name])
 
@@ -399,7 +463,7 @@ def run_tables(
                 t.status, t.proc = ("done" if ok else "failed"), None
                 log(f"{t.status} {t.name} ({time.time() - t.started:.0f} s)"
                     + ("" if ok else f"; see {t.log}"))  # fmt: skip
-                if ok and t.name.startswith("eval:"):  # the tables grow row by row
+                if ok and _is_evaluation(t.name):  # the tables grow row by row
                     write_all()
         for t in tasks.values():
             if t.status == "waiting" and any(tasks[n].status in ("failed", "skipped") for n in t.needs):
@@ -410,7 +474,7 @@ def run_tables(
             if running >= workers:
                 break
             if t.status == "waiting" and all(tasks[n].status == "done" for n in t.needs):
-                if not t.name.startswith("eval:"):  # a parent may have just finished: resume flag
+                if not _is_evaluation(t.name):  # a parent may have just finished: resume flag
                     t.command = _train_command(JOBS[t.name], runs, data, steps[JOBS[t.name].stage],
                                                preset, overrides)  # fmt: skip
                 with open(t.log, "a") as fh:
@@ -457,6 +521,16 @@ def _params(run: Path) -> int | None:
     return sum(v.numel() for k, v in ckpt.state_dict.items() if not k.endswith("target_std"))
 
 
+def _recon_cell(runs: Path, job: str, column: str) -> str:
+    """A reconstruction cell of job's tokenizer ("not run" without its evaluation)."""
+    key, spec = {"recon_mpjpe": ("val/mpjpe_mm", ".1f"), "recon_fid": ("recon_fid", ".3f")}[column]
+    try:
+        value = json.loads(_recon_json(runs, _tokenizer_job(job)).read_text())["reconstruction"][key]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "not run"
+    return format(value, spec)
+
+
 def _read_evaluation(path: Path) -> tuple[dict, dict | None, dict] | None:
     """(model row, Real row, protocol) of a `dcmotion evaluate --json` file (rows "Real" and
     "<name> (GT lengths)"); None when it is missing, unreadable or holds no model row."""
@@ -489,8 +563,7 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
             if found[2].get("diffusion_steps") is not None:
                 ddim.add((found[2]["diffusion_steps"], found[2].get("diffusion_guidance")))
     keys = list(METRICS)
-    cols = [METRICS[k][0] for k in keys] + [
-        {"train_s_per_step": "train s/step", "params": "params (M)"}[e] for e in table.extra]
+    cols = [METRICS[k][0] for k in keys] + [_EXTRA[e] for e in table.extra]
     lines = [f"# {table.title}", "", f"Command: `{command}`", "",
              f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
              f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job. "
@@ -511,20 +584,18 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
     if real:
         lines.append("| Real | " + " | ".join(cells(real) + ["" for _ in table.extra]) + " | |")
     for row in table.rows:
-        if row.name not in results:
-            lines.append(f"| {row.name} | " + " | ".join("not run" for _ in cols)
-                         + f" | {_cell(row.note)} |")  # fmt: skip
-            continue
         extra = []
         for e in table.extra:
             if e == "train_s_per_step":
                 v = _train_seconds_per_step(runs / row.model)
                 extra.append("-" if v is None else f"{v:.2f}")
+            elif e in ("recon_mpjpe", "recon_fid"):
+                extra.append(_recon_cell(runs, row.model, e))
             else:
                 v = _params(runs / row.model)
                 extra.append("-" if v is None else f"{v / 1e6:.2f}")
-        lines.append(f"| {row.name} | " + " | ".join(cells(results[row.name]) + extra)
-                     + f" | {_cell(row.note)} |")  # fmt: skip
+        scores = cells(results[row.name]) if row.name in results else ["not run" for _ in keys]
+        lines.append(f"| {row.name} | " + " | ".join(scores + extra) + f" | {_cell(row.note)} |")
     if held_out:
         lines += ["", f"Held-out content-style combinations (split `{held_out}`, never trained on; "
                   "Diversity and MultiModality over the smaller split):", "",

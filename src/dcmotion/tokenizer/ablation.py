@@ -38,7 +38,22 @@ from dcmotion.training.checkpoint import load_checkpoint
 from dcmotion.training.config import load_config
 from dcmotion.training.loop import fit
 
-__all__ = ["AblationRow", "ablation_rows", "run_tokenizer_ablation", "format_table"]
+__all__ = ["AblationRow", "CLASSIC_VQ", "RECONSTRUCTION_COLUMNS", "ablation_rows",
+           "evaluate_reconstruction", "run_tokenizer_ablation", "format_table"]  # fmt: skip
+
+# The classic VQ-VAE objective (van den Oord et al. 2017): the codebook learned by its own loss
+# (no EMA, no dead-code reset), commitment weight 0.25. Table III's VQ-VAE row here and in
+# `dcmotion tables tokenizer`.
+CLASSIC_VQ = ("model.kind=vq", "model.ema=false", "model.dead_code_threshold=0",
+              "model.commitment_weight=0.25", "model.codebook_weight=1.0")  # fmt: skip
+
+
+# Table III's reconstruction columns: (metric key, column heading, format)
+RECONSTRUCTION_COLUMNS = (("val/mpjpe_mm", "MPJPE mm", ".1f"), ("recon_fid", "recon FID", ".3f"),
+                          ("val/mpjpe_mm_prototype", "MPJPE z_q only", ".1f"),
+                          ("val/feature_l1", "feature L1", ".3f"),
+                          ("val/codebook_usage", "usage", ".2f"),
+                          ("val/perplexity", "perplexity", ".0f"))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -59,9 +74,7 @@ def ablation_rows(dim: int, codes: int, token_mode: str = "global") -> list[Abla
         layout = AblationRow("DC-VAE, temporal tokens", ("model.token_mode=temporal",),
                              "token i reads its own window of frames")  # fmt: skip
     return [
-        AblationRow("VQ-VAE", ("model.kind=vq", "model.ema=false", "model.dead_code_threshold=0",
-                               "model.commitment_weight=0.25", "model.codebook_weight=1.0"),
-                    "classic VQ-VAE objective, same backbone"),  # fmt: skip
+        AblationRow("VQ-VAE", CLASSIC_VQ, "classic VQ-VAE objective, same backbone"),
         AblationRow("RVQ", ("model.kind=rvq", "model.num_levels=6"), "6 levels"),
         AblationRow("Cont. VAE", ("model.kind=cont",), "MLD VAE, KL 1e-4"),
         AblationRow("w/o Discrete", ("model.kind=ae",), "no codebook, no KL"),
@@ -125,6 +138,26 @@ def _evaluate(stage, run_dir: Path, split: str, evaluator=None) -> dict:
     if evaluator is not None:
         metrics["recon_fid"] = reconstruction_fid(model, loader, evaluator)
     return metrics
+
+
+def evaluate_reconstruction(run: str | Path, data: str | Path, split: str = "test",
+                            evaluator=None) -> dict:  # fmt: skip
+    """Reconstruction metrics of a trained tokenizer run (its best checkpoint) on `split` of the
+    HumanML3D-format folder `data`: {"val/mpjpe_mm", "val/feature_l1", ... , "params_m"} as in
+    Table III, and with an `Evaluator` "recon_fid". The crops are fixed (seed 777), so two calls
+    give the same numbers. Raises ValueError for a folder without the split."""
+    from dcmotion.data import HumanML3DFolder
+    from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
+    from dcmotion.training.config import from_dict
+
+    run = Path(run)
+    ckpt = load_checkpoint(run / "best" if (run / "best").is_dir() else run, stage="tokenizer",
+                           weights=False)  # fmt: skip
+    config = from_dict(TokenizerConfig, ckpt.config, where=f"{ckpt.path} config")
+    config.data.dir = str(data)
+    if not HumanML3DFolder(data).split_path(split).is_file():
+        raise ValueError(f"{data}: no split {split!r} ({split}.txt)")
+    return _evaluate(TokenizerStage(config), run, split, evaluator)
 
 
 def run_tokenizer_ablation(
