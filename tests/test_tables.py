@@ -162,3 +162,22 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     assert main(changed) == 2
     err = capsys.readouterr().err
     assert "finished with another configuration" in err and "model.dim: 16 in the run, 8 now" in err
+
+
+def test_include_tables_puts_the_written_tables_in_one_document(tmp_path):
+    from dcmotion.evaluation.tables import include_tables
+
+    (tmp_path / "results").mkdir()
+    (tmp_path / "results" / "a.md").write_text("# Table A\n\n| x |\n| --- |\n| 1 |\n")
+    doc = tmp_path / "results.md"
+    doc.write_text("# Results\n\n<!-- include: results/a.md -->\nold text\n<!-- end include -->\n"
+                   "after\n")  # fmt: skip
+    assert include_tables(doc) == ["results/a.md"]
+    assert doc.read_text() == ("# Results\n\n<!-- include: results/a.md -->\n### Table A\n\n"
+                               "| x |\n| --- |\n| 1 |\n<!-- end include -->\nafter\n")  # fmt: skip
+    assert include_tables(doc) == ["results/a.md"]  # the same again: unchanged
+    before = doc.read_text()
+    doc.write_text(before + "<!-- include: results/b.md -->\n<!-- end include -->\n")
+    with pytest.raises(FileNotFoundError, match="b.md does not exist"):
+        include_tables(doc)
+    assert doc.read_text().startswith(before)  # not rewritten

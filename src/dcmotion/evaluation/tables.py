@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import re
 import shlex
 import subprocess
 import sys
@@ -38,7 +39,8 @@ from pathlib import Path
 from dcmotion.tokenizer.ablation import CLASSIC_VQ
 
 __all__ = [
-    "DEFAULT_STEPS", "JOBS", "TABLES", "Job", "Row", "Table", "plan", "run_tables", "write_table",
+    "DEFAULT_STEPS", "JOBS", "TABLES", "Job", "Row", "Table", "include_tables", "plan",
+    "run_tables", "write_table",
 ]  # fmt: skip
 
 # steps per stage for every job of every table (the `cpu` presets' schedules, shortened so
@@ -632,3 +634,33 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
     lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
     atomic_write_text(dest, "\n".join(lines))
     return dest
+
+
+_INCLUDE = re.compile(r"(<!-- include: (?P<file>[^ ]+\.md) -->\n)(?P<body>.*?)(<!-- end include -->)",
+                      re.DOTALL)  # fmt: skip
+
+
+def include_tables(doc: str | os.PathLike) -> list[str]:
+    """Refresh every block of `doc` between `<!-- include: FILE.md -->` and `<!-- end include -->`
+    with FILE.md (relative to doc's folder, its headings two levels down), so that one Markdown
+    file holds the written tables. Returns the files included; the doc is rewritten atomically;
+    a missing FILE raises FileNotFoundError naming it (and the doc is left as it was)."""
+    from dcmotion.io.files import atomic_write_text
+
+    doc = Path(doc)
+    text, names = doc.read_text(), []
+
+    def body(match: re.Match) -> str:
+        source = doc.parent / match["file"]
+        if not source.is_file():
+            raise FileNotFoundError(f"{doc}: included file {source} does not exist")
+        names.append(match["file"])
+        lines = [("##" + line if line.startswith("#") else line)
+                 for line in source.read_text().strip("\n").splitlines()]  # fmt: skip
+        return match[1] + "\n".join(lines) + "\n" + match[4]
+
+    new = _INCLUDE.sub(body, text)
+    if new != text:
+        atomic_write_text(doc, new)
+    return names
+
