@@ -1,7 +1,7 @@
 """Generation time per stage of the whole pipeline, for DC-Motion and its variants.
 
 Usage:
-    .venv/bin/python benchmarks/bench_pipeline.py [--model RUN] [--threads N]
+    .venv/bin/python benchmarks/bench_pipeline.py [--model RUN] [--threads N] [--ddim 50 10]
     .venv/bin/python benchmarks/bench_pipeline.py --steps-sweep RUN --data DIR
 
 Timing (default): every variant runs in its own process (so its peak RSS is its own) with the
@@ -80,7 +80,7 @@ def _time(pipe, batch: int, steps: int | None, repeats: int, precision: str = "f
 
 
 def run_variant(variant: str, threads: int, model: str | None,
-                precision: str = "float32") -> dict:  # fmt: skip
+                precision: str = "float32", ddim: tuple[int, ...] = (50, 10)) -> dict:  # fmt: skip
     torch.set_num_threads(threads)
     if variant == "trained":
         from dcmotion.pipeline import TextToMotion
@@ -89,7 +89,7 @@ def run_variant(variant: str, threads: int, model: str | None,
     else:
         pipe = _pipeline(variant)
     result = {"variant": variant, "threads": threads, "precision": precision}
-    for steps in ((50, 10) if pipe.diffusion is not None else (None,)):
+    for steps in (ddim if pipe.diffusion is not None else (None,)):
         tag = f"ddim{steps}" if steps else "no-diffusion"
         result[f"b1_{tag}"] = _time(pipe, 1, steps, 7, precision)
         result[f"b32_{tag}"] = _time(pipe, 32, steps, 3, precision)
@@ -151,6 +151,8 @@ def main() -> None:
                     help="the pipeline's network arithmetic (TextToMotion.__call__)")
     ap.add_argument("--only", metavar="VARIANT", help="time this variant alone ('trained' with "
                     "--model)")
+    ap.add_argument("--ddim", type=int, nargs="+", default=[50, 10], metavar="S",
+                    help="DDIM step counts to time (default 50 10)")
     ap.add_argument("--steps-sweep", metavar="RUN")
     ap.add_argument("--data")
     args = ap.parse_args()
@@ -158,7 +160,8 @@ def main() -> None:
         steps_sweep(args.steps_sweep, args.data)
         return
     if args.variant:
-        print(json.dumps(run_variant(args.variant, args.threads, args.model, args.precision)))
+        print(json.dumps(run_variant(args.variant, args.threads, args.model, args.precision,
+                                     tuple(args.ddim))))  # fmt: skip
         return
     variants = VARIANTS + (["trained"] if args.model else [])
     if args.only:
@@ -166,7 +169,7 @@ def main() -> None:
     print(f"threads {args.threads}; 196 frames; {args.precision}; medians (s)")
     for v in variants:
         cmd = [sys.executable, __file__, "--variant", v, "--threads", str(args.threads),
-               "--precision", args.precision]
+               "--precision", args.precision, "--ddim", *map(str, args.ddim)]
         if args.model:
             cmd += ["--model", args.model]
         res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
