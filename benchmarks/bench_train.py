@@ -7,6 +7,9 @@ Usage:
 
 Runs `--steps` optimizer steps of the real training loop (a temporary run folder, no
 validation) after 10 warm-up steps and reports frames/s and s/step, plus peak resident memory.
+A step is timed from its loss call to the next step's, so the validation and checkpoint that
+the loop makes after its last step are not counted (before the seventh session they were: the
+figures of earlier sessions include one final validation pass over `--steps` steps).
 Results are recorded in docs/performance.md with the machine.
 """
 
@@ -40,7 +43,9 @@ def main() -> None:
 
     config_cls, make_stage = _stage_registry()[args.stage]
     warmup = 10
-    base = [f"train.max_steps={warmup + args.steps}", "train.val_every=100000",
+    # one call more than the timed steps: step k's time is from its loss call to the next one,
+    # so the final validation and checkpoint that `fit` does at max_steps are not counted
+    base = [f"train.max_steps={warmup + args.steps + 1}", "train.val_every=100000",
             "train.save_every=100000", "train.progress=false", f"train.log_every={args.steps}"]
     config = load_config(config_cls, args.stage, args.preset, base + overrides)
     config.data.dir = args.data
@@ -49,21 +54,19 @@ def main() -> None:
             parser.error(f"--stage {args.stage} needs --tokenizer RUN")
         config.tokenizer = args.tokenizer
     stage = make_stage(config)
-    frames = {"n": 0, "t": None}
+    calls: list[tuple[float, int]] = []  # (time of the loss call, frames of its batch)
     original = stage.loss
 
-    def timed_loss(model, batch):  # count frames and time only after the warm-up steps
-        frames["calls"] = frames.get("calls", 0) + 1
-        if frames["calls"] == warmup + 1:
-            frames["t"] = time.perf_counter()
-        if frames["calls"] > warmup:
-            frames["n"] += stage.frames(batch)
+    def timed_loss(model, batch):
+        calls.append((time.perf_counter(), stage.frames(batch)))
         return original(model, batch)
 
     stage.loss = timed_loss
     with tempfile.TemporaryDirectory() as tmp:
         fit(stage, config, Path(tmp) / "run")
-    elapsed = time.perf_counter() - frames["t"]
+    timed = calls[warmup:]  # after the warm-up: args.steps whole steps between args.steps + 1 calls
+    elapsed = timed[-1][0] - timed[0][0]
+    frames = {"n": sum(n for _, n in timed[:-1])}
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"machine: {platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} "
           f"threads; stage {args.stage}, preset {args.preset}, batch {config.train.batch_size}")
