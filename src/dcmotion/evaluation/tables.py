@@ -21,6 +21,14 @@ the original code; see docs/results.md):
   residual transformer, which predicts the remaining levels).
 - MLD-like: the continuous VAE (`kind=cont`) + latent diffusion of z conditioned on text.
 - T2M-GPT-like: `kind=vq` + the autoregressive generator.
+
+Table III (`tokenizer`) puts each tokenizer's reconstruction (`dcmotion evaluate
+--reconstruction`: MPJPE, reconstruction FID) beside the generation of a model built on it: the
+classic VQ-VAE (`CLASSIC_VQ`) + the masked generator, RVQ / continuous VAE / w/o Residual as the
+MoMask-, MLD- and MMM-like rows above, w/o Discrete (`kind=ae`) + latent diffusion of z given
+the text, DC-VAE = DC-Motion. The paper's internal variants (w/o Skip, D, K) are reconstruction
+rows of `dcmotion ablate tokenizer` (a generator and a diffusion each would double the table's
+cost).
 """
 
 from __future__ import annotations
