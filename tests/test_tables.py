@@ -147,9 +147,11 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     again = capsys.readouterr().out
     assert "started" not in again and again.count("done") >= 6
     # other DDIM steps: the diffusion rows are evaluated again, nothing else, nothing retrained
-    assert main(args + ["--diffusion-steps", "3"]) == 0
+    # (the held-out split left out here: its rows would only repeat the same check)
+    assert main(args + ["--diffusion-steps", "3", "--held-out", "none"]) == 0
     third = capsys.readouterr().out
-    assert "started eval:diff_text" in third and "started eval:diff_residual@train" in third
+    assert "started eval:diff_text" in third and "started eval:diff_residual" in third
+    assert "@train" not in third
     assert "started eval:gen_dc" not in third and "started eval:ar_dc" not in third
     assert "started diff_" not in third and "started gen_" not in third
     res = json.loads((runs / "evaluations" / "diff_text.json").read_text())
