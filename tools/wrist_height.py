@@ -1,31 +1,49 @@
-"""Mean wrist height above the pelvis (m) of the tables' rows on the first 48 test captions.
+"""Mean wrist height above the pelvis (m) of trained rows on the first test captions.
 
-    PYTHONPATH=src python tools/wrist_height.py
+    .venv/bin/python tools/wrist_height.py --data ~/.cache/dcmotion/datasets/bandai-namco \
+        ~/runs/tables/gen_dc ~/runs/tables/diff_residual ~/runs/tables/gen_vq ~/runs/tables/ar_vq
 
-One caption per clip (its first), 120 frames, seed 0, each row's default sampling; the real
-clips' own joints for comparison. A check of whether a row raises the arms more than another
-(docs/results.md, the comparison's reading).
+One caption per clip (its first), `--clips` clips of `--split`, `--frames` frames, seed 0, each
+model's default sampling; the real clips' own joints for comparison. A check of whether a model
+raises the arms more than another (docs/results.md, the comparison's reading).
 """
-import sys, numpy as np, torch
-torch.set_num_threads(1)
-from dcmotion.pipeline import TextToMotion
+
+import argparse
+
+import numpy as np
+import torch
+
 from dcmotion.data import HumanML3DFolder
-D='/root/.cache/dcmotion/datasets/bandai-namco'
-f=HumanML3DFolder(D)
-names=(f.split_path('test')).read_text().split()[:48]
-caps=[]
-for n in names:
-    t=(f.root/'texts'/f'{n}.txt').read_text().splitlines()[0].split('#')[0]
-    caps.append(t)
-def wrists(j):  # (T,22,3): wrists 20,21; pelvis 0; head 15 (t2m)
-    return float(np.mean(j[:, [20, 21], 1] - j[:, [0], 1]))
-out={}
-for run in ['gen_dc','diff_residual','gen_vq','ar_vq']:
-    pipe=TextToMotion.from_pretrained(f'/root/runs/tables/{run}')
-    res=pipe(caps,[120]*len(caps),seed=0)
-    out[run]=np.mean([wrists(j) for j in res.joints])
-    print(run, 'mean wrist height above pelvis (m): %.3f'%out[run], flush=True)
-real=[]
-for n in names:
-    j=np.load(f.root/'new_joints'/f'{n}.npy'); real.append(wrists(j))
-print('real', '%.3f'%np.mean(real))
+from dcmotion.motion.skeleton import get_skeleton
+from dcmotion.pipeline import TextToMotion
+
+
+def wrist_height(joints: np.ndarray, skeleton: str) -> float:
+    """Mean over frames and both wrists of wrist y minus pelvis y; joints (T, J, 3) in m, y up."""
+    sk = get_skeleton(skeleton)
+    wrists = [sk.index("left_wrist"), sk.index("right_wrist")]
+    return float(np.mean(joints[:, wrists, 1] - joints[:, [sk.index("pelvis")], 1]))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("models", nargs="+", help="runs or pipeline folders")
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--clips", type=int, default=48)
+    ap.add_argument("--frames", type=int, default=120)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    folder = HumanML3DFolder(args.data)
+    names = folder.read_split(args.split)[: args.clips]
+    captions = [folder.read_captions(n)[0].caption for n in names]
+    for model in args.models:
+        motion = TextToMotion.from_pretrained(model)(captions, [args.frames] * len(captions), seed=0)
+        value = np.mean([wrist_height(j, folder.skeleton) for j in motion.joints])
+        print(f"{model}: mean wrist height above the pelvis {value:.3f} m", flush=True)
+    real = np.mean([wrist_height(folder.read_joints(n), folder.skeleton) for n in names])
+    print(f"real clips: {real:.3f} m")
+
+
+if __name__ == "__main__":
+    main()
