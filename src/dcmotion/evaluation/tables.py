@@ -44,7 +44,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dcmotion.tokenizer.ablation import CLASSIC_VQ
+from dcmotion.tokenizer.ablation import CLASSIC_VQ, RECONSTRUCTION_COLUMNS
 
 __all__ = [
     "DEFAULT_STEPS", "JOBS", "TABLES", "Job", "Row", "Table", "include_tables", "plan",
@@ -533,7 +533,8 @@ def _params(run: Path) -> int | None:
 
 def _recon_cell(runs: Path, job: str, column: str) -> str:
     """A reconstruction cell of job's tokenizer ("not run" without its evaluation)."""
-    key, spec = {"recon_mpjpe": ("val/mpjpe_mm", ".1f"), "recon_fid": ("recon_fid", ".3f")}[column]
+    key = {"recon_mpjpe": "val/mpjpe_mm", "recon_fid": "recon_fid"}[column]
+    spec = next(fmt for k, _, fmt in RECONSTRUCTION_COLUMNS if k == key)
     try:
         value = json.loads(_recon_json(runs, _tokenizer_job(job)).read_text())["reconstruction"][key]
     except (OSError, ValueError, KeyError, TypeError):
