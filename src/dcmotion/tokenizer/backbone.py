@@ -119,11 +119,29 @@ class _SkipStack(nn.Module):
     other and `merges` is empty, so the two variants differ by exactly the merge layers.
     """
 
-    def __init__(self, layers: list[nn.Module], d_model: int, skip: bool) -> None:
+    layer_type: type[nn.Module]  # nn.TransformerEncoderLayer or nn.TransformerDecoderLayer
+
+    def __init__(
+        self,
+        d_model: int,
+        num_layers: int,
+        num_heads: int,
+        ff_size: int,
+        dropout: float,
+        activation: Activation = "gelu",
+        skip: bool = True,
+    ) -> None:
+        _check_transformer_sizes(d_model, num_layers, num_heads, ff_size, dropout, skip,
+                                 activation)  # fmt: skip
         super().__init__()
+        self.num_heads = num_heads
         self.skip = skip
-        self.layers = nn.ModuleList(layers)
-        half = (len(layers) - 1) // 2 if skip else 0
+        self.layers = nn.ModuleList(
+            self.layer_type(d_model, num_heads, ff_size, dropout, activation, batch_first=True,
+                            norm_first=False)  # fmt: skip
+            for _ in range(num_layers)
+        )
+        half = (num_layers - 1) // 2 if skip else 0
         self.merges = nn.ModuleList(nn.Linear(2 * d_model, d_model) for _ in range(half))
         self.norm = nn.LayerNorm(d_model)
         # MLD re-initialises every >1-d parameter of its skip transformer with Xavier-uniform
@@ -159,25 +177,7 @@ class SkipTransformerEncoder(_SkipStack):
         dropout: attention, FFN and residual dropout (0.1 in MLD).
     """
 
-    def __init__(
-        self,
-        d_model: int,
-        num_layers: int,
-        num_heads: int,
-        ff_size: int,
-        dropout: float,
-        activation: Activation = "gelu",
-        skip: bool = True,
-    ) -> None:
-        _check_transformer_sizes(d_model, num_layers, num_heads, ff_size, dropout, skip,
-                                 activation)  # fmt: skip
-        self.num_heads = num_heads
-        layers = [
-            nn.TransformerEncoderLayer(d_model, num_heads, ff_size, dropout, activation,
-                                       batch_first=True, norm_first=False)  # fmt: skip
-            for _ in range(num_layers)
-        ]
-        super().__init__(layers, d_model, skip)
+    layer_type = nn.TransformerEncoderLayer
 
     def forward(
         self,
@@ -215,25 +215,7 @@ class SkipTransformerDecoder(_SkipStack):
     `SkipTransformerEncoder`.
     """
 
-    def __init__(
-        self,
-        d_model: int,
-        num_layers: int,
-        num_heads: int,
-        ff_size: int,
-        dropout: float,
-        activation: Activation = "gelu",
-        skip: bool = True,
-    ) -> None:
-        _check_transformer_sizes(d_model, num_layers, num_heads, ff_size, dropout, skip,
-                                 activation)  # fmt: skip
-        self.num_heads = num_heads
-        layers = [
-            nn.TransformerDecoderLayer(d_model, num_heads, ff_size, dropout, activation,
-                                       batch_first=True, norm_first=False)  # fmt: skip
-            for _ in range(num_layers)
-        ]
-        super().__init__(layers, d_model, skip)
+    layer_type = nn.TransformerDecoderLayer
 
     def forward(
         self,
