@@ -26,8 +26,8 @@ from torch import Tensor, nn
 from dcmotion.generators.length import check_lengths
 from dcmotion.generators.sampling import sample_logits
 from dcmotion.generators.transformer import (
-    ConditionalTransformer, GeneratorConfig, check_condition, check_tokens, drop_condition,
-    guided_logits, init_weights,
+    ConditionalTransformer, GeneratorConfig, check_condition, check_tokens,
+    check_training_batch, drop_condition, guided_logits, init_weights,
 )  # fmt: skip
 
 __all__ = ["AutoregressiveGeneratorConfig", "AutoregressiveGenerator"]
@@ -108,12 +108,8 @@ class AutoregressiveGenerator(nn.Module):
         positions (on the corrupted inputs the model was given).
         """
         c = self.config
-        check_tokens(tokens, c)
-        cond, words, word_mask = check_condition(cond, words, word_mask, c)
-        if tokens.shape[0] != cond.shape[0]:
-            raise ValueError(f"tokens has batch {tokens.shape[0]}, cond {cond.shape[0]}")
-        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
-                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        cond, words, word_mask, units = check_training_batch(tokens, cond, lengths, words,
+                                                             word_mask, c)  # fmt: skip
         prefix = tokens[:, :-1]
         if self.training and c.pkeep < 1.0:  # corruption is a training regulariser only
             keep = torch.rand(prefix.shape, generator=generator, device=prefix.device) < c.pkeep

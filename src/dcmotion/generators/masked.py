@@ -39,8 +39,8 @@ from dcmotion.generators.length import check_lengths
 from dcmotion.generators.sampling import sample_logits
 from dcmotion.generators.schedule import Schedule, masked_counts, masking_ratio
 from dcmotion.generators.transformer import (
-    ConditionalTransformer, GeneratorConfig, check_condition, check_tokens, drop_condition,
-    guided_logits, init_weights,
+    ConditionalTransformer, GeneratorConfig, check_condition, check_tokens,
+    check_training_batch, drop_condition, guided_logits, init_weights,
 )  # fmt: skip
 
 __all__ = ["MaskedGeneratorConfig", "MaskedStructuralGenerator", "FREE"]
@@ -144,12 +144,8 @@ class MaskedStructuralGenerator(nn.Module):
         positions. `generator` makes the masking and dropout reproducible (validation).
         """
         c = self.config
-        check_tokens(tokens, c)
-        cond, words, word_mask = check_condition(cond, words, word_mask, c)
-        if tokens.shape[0] != cond.shape[0]:
-            raise ValueError(f"tokens has batch {tokens.shape[0]}, cond {cond.shape[0]}")
-        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
-                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        cond, words, word_mask, units = check_training_batch(tokens, cond, lengths, words,
+                                                             word_mask, c)  # fmt: skip
         inputs, masked = self.mask_tokens(tokens, generator)
         cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob if self.training else 0.0, generator)
         logits = self._logits(inputs, cond, units, words, word_mask)

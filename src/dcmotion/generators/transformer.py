@@ -18,12 +18,15 @@ the length token, so guidance amplifies what the text says and never the length.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-from dcmotion.generators.length import MAX_LENGTH_UNITS, MIN_LENGTH_UNITS, UNIT_LENGTH
+from dcmotion.generators.length import (
+    MAX_LENGTH_UNITS, MIN_LENGTH_UNITS, UNIT_LENGTH, check_lengths,
+)  # fmt: skip
 
 __all__ = ["GeneratorConfig", "ConditionalTransformer", "check_condition", "drop_condition",
            "null_condition", "check_tokens"]  # fmt: skip
@@ -111,6 +114,25 @@ def check_condition(
         raise ValueError(f"word_mask must be bool {tuple(words.shape[:2])}, got "
                          f"{word_mask.dtype} {tuple(word_mask.shape)}")  # fmt: skip
     return cond, words, word_mask
+
+
+def check_training_batch(
+    tokens: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], words: Tensor | None,
+    word_mask: Tensor | None, config: GeneratorConfig,
+) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor]:  # fmt: skip
+    """Validate one training batch of either generator's `loss`.
+
+    tokens (B, N) ids, cond (B, C), lengths (B,) in frames, optional words (B, L, C') and
+    word_mask (B, L). Returns (cond, words, word_mask) as `check_condition` does and the
+    lengths in token units (B,) on cond's device.
+    """
+    check_tokens(tokens, config)
+    cond, words, word_mask = check_condition(cond, words, word_mask, config)
+    if tokens.shape[0] != cond.shape[0]:
+        raise ValueError(f"tokens has batch {tokens.shape[0]}, cond {cond.shape[0]}")
+    units = check_lengths(lengths, config.min_length_units, config.max_length_units,
+                          config.unit_length, batch=cond.shape[0]).to(cond.device)  # fmt: skip
+    return cond, words, word_mask, units
 
 
 def null_condition(cond: Tensor, word_mask: Tensor | None) -> tuple[Tensor, Tensor | None]:
