@@ -34,5 +34,5 @@ train:
   grad_clip: 1.0
   log_every: 25
   val_every: 500
-  save_every: 500
+  save_every: 100  # a checkpoint every ~2 minutes on a CPU: an interrupted run loses little
   seed: 1234

@@ -44,6 +44,6 @@ train:
   grad_clip: 1.0
   log_every: 25
   val_every: 400
-  save_every: 400
+  save_every: 100  # a checkpoint every ~2 minutes on a CPU: an interrupted run loses little
   seed: 1234
   num_workers: 0
