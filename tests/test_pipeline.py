@@ -461,10 +461,10 @@ def test_full_latent_and_raw_motion_variants_generate(runs, tiny_folder, tmp_pat
     assert all(np.isfinite(j).all() for j in res.joints)
 
 
-def test_rvq_base_level_structure_drives_latent_diffusion(tiny_folder, tmp_path):  # noqa: F811
+def test_rvq_residual_levels_complete_the_base_level(tiny_folder, tmp_path):  # noqa: F811
     """The MoMask-like stand-in: an RVQ tokenizer, the masked generator on its base level, and a
-    diffusion of z conditioned on text and the base level's vectors (not the sum of all levels,
-    which no generator predicts)."""
+    residual diffusion of the levels above the base (MoMask's residual layers as one continuous
+    latent), conditioned on text and the base level's vectors."""
     from tests.test_generator_stage import TINY_TOKENIZER
 
     cache = f"text.cache_dir={tmp_path / 'cache'}"
@@ -475,15 +475,24 @@ def test_rvq_base_level_structure_drives_latent_diffusion(tiny_folder, tmp_path)
     common = ["--tokenizer", str(tok), "--data", str(tiny_folder), cache]
     assert main(["train", "generator", "--out", str(tmp_path / "gen"), *common, *SMALL]) == 0
     assert main(["train", "diffusion", "--out", str(tmp_path / "diff"), "--generator",
-                 str(tmp_path / "gen"), *common, *DIFFUSION, "model.target=latent"]) == 0  # fmt: skip
+                 str(tmp_path / "gen"), *common, *DIFFUSION, "model.target=residual"]) == 0  # fmt: skip
     tokenizer = load_tokenizer(tok)
-    x = torch.zeros(2, 40, 263)
-    enc = tokenizer.encode(x, torch.tensor([40, 32]))
+    x = torch.randn(2, 40, 263)
+    lengths = torch.tensor([40, 32])
+    enc = tokenizer.encode(x, lengths)
     assert enc.tokens.shape[-1] == 3
     base = tokenizer.quantizer.level(0).lookup(enc.tokens[..., 0])
     torch.testing.assert_close(tokenizer.structure(enc), base)
     torch.testing.assert_close(tokenizer.prototype(enc.tokens[..., 0]), base)
-    assert not torch.allclose(tokenizer.prototype(enc.tokens), base)  # all levels differ
+    upper = tokenizer.quantizer.level(1).lookup(enc.tokens[..., 1]) + tokenizer.quantizer.level(
+        2).lookup(enc.tokens[..., 2])  # fmt: skip
+    torch.testing.assert_close(tokenizer.residual(enc), upper)  # levels 1 and 2, s = 1
+    assert upper.abs().sum() > 0
+    # base tokens + that residual decode exactly as all levels do
+    torch.testing.assert_close(tokenizer.decode_tokens(enc.tokens[..., 0], lengths, upper),
+                               tokenizer.decode_tokens(enc.tokens, lengths))  # fmt: skip
+    with pytest.raises(ValueError, match="completes the base level"):
+        tokenizer.decode_tokens(enc.tokens, lengths, upper)  # the levels counted twice
     pipe = TextToMotion.from_pretrained(tmp_path / "diff")
     res = pipe(["a person walks"], [40], seed=0, diffusion_steps=2)
     assert res.tokens is not None and res.tokens.shape == (1, tokenizer.config.num_tokens)

@@ -56,6 +56,19 @@ def test_residual_is_scaled_quantisation_error_and_decodes_to_z():
     assert torch.allclose(a, b, atol=1e-5)
 
 
+@pytest.mark.parametrize("kind", ["vq", "ae", "cont"])
+def test_kinds_without_a_residual_refuse_one(kind):
+    """Only DC-VAE and RVQ have a residual that completes the structure (RESIDUAL_KINDS)."""
+    model = _trained(kind)
+    x, lengths = _batch(seed=1)
+    enc = model.encode(x, lengths)
+    with pytest.raises(ValueError, match=f"a '{kind}' tokenizer has no residual"):
+        model.residual(enc)
+    if kind == "vq":
+        with pytest.raises(ValueError, match="takes no residual"):
+            model.decode_tokens(enc.tokens, lengths, torch.zeros_like(enc.latent))
+
+
 @pytest.mark.parametrize("kind", ["dc", "vq", "rvq"])
 def test_decoding_from_indices_equals_decoding_the_prototype(kind):
     model = _trained(kind)

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from dcmotion.motion.skeleton import get_skeleton
+from dcmotion.tokenizer.model import RESIDUAL_KINDS
 
 __all__ = ["TextToMotion", "MotionBatch", "PipelineError", "PIPELINE_FILE", "bundle_pipeline",
            "resolve_stages"]
@@ -116,8 +117,9 @@ class TextToMotion:
         self.length_estimator = None if length_estimator is None else length_estimator.eval()
         if self.diffusion is not None:
             target = self.diffusion.config.target
-            if target == "residual" and self.tokenizer.kind != "dc":
-                raise PipelineError("residual diffusion needs a 'dc' tokenizer, got "
+            if target == "residual" and self.tokenizer.kind not in RESIDUAL_KINDS:
+                raise PipelineError(f"residual diffusion needs a tokenizer of kind "
+                                    f"{' or '.join(RESIDUAL_KINDS)}, got "
                                     f"{self.tokenizer.kind!r}")  # fmt: skip
             if self.diffusion.config.uses_structure and self.generator is None:
                 raise PipelineError(f"the diffusion model is conditioned on structure "

@@ -2,7 +2,8 @@
 
 Per batch (the paper's stage 3, both earlier stages frozen): the T2M loader's crop, normalised
 with the tokenizer's statistics, is encoded by the frozen tokenizer into z, z_q = C[y] and
-r = s (z - z_q). The target x_0 is r (DC-Motion), z (full-latent diffusion) or the normalised
+r = s (z - z_q) (for an RVQ tokenizer, r is the levels above the base: `Tokenizer.residual`).
+The target x_0 is r (DC-Motion), z (full-latent diffusion) or the normalised
 features themselves (raw-motion diffusion), divided by its standard deviation over the training
 data (`target_std`, estimated once at the start and stored in the weights; about 1 for r by
 construction of s, and for normalised features). Then t ~ U{0, T-1}, eps ~ N(0, I),
@@ -34,6 +35,7 @@ from dcmotion.diffusion.denoiser import DenoiserConfig, ResidualDenoiser
 from dcmotion.diffusion.schedule import add_noise, ddim_sample, train_scheduler
 from dcmotion.generators.stage import FrozenTokenizerStage, TextConfig, check_parents
 from dcmotion.motion import get_skeleton
+from dcmotion.tokenizer.model import RESIDUAL_KINDS
 from dcmotion.tokenizer.stage import DataConfig, mpjpe
 from dcmotion.training.checkpoint import CheckpointError, load_checkpoint
 from dcmotion.training.loop import TrainConfig
@@ -58,12 +60,12 @@ class DiffusionStageConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
-def diffusion_target(config: DenoiserConfig, encoding, features: torch.Tensor) -> torch.Tensor:
-    """The un-scaled x_0 of a batch: r (B, N, D), z (B, N, D) or features (B, T, F)."""
+def diffusion_target(config: DenoiserConfig, tokenizer, encoding, features: torch.Tensor
+                     ) -> torch.Tensor:  # fmt: skip
+    """The un-scaled x_0 of a batch: r (B, N, D) (`Tokenizer.residual`: DC-VAE's, or RVQ's
+    levels above the base), z (B, N, D) or features (B, T, F)."""
     if config.target == "residual":
-        if encoding.residual is None:
-            raise ValueError("the residual target needs a 'dc' tokenizer")
-        return encoding.residual
+        return tokenizer.residual(encoding)
     if config.target == "latent":  # the latent the decoder reads (z_q for VQ / RVQ)
         from dcmotion.tokenizer.stage import reconstruction_latent
 
@@ -80,9 +82,10 @@ class DiffusionStage(FrozenTokenizerStage):
     def __init__(self, config: DiffusionStageConfig) -> None:
         super().__init__(config, "diffusion")
         m, tk = config.model, self.tokenizer
-        if m.target == "residual" and tk.kind != "dc":
-            raise ValueError(f"{config.tokenizer}: residual diffusion needs a 'dc' tokenizer, this "
-                             f"one is {tk.kind!r} (use model.target=latent or motion)")  # fmt: skip
+        if m.target == "residual" and tk.kind not in RESIDUAL_KINDS:
+            raise ValueError(f"{config.tokenizer}: residual diffusion needs a tokenizer of kind "
+                             f"{' or '.join(RESIDUAL_KINDS)}, this one is {tk.kind!r} (use "
+                             "model.target=latent or motion)")  # fmt: skip
         if m.uses_structure and tk.quantizer is None:
             raise ValueError(f"{config.tokenizer}: a {tk.kind!r} tokenizer has no structure z_q; "
                              "use model.condition=text")  # fmt: skip
@@ -104,7 +107,7 @@ class DiffusionStage(FrozenTokenizerStage):
     def _encode(self, batch, device):
         x, lengths = batch.motion.to(device), batch.lengths.to(device)
         enc = self.tokenizer.encode(x, lengths)
-        target = diffusion_target(self.config.model, enc, x)
+        target = diffusion_target(self.config.model, self.tokenizer, enc, x)
         mask = self.tokenizer.mask_from_lengths(lengths, x.shape[1])
         return x, lengths, enc, target, mask
 

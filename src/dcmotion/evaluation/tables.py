@@ -16,9 +16,11 @@ the original code; see docs/results.md):
 
 - MMM-like: DC-VAE without the residual (`kind=vq`, the EMA codebook) + the masked generator,
   decoded from z_q alone.
-- MoMask-like: RVQ (6 levels) + the masked generator on the base level + a diffusion of the
-  full latent z conditioned on text and the base level (a continuous stand-in for MoMask's
-  residual transformer, which predicts the remaining levels).
+- MoMask-like: RVQ (6 levels) + the masked generator on the base level + a residual diffusion
+  of the levels above the base (`Tokenizer.residual`), conditioned on text and the base level:
+  a continuous stand-in for MoMask's residual transformer, which predicts those levels as
+  tokens. (Until the eighth session this row diffused the full latent z instead, which at this
+  budget is Table IV's failing full-latent row: docs/results.md.)
 - MLD-like: the continuous VAE (`kind=cont`) + latent diffusion of z conditioned on text.
 - T2M-GPT-like: `kind=vq` + the autoregressive generator.
 
@@ -110,7 +112,7 @@ JOBS: dict[str, Job] = {j.name: j for j in [
     Job("diff_motion", "diffusion", ("model.target=motion",), **_DIFF),
     Job("diff_text", "diffusion", ("model.condition=text",), **_DIFF),
     Job("diff_structure", "diffusion", ("model.condition=structure",), **_DIFF),
-    Job("diff_rvq", "diffusion", ("model.target=latent",), tokenizer="tok_rvq", generator="gen_rvq"),
+    Job("diff_rvq", "diffusion", (), tokenizer="tok_rvq", generator="gen_rvq"),  # residual levels
     Job("diff_cont", "diffusion", ("model.target=latent", "model.condition=text"),
         tokenizer="tok_cont"),
     Job("diff_ae", "diffusion", ("model.target=latent", "model.condition=text"),
@@ -123,7 +125,7 @@ TABLES: dict[str, Table] = {t.name: t for t in [
         Row("T2M-GPT-like (VQ + autoregressive)", "ar_vq", "kind=vq, AR generator, z_q"),
         Row("MMM-like (VQ + masked)", "gen_vq", "kind=vq, masked generator, z_q"),
         Row("MoMask-like (RVQ + masked + residual)", "diff_rvq",
-            "RVQ 6 levels, masked base level, diffusion of z | text, base z_q"),
+            "RVQ 6 levels, masked base level, diffusion of the upper levels | text, base z_q"),
         Row("DC-Motion", "diff_residual", "DC-VAE, masked generator, residual diffusion"),
     ), "HumanML3D FID: MLD 0.473, T2M-GPT 0.141, MMM 0.080, MoMask 0.045, DC-Motion 0.041; "
        "R@1 0.481, 0.492, 0.504, 0.521, 0.528"),

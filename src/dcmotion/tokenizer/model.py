@@ -16,6 +16,12 @@ Kinds (`TokenizerModelConfig.kind`), i.e. the rows of the paper's Table III:
 | `ae`   | z, no codebook, no KL                | w/o Discrete       |
 | `cont` | z ~ N(mu, sigma), KL to N(0, I)      | Cont. VAE (MLD)    |
 
+A diffusion can complete the structure the generators predict with a continuous residual for
+two kinds (`RESIDUAL_KINDS`, `Tokenizer.residual`): DC-VAE's r, and for RVQ the sum of the levels
+above the base one (z_q minus the base level's vectors, s = 1): what MoMask's residual
+transformer predicts as tokens, here as one continuous latent. In both the decoder reads
+structure + r / s.
+
 During training z_q + r / s equals z exactly, so a decoder trained only that way has never seen
 an imperfect residual, which is what a generator will produce. `residual_dropout` (replace r by
 0 for a random fraction of tokens: the decoder learns to decode z_q alone) and `residual_noise`
@@ -39,10 +45,14 @@ from dcmotion.motion import Normalizer, feature_layout, features_to_joints, get_
 from dcmotion.tokenizer.backbone import MotionDecoder, MotionEncoder
 from dcmotion.tokenizer.quantizer import ResidualVectorQuantizer, VectorQuantizer
 
-__all__ = ["TokenizerModelConfig", "Tokenizer", "Encoding", "TokenizerOutput", "KINDS"]
+__all__ = [
+    "TokenizerModelConfig", "Tokenizer", "Encoding", "TokenizerOutput", "KINDS", "RESIDUAL_KINDS",
+]  # fmt: skip
 
 KINDS = ("dc", "vq", "rvq", "ae", "cont")
 Kind = Literal["dc", "vq", "rvq", "ae", "cont"]
+#: Kinds whose structure a residual diffusion can complete (`Tokenizer.residual`).
+RESIDUAL_KINDS = ("dc", "rvq")
 
 
 @dataclass
@@ -254,6 +264,17 @@ class Tokenizer(nn.Module):
             return self.prototype(encoding.tokens[..., 0])
         return encoding.prototype
 
+    def residual(self, encoding: Encoding) -> Tensor:
+        """The continuous residual that completes `structure(encoding)`, (B, N, D), such that
+        the decoder reads structure + r / s: DC-VAE's r = s (z - z_q); for RVQ the levels above
+        the base, z_q - C_0[y_0] (s = 1; MoMask's residual layers as one latent)."""
+        if self.kind == "dc":
+            return encoding.residual
+        if self.kind == "rvq":
+            return encoding.prototype - self.structure(encoding)
+        raise ValueError(f"a {self.kind!r} tokenizer has no residual; the kinds with one are "
+                         f"{RESIDUAL_KINDS}")  # fmt: skip
+
     @torch.no_grad()
     def estimate_residual_scale(self, batches) -> float:
         """Set s = 1 / std(z - z_q) over `batches` of (features (B, T, F), lengths (B,)), so
@@ -294,11 +315,15 @@ class Tokenizer(nn.Module):
 
     def decode_tokens(self, tokens: Tensor, lengths: Tensor, residual: Tensor | None = None
                       ) -> Tensor:  # fmt: skip
-        """Decode from structural tokens alone (z~ = z_q) or with a residual (z~ = z_q + r / s)."""
+        """Decode from structural tokens alone (z~ = z_q) or with a residual (z~ = z_q + r / s,
+        `residual`); an RVQ residual completes the base level, so it goes with (B, N) tokens."""
         latent = self.prototype(tokens)
         if residual is not None:
-            if self.kind != "dc":
+            if self.kind not in RESIDUAL_KINDS:
                 raise ValueError(f"a {self.kind!r} tokenizer takes no residual")
+            if self.kind == "rvq" and tokens.dim() == 3:
+                raise ValueError(f"an RVQ residual completes the base level: give (B, N) base "
+                                 f"tokens, got all levels {tuple(tokens.shape)}")  # fmt: skip
             latent = latent + residual / self.residual_scale
         return self.decode(latent, lengths)
 
