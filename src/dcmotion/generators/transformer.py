@@ -28,8 +28,8 @@ from dcmotion.generators.length import (
     MAX_LENGTH_UNITS, MIN_LENGTH_UNITS, UNIT_LENGTH, check_lengths,
 )  # fmt: skip
 
-__all__ = ["GeneratorConfig", "ConditionalTransformer", "check_condition", "drop_condition",
-           "null_condition", "check_tokens"]  # fmt: skip
+__all__ = ["GeneratorConfig", "ConditionalTransformer", "check_condition", "check_training_batch",
+           "drop_condition", "null_condition", "check_tokens"]  # fmt: skip
 
 
 @dataclass
