@@ -12,10 +12,11 @@ import torch
 from torch.utils.data import DataLoader
 
 from dcmotion.data import (
-    Caption, HumanML3DFolder, MotionWindowDataset, Text2MotionDataset, collate, write_clip,
+    Caption, DataFolderError, HumanML3DFolder, MotionWindowDataset, Text2MotionDataset, collate, write_clip,
     write_split, write_statistics,
 )  # fmt: skip
 from dcmotion.motion import Normalizer, feature_layout
+from dcmotion.data.dataset import repeat_factors
 
 REFERENCE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "humanml3d-reference"
 T2M_DIM = feature_layout("t2m").dim
@@ -283,3 +284,60 @@ def test_set_epoch_makes_items_a_function_of_seed_epoch_index(known):
     assert torch.equal(windows[0].motion, windows[0].motion)
     with pytest.raises(ValueError, match="epoch"):
         windows.set_epoch(-1)
+
+
+def test_repeat_factors_follow_lvis_rule_known_answer():
+    # 8 entries: "walk" 6/8 = 0.75, "bow" 1/8 = 0.125, "kick" 1/8; t = 0.5
+    labels = ["walk"] * 6 + ["bow", "kick"]
+    repeats = repeat_factors(labels, 0.5)
+    # walk: sqrt(0.5 / 0.75) < 1 -> 1; bow and kick: sqrt(0.5 / 0.125) = 2
+    assert repeats.tolist() == [1] * 6 + [2, 2]
+    assert repeat_factors(labels, 0.0).tolist() == [1] * 8
+    # the rarest label is repeated most, and never less than once
+    many = ["a"] * 90 + ["b"] * 9 + ["c"]
+    r = repeat_factors(many, 1.0)
+    assert r[-1] == 10 and r[90] == 3 and r[0] == 1
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        repeat_factors(labels, 1.5)
+
+
+def test_repeat_rare_lists_rare_clips_more_often_and_keeps_length_order(tmp_path):
+    clips = {f"walk{i}": (60 + i, [cap("walk")]) for i in range(6)}
+    clips["bow0"] = (80, [cap("bow")])
+    clips["kick0"] = (45, [cap("kick")])
+    root = make_folder(tmp_path / "lab", clips)
+    (root / "labels.txt").write_text("".join(
+        f"{n} {'walk' if n.startswith('walk') else n[:-1]}\n" for n in clips))
+    ds = Text2MotionDataset(root, "train", seed=0)
+    assert len(ds) == 8
+    repeats = ds.repeat_rare(0.5)
+    assert sorted(repeats.tolist()) == [1] * 6 + [2, 2]
+    names = [e.clip for e in ds.entries]
+    assert len(ds) == 10 and names.count("bow0") == 2 and names.count("kick0") == 2
+    assert np.all(np.diff(ds.lengths) >= 0)
+
+
+def test_repeat_rare_without_labels_names_the_folder(known):
+    ds = Text2MotionDataset(known, "train", seed=0)
+    with pytest.raises(ValueError, match="labels.txt"):
+        ds.repeat_rare(0.5)
+    (known / "labels.txt").write_text("a walk\n")
+    with pytest.raises(ValueError, match="no label for"):
+        ds.repeat_rare(0.5)
+    (known / "labels.txt").write_text("a walk extra\n")
+    with pytest.raises(DataFolderError, match="labels.txt:1"):
+        ds.repeat_rare(0.5)
+
+
+def test_the_stages_training_set_repeats_rare_labels_only_when_asked(tmp_path):
+    from dcmotion.tokenizer.stage import DataConfig
+
+    clips = {f"walk{i}": (60 + i, [cap("walk")]) for i in range(3)}
+    clips["bow0"] = (80, [cap("bow")])
+    root = make_folder(tmp_path / "lab", clips)
+    (root / "labels.txt").write_text("".join(f"{n} {n[:-1]}\n" for n in clips))
+    assert len(DataConfig().training_set(Text2MotionDataset(root, "train", seed=0))) == 4
+    assert len(DataConfig(repeat_threshold=1.0).training_set(
+        Text2MotionDataset(root, "train", seed=0))) == 5  # bow: sqrt(1 / 0.25) = 2
+    with pytest.raises(ValueError, match="repeat_threshold"):
+        DataConfig(repeat_threshold=2.0).validate()

@@ -149,3 +149,38 @@ def test_table_six_subsets_pick_long_entries_and_complex_captions():
     assert [e.name for e in picked] == ["s"] and list(picked[0].captions) == [two]
     with pytest.raises(ValueError, match="unknown subset"):
         subset_entries([short], "hard", 20.0)
+
+
+def test_source_conditioned_rows_receive_the_crops_the_real_row_scores(folder, evaluator):
+    from dcmotion.motion import features_to_joints
+
+    seen = []
+
+    def copy_source(captions, lengths, seed, sources):
+        assert [len(s) for s in sources] == list(lengths)
+        seen.extend(sources)
+        return sources, [features_to_joints(s, "t2m") for s in sources]
+
+    config = ProtocolConfig(**{**SMALL, "mm_prompts": 0})
+    out = evaluate_model(copy_source, evaluator, HashVectorizer(), folder, "test", config,
+                         source_conditioned=True)
+    # handing back the very crops gives the reference embeddings: FID 0
+    assert out["summary"]["Model"]["fid"]["mean"] == pytest.approx(0.0, abs=1e-6)
+    assert len(seen) == 2 * (72 // 8) * 8
+    # noise on those crops is scored worse
+    rng = np.random.default_rng(0)
+
+    def noisy(captions, lengths, seed, sources):
+        feats = [s + 2.0 * rng.standard_normal(s.shape).astype(np.float32) for s in sources]
+        return feats, [features_to_joints(f, "t2m") for f in feats]
+
+    worse = evaluate_model(noisy, evaluator, HashVectorizer(), folder, "test", config,
+                           source_conditioned=True)
+    assert worse["summary"]["Model"]["fid"]["mean"] > 1e-3
+    with pytest.raises(ValueError, match="ground-truth lengths"):
+        evaluate_model(copy_source, evaluator, HashVectorizer(), folder, "test",
+                       ProtocolConfig(**{**SMALL, "mm_prompts": 0, "lengths": "predicted"}),
+                       source_conditioned=True)
+    with pytest.raises(ValueError, match="MultiModality"):
+        evaluate_model(copy_source, evaluator, HashVectorizer(), folder, "test",
+                       ProtocolConfig(**SMALL), source_conditioned=True)

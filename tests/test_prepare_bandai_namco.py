@@ -6,6 +6,7 @@ source within 1 mm.
 """
 
 import json
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -39,6 +40,10 @@ def test_every_clip_converted_or_reported(built):
     card = json.loads((out / "dataset.json").read_text())
     assert card["clips"] == 2656 and card["license"] == "CC BY-NC 4.0"
     assert len(card["test_unseen_combinations"]) == 4
+    # every converted clip has its content label, and the labels count as the card says
+    labels = HumanML3DFolder(out).labels()
+    assert len(labels) == card["clips"]
+    assert dict(Counter(labels.values())) == card["per_content"]
 
 
 def test_canonical_placement_and_skeleton(built):

@@ -57,7 +57,7 @@ from dcmotion.motion.normalizer import Normalizer
 
 __all__ = ["Text2MotionDataset", "MotionWindowDataset", "MotionItem", "MotionBatch", "Entry",
            "collate", "build_entries", "MIN_MOTION_LEN", "MAX_MOTION_LEN", "MAX_MOTION_LENGTH",
-           "UNIT_LENGTH", "FPS_FACTOR", "WINDOW_SIZE"]  # fmt: skip
+           "UNIT_LENGTH", "FPS_FACTOR", "WINDOW_SIZE", "repeat_factors"]  # fmt: skip
 
 #: Shortest clip kept, in feature frames (T2M get_opt / MoMask: 40 for HumanML3D, 24 for KIT).
 MIN_MOTION_LEN = {"t2m": 40, "kit": 24}
@@ -188,6 +188,32 @@ class Entry:
     @property
     def length(self) -> int:
         return int(self.features.shape[0])
+
+
+def repeat_factors(labels: Sequence[str], threshold: float) -> np.ndarray:
+    """How many times each entry is listed under repeat-factor sampling.
+
+    LVIS's rule (Gupta, Dollar and Girshick, "LVIS: A Dataset for Large Vocabulary Instance
+    Segmentation", CVPR 2019, Sec. 4.2): a label c that a fraction f_c of the entries carry gets
+    r_c = max(1, sqrt(threshold / f_c)); here r_c is rounded to the nearest integer (at least 1)
+    and the entry listed r_c times, so labels rarer than `threshold` are seen more often and the
+    common ones as before.
+
+    Args:
+        labels: (N,) the label of each entry.
+        threshold: t in (0, 1]; 0 turns repeating off (all ones).
+    Returns:
+        (N,) int64 repeats >= 1.
+    """
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"repeat threshold must be in [0, 1], got {threshold}")
+    labels = list(labels)
+    if threshold == 0.0 or not labels:
+        return np.ones(len(labels), dtype=np.int64)
+    names, inverse, counts = np.unique(np.asarray(labels), return_inverse=True, return_counts=True)
+    freq = counts / len(labels)
+    per_label = np.maximum(1.0, np.sqrt(threshold / freq))
+    return np.maximum(1, np.rint(per_label[inverse])).astype(np.int64)
 
 
 def build_entries(
@@ -390,6 +416,24 @@ class Text2MotionDataset(_SeededDataset):
             max_motion_len=self.max_motion_len,
             fps_factor=self.fps_factor,
         )
+
+    def repeat_rare(self, threshold: float) -> np.ndarray:
+        """Repeat-factor sampling (`repeat_factors`) by the folder's clip labels (`labels.txt`):
+        the entries of rare labels are listed several times, so an epoch shows them more often.
+        Returns the (N,) repeats of the entries as they were; the entries stay sorted by
+        length. Raises ValueError naming the folder when it has no labels or misses a clip."""
+        labels = self.folder.labels()
+        if labels is None:
+            raise ValueError(f"{self.folder.root}: no labels.txt ('clip label' lines), which "
+                             "repeat-factor sampling needs; set data.repeat_threshold=0")
+        missing = sorted({e.clip for e in self.entries if e.clip not in labels})
+        if missing:
+            raise ValueError(f"{self.folder.root / 'labels.txt'}: no label for {len(missing)} "
+                             f"clips of split {self.split!r}, e.g. {missing[0]!r}")
+        repeats = repeat_factors([labels[e.clip] for e in self.entries], threshold)
+        # copies sit next to their original, so the list stays sorted by length
+        self.entries = [e for e, r in zip(self.entries, repeats) for _ in range(int(r))]
+        return repeats
 
     def __len__(self) -> int:
         return len(self.entries)

@@ -51,6 +51,8 @@ MEAN_FILE = "Mean.npy"
 STD_FILE = "Std.npy"
 SPLIT_SUFFIX = ".txt"
 CARD_FILE = "dataset.json"
+#: Optional per-clip labels (`clip label` lines), read by `HumanML3DFolder.labels`.
+LABELS_FILE = "labels.txt"
 
 OnError = Literal["raise", "skip"]
 
@@ -191,6 +193,23 @@ class HumanML3DFolder:
         if not isinstance(protocol, dict):
             raise DataFolderError(f"{card}: 'protocol' is {protocol!r}, expected an object")
         return protocol
+
+    def labels(self) -> dict[str, str] | None:
+        """{clip: label} from the optional `labels.txt` (one `clip label` pair per line, e.g.
+        the action a clip shows), used for repeat-factor sampling; None when the folder has
+        none. Raises DataFolderError naming the file and line for a malformed line."""
+        path = self.root / LABELS_FILE
+        if not path.is_file():
+            return None
+        out: dict[str, str] = {}
+        for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+            if not line.strip():
+                continue
+            parts = line.split()
+            if len(parts) != 2:
+                raise DataFolderError(f"{path}:{number}: {line!r}, expected 'clip label'")
+            out[_check_name(parts[0])] = parts[1]
+        return out
 
     # -- paths --------------------------------------------------------------------------------
     def motion_path(self, name: str) -> Path:

@@ -156,7 +156,7 @@ def _pass(dataset, order, batch_size, fn):
 def evaluate_model(
     generate: Callable | None, evaluator, vectorizer, data_dir, split: str, config: ProtocolConfig,
     *, progress: Callable[[str], None] | None = None, device: str = "cpu",
-    only: Sequence[int] | None = None,
+    only: Sequence[int] | None = None, source_conditioned: bool = False,
 ) -> dict:  # fmt: skip
     """Run the protocol (module docstring) and return a JSON-able result.
 
@@ -168,6 +168,10 @@ def evaluate_model(
         only: run just these replication indices (of range(config.replications)). Every
             replication draws from its own seed, so parts run in separate processes and joined
             by `merge_results` give the result of one run (`dcmotion evaluate --workers`).
+        source_conditioned: `generate` also receives the batch's real clips, a 4th argument
+            (list of (T_i, F) de-normalised features, the crops the Real row scores), for rows
+            made from the real motion (a tokenizer's reconstruction, its true tokens plus a
+            sampled residual). Needs ground-truth lengths.
     """
     from dcmotion.data import HumanML3DFolder, Text2MotionDataset
     from dcmotion.motion.skeleton import get_skeleton
@@ -184,6 +188,10 @@ def evaluate_model(
         per_rep["Model"] = []
     physical: dict[str, list] = {"Real": [], "Model": []}
     t_start = time.perf_counter()
+    if source_conditioned and config.lengths != "gt":
+        raise ValueError("rows made from the real clips need ground-truth lengths (lengths='gt')")
+    if source_conditioned and config.mm_prompts:
+        raise ValueError("rows made from the real clips have no MultiModality (mm_prompts=0)")
     reps = list(range(config.replications)) if only is None else sorted(set(only))
     if not reps or not all(0 <= r < config.replications for r in reps):
         raise ValueError(f"replications to run must be among 0..{config.replications - 1}, "
@@ -220,6 +228,9 @@ def evaluate_model(
             captions = [it.caption for it in items]
             lengths = [it.length for it in items] if config.lengths == "gt" else None
             batch_index[0] += 1
+            if source_conditioned:
+                sources = [data_norm.denormalize(it.motion[: it.length]).numpy() for it in items]
+                return generate(captions, lengths, seed * 10007 + batch_index[0], sources)
             return generate(captions, lengths, seed * 10007 + batch_index[0])
 
         real = _pass(ds, order, config.batch_size, lambda items: score(items, real_motion))

@@ -152,7 +152,8 @@ class FrozenTokenizerStage:
                                   max_motion_length=d.max_motion_length, seed=seed)  # fmt: skip
 
     def train_dataset(self):
-        return self._dataset(self.config.data.train_split, self.config.train.seed)
+        data = self.config.data
+        return data.training_set(self._dataset(data.train_split, self.config.train.seed))
 
     def val_dataset(self):
         if not self._has_split(self.config.data.val_split):

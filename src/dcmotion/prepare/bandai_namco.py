@@ -9,8 +9,8 @@ are unpacked once into a cache outside the project), the folder holding the unpa
 
 Each clip gets three captions built from its labels (`dcmotion.prepare.captions`), the splits
 are stratified by content and style with a few whole content-style combinations held out as
-`test_unseen` (`dcmotion.prepare.splits`), and a dataset card (`README.md` + `dataset.json`)
-records what was built.
+`test_unseen` (`dcmotion.prepare.splits`), a dataset card (`README.md` + `dataset.json`) records
+what was built, and `labels.txt` gives each clip's content label (for repeat-factor sampling).
 """
 
 from __future__ import annotations
@@ -164,6 +164,8 @@ def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits,
         "missing": [list(m) for m in report.missing],
     }
     atomic_write_text(out / "dataset.json", json.dumps(card, indent=2) + "\n")
+    # the content label of every clip, for repeat-factor sampling (`data.repeat_threshold`)
+    atomic_write_text(out / "labels.txt", "".join(f"{c.name} {c.content}\n" for c in kept))
     lines = [
         "# Bandai-Namco motion dataset, HumanML3D format",
         "",

@@ -60,10 +60,23 @@ class DataConfig:
     min_motion_len: int | None = None  # None: the folder's protocol, else 40 (t2m) / 24 (kit)
     max_motion_length: int = 196
     feat_bias: float = 1.0  # HumanML3D's Mean/Std as released
+    # repeat-factor sampling of the training split by the folder's labels.txt (LVIS's t,
+    # `dcmotion.data.dataset.repeat_factors`): clips of labels rarer than this fraction are
+    # listed more often; 0: off (every clip once per epoch, as T2M trains)
+    repeat_threshold: float = 0.0
 
     def validate(self) -> None:
         if self.max_motion_length < 4:
             raise ValueError(f"max_motion_length must be at least 4, got {self.max_motion_length}")
+        if not 0.0 <= self.repeat_threshold <= 1.0:
+            raise ValueError(f"repeat_threshold must be in [0, 1], got {self.repeat_threshold}")
+
+    def training_set(self, dataset):
+        """The training split as the stages see it: `dataset` with rare labels repeated when
+        repeat_threshold > 0 (`Text2MotionDataset.repeat_rare`)."""
+        if self.repeat_threshold > 0:
+            dataset.repeat_rare(self.repeat_threshold)
+        return dataset
 
 
 @dataclass
@@ -131,7 +144,8 @@ class TokenizerStage:
                                   max_motion_length=d.max_motion_length, seed=seed)  # fmt: skip
 
     def train_dataset(self):
-        return self._dataset(self.config.data.train_split, self.config.train.seed)
+        data = self.config.data
+        return data.training_set(self._dataset(data.train_split, self.config.train.seed))
 
     def val_dataset(self):
         if not self.folder.split_path(self.config.data.val_split).is_file():

@@ -1,0 +1,226 @@
+"""Where quality is lost between the data and a generated motion: the quality ladder.
+
+Each rung decodes a motion a different way and is scored with the same T2M protocol (FID,
+R-precision, MM-Dist against the real test clips; ground-truth lengths), plus the physical
+numbers a user sees: foot-skate ratio, stride / root of walks and the bone-length error.
+
+    rung                 decoder input                                 what it isolates
+    recon z              z = E(x) of the real clip                      the tokenizer's ceiling
+    true z_q             C[y], y the real clip's tokens                 the codebook
+    true z_q + r~        C[y] + r~/s, r~ sampled given y and the text    the diffusion on true structure
+    gen z_q              C[y~], y~ from the generator                    the generator
+    gen z_q + r~         C[y~] + r~/s (the pipeline, Algorithm 1)        train/sample mismatch
+
+Stride / root is the root's path after `remove_foot_sliding` over its path before, averaged
+over the clips whose caption says "walk" (about 1 for real walks, lower when the body glides
+further than its feet step). Bone-length error: |bone - the skeleton's bone| over every frame and
+bone of the joints recovered from the features (`features_to_joints`), in millimetres.
+
+    python tools/ladder.py --data ~/.cache/dcmotion/datasets/bandai-namco [--model DIR] \\
+        [--replications 5] [--diffusion-steps 10] [--json ladder.json] [--table ladder.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+RUNGS = ("real", "recon z", "true z_q", "true z_q + r~", "gen z_q", "gen z_q + r~")
+
+
+def bone_errors_mm(joints: np.ndarray, skeleton) -> np.ndarray:
+    """|bone length - the skeleton's| (T * (J - 1),) mm for joints (T, J, 3) metres."""
+    parents = np.asarray(skeleton.parents)
+    child = np.arange(len(parents))[parents >= 0]
+    bones = np.linalg.norm(joints[:, child] - joints[:, parents[child]], axis=-1)
+    target = np.asarray(skeleton.target_bone_lengths)[child] * skeleton.unit_scale
+    return (np.abs(bones - target) * 1000.0).ravel()
+
+
+def path_length(joints: np.ndarray) -> float:
+    """Horizontal path length (m) of the root of (T, J, 3) joints."""
+    return float(np.linalg.norm(np.diff(joints[:, 0, [0, 2]], axis=0), axis=1).sum())
+
+
+class Recorder:
+    """Wraps a rung's `generate` to collect the physical numbers of what it returns."""
+
+    def __init__(self, fn, skeleton_name: str) -> None:
+        from dcmotion.motion import get_skeleton
+
+        self.fn, self.skeleton_name = fn, skeleton_name
+        self.skeleton = get_skeleton(skeleton_name)
+        self.bones: list[np.ndarray] = []
+        self.strides: list[float] = []
+
+    def __call__(self, captions, lengths, seed, sources):
+        from dcmotion.motion.contact import remove_foot_sliding
+        from dcmotion.motion import features_to_joints
+
+        feats, joints = self.fn(captions, lengths, seed, sources)
+        for caption, f, j in zip(captions, feats, joints):
+            self.bones.append(bone_errors_mm(j, self.skeleton).astype(np.float32))
+            if "walk" in caption.lower():
+                planted = features_to_joints(remove_foot_sliding(f, self.skeleton_name),
+                                             self.skeleton_name)
+                self.strides.append(path_length(np.asarray(planted)) / max(path_length(j), 1e-6))
+        return feats, joints
+
+    def summary(self) -> dict[str, float]:
+        bones = np.concatenate(self.bones)
+        return {"stride_root": float(np.mean(self.strides)) if self.strides else float("nan"),
+                "walk_clips": len(self.strides), "bone_mean_mm": float(bones.mean()),
+                "bone_p95_mm": float(np.percentile(bones, 95)),
+                "bone_max_mm": float(bones.max())}
+
+
+def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | None):
+    """{rung: generate(captions, lengths, seed, sources) -> (features, joints)}."""
+    from dcmotion.diffusion.schedule import ddim_sample
+    from dcmotion.motion import features_to_joints
+    from dcmotion.pipeline import TextToMotion
+
+    tok = pipe.tokenizer
+    norm = tok.normalizer
+    tokens_only = TextToMotion(tok, pipe.text_encoder, pipe.generator, None,
+                               pipe.length_estimator, device=pipe.device)
+    guidance = diffusion_guidance
+    if pipe.diffusion is not None and guidance is None:
+        guidance = pipe.diffusion.config.noise.sampling_guidance
+
+    def encode(sources, lengths):
+        width = max(lengths)
+        x = torch.zeros(len(sources), width, sources[0].shape[1])
+        for i, s in enumerate(sources):
+            x[i, : len(s)] = norm.normalize(torch.from_numpy(s).float())
+        frames = torch.tensor(lengths)
+        return tok.encode(x, frames), frames
+
+    def finish(features_norm, lengths):
+        feats = norm.denormalize(features_norm.float())
+        out_f = [feats[i, :n].numpy().astype(np.float32) for i, n in enumerate(lengths)]
+        return out_f, [np.asarray(features_to_joints(f, pipe.skeleton)) for f in out_f]
+
+    @torch.no_grad()
+    def real(captions, lengths, seed, sources):
+        return sources, [np.asarray(features_to_joints(s, pipe.skeleton)) for s in sources]
+
+    @torch.no_grad()
+    def recon(captions, lengths, seed, sources):
+        enc, frames = encode(sources, lengths)
+        return finish(tok.decode(enc.latent, frames), lengths)
+
+    @torch.no_grad()
+    def true_zq(captions, lengths, seed, sources):
+        enc, frames = encode(sources, lengths)
+        return finish(tok.decode_tokens(enc.tokens, frames), lengths)
+
+    @torch.no_grad()
+    def true_zq_r(captions, lengths, seed, sources):
+        enc, frames = encode(sources, lengths)
+        d = pipe.diffusion
+        cond = pipe.text_encoder.encode(list(captions)).pooled
+        units = frames // d.config.unit_length
+        structure = enc.prototype if d.config.uses_structure else None
+
+        def eps_fn(x_t, t):
+            return d.guided_eps(x_t, t, cond, structure, units, None, guidance)
+
+        shape = (len(captions), d.config.num_tokens, d.config.in_dim)
+        r = ddim_sample(eps_fn, shape, d.config.noise, steps=diffusion_steps,
+                        generator=torch.Generator().manual_seed(int(seed))) * d.target_std
+        return finish(tok.decode_tokens(enc.tokens, frames, r), lengths)
+
+    def generated(model):
+        def fn(captions, lengths, seed, sources):
+            out = model(list(captions), list(lengths), seed=seed, diffusion_steps=diffusion_steps,
+                        diffusion_guidance=guidance if model.diffusion is not None else None)
+            return out.features, out.joints
+        return fn
+
+    rungs = {"real": real, "recon z": recon, "true z_q": true_zq, "gen z_q": generated(tokens_only)}
+    if pipe.diffusion is not None and pipe.diffusion.config.target == "residual":
+        rungs["true z_q + r~"] = true_zq_r
+        rungs["gen z_q + r~"] = generated(pipe)
+    return {name: rungs[name] for name in RUNGS if name in rungs}
+
+
+def format_ladder(rows: dict[str, dict]) -> str:
+    head = ("| rung | FID ↓ | R@1 ↑ | MM-Dist ↓ | skate ratio ↓ | stride / root → 0.98 | "
+            "bone error p95 mm |")
+    lines = [head, "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, r in rows.items():
+        m = r["summary"]["Model"]
+        p = r["physical"]
+
+        def ci(key, fmt):
+            return f"{m[key]['mean']:{fmt}}±{m[key]['ci95']:{fmt}}"
+
+        lines.append(f"| {name} | {ci('fid', '.3f')} | {ci('r_precision_top1', '.3f')} | "
+                     f"{ci('mm_dist', '.3f')} | {m['skate_ratio']['mean']:.3f} | "
+                     f"{p['stride_root']:.2f} | {p['bone_p95_mm']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    from dcmotion.cli import default_evaluator, default_model
+    from dcmotion.evaluation.stage import load_evaluator, load_evaluator_vectorizer
+    from dcmotion.evaluation.t2m import ProtocolConfig, evaluate_model
+    from dcmotion.io.files import atomic_write_text
+    from dcmotion.pipeline import TextToMotion
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="the prepared dataset folder")
+    parser.add_argument("--model", type=Path, default=None, help="default: the bundled model")
+    parser.add_argument("--evaluator", type=Path, default=None, help="default: the bundled one")
+    parser.add_argument("--split", default="test")
+    parser.add_argument("--replications", type=int, default=5)
+    parser.add_argument("--diffusion-steps", type=int, default=None)
+    parser.add_argument("--diffusion-guidance", type=float, default=None)
+    parser.add_argument("--rungs", nargs="*", default=None, help=f"a subset of {list(RUNGS)}")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--table", type=Path, default=None)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    model = args.model or default_model()
+    pipe = TextToMotion.from_pretrained(model)
+    pipe.tokenizer.float()
+    evaluator = load_evaluator(args.evaluator or default_evaluator())
+    vectorizer = load_evaluator_vectorizer(evaluator)
+    rungs = make_rungs(pipe, args.diffusion_steps, args.diffusion_guidance)
+    if args.rungs:
+        unknown = sorted(set(args.rungs) - set(rungs))
+        if unknown:
+            parser.error(f"unknown rungs {unknown}; this model has {list(rungs)}")
+        rungs = {k: v for k, v in rungs.items() if k in args.rungs}
+    config = ProtocolConfig(replications=args.replications, mm_prompts=0, lengths="gt")
+    rows = {}
+    for name, fn in rungs.items():
+        t0 = time.perf_counter()
+        rec = Recorder(fn, pipe.skeleton)
+        result = evaluate_model(rec, evaluator, vectorizer, args.data, args.split, config,
+                                source_conditioned=True)
+        rows[name] = {"summary": result["summary"], "physical": rec.summary(),
+                      "seconds": time.perf_counter() - t0}
+        m = result["summary"]["Model"]
+        print(f"{name}: FID {m['fid']['mean']:.3f} R@1 {m['r_precision_top1']['mean']:.3f} "
+              f"{rec.summary()} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    table = format_ladder(rows)
+    print(table)
+    record = {"model": str(model), "split": args.split, "replications": args.replications,
+              "diffusion_steps": args.diffusion_steps, "rows": rows}
+    if args.json:
+        atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
+    if args.table:
+        atomic_write_text(args.table, table)
+
+
+if __name__ == "__main__":
+    main()
