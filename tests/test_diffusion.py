@@ -6,7 +6,9 @@ import torch
 
 from dcmotion.diffusion import DenoiserConfig, NoiseScheduleConfig, ResidualDenoiser, ddim_sample
 from dcmotion.diffusion.denoiser import timestep_embedding
-from dcmotion.diffusion.schedule import add_noise, sampling_scheduler, train_scheduler
+from dcmotion.diffusion.schedule import (
+    add_noise, regression_target, sampling_scheduler, train_scheduler,
+)  # fmt: skip
 
 
 def _betas(config: NoiseScheduleConfig) -> np.ndarray:
@@ -94,6 +96,41 @@ def test_schedule_config_validation():
         NoiseScheduleConfig(beta_start=0.1, beta_end=0.01).validate()
     with pytest.raises(ValueError, match="beta_schedule"):
         NoiseScheduleConfig(beta_schedule="cosine").validate()
+
+
+def test_regression_targets_are_the_closed_forms():
+    x0, noise = torch.randn(4, 3, 2), torch.randn(4, 3, 2)
+    t = torch.tensor([0, 10, 500, 999])
+    abar = np.cumprod(1.0 - _betas(NoiseScheduleConfig()))[t.numpy()][:, None, None]
+    for kind, want in (("epsilon", noise.numpy()), ("sample", x0.numpy()),
+                       ("v_prediction", np.sqrt(abar) * noise.numpy()
+                        - np.sqrt(1 - abar) * x0.numpy())):  # fmt: skip
+        scheduler = train_scheduler(NoiseScheduleConfig(prediction=kind))
+        got = regression_target(scheduler, x0, noise, t).numpy()
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="prediction"):
+        NoiseScheduleConfig(prediction="x0").validate()
+
+
+def test_an_oracle_in_every_parameterisation_samples_the_same_point():
+    """A network that knows x_0 outputs its noise, x_0 or v at every step; DDIM then lands on
+    x_0 (up to the last step's sqrt(1 - abar_0) of noise) whichever it outputs."""
+    x0 = torch.randn(2, 3, 4, generator=torch.Generator().manual_seed(1))
+    start = torch.randn(2, 3, 4, generator=torch.Generator().manual_seed(2))
+    abar = torch.from_numpy(np.cumprod(1.0 - _betas(NoiseScheduleConfig()))).float()
+    samples = {}
+    for kind in ("epsilon", "sample", "v_prediction"):
+        def oracle(x_t, t, kind=kind):
+            a = abar[t][:, None, None]
+            eps = (x_t - a.sqrt() * x0) / (1 - a).sqrt()
+            return {"epsilon": eps, "sample": x0,
+                    "v_prediction": a.sqrt() * eps - (1 - a).sqrt() * x0}[kind]
+
+        samples[kind] = ddim_sample(oracle, tuple(x0.shape), NoiseScheduleConfig(prediction=kind),
+                                    steps=10, noise=start)
+    for kind in ("sample", "v_prediction"):
+        np.testing.assert_allclose(samples[kind].numpy(), samples["epsilon"].numpy(), atol=1e-4)
+    assert (samples["sample"] - x0).abs().max() < 0.15
 
 
 # --- the denoiser ----------------------------------------------------------------------------------

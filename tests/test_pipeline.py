@@ -65,6 +65,22 @@ def test_decoding_the_true_residual_reproduces_the_reconstruction(runs, tiny_fol
     torch.testing.assert_close(via_residual, recon, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("prediction", ["sample", "v_prediction"])
+def test_a_denoiser_predicting_x0_or_v_trains_and_samples(runs, tiny_folder, prediction):  # noqa: F811
+    out = runs["root"] / f"diff_{prediction}"
+    common = ["--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder),
+              f"text.cache_dir={runs['root'] / 'cache'}"]  # fmt: skip
+    assert main(["train", "diffusion", "--out", str(out), "--generator", str(runs["generator"]),
+                 *common, *DIFFUSION, f"model.noise.prediction={prediction}"]) == 0  # fmt: skip
+    model = load_diffusion(out)
+    assert model.config.noise.prediction == prediction
+    pipe = TextToMotion.from_checkpoints(runs["tokenizer"], runs["generator"], out)
+    a = pipe("a person walks", 32, seed=2, steps=2, diffusion_steps=3)
+    b = pipe("a person walks", 32, seed=2, steps=2, diffusion_steps=3)
+    assert a.features[0].shape == (32, 263) and np.isfinite(a.features[0]).all()
+    np.testing.assert_array_equal(a.features[0], b.features[0])
+
+
 def test_pipeline_same_seed_same_motion_and_shapes(runs):
     pipe = TextToMotion.from_pretrained(runs["diffusion"])
     kw = dict(seed=3, steps=3, diffusion_steps=4)

@@ -22,9 +22,15 @@ import torch
 from torch import Tensor
 
 __all__ = ["NoiseScheduleConfig", "train_scheduler", "sampling_scheduler", "ddim_sample",
-           "add_noise"]  # fmt: skip
+           "add_noise", "regression_target", "PREDICTIONS"]  # fmt: skip
 
 BetaSchedule = Literal["linear", "scaled_linear"]
+Prediction = Literal["epsilon", "sample", "v_prediction"]
+#: What the network outputs: the noise (MLD, the paper's Eq. 7), x_0 itself (MDM: Tevet et al.
+#: 2022, "Human Motion Diffusion Model", Sec. 3) or v = sqrt(abar) eps - sqrt(1 - abar) x_0
+#: (Salimans and Ho 2022, "Progressive Distillation for Fast Sampling of Diffusion Models",
+#: Sec. 4); diffusers' `prediction_type` names.
+PREDICTIONS: tuple[str, ...] = ("epsilon", "sample", "v_prediction")
 
 
 @dataclass
@@ -40,6 +46,8 @@ class NoiseScheduleConfig:
     # 1 is the conditional model alone, one network pass per step)
     sampling_guidance: float = 2.5
     eta: float = 0.0  # DDIM eta (MLD: 0, deterministic given the start noise)
+    # the network's output and regression target (PREDICTIONS); the paper's is epsilon
+    prediction: Prediction = "epsilon"
 
     def validate(self) -> None:
         if self.num_train_timesteps < 2:
@@ -54,6 +62,8 @@ class NoiseScheduleConfig:
         check_steps(self.sampling_steps, self.num_train_timesteps)
         if not 0.0 <= self.eta <= 1.0:
             raise ValueError(f"eta must be in [0, 1], got {self.eta}")
+        if self.prediction not in PREDICTIONS:
+            raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
         check_guidance(self.sampling_guidance)
 
 
@@ -69,14 +79,14 @@ def check_steps(steps: int, num_train_timesteps: int) -> None:
 
 
 def train_scheduler(config: NoiseScheduleConfig):
-    """diffusers.DDPMScheduler for training (add_noise), MLD's settings (fixed_small variance,
-    no clipping, epsilon prediction)."""
+    """diffusers.DDPMScheduler for training (add_noise, the regression target), MLD's settings
+    (fixed_small variance, no clipping) with the config's prediction (MLD: epsilon)."""
     from diffusers import DDPMScheduler
 
     return DDPMScheduler(
         num_train_timesteps=config.num_train_timesteps, beta_start=config.beta_start,
         beta_end=config.beta_end, beta_schedule=config.beta_schedule,
-        variance_type="fixed_small", clip_sample=False, prediction_type="epsilon",
+        variance_type="fixed_small", clip_sample=False, prediction_type=config.prediction,
     )  # fmt: skip
 
 
@@ -87,13 +97,24 @@ def sampling_scheduler(config: NoiseScheduleConfig):
     return DDIMScheduler(
         num_train_timesteps=config.num_train_timesteps, beta_start=config.beta_start,
         beta_end=config.beta_end, beta_schedule=config.beta_schedule, clip_sample=False,
-        set_alpha_to_one=False, steps_offset=1, prediction_type="epsilon",
+        set_alpha_to_one=False, steps_offset=1, prediction_type=config.prediction,
     )  # fmt: skip
 
 
 def add_noise(scheduler, x0: Tensor, noise: Tensor, timesteps: Tensor) -> Tensor:
     """x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise for x0 (B, ...), timesteps (B,) int."""
     return scheduler.add_noise(x0, noise, timesteps)
+
+
+def regression_target(scheduler, x0: Tensor, noise: Tensor, timesteps: Tensor) -> Tensor:
+    """What the network is trained to output for x_t = add_noise(x0, noise, t): the noise, x0,
+    or v (`NoiseScheduleConfig.prediction`, the scheduler's prediction_type)."""
+    kind = scheduler.config.prediction_type
+    if kind == "epsilon":
+        return noise
+    if kind == "sample":
+        return x0
+    return scheduler.get_velocity(x0, noise, timesteps)
 
 
 def ddim_sample(
@@ -105,8 +126,9 @@ def ddim_sample(
     """The reverse process: x_T ~ N(0, I) of `shape`, then `steps` DDIM steps down to x_0.
 
     Args:
-        eps_fn: (x_t (B, ...), t (B,) int64) -> predicted noise of x_t's shape (guidance, if
-            any, is inside it).
+        eps_fn: (x_t (B, ...), t (B,) int64) -> the network's output of x_t's shape, in the
+            config's parameterisation (`prediction`: noise, x_0 or v; guidance, if any, is
+            inside it: it is linear in the output, so it means the same in each).
         steps: DDIM steps (None: config.sampling_steps). With "leading" spacing and
             steps_offset 1, 50 steps visit t = 981, 961, ..., 1.
         generator: the start noise (and DDIM's own noise when eta > 0) come from it, drawn on the

@@ -9,8 +9,9 @@ data (`target_std`, estimated once at the start and stored in the weights; about
 construction of s, and for normalised features). Then t ~ U{0, T-1}, eps ~ N(0, I),
 x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps (diffusers' DDPMScheduler.add_noise), and the loss is
 ||eps - eps_psi(x_t, t, c, z_q)||^2 (paper Eq. 7), averaged over valid frames for the motion
-target. The structure is the *ground-truth* z_q (teacher forcing, as the paper trains it); at
-inference it is the generator's. The text is replaced by the null condition (c = 0) with
+target (with `noise.prediction` "sample" or "v_prediction" the network regresses x_0 or v
+instead of eps). The structure is the *ground-truth* z_q (teacher forcing, as the paper trains
+it); at inference it is the generator's. The text is replaced by the null condition (c = 0) with
 probability `cond_drop_prob` for classifier-free guidance.
 
 The structural generator and the length estimator are not needed to train this stage; give them
@@ -32,7 +33,7 @@ from pathlib import Path
 import torch
 
 from dcmotion.diffusion.denoiser import DenoiserConfig, ResidualDenoiser
-from dcmotion.diffusion.schedule import add_noise, ddim_sample, train_scheduler
+from dcmotion.diffusion.schedule import add_noise, ddim_sample, regression_target, train_scheduler
 from dcmotion.generators.stage import FrozenTokenizerStage, TextConfig, check_parents
 from dcmotion.motion import get_skeleton
 from dcmotion.tokenizer.model import RESIDUAL_KINDS
@@ -159,8 +160,9 @@ class DiffusionStage(FrozenTokenizerStage):
         timesteps = timesteps.to(device)
         noise = torch.randn(x0.shape, generator=generator).to(device)
         x_t = add_noise(self.scheduler, x0, noise, timesteps)
-        eps = model(x_t, timesteps, cond, structure, units, frame_mask)
-        err = (eps - noise).pow(2).mean(-1)  # (B, L)
+        out = model(x_t, timesteps, cond, structure, units, frame_mask)
+        target = regression_target(self.scheduler, x0, noise, timesteps)
+        err = (out - target).pow(2).mean(-1)  # (B, L)
         if frame_mask is not None:
             loss = err[frame_mask].mean()
         else:
