@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import time
 from pathlib import Path
 
 import numpy as np
@@ -79,12 +80,16 @@ def main() -> None:
                   for n in names]  # fmt: skip
         real = {k: float(np.mean([m[k] for m in real_m])) for k in keys}
     overall = {k: float(np.mean([m[k] for m in allm])) for k in keys}
+    home = lambda p: str(p).replace(str(Path.home()), "~", 1)  # noqa: E731
     fmt = lambda m: " | ".join(f"{m[k]:.3f}" if k != "jerk" else f"{m[k]:.1f}" for k in keys)  # noqa: E731
     lines = ["# Prompts outside the training labels", "",
-             f"Command: `.venv/bin/python tools/unseen_prompts.py --data {args.data} --out "
-             f"{args.out}" + (f" --sheets {args.sheets}" if args.sheets else "") + "`", "",
-             f"Model `{model}`; {args.samples} samples per prompt (seeds fixed), lengths from the "
-             f"length estimator; one torch thread, {platform.machine()} CPU. Every prompt ran "
+             f"Command: `.venv/bin/python tools/unseen_prompts.py --data {home(args.data)} --out "
+             f"{args.out}" + (f" --sheets {args.sheets}" if args.sheets else "")
+             + (f" --model {home(args.model)}" if args.model else "") + "`", "",
+             ("The bundled model" if args.model is None else f"Model `{home(args.model)}`")
+             + f"; {args.samples} samples per prompt (seeds fixed), lengths from the "
+             f"length estimator; one torch thread, {platform.machine()} CPU, "
+             f"written {time.strftime('%Y-%m-%d', time.gmtime())}. Every prompt ran "
              "without an error and gave finite motion. Metrics (dcmotion.evaluation.physical): "
              "foot-skate ratio (GMD), ground penetration and floating (m), jerk (m/s³), root "
              "distance travelled (m); means over the samples.", "",

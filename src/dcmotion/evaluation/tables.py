@@ -146,8 +146,8 @@ TABLES: dict[str, Table] = {t.name: t for t in [
         Row("Masked + cross-attention to words", "gen_dc_words",
             "not in the paper: every layer also attends to the per-word features"),
     ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 overall, 0.574 / 0.623 long, "
-       "0.552 / 0.601 complex; the cross-attention row is ours (issue 5: measure whether it "
-       "helps)", subsets=("long", "complex")),
+       "0.552 / 0.601 complex; the cross-attention row is ours, not a paper row",
+        subsets=("long", "complex")),
     Table("tokenizer", "Tokenizers: reconstruction and generation (Table III)", (
         Row("VQ-VAE", "gen_vq_classic", "classic VQ objective; masked generator, z_q"),
         Row("RVQ", "diff_rvq", "6 levels; the MoMask-like row of the comparison"),
@@ -577,9 +577,11 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
                 ddim.add((found[2]["diffusion_steps"], found[2].get("diffusion_guidance")))
     keys = list(METRICS)
     cols = [METRICS[k][0] for k in keys] + [_EXTRA[e] for e in table.extra]
+    command = command.replace(str(Path.home()), "~")  # no user's home folder in the docs
     lines = [f"# {table.title}", "", f"Command: `{command}`", "",
              f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
-             f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job. "
+             f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job; "
+             f"written {time.strftime('%Y-%m-%d', time.gmtime())}. "
              "Ground-truth lengths; mean ± 95% CI over the protocol's replications"
              + (f" ({proto['replications']} replications, split `{proto['split']}`, "
                 f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"
