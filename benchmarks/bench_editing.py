@@ -26,7 +26,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
     from dcmotion.editing import compose, edit
     from dcmotion.pipeline import TextToMotion
 

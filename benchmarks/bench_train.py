@@ -39,9 +39,9 @@ def main() -> None:
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--steps", type=int, default=60)
     args, overrides = parser.parse_known_args()
-    from dcmotion.cli import _stage_registry
+    from dcmotion.app.stages import stage_registry
 
-    config_cls, make_stage = _stage_registry()[args.stage]
+    config_cls, make_stage = stage_registry()[args.stage]
     warmup = 10
     # one call more than the timed steps: step k's time is from its loss call to the next one,
     # so the final validation and checkpoint that `fit` does at max_steps are not counted

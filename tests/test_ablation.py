@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 from dcmotion.tokenizer.ablation import ablation_rows
 from tests.test_tokenizer import tiny_folder  # noqa: F401  (module-scoped fixture)
 
@@ -63,7 +63,7 @@ def test_reconstruction_fid_is_zero_for_a_perfect_tokenizer_and_grows_with_error
 
     import torch
 
-    from dcmotion.cli import default_evaluator
+    from dcmotion.app.assets import default_evaluator
     from dcmotion.evaluation.stage import load_evaluator
     from dcmotion.motion import Normalizer
     from dcmotion.tokenizer.ablation import reconstruction_fid

@@ -27,7 +27,7 @@ def golden():
 
 @pytest.fixture(scope="module")
 def pipe():
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
     from dcmotion.pipeline import TextToMotion
 
     model = default_model()

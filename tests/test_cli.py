@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dcmotion import __version__
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 from dcmotion.motion import joints_to_features
 from tests.conftest import HUMANML3D_REF, REPO, synthetic_motion
 
@@ -19,7 +19,7 @@ FRAMES = 8  # short clips: every render here takes a fraction of a second
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "dcmotion.cli", *args], capture_output=True, text=True,
+        [sys.executable, "-m", "dcmotion", *args], capture_output=True, text=True,
         cwd=REPO, timeout=120,
     )  # fmt: skip
 
@@ -254,7 +254,7 @@ def test_demo_missing_source_names_the_path_and_the_option(tmp_path, capsys):
 
 
 def test_demo_missing_reference_says_where_it_looked(tmp_path, monkeypatch, capsys):
-    import dcmotion.cli as cli
+    import dcmotion.app.cli as cli
 
     missing = tmp_path / "shared" / "data" / "humanml3d-reference" / "new_joint_vecs" / "000000.npy"
     monkeypatch.setattr(cli, "_reference_motion", lambda: missing)

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from dcmotion.cli import default_model, main
+from dcmotion.app.assets import default_model
+from dcmotion.app.cli import main
 from tests.test_evaluation_stage import TINY, glove, one_thread, toy_folder  # noqa: F401
 
 OVERRIDES = [f"model.{k}={v}" for k, v in TINY.items()] + [

@@ -5,7 +5,7 @@ import sys
 
 import numpy as np
 
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 from dcmotion.data import HumanML3DFolder
 from dcmotion.io.bvh import read_bvh
 from tests.conftest import HUMANML3D_REF, require

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from dcmotion.cli import default_model, main
+from dcmotion.app.assets import default_model
+from dcmotion.app.cli import main
 from dcmotion.editing import (UPPER_BODY_JOINTS, EditError, compose, edit, inbetween,
                               load_source)  # fmt: skip
 from dcmotion.motion.skeleton import get_skeleton

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 from dcmotion.generators.stage import load_generator
 from dcmotion.text import load_text_encoder
 from dcmotion.tokenizer.stage import load_tokenizer

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 from dcmotion.diffusion.stage import load_diffusion
 from dcmotion.pipeline import PIPELINE_FILE, PipelineError, TextToMotion, resolve_stages
 from dcmotion.tokenizer.stage import load_tokenizer
@@ -412,7 +412,7 @@ def test_torchrun_trains_the_diffusion_stage(runs, tiny_folder, tmp_path):  # no
 
 # --- the bundled model ------------------------------------------------------------------------------
 def test_bundled_model_generates_without_model_argument(tmp_path, capsys):
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
 
     bundled = default_model()
     if bundled is None:
@@ -430,7 +430,7 @@ def test_bundled_model_generates_without_model_argument(tmp_path, capsys):
 def test_damaged_bundled_model_says_how_to_restore_it(tmp_path, monkeypatch, capsys):
     import shutil
 
-    from dcmotion import cli
+    from dcmotion.app import assets as cli
 
     bundled = cli.default_model()
     if bundled is None:
@@ -507,7 +507,7 @@ MIN_TOE_LIFT = 0.05
 def test_bundled_model_walks_with_steps():
     """The shipped model's walks lift their feet, for prompts in and outside the training
     captions' wording (three seeds each); a gliding model fails."""
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
     from dcmotion.motion.skeleton import get_skeleton
 
     bundled = default_model()

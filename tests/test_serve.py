@@ -31,7 +31,7 @@ FAST = dict(guidance=4.0, steps=4)  # the page's default guidance, fewer masked 
 
 @pytest.fixture(scope="module")
 def pipe():
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
     from dcmotion.pipeline import TextToMotion
 
     torch.set_num_threads(1)
@@ -44,7 +44,7 @@ def pipe():
 @pytest.fixture(scope="module")
 def server(pipe, tmp_path_factory):
     """(URL, demo) of the demo served on a free localhost port, in a thread."""
-    from dcmotion.serve import build_app, launch
+    from dcmotion.app.serve import build_app, launch
 
     demo = build_app(pipe, model="bundled", workdir=tmp_path_factory.mktemp("serve-work"))
     url = launch(demo, "127.0.0.1", free_port(), block=False)
@@ -181,7 +181,7 @@ def test_edit_refuses_files_that_are_not_motions_and_ranges_outside_the_source(s
 
 
 def test_the_handlers_validate_before_any_work(pipe, tmp_path):
-    from dcmotion.serve import DemoHandlers
+    from dcmotion.app.serve import DemoHandlers
 
     h = DemoHandlers(pipe, workdir=tmp_path)
     assert h.seconds_range == (1.0, 9.8)
@@ -198,7 +198,7 @@ def test_the_handlers_validate_before_any_work(pipe, tmp_path):
 def test_cli_serve_refuses_a_taken_port_before_loading_the_model(capsys):
     import socket
 
-    from dcmotion.cli import main
+    from dcmotion.app.cli import main
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

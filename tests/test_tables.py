@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 from dcmotion.evaluation.tables import (DEFAULT_STEPS, JOBS, TABLES, parse_overrides,
                                         parse_steps, plan)  # fmt: skip
 from tests.test_ablation import TINY as TINY_TOKENIZER

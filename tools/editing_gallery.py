@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
     from dcmotion.editing import compose, edit, inbetween, load_source
     from dcmotion.io.render import render_motion, save_contact_sheet
     from dcmotion.pipeline import TextToMotion

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dcmotion.cli import default_model
+from dcmotion.app.assets import default_model
 from dcmotion.evaluation.physical import foot_skating
 from dcmotion.motion import features_to_joints, get_skeleton
 from dcmotion.motion.contact import remove_foot_sliding

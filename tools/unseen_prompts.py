@@ -43,7 +43,7 @@ def main() -> None:
     ap.add_argument("--sheets", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
     from dcmotion.io.files import atomic_write_text
     from dcmotion.io.render import save_contact_sheet
     from dcmotion.io.outputs import motion_stem

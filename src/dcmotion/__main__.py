@@ -2,7 +2,7 @@
 
 import sys
 
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 
 if __name__ == "__main__":  # not when multiprocessing's spawn imports it (evaluate --workers)
     sys.exit(main())

@@ -45,6 +45,8 @@ from typing import Any  # noqa: E402
 import gradio as gr  # noqa: E402
 import numpy as np  # noqa: E402
 
+from dcmotion.app.records import edit_record, generation_record  # noqa: E402
+
 __all__ = ["build_app", "serve", "launch", "wait", "DemoHandlers", "SessionMotion"]
 
 log = logging.getLogger(__name__)
@@ -172,15 +174,7 @@ class DemoHandlers:
         t0 = time.perf_counter()
         result = self.pipe(text, frames, seed=seed, guidance=guidance, steps=steps)
         gen_s = time.perf_counter() - t0
-        # the record `dcmotion generate` writes, field for field
-        record = {
-            "text": text, "frames": result.lengths[0], "seconds": result.lengths[0] / result.fps,
-            "fps": result.fps, "skeleton": result.skeleton, "settings": result.settings,
-            "model": self.model, "hashes": self.hashes,
-            "timings_s": {**{k: round(v, 4) for k, v in result.timings.items()},
-                          "total": round(gen_s, 4)},
-            "tokens": None if result.tokens is None else result.tokens[0].tolist(),
-        }  # fmt: skip
+        record = generation_record(text, result, self.model, self.hashes, gen_s)
         animation, downloads = self._write(text, result.features[0], result.joints[0],
                                            result.fps, record)  # fmt: skip
         motion = SessionMotion(np.asarray(result.joints[0], np.float32), result.fps, text)
@@ -225,15 +219,12 @@ class DemoHandlers:
         gen_s = time.perf_counter() - t0
         joints = np.asarray(result.joints, np.float32)
         frames = joints.shape[0]
-        record = {
-            "text": text, "frames": frames, "seconds": frames / result.fps, "fps": result.fps,
-            "skeleton": "t2m", "settings": _plain(getattr(result, "settings", {"seed": seed})),
-            "edit": {"source": source_name, "source_frames": int(np.shape(source_joints)[0]),
-                     "regenerate_s": [[start, end]],
-                     "segments": _plain(getattr(result, "segments", []))},
-            "model": self.model, "hashes": self.hashes,
-            "timings_s": {"total": round(gen_s, 4)},
-        }  # fmt: skip
+        record = edit_record(
+            text, result, "t2m", self.model, self.hashes,
+            edit={"source": source_name, "source_frames": int(np.shape(source_joints)[0]),
+                  "regenerate_s": [[start, end]]},
+            timings_s={"total": round(gen_s, 4)},
+        )  # fmt: skip
         animation, downloads = self._write(text, result.features, joints, result.fps, record)
         motion = SessionMotion(joints, float(result.fps), text)
         status = (f"{_escape(source_name)}: {start:g}\u2013{end:g} s regenerated as "
@@ -266,19 +257,6 @@ class DemoHandlers:
                     shutil.rmtree(old, ignore_errors=True)
             except OSError:
                 pass  # removed by a concurrent prune
-
-
-def _plain(value):
-    """JSON-ready copy (numpy scalars and arrays to Python)."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def _check_prompt(prompt) -> str:
@@ -450,43 +428,19 @@ def wait(demo: gr.Blocks) -> None:
         raise
 
 
-def _check_port(host: str, port: int) -> None:
-    """ValueError naming host:port when nothing can listen there (in use, or no such address)."""
-    import socket
-
-    if not 1 <= int(port) <= 65535:
-        raise ValueError(f"port {port}: expected 1 to 65535")
-    try:
-        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
-            # as the server will: a port in TIME_WAIT is free, one with a listener is not
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.bind((host, int(port)))
-    except OSError as exc:
-        raise ValueError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); pick another "
-                         "port with --port, or stop the program using it") from None  # fmt: skip
-
-
 def serve(host: str = "127.0.0.1", port: int = 7860, model: str | os.PathLike | None = None,
           threads: int | None = None) -> None:  # fmt: skip
     """Load the pipeline once (`model`, default the bundled one), print the URL and serve the
     demo until Ctrl-C. `threads`: torch CPU threads (None: torch's choice)."""
-    import torch
+    from dcmotion.app.assets import load_model, model_or_default
+    from dcmotion.app.runtime import check_port, set_threads
 
-    from dcmotion.cli import default_model
-    from dcmotion.pipeline import TextToMotion
-
-    if threads is not None:
-        if threads < 1:
-            raise ValueError(f"threads {threads}: expected at least 1")
-        torch.set_num_threads(threads)
-    if model is None:
-        model = default_model()
-        if model is None:
-            raise ValueError("this installation has no bundled model; pass a model (a pipeline "
-                             "folder or a trained diffusion run)")  # fmt: skip
-    _check_port(host, port)  # before the model loads: a taken port fails at once
+    set_threads(threads)
+    path = model_or_default(model)
+    check_port(host, port)  # before the model loads: a taken port fails at once
     start = time.perf_counter()
-    pipe = TextToMotion.from_pretrained(model)
+    pipe = load_model(model)
+    model = path
     demo = build_app(pipe, model=model)
     url = launch(demo, host, port, block=False)
     print(f"dcmotion serve: {url} (model {model}, loaded in {time.perf_counter() - start:.1f} s); "

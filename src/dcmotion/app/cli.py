@@ -26,6 +26,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from dcmotion import __version__
+from dcmotion.app.assets import default_evaluator, load_model, model_or_default
+from dcmotion.app.runtime import set_threads
+from dcmotion.app.stages import TRAIN_STAGES
 
 __all__ = ["main", "build_parser", "command", "arg", "CommandError"]
 
@@ -312,26 +315,6 @@ def export(args: argparse.Namespace) -> int:
 
 
 # --- train ---------------------------------------------------------------------------------------
-TRAIN_STAGES = ["tokenizer", "generator", "ar", "length", "diffusion", "evaluator"]
-
-
-def _stage_registry():
-    """stage name -> (config class, make(config) -> stage); imported lazily (fast --help)."""
-    from dcmotion.generators.stage import STAGES, GeneratorStage
-    from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
-
-    from dcmotion.diffusion.stage import DiffusionStage, DiffusionStageConfig
-
-    from dcmotion.evaluation.stage import EvaluatorStage, EvaluatorStageConfig
-
-    registry = {"tokenizer": (TokenizerConfig, TokenizerStage),
-                "diffusion": (DiffusionStageConfig, DiffusionStage),
-                "evaluator": (EvaluatorStageConfig, EvaluatorStage)}
-    for kind, (config_cls, _) in STAGES.items():
-        registry[kind] = (config_cls, lambda config, kind=kind: GeneratorStage(config, kind))
-    return registry
-
-
 @command(
     "train",
     "train a stage (tokenizer, ...) with a preset or config file; torchrun-ready",
@@ -360,10 +343,11 @@ def train(args: argparse.Namespace) -> int:
     """Writes RUN/config.yaml, RUN/metrics.jsonl, RUN/tb (TensorBoard), RUN/last and RUN/best
     (safetensors + JSON checkpoints). Under `torchrun --nproc_per_node N` it trains with DDP;
     only rank 0 writes."""
+    from dcmotion.app.stages import stage_registry
     from dcmotion.training.config import load_config
     from dcmotion.training.loop import fit
 
-    config_cls, stage_cls = _stage_registry()[args.stage]
+    config_cls, stage_cls = stage_registry()[args.stage]
     config = load_config(config_cls, args.stage, args.config, list(args.overrides))
     if args.data is not None:  # a path, not parsed as YAML
         config.data.dir = str(args.data)
@@ -549,28 +533,15 @@ def tables(args: argparse.Namespace) -> int:
 )  # fmt: skip
 def serve(args: argparse.Namespace) -> int:
     """Loads the model once, prints the URL and serves until Ctrl-C; nothing is fetched from
-    the internet. See dcmotion.serve."""
-    if not 1 <= args.port <= 65535:
-        raise CommandError(f"--port {args.port}: expected 1 to 65535")
-    model = args.model if args.model is not None else default_model()
-    if model is None:
-        raise CommandError("this installation has no bundled model; pass --model RUN (a pipeline "
-                           "folder or a trained diffusion run)")  # fmt: skip
-    _set_threads(args.threads)
-    from dcmotion.serve import serve as run_server
+    the internet. See dcmotion.app.serve."""
+    from dcmotion.app.runtime import check_port
 
-    run_server(host=args.host, port=args.port, model=model)
+    model_or_default(args.model)
+    check_port(args.host, args.port)  # before Gradio is imported: a bad port fails at once
+    from dcmotion.app.serve import serve as run_server
+
+    run_server(host=args.host, port=args.port, model=args.model, threads=args.threads)
     return 0
-
-
-def _set_threads(threads: int | None) -> None:
-    if threads is None:
-        return
-    if threads < 1:
-        raise CommandError(f"--threads must be at least 1, got {threads}")
-    import torch
-
-    torch.set_num_threads(threads)
 
 
 # --- generate ------------------------------------------------------------------------------------
@@ -585,19 +556,6 @@ def _read_prompts(path: Path) -> list[str]:
     if not prompts:
         raise CommandError(f"{path}: no prompts (one per line; blank lines and # comments skipped)")
     return prompts
-
-
-def _bundled(name: str) -> Path | None:
-    """src/dcmotion/assets/<name>, if this installation ships it."""
-    from importlib import resources
-
-    path = Path(str(resources.files("dcmotion") / "assets" / name))
-    return path if path.is_dir() else None
-
-
-def default_model() -> Path | None:
-    """The model shipped with the package, if this installation has one."""
-    return _bundled("model")
 
 
 #: --precision of generate and evaluate (TextToMotion.__call__)
@@ -668,8 +626,9 @@ def generate(args: argparse.Namespace) -> int:
         raise CommandError(f"--num-samples must be at least 1, got {args.num_samples}")
     if args.steps < 1:
         raise CommandError(f"--steps must be at least 1, got {args.steps}")
-    model = _model_arg(args)
+    model = model_or_default(args.model)
 
+    from dcmotion.app.records import generation_record
     from dcmotion.io.outputs import StagedOutputs, motion_files, motion_stem, write_motion
 
     jobs = [(i, k, p) for i, p in enumerate(prompts) for k in range(args.num_samples)]
@@ -678,7 +637,8 @@ def generate(args: argparse.Namespace) -> int:
     outputs.check([n for s in stems for n in motion_files(s, args.format).values()])
 
     start = time.perf_counter()
-    pipe = _load_pipeline(args, model)
+    set_threads(args.threads)
+    pipe = load_model(args.model)
     load_s = time.perf_counter() - start
     pipe_fps = pipe.fps
     lo, hi = pipe.length_range
@@ -706,15 +666,7 @@ def generate(args: argparse.Namespace) -> int:
                           diffusion_guidance=args.diffusion_guidance,
                           foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
             gen_s = time.perf_counter() - t0
-            record = {
-                "text": prompt, "frames": result.lengths[0],
-                "seconds": result.lengths[0] / result.fps, "fps": result.fps,
-                "skeleton": result.skeleton, "settings": result.settings,
-                "model": str(model), "hashes": hashes,
-                "timings_s": {**{k2: round(v, 4) for k2, v in result.timings.items()},
-                              "total": round(gen_s, 4)},
-                "tokens": None if result.tokens is None else result.tokens[0].tolist(),
-            }  # fmt: skip
+            record = generation_record(prompt, result, model, hashes, gen_s)
             t1 = time.perf_counter()
             write_motion(outputs, stem, result.features[0], result.joints[0], result.skeleton,
                          result.fps, prompt, record, video=args.format)  # fmt: skip
@@ -731,29 +683,6 @@ def generate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _model_arg(args: argparse.Namespace) -> Path:
-    model = args.model if args.model is not None else default_model()
-    if model is None:
-        raise CommandError("this installation has no bundled model; pass --model RUN (a pipeline "
-                           "folder or a trained diffusion run)")  # fmt: skip
-    return model
-
-
-def _load_pipeline(args: argparse.Namespace, model: Path):
-    """TextToMotion for --model (or the bundled one, with a restore hint when it is damaged)."""
-    _set_threads(args.threads)
-    from dcmotion.pipeline import TextToMotion
-
-    try:
-        return TextToMotion.from_pretrained(model)
-    except ValueError as exc:
-        if args.model is None:  # the bundled model is damaged
-            raise CommandError(f"{_one_line(exc)}; this is the model bundled with dcmotion: "
-                               "restore it with `git checkout -- src/dcmotion/assets/model` in a "
-                               "clone, or reinstall dcmotion") from None  # fmt: skip
-        raise
-
-
 def _sampling(args: argparse.Namespace) -> dict:
     return {"guidance": args.guidance, "steps": args.steps,
             "diffusion_steps": args.diffusion_steps, "diffusion_guidance": args.diffusion_guidance,
@@ -764,15 +693,12 @@ def _sampling(args: argparse.Namespace) -> dict:
 def _write_edit(args: argparse.Namespace, pipe, model: Path, result, stem: str, start: float,
                 record: dict) -> int:  # fmt: skip
     """Write one edited/composed motion like a generated one (staged, all or nothing)."""
+    from dcmotion.app.records import edit_record
     from dcmotion.io.outputs import StagedOutputs, motion_files, write_motion
 
     outputs = StagedOutputs(args.out, force=args.force)
     outputs.check(list(motion_files(stem, args.format).values()))
-    record = {"text": result.text, "frames": int(result.joints.shape[0]),
-              "seconds": result.joints.shape[0] / result.fps, "fps": result.fps,
-              "skeleton": pipe.skeleton, "settings": result.settings, "segments": result.segments,
-              "kept_frames": int(result.kept.sum()), "model": str(model), "hashes": pipe.hashes(),
-              **record}  # fmt: skip
+    record = edit_record(result.text, result, pipe.skeleton, model, pipe.hashes(), **record)
     with outputs:
         write_motion(outputs, stem, result.features, result.joints, pipe.skeleton, result.fps,
                      result.text, record, video=args.format)  # fmt: skip
@@ -800,13 +726,14 @@ def _generate_sequence(args: argparse.Namespace) -> int:
     for i, text in enumerate(args.sequence):
         if not text.strip():
             raise CommandError(f"action {i + 1} of --sequence is empty")
-    model = _model_arg(args)
+    model = model_or_default(args.model)
     start = time.perf_counter()
     stem = motion_stem(0, args.sequence[0]) + "_sequence"
     from dcmotion.io.outputs import StagedOutputs, motion_files
 
     StagedOutputs(args.out, force=args.force).check(list(motion_files(stem, args.format).values()))
-    pipe = _load_pipeline(args, model)
+    set_threads(args.threads)
+    pipe = load_model(args.model)
     try:
         result = compose(pipe, list(args.sequence), list(args.seconds), seed=args.seed,
                          **_sampling(args))  # fmt: skip
@@ -870,14 +797,15 @@ def edit(args: argparse.Namespace) -> int:
     text = args.inputs[-1]
     if args.between is not None and args.seconds is None:
         raise CommandError("--between needs --seconds (the in-between's duration)")
-    model = _model_arg(args)
+    model = model_or_default(args.model)
     start = time.perf_counter()
     stem = motion_stem(0, text) + ("_between" if args.between is not None else "_edit")
     StagedOutputs(args.out, force=args.force).check(list(motion_files(stem, args.format).values()))
     try:
         sources = args.between if args.between is not None else [Path(args.inputs[0])]
         loaded = [load_source(p) for p in sources]
-        pipe = _load_pipeline(args, model)
+        set_threads(args.threads)
+        pipe = load_model(args.model)
         common = dict(seed=args.seed, candidates=args.candidates, blend=args.blend,
                       **_sampling(args))  # fmt: skip
         if args.between is not None:
@@ -942,11 +870,6 @@ def bundle(args: argparse.Namespace) -> int:
 
 
 # --- evaluate ------------------------------------------------------------------------------------
-def default_evaluator() -> Path | None:
-    """The evaluator shipped with the package, if this installation has one."""
-    return _bundled("evaluator")
-
-
 @command(
     "evaluate",
     "score a model with the T2M protocol (FID, R-precision, MM-Dist, Diversity, MModality)",
@@ -998,12 +921,6 @@ def default_evaluator() -> Path | None:
 def evaluate(args: argparse.Namespace) -> int:
     """Mean +- 95% confidence interval over the replications, a Real row, in the layout of the
     paper's Table I; the protocol's numbers are recorded in the JSON."""
-    import json
-    import time
-
-    from dcmotion.evaluation.t2m import format_table, merge_results
-    from dcmotion.io.files import atomic_write_text
-
     for path, suffix in ((args.json, (".json",)), (args.table, (".md",))):
         if path is not None:
             _check_output(path, args.force, suffix)
@@ -1013,151 +930,9 @@ def evaluate(args: argparse.Namespace) -> int:
         raise CommandError(f"--workers must be at least 1, got {args.workers}")
     if args.replications < 1:
         raise CommandError(f"--replications must be at least 1, got {args.replications}")
-    if args.reconstruction:
-        return _evaluate_reconstruction(args)
-    start = time.perf_counter()
-    workers = min(args.workers, args.replications)
-    if workers == 1:
-        parts = [_evaluate_part(vars(args), None)]
-    else:  # replications w, w + W, w + 2W, ... in worker w: each replication has its own seed
-        import multiprocessing
+    from dcmotion.app.evaluate import evaluate as run_evaluation
 
-        plain = {k: v for k, v in vars(args).items() if k != "handler"}
-        jobs = [(plain, list(range(w, args.replications, workers))) for w in range(workers)]
-        with multiprocessing.get_context("spawn").Pool(workers) as pool:
-            parts = pool.starmap(_evaluate_part, jobs)
-    seconds = time.perf_counter() - start
-    model, evaluator_name = parts[0]["model"], parts[0]["evaluator"]
-    results = {mode: merge_results([p["results"][mode] for p in parts],
-                                   seconds=None if workers == 1 else seconds)
-               for mode in parts[0]["results"]}  # fmt: skip
-    rows = {}
-    for mode, result in results.items():
-        rows.setdefault("Real", result["summary"]["Real"])
-        if "Model" in result["summary"]:
-            label = "GT lengths" if mode == "gt" else "predicted lengths"
-            rows[f"{args.name} ({label})"] = result["summary"]["Model"]
-    protocol = next(iter(results.values()))["protocol"]
-    subset = f" ({args.subset} subset)" if args.subset else ""
-    title = (f"{args.split} split{subset} of {args.data.name}, {args.replications} replications, "
-             f"{evaluator_name}")  # fmt: skip
-    table = format_table(rows, title) + "\n" + format_table(rows, "Physical plausibility",
-                                                              physical=True)  # fmt: skip
-    print(table)
-    if workers > 1:
-        print(f"{args.replications} replications in {workers} processes: {seconds:.0f} s")
-    if args.json is not None:
-        data = {"model": model, "evaluator": evaluator_name, "protocol": protocol, "rows": rows,
-                "runs": {m: r["replications"] for m, r in results.items()},
-                "seconds": sum(r["seconds"] for r in results.values()) if workers == 1
-                else seconds, "workers": workers}  # fmt: skip
-        atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
-    if args.table is not None:
-        atomic_write_text(args.table, table)
-    return 0
-
-
-def _evaluate_reconstruction(args: argparse.Namespace) -> int:
-    """`evaluate --reconstruction`: one tokenizer run's Table III numbers, printed as a one-row
-    table and written to --json {"model", "evaluator", "protocol", "reconstruction"}."""
-    import json
-
-    from dcmotion.io.files import atomic_write_text
-    from dcmotion.tokenizer.ablation import RECONSTRUCTION_COLUMNS, evaluate_reconstruction
-
-    if args.model is None:
-        raise CommandError("--reconstruction needs --model RUN (a `dcmotion train tokenizer` run)")
-    _set_threads(args.threads)
-    evaluator, name = None, "none"
-    source = args.evaluator if args.evaluator is not None else default_evaluator()
-    if source is not None:
-        from dcmotion.evaluation.stage import load_evaluator
-
-        evaluator, name = load_evaluator(source), f"dcmotion evaluator {source}"
-    try:
-        metrics = evaluate_reconstruction(args.model, args.data, args.split, evaluator)
-    except ValueError as exc:
-        raise CommandError(str(exc)) from None
-    present = [c for c in RECONSTRUCTION_COLUMNS if c[0] in metrics]
-    print("| tokenizer | " + " | ".join(c[1] for c in present) + " |")
-    print("| --- |" + " --- |" * len(present))
-    print(f"| {args.model} | " + " | ".join(format(metrics[k], f) for k, _, f in present) + " |")
-    if args.json is not None:
-        record = {"model": str(args.model), "evaluator": name,
-                  "protocol": {"kind": "reconstruction", "split": args.split},
-                  "reconstruction": metrics}  # fmt: skip
-        atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
-    return 0
-
-
-def _evaluate_part(options: dict, only: list[int] | None) -> dict:
-    """Load the evaluator and the model and run the protocol's replications `only` (None: all)
-    for every length mode: {"model", "evaluator", "results": {mode: evaluate_model result}}.
-    A module-level function of plain arguments, so that `--workers` processes can run it."""
-    from dcmotion.evaluation.t2m import ProtocolConfig, evaluate_model
-
-    args = argparse.Namespace(**options)
-    _set_threads(1 if args.threads is None and only is not None else args.threads)
-    if args.official_evaluator is not None:
-        from dcmotion.evaluation.models import load_official_evaluator
-        from dcmotion.evaluation.words import GloveVectorizer
-
-        if args.glove is None:
-            raise CommandError("--official-evaluator needs --glove DIR (its word vectors)")
-        evaluator = load_official_evaluator(args.official_evaluator)
-        vectorizer = GloveVectorizer(args.glove)
-        evaluator_name = f"official T2M evaluator {args.official_evaluator}"
-    else:
-        from dcmotion.evaluation.stage import load_evaluator, load_evaluator_vectorizer
-
-        source = args.evaluator if args.evaluator is not None else default_evaluator()
-        if source is None:
-            raise CommandError("no evaluator: pass --evaluator RUN (dcmotion train evaluator) or "
-                               "--official-evaluator DIR --glove DIR")  # fmt: skip
-        evaluator = load_evaluator(source)
-        vectorizer = load_evaluator_vectorizer(evaluator)
-        evaluator_name = f"dcmotion evaluator {source}"
-    if evaluator.normalizer is None:
-        raise CommandError("the evaluator has no normalisation statistics (mean.npy / std.npy)")
-
-    generate = None
-    model = None
-    diffusion_steps, diffusion_guidance = args.diffusion_steps, args.diffusion_guidance
-    if not args.real_only:
-        from dcmotion.pipeline import TextToMotion
-
-        model = args.model if args.model is not None else default_model()
-        if model is None:
-            raise CommandError("pass --model RUN (no bundled model in this installation)")
-        pipe = TextToMotion.from_pretrained(model)
-        if pipe.diffusion is not None:  # the model's defaults, named in the record
-            noise = pipe.diffusion.config.noise
-            diffusion_steps = noise.sampling_steps if diffusion_steps is None else diffusion_steps
-            if diffusion_guidance is None:
-                diffusion_guidance = noise.sampling_guidance
-
-        def generate(captions, lengths, seed):
-            out = pipe(captions, lengths, seed=seed, guidance=args.guidance, steps=args.steps,
-                       diffusion_steps=diffusion_steps, diffusion_guidance=diffusion_guidance,
-                       foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
-            return out.features, out.joints
-
-    modes = ["gt", "predicted"] if args.lengths == "both" else [args.lengths]
-    results = {}
-    for mode in modes:
-        config = ProtocolConfig(
-            replications=args.replications, diversity_pairs=args.diversity_pairs,
-            mm_prompts=args.mm_prompts, mm_repeats=args.mm_repeats, mm_pairs=args.mm_pairs,
-            lengths=mode,
-            seed=args.seed, guidance=args.guidance, steps=args.steps,
-            diffusion_steps=diffusion_steps, diffusion_guidance=diffusion_guidance,
-            subset=args.subset, foot_cleanup=args.foot_cleanup, precision=args.precision,
-        )  # fmt: skip
-        results[mode] = evaluate_model(generate, evaluator, vectorizer, args.data, args.split,
-                                       config, progress=lambda msg: print(msg, flush=True),
-                                       only=only)  # fmt: skip
-    return {"model": None if model is None else str(model), "evaluator": evaluator_name,
-            "results": results}
+    return run_evaluation(args)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,32 @@
+"""Process set-up shared by the commands and the web demo: torch threads, the listening port."""
+
+from __future__ import annotations
+
+__all__ = ["set_threads", "check_port"]
+
+
+def set_threads(threads: int | None) -> None:
+    """torch's CPU threads (None: leave torch's choice); ValueError below 1."""
+    if threads is None:
+        return
+    if threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {threads}")
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def check_port(host: str, port: int) -> None:
+    """ValueError naming host:port when nothing can listen there (in use, or no such address)."""
+    import socket
+
+    if not 1 <= int(port) <= 65535:
+        raise ValueError(f"--port {port}: expected 1 to 65535")
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
+            # as the server will: a port in TIME_WAIT is free, one with a listener is not
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((host, int(port)))
+    except OSError as exc:
+        raise ValueError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); pick another "
+                         "port with --port, or stop the program using it") from None  # fmt: skip
