@@ -27,8 +27,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from dcmotion.app.assets import default_model
-    from dcmotion.editing import compose, edit
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines.editing import compose, edit
+    from dcmotion.pipelines import TextToMotion
 
     pipe = TextToMotion.from_pretrained(default_model())
     source = pipe("a person walks forward.", 120, seed=0).joints[0]

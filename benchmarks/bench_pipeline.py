@@ -35,7 +35,7 @@ def _pipeline(variant: str):
     from dcmotion.diffusion import DenoiserConfig, ResidualDenoiser
     from dcmotion.generators import MaskedGeneratorConfig, MaskedStructuralGenerator
     from dcmotion.motion import Normalizer
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
     from dcmotion.text import load_text_encoder
     from dcmotion.tokenizer.model import Tokenizer
     from dcmotion.training.config import load_config
@@ -83,7 +83,7 @@ def run_variant(variant: str, threads: int, model: str | None,
                 precision: str = "float32", ddim: tuple[int, ...] = (50, 10)) -> dict:  # fmt: skip
     torch.set_num_threads(threads)
     if variant == "trained":
-        from dcmotion.pipeline import TextToMotion
+        from dcmotion.pipelines import TextToMotion
 
         pipe = TextToMotion.from_pretrained(model)
     else:
@@ -104,7 +104,7 @@ def run_variant(variant: str, threads: int, model: str | None,
 def steps_sweep(run: str, data: str) -> None:
     from dcmotion.data import Text2MotionDataset, collate
     from dcmotion.diffusion.schedule import ddim_sample
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
     from dcmotion.tokenizer.stage import mpjpe
 
     pipe = TextToMotion.from_pretrained(run)

@@ -124,7 +124,7 @@ def test_evaluate_reconstruction_scores_one_tokenizer_run(tiny_folder, tmp_path,
                  "model.condition=text", *DIFFUSION, cache]) == 0  # fmt: skip
     assert main([*args[:-1], str(bad), "--model", str(runs / "diff")]) == 2
     assert "diffusion" in capsys.readouterr().err and not bad.exists()
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     motion = TextToMotion.from_pretrained(runs / "diff")(["a person walks"], [40], seed=0,
                                                          diffusion_steps=2)  # fmt: skip

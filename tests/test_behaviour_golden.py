@@ -28,7 +28,7 @@ def golden():
 @pytest.fixture(scope="module")
 def pipe():
     from dcmotion.app.assets import default_model
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     model = default_model()
     if model is None:

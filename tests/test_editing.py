@@ -10,7 +10,7 @@ import pytest
 
 from dcmotion.app.assets import default_model
 from dcmotion.app.cli import main
-from dcmotion.editing import (UPPER_BODY_JOINTS, EditError, compose, edit, inbetween,
+from dcmotion.pipelines.editing import (UPPER_BODY_JOINTS, EditError, compose, edit, inbetween,
                               load_source)  # fmt: skip
 from dcmotion.motion.skeleton import get_skeleton
 from tests.conftest import HUMANML3D_REF, require
@@ -24,7 +24,7 @@ def pipe():
     import torch
 
     torch.set_num_threads(1)
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     model = default_model()
     assert model is not None, "the bundled model is missing from src/dcmotion/assets/model"

@@ -59,7 +59,7 @@ def test_cross_attention_to_word_features_trains_and_generates(stage, tiny_folde
                                                                tmp_path):  # noqa: F811
     """model.cross_attention=true: the stage caches per-word features, the model reads them in
     training, and the pipeline passes them at generation (the words change the tokens)."""
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     out = tmp_path / stage
     args = ["train", stage, "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder),

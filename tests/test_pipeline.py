@@ -9,7 +9,7 @@ import torch
 
 from dcmotion.app.cli import main
 from dcmotion.diffusion.stage import load_diffusion
-from dcmotion.pipeline import PIPELINE_FILE, PipelineError, TextToMotion, resolve_stages
+from dcmotion.pipelines import PIPELINE_FILE, PipelineError, TextToMotion, resolve_stages
 from dcmotion.tokenizer.stage import load_tokenizer
 from dcmotion.training import CheckpointError, load_checkpoint
 from tests.test_generator_stage import SMALL, _tokenizer

@@ -32,7 +32,7 @@ FAST = dict(guidance=4.0, steps=4)  # the page's default guidance, fewer masked 
 @pytest.fixture(scope="module")
 def pipe():
     from dcmotion.app.assets import default_model
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     torch.set_num_threads(1)
     model = default_model()

@@ -26,9 +26,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     from dcmotion.app.assets import default_model
-    from dcmotion.editing import compose, edit, inbetween, load_source
+    from dcmotion.pipelines.editing import compose, edit, inbetween, load_source
     from dcmotion.io.render import render_motion, save_contact_sheet
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     pipe = TextToMotion.from_pretrained(default_model())
     src = load_source(args.source)

@@ -21,7 +21,7 @@ from dcmotion.app.assets import default_model
 from dcmotion.evaluation.physical import foot_skating
 from dcmotion.motion import features_to_joints, get_skeleton
 from dcmotion.motion.contact import remove_foot_sliding
-from dcmotion.pipeline import TextToMotion
+from dcmotion.pipelines import TextToMotion
 
 PROMPTS = ["a person walks forward.", "someone walks slowly in a straight line.",
            "a person walks forward and turns left."]  # fmt: skip

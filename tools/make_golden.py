@@ -39,7 +39,7 @@ def generate_cases():
     torch.set_num_threads(1)
     from importlib import resources
 
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     model = Path(str(resources.files("dcmotion") / "assets" / "model"))
     pipe = TextToMotion.from_pretrained(model)

@@ -80,7 +80,7 @@ def main() -> None:
     args = ap.parse_args()
     from dcmotion.io.outputs import motion_stem
     from dcmotion.io.render import render_motion, save_contact_sheet
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     pipe = TextToMotion.from_pretrained(args.model)
     prompts = args.prompts or DEFAULT_PROMPTS

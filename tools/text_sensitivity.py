@@ -31,7 +31,7 @@ def sensitivity(run: str | Path, timesteps: list[int]) -> list[tuple[int, float,
     """[(t, null, other)] for the diffusion checkpoint of `run`; None without a text condition."""
     from dcmotion.diffusion.diagnostics import text_sensitivity
     from dcmotion.diffusion.stage import load_diffusion
-    from dcmotion.pipeline import resolve_stages
+    from dcmotion.pipelines import resolve_stages
     from dcmotion.text import load_text_encoder
     from dcmotion.training.checkpoint import load_checkpoint
 

@@ -47,7 +47,7 @@ def main() -> None:
     from dcmotion.io.files import atomic_write_text
     from dcmotion.io.render import save_contact_sheet
     from dcmotion.io.outputs import motion_stem
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     prompts = [ln.strip() for ln in args.prompts.read_text().splitlines()
                if ln.strip() and not ln.startswith("#")]  # fmt: skip

@@ -15,7 +15,7 @@ import torch
 
 from dcmotion.data import HumanML3DFolder
 from dcmotion.motion.skeleton import get_skeleton
-from dcmotion.pipeline import TextToMotion
+from dcmotion.pipelines import TextToMotion
 
 
 def wrist_height(joints: np.ndarray, skeleton: str) -> float:

@@ -47,7 +47,7 @@ def model_or_default(model: str | Path | None) -> Path:
 def load_model(model: str | Path | None):
     """`TextToMotion` for `model` (None: the bundled one, with a hint on how to restore it
     when its files are damaged)."""
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     path = model_or_default(model)
     try:

@@ -576,7 +576,7 @@ PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="flo
         arg("--frames", type=int, metavar="T", help="duration in frames (instead of --seconds)"),
         arg("--sequence", nargs="+", metavar="TEXT",
             help="one continuous motion of several actions in this order (with --seconds "
-                 "S1 S2 ...); see dcmotion.editing.compose"),
+                 "S1 S2 ...); see dcmotion.pipelines.editing.compose"),
         arg("--num-samples", type=int, default=1, metavar="K", help="samples per prompt"),
         arg("--seed", type=int, default=0, help="sample k of a prompt uses seed + k"),
         arg("--guidance", type=float, default=4.0, help="token generator guidance scale"),
@@ -713,7 +713,7 @@ def _write_edit(args: argparse.Namespace, pipe, model: Path, result, stem: str, 
 
 
 def _generate_sequence(args: argparse.Namespace) -> int:
-    from dcmotion.editing import EditError, compose
+    from dcmotion.pipelines.editing import EditError, compose
     from dcmotion.io.outputs import motion_stem
 
     if args.text or args.prompts is not None or args.frames is not None:
@@ -779,8 +779,8 @@ def _generate_sequence(args: argparse.Namespace) -> int:
     ],
 )  # fmt: skip
 def edit(args: argparse.Namespace) -> int:
-    """How edits work with DC-Motion's global tokens: dcmotion.editing (module docstring)."""
-    from dcmotion.editing import EditError, edit as edit_motion, inbetween, load_source
+    """How edits work with DC-Motion's global tokens: see dcmotion.pipelines.editing."""
+    from dcmotion.pipelines.editing import EditError, edit as edit_motion, inbetween, load_source
     from dcmotion.io.outputs import StagedOutputs, motion_files, motion_stem
 
     modes = [bool(args.regenerate), args.prefix is not None, args.suffix is not None,
@@ -848,7 +848,7 @@ def edit(args: argparse.Namespace) -> int:
 def bundle(args: argparse.Namespace) -> int:
     """Copies each stage's best checkpoint (no training state) and the dataset card, records
     every hash in DIR/pipeline.json; `dcmotion generate --model DIR` loads it."""
-    from dcmotion.pipeline import bundle_pipeline, resolve_stages
+    from dcmotion.pipelines import bundle_pipeline, resolve_stages
     from dcmotion.training.checkpoint import load_checkpoint
 
     stages = dict(resolve_stages(args.model)) if args.model is not None else {}

@@ -132,7 +132,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
     model = None
     diffusion_steps, diffusion_guidance = args.diffusion_steps, args.diffusion_guidance
     if not args.real_only:
-        from dcmotion.pipeline import TextToMotion
+        from dcmotion.pipelines import TextToMotion
 
         model = model_or_default(args.model)
         pipe = TextToMotion.from_pretrained(model)

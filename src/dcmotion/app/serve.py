@@ -7,7 +7,7 @@ Two tabs:
   as a GIF and offers the files `dcmotion generate` writes for one sample (BVH, features and
   joints `.npy`, the GIF, the JSON record), written by the same `write_motion`.
 - Edit: regenerate a time range of a motion (an uploaded `.npy` / `.bvh`, or the last motion
-  made in this browser session) with a new prompt (`dcmotion.editing.edit`).
+  made in this browser session) with a new prompt (`dcmotion.pipelines.editing.edit`).
 
 Everything runs offline: no share link, no telemetry (GRADIO_ANALYTICS_ENABLED=False, set
 before Gradio is imported), no run history (it offers Hugging Face storage), and the default
@@ -188,7 +188,7 @@ class DemoHandlers:
         """The Edit tab's inputs as (text, seed, start s, end s, source joints (T, 22, 3)
         metres, source name); ValueError naming the first bad one (the range itself is checked
         against the source by `editing.edit`)."""
-        from dcmotion import editing  # imported here: the Generate tab works without it
+        from dcmotion.pipelines import editing  # imported here: the Generate tab works without it
 
         text = _check_prompt(prompt)
         seed = _check_seed(seed)
@@ -210,7 +210,7 @@ class DemoHandlers:
              prompt: str, seed: float):  # fmt: skip
         """Edit tab: regenerate [start_s, end_s) of the uploaded motion, or of the session's
         last one when nothing is uploaded -> the same outputs as `generate`."""
-        from dcmotion import editing
+        from dcmotion.pipelines import editing
 
         text, seed, start, end, source_joints, source_name = self.check_edit(
             upload, last, start_s, end_s, prompt, seed)  # fmt: skip

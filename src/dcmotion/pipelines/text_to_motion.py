@@ -23,12 +23,12 @@ same motion for a prompt regardless of its neighbours.
 Loading (`from_pretrained`): a *pipeline folder* (a `pipeline.json` naming one checkpoint folder
 per stage, with their hashes: what `dcmotion bundle` writes and the package ships), or a training
 run of the diffusion stage (its checkpoint records the tokenizer, generator and length-estimator
-runs it belongs to), or a generator run (tokens only, no residual).
+runs it belongs to), or a generator run (tokens only, no residual). Finding and writing those
+folders is `dcmotion.pipelines.folders`' job.
 """
 
 from __future__ import annotations
 
-import json
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -39,21 +39,13 @@ import numpy as np
 import torch
 
 from dcmotion.motion.skeleton import get_skeleton
+from dcmotion.pipelines.folders import PipelineError, resolve_stages
 from dcmotion.tokenizer.model import RESIDUAL_KINDS
 
-__all__ = ["TextToMotion", "MotionBatch", "PipelineError", "PIPELINE_FILE", "bundle_pipeline",
-           "resolve_stages"]
+__all__ = ["TextToMotion", "MotionBatch", "PipelineError"]
 
-#: The file that makes a folder a pipeline folder.
-PIPELINE_FILE = "pipeline.json"
-PIPELINE_FORMAT = "dcmotion-pipeline"
-STAGE_ORDER = ("tokenizer", "generator", "diffusion", "length")
 #: Arithmetic the networks can run in (`TextToMotion.__call__`).
 PRECISIONS = ("float32", "bfloat16")
-
-
-class PipelineError(ValueError):
-    """A pipeline that cannot be assembled or run: names the folder or value at fault."""
 
 
 @dataclass
@@ -376,168 +368,3 @@ class TextToMotion:
             tokens=None if tokens is None else tokens.cpu().numpy(), timings=timer.times,
             settings=settings, skeleton=self.skeleton, fps=self.fps,
         )  # fmt: skip
-
-
-# -- resolving a model path -------------------------------------------------------------------------
-def _read_pipeline_file(folder: Path) -> dict[str, Path]:
-    from dcmotion.training.checkpoint import load_checkpoint
-
-    file = folder / PIPELINE_FILE
-    try:
-        spec = json.loads(file.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as exc:
-        raise PipelineError(f"{file}: unreadable pipeline file ({exc})") from None
-    if not isinstance(spec, dict) or spec.get("format") != PIPELINE_FORMAT:
-        raise PipelineError(f"{file}: not a {PIPELINE_FORMAT} file")
-    stages = spec.get("stages", {})
-    unknown = set(stages) - set(STAGE_ORDER)
-    if unknown or "tokenizer" not in stages:
-        raise PipelineError(f"{file}: stages must include 'tokenizer' and be among "
-                            f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
-    paths = {}
-    for name, entry in stages.items():
-        sub = folder / entry["path"]
-        # the recorded hash here; the file itself is verified against it when the stage loads
-        ckpt = load_checkpoint(sub, weights=False)
-        if entry.get("sha256") and ckpt.sha256 != entry["sha256"]:
-            raise PipelineError(f"{sub}: weights hash {ckpt.sha256[:12]}... is not the "
-                                f"{entry['sha256'][:12]}... recorded in {file}")  # fmt: skip
-        paths[name] = sub
-    return paths
-
-
-def resolve_stages(path: str | Path) -> dict[str, Path]:
-    """Stage name -> checkpoint folder for a pipeline folder, a diffusion run or a generator
-    run (see the module docstring)."""
-    from dcmotion.training.checkpoint import CheckpointError, load_checkpoint
-
-    path = Path(path)
-    if not path.exists():
-        raise PipelineError(f"{path}: no such model folder")
-    if (path / PIPELINE_FILE).is_file():
-        return _read_pipeline_file(path)
-    try:
-        ckpt = load_checkpoint(path, weights=False)  # the weights are verified when loaded
-    except CheckpointError as exc:
-        if any((p / "model.json").is_file() for p in (path, path / "best", path / "last")):
-            raise  # a checkpoint, but damaged: its own message says how to restore it
-        raise PipelineError(f"{path}: neither a pipeline folder ({PIPELINE_FILE}) nor a "
-                            f"checkpoint ({exc})") from None  # fmt: skip
-    parents = ckpt.meta.get("parents", {})
-    if ckpt.stage == "diffusion":
-        out = {"diffusion": ckpt.path}
-    elif ckpt.stage in ("generator", "ar"):
-        out = {"generator": ckpt.path}
-    else:
-        raise PipelineError(f"{ckpt.path}: a {ckpt.stage!r} checkpoint; give a pipeline folder, "
-                            "a diffusion run or a generator run")  # fmt: skip
-    for name in ("tokenizer", "generator", "length"):
-        if name in parents and name not in out:
-            parent = Path(parents[name]["path"])
-            if not parent.exists():
-                raise PipelineError(f"{ckpt.path}: its {name} {parent} is missing (moved or "
-                                    "deleted); assemble a pipeline folder with `dcmotion bundle`")  # fmt: skip
-            out[name] = parent
-    if "tokenizer" not in out:
-        raise PipelineError(f"{ckpt.path}: records no tokenizer")
-    return out
-
-
-# -- assembling a pipeline folder -------------------------------------------------------------------
-def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: bool = False,
-                    dataset_card: str | Path | None = None, force: bool = False,
-                    sampling_steps: int | None = None, sampling_guidance: float | None = None,
-                    output_smoothing: float | None = None) -> Path:  # fmt: skip
-    """Write a self-contained pipeline folder: one checkpoint folder per stage, `pipeline.json`.
-
-    Args:
-        stages: stage name ("tokenizer", "generator", "diffusion", "length") -> checkpoint or
-            run folder (a run gives its best/, else last/; training state is not copied).
-        half: store floating-point weights as float16 (they are cast back to float32 when
-            loaded). The weights hashes change; each copied checkpoint's parents are rewritten
-            to the bundled files, and the source hashes are kept as `source_sha256`.
-        dataset_card: a dataset folder whose README.md and dataset.json are copied to
-            `dataset/` (what the model was trained on).
-        sampling_steps: the bundled diffusion's default DDIM steps (None: as trained).
-        sampling_guidance: the bundled diffusion's default guidance on the text (None: as
-            trained).
-        output_smoothing: the bundled tokenizer's Gaussian filter on decoded motion, sigma in
-            frames (`TokenizerModelConfig.output_smoothing`; None: as trained).
-    The folder is written beside `out` and renamed into place, so a failed bundle leaves
-    nothing half-written.
-    """
-    import shutil
-    import tempfile
-
-    from dcmotion.training.checkpoint import load_checkpoint, save_checkpoint
-
-    out = Path(out)
-    unknown = set(stages) - set(STAGE_ORDER)
-    if unknown or "tokenizer" not in stages:
-        raise PipelineError(f"bundle: stages must include 'tokenizer' and be among "
-                            f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
-    if output_smoothing is not None and output_smoothing < 0:
-        raise PipelineError(f"bundle: output smoothing must be >= 0 frames, got {output_smoothing}")
-    if out.exists() and not force:
-        raise PipelineError(f"{out}: already exists; pass --force to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        new_sha: dict[str, str] = {}
-        old_sha: dict[str, str] = {}
-        entries = {}
-        for name in [s for s in STAGE_ORDER if s in stages]:
-            ckpt = load_checkpoint(stages[name])
-            old_sha[name] = ckpt.sha256
-            state = {k: (v.half() if half and v.is_floating_point() else v)
-                     for k, v in ckpt.state_dict.items()}  # fmt: skip
-            parents = {}
-            for pname, info in ckpt.meta.get("parents", {}).items():
-                info = dict(info)
-                if pname in new_sha and info.get("sha256") == old_sha.get(pname):
-                    info = {"path": pname, "sha256": new_sha[pname],
-                            "source_sha256": info.get("sha256")}  # fmt: skip
-                parents[pname] = info
-            meta = ckpt.meta
-            config = meta["config"]
-            if sampling_steps is not None and name == "diffusion":
-                from dcmotion.diffusion.schedule import check_steps
-
-                check_steps(sampling_steps, config["model"]["noise"]["num_train_timesteps"])
-                config = json.loads(json.dumps(config))
-                config["model"]["noise"]["sampling_steps"] = sampling_steps
-            if sampling_guidance is not None and name == "diffusion":
-                from dcmotion.diffusion.schedule import check_guidance
-
-                check_guidance(sampling_guidance)
-                config = json.loads(json.dumps(config))
-                config["model"]["noise"]["sampling_guidance"] = float(sampling_guidance)
-            if output_smoothing is not None and name == "tokenizer":
-                config = json.loads(json.dumps(config))
-                config["model"]["output_smoothing"] = float(output_smoothing)
-            save_checkpoint(tmp / name, state, stage=meta["stage"], config=config,
-                            kind=meta.get("kind"), step=meta.get("step", 0),
-                            epoch=meta.get("epoch", 0), metrics=meta.get("metrics"),
-                            extra={**meta.get("extra", {}), "source": str(ckpt.path),
-                                   "source_sha256": ckpt.sha256, "half": half},
-                            parents=parents)  # fmt: skip
-            new_sha[name] = load_checkpoint(tmp / name).sha256
-            entries[name] = {"path": name, "sha256": new_sha[name], "source": str(ckpt.path),
-                             "source_sha256": ckpt.sha256}  # fmt: skip
-        if dataset_card is not None:
-            (tmp / "dataset").mkdir()
-            for fname in ("README.md", "dataset.json"):
-                src = Path(dataset_card) / fname
-                if src.is_file():
-                    shutil.copy2(src, tmp / "dataset" / fname)
-        spec = {"format": PIPELINE_FORMAT, "half": half, "sampling_steps": sampling_steps,
-                "sampling_guidance": sampling_guidance, "output_smoothing": output_smoothing,
-                "stages": entries}
-        (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
