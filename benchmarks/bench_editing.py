@@ -26,9 +26,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    from dcmotion.cli import default_model
-    from dcmotion.editing import compose, edit
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.app.assets import default_model
+    from dcmotion.pipelines.editing import compose, edit
+    from dcmotion.pipelines import TextToMotion
 
     pipe = TextToMotion.from_pretrained(default_model())
     source = pipe("a person walks forward.", 120, seed=0).joints[0]
