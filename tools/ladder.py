@@ -83,7 +83,7 @@ def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | No
     """{rung: generate(captions, lengths, seed, sources) -> (features, joints)}."""
     from dcmotion.diffusion.schedule import ddim_sample
     from dcmotion.motion import features_to_joints
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     tok = pipe.tokenizer
     norm = tok.normalizer
@@ -168,11 +168,11 @@ def format_ladder(rows: dict[str, dict]) -> str:
 
 
 def main() -> None:
-    from dcmotion.cli import default_evaluator, default_model
+    from dcmotion.app.assets import default_evaluator, default_model
     from dcmotion.evaluation.stage import load_evaluator, load_evaluator_vectorizer
     from dcmotion.evaluation.t2m import ProtocolConfig, evaluate_model
     from dcmotion.io.files import atomic_write_text
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, required=True, help="the prepared dataset folder")
