@@ -95,3 +95,36 @@ def test_splits_and_loader(built):
     assert len(dataset) > 100
     item = dataset[0]
     assert item.motion.shape == (196, 263) and item.caption
+
+
+#: Labels a rule must tell apart: the rule of the first rejects most clips of the second.
+CONFUSABLE = [("walk", "run"), ("run", "walk"), ("walk-back", "walk"), ("walk", "walk-back"),
+              ("walk-turn-left", "walk-turn-right"), ("walk-turn-right", "walk-turn-left"),
+              ("walk-left", "walk-right"), ("walk-right", "walk-left"),
+              ("raise-up-left-hand", "raise-up-right-hand"),
+              ("raise-up-right-hand", "raise-up-left-hand"),
+              ("raise-up-both-hands", "raise-up-left-hand"),
+              ("wave-right-hand", "raise-up-right-hand"), ("wave-left-hand", "raise-up-left-hand"),
+              ("wave-both-hands", "raise-up-both-hands"), ("bow", "raise-up-both-hands"),
+              ("bow", "walk"), ("kick", "run"), ("kick", "walk"), ("punch", "walk"),
+              ("bye", "raise-up-right-hand")]  # fmt: skip
+
+
+def test_every_action_check_accepts_its_own_real_clips_and_rejects_look_alikes(built):
+    from dcmotion.evaluation.actions import ACTIONS, describe
+
+    _, out, _ = built
+    labels = HumanML3DFolder(out).labels()
+    by_label: dict[str, list] = {}
+    for name, label in labels.items():
+        by_label.setdefault(label, []).append(describe(np.load(out / "new_joints" / f"{name}.npy")))
+    assert set(by_label) <= set(ACTIONS), sorted(set(by_label) - set(ACTIONS))
+
+    def rate(rule, label):
+        return float(np.mean([ACTIONS[rule].check(d) for d in by_label[label]]))
+
+    for label, clips in by_label.items():
+        want = 0.8 if len(clips) >= 100 else 0.6
+        assert rate(label, label) >= want, (label, rate(label, label))
+    for rule, other in CONFUSABLE:
+        assert rate(rule, other) <= 0.2, (rule, other, rate(rule, other))
