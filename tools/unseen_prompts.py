@@ -43,11 +43,11 @@ def main() -> None:
     ap.add_argument("--sheets", type=Path, default=None)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
     from dcmotion.io.files import atomic_write_text
     from dcmotion.io.render import save_contact_sheet
     from dcmotion.io.outputs import motion_stem
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     prompts = [ln.strip() for ln in args.prompts.read_text().splitlines()
                if ln.strip() and not ln.startswith("#")]  # fmt: skip
