@@ -335,13 +335,18 @@ def test_reference_motion_round_trip(tmp_path):
 
 
 def test_features_are_accepted_and_give_the_same_file(tmp_path):
+    # features are their joints plus the foot contact channels, which pin planted feet
     joints = synthetic_t2m_joints(frames=40, turn=1.0)
     features = joints_to_features(joints, fix_heading_wrap=True)
-    from dcmotion.motion import features_to_joints
+    from dcmotion.motion import features_to_joints, feature_layout
 
+    contacts = features[:, feature_layout("t2m")["foot_contact"]]
+    assert contacts.max() == 1.0  # some foot is planted, so the contacts matter
     write_bvh(tmp_path / "a.bvh", features)
-    write_bvh(tmp_path / "b.bvh", features_to_joints(features))
+    write_bvh(tmp_path / "b.bvh", features_to_joints(features), contacts=contacts)
+    write_bvh(tmp_path / "c.bvh", features_to_joints(features))
     assert (tmp_path / "a.bvh").read_text() == (tmp_path / "b.bvh").read_text()
+    assert (tmp_path / "a.bvh").read_text() != (tmp_path / "c.bvh").read_text()
 
 
 @pytest.mark.parametrize("turn", [0.0, 2 * np.pi, -3 * np.pi])

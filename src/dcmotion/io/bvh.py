@@ -23,8 +23,9 @@ hierarchy (Python objects per frame) against 9 ms here for parsing and forward k
 pybvh 0.9 refuses the file (it does not model position channels below the root).
 
 Writing (`t2m_to_bvh`, `write_bvh`) turns t2m joint positions (or HumanML3D features) into a
-22-joint BVH in metres, Y up, that Blender imports with its default settings; see `t2m_to_bvh`
-for how rotations are chosen so that reading the file back gives the same joints. Checked with
+22-joint BVH in metres, Y up, that Blender imports with its default settings: the rigid
+skeleton fitted by `dcmotion.motion.fit.fit_skeleton`, so reading the file back gives the
+fitted joints (the input joints when they are rigid). Checked with
 Blender 3.4's importer (defaults: scale 1, forward -Z, up Y): its bone heads equal the written
 joints to 2e-6 m, a 1.68 m tall figure standing on Blender's floor (Z up). Blender keeps its
 scene at 24 fps unless "Update Scene FPS" is ticked on import (the files are 20 fps).
@@ -43,12 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from dcmotion.io.files import MotionFileError, atomic_write_text
-from dcmotion.motion.features import MotionShapeError, features_to_joints
-from dcmotion.motion.layout import feature_layout
-from dcmotion.motion.rotation import (
-    best_fit_rotation, euler_to_matrix, matrix_to_euler, matrix_to_quat, qbetween,
-    quat_to_matrix, unwrap_euler,
-)  # fmt: skip
+from dcmotion.motion.fit import T2M_REST_DIRECTIONS, RigidMotion, fit_skeleton
+from dcmotion.motion.rotation import euler_to_matrix, matrix_to_euler, matrix_to_quat, unwrap_euler
 from dcmotion.motion.skeleton import T2M
 
 __all__ = [
@@ -573,18 +570,9 @@ def format_bvh(motion: BvhMotion) -> str:
     return "\n".join(lines) + "\n" + buf.getvalue()
 
 
-#: Rest-pose direction of each t2m bone in the written BVH (unit vectors, Y up, facing +Z, left
-#: +X): a T-pose. The bones from the pelvis (hips, spine1) and from spine3 (neck, collars) take
-#: their directions from the motion instead (see `t2m_to_bvh`), so these rows are unused (NaN).
-T2M_BVH_REST_DIRECTIONS = np.array(
-    [
-        [0, 0, 0], [np.nan] * 3, [np.nan] * 3, [np.nan] * 3, [0, -1, 0], [0, -1, 0],
-        [0, 1, 0], [0, -1, 0], [0, -1, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1], [np.nan] * 3,
-        [np.nan] * 3, [np.nan] * 3, [0, 1, 0], [1, 0, 0], [-1, 0, 0], [1, 0, 0], [-1, 0, 0],
-        [1, 0, 0], [-1, 0, 0],
-    ],
-    dtype=np.float64,
-)  # fmt: skip
+#: Rest-pose direction of each t2m bone in the written BVH: the fitted skeleton's
+#: (`dcmotion.motion.fit.T2M_REST_DIRECTIONS`, a T-pose facing +Z; NaN rows take the motion's).
+T2M_BVH_REST_DIRECTIONS = T2M_REST_DIRECTIONS
 
 #: End Sites of the written BVH, in the leaf joint's frame (metres): the top of the head, the
 #: hands beyond the wrists and the toes beyond the t2m "foot" joints (the balls of the feet).
@@ -596,11 +584,6 @@ T2M_BVH_END_SITES = {
     "right_foot": (0.0, 0.0, 0.05),
 }
 
-# Joints with several children: (left child, right child, up child) define a body frame.
-_T2M_FRAME_CHILDREN = {
-    "pelvis": ("left_hip", "right_hip", "spine1"),
-    "spine3": ("left_collar", "right_collar", "neck"),
-}
 # Euler order of the joints with several children (heading first, then pitch, then roll).
 _MULTI_CHILD_ORDER = "YXZ"
 # For a bone along an axis, the cyclic Euler order with that axis in the middle: the bones'
@@ -609,122 +592,47 @@ _MULTI_CHILD_ORDER = "YXZ"
 _BONE_AXIS_ORDER = {0: "ZXY", 1: "XYZ", 2: "YZX"}
 
 
-def _as_t2m_joints(motion) -> np.ndarray:
-    """(T, 22, 3) float64 joints from joints or (T, 263) HumanML3D features."""
-    if hasattr(motion, "detach"):
-        motion = motion.detach().cpu().numpy()
-    arr = np.asarray(motion)
-    dim = feature_layout(T2M).dim
-    if arr.ndim == 2 and arr.shape[-1] == dim:
-        arr = features_to_joints(arr.astype(np.float64), T2M)
-    if arr.ndim != 3 or arr.shape[1:] != (T2M.num_joints, 3):
-        raise MotionShapeError(
-            f"expected t2m joints (T, {T2M.num_joints}, 3) or HumanML3D features (T, {dim}), "
-            f"got shape {arr.shape}"
-        )
-    if arr.shape[0] < 1 or not np.isfinite(arr).all():
-        raise MotionShapeError(f"motion of shape {arr.shape}: expected >= 1 frame, all finite")
-    return arr.astype(np.float64)
-
-
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
-
-
-def _body_frame_directions(joints: np.ndarray, j: int, left: int, right: int, up: int, kids):
-    """Mean directions (unit) of the bones j -> kids in the body frame spanned by the children.
-
-    The frame: x from the right child to the left child, y the up child's direction made
-    orthogonal to x, z = x × y (forward). Averaged over frames.
-    """
-    x = _unit(joints[:, left] - joints[:, right])
-    u = joints[:, up] - joints[:, j]
-    y = _unit(u - (u * x).sum(-1, keepdims=True) * x)
-    frame = np.stack((x, y, np.cross(x, y)), axis=-1)  # (T, 3, 3), columns x y z
-    local = np.einsum("tba,tkb->tka", frame, _unit(joints[:, kids] - joints[:, j : j + 1]))
-    return _unit(local.mean(axis=0))
-
-
-def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target") -> BvhMotion:
-    """A 22-joint BVH motion from t2m joint positions or HumanML3D features.
+def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target",
+               contacts=None) -> BvhMotion:  # fmt: skip
+    """A 22-joint BVH motion of the rigid t2m skeleton fitted to a motion.
 
     The file is in metres, Y up, with the t2m joint names; the root (pelvis) has 6 channels and
-    every other joint 3 rotation channels. Reading it back gives the input joints (to about
-    1e-6 m when the bone lengths are those of the skeleton, as in HumanML3D).
+    every other joint 3 rotation channels. Skeleton, rotations and root path are those of
+    `dcmotion.motion.fit.fit_skeleton` (the same rigid motion every other writer uses), so
+    reading the file back gives `fit_skeleton(motion).joints` (to about 1e-6 m, the 6 decimals
+    of the text), and for rigid joints such as HumanML3D's the input joints themselves.
 
-    Rest pose: the t2m target bone lengths (or the motion's mean lengths) in a T-pose facing +Z
-    (`T2M_BVH_REST_DIRECTIONS`). The hips and spine1 are rigid with the pelvis in SMPL, and so
-    are the neck and collars with spine3, but their directions differ from subject to subject:
-    those rest offsets are the motion's own mean directions in the pelvis / spine3 body frame,
-    so the children of those two joints are reproduced exactly.
-
-    Rotations: BVH stores one rotation per joint, which moves all its children.
-    - pelvis and spine3 (several children): the rotation that best aligns the rest offsets of all
-      their children with the observed bones (Kabsch);
-    - a joint with one child: the smallest rotation from where the parent's rotation puts the
-      bone to where it is (minimal twist relative to the parent). The result depends only on
-      the pose relative to the parent, never on which way the body faces, so turning round gives
-      no flips (only a bone folded exactly back onto where its parent puts it, a 180° bend no
-      joint reaches, has no unique smallest rotation; it gets a valid one);
-    - leaves (head, wrists, feet): no rotation of their own.
-    Euler angles: per joint an order with the bone axis in the middle, made continuous over time
+    Rest pose: the fitted skeleton's offsets (target bone lengths, a T-pose facing +Z) standing
+    on y = 0. Leaves (head, wrists, feet) have no rotation of their own; End Sites
+    (`T2M_BVH_END_SITES`) mark the top of the head, the hands and the toes. Euler angles: per
+    joint an order with the bone axis in the middle, made continuous over time
     (`unwrap_euler`), so a turn through 180° shows no 360° spin in Blender.
 
     Args:
-        motion: (T, 22, 3) joints in metres or (T, 263) HumanML3D features (recovered with
-            `features_to_joints`); numpy or torch.
-        fps: frames per second; default the skeleton's (20 for t2m).
-        bone_lengths: "target" (the t2m target skeleton) or "mean" (the motion's mean lengths,
-            for joints that do not have the target lengths).
+        motion: a `RigidMotion`, or (T, 22, 3) joints in metres or (T, 263) HumanML3D features
+            (fitted with `fit_skeleton`, the features' contact channels pinning planted feet);
+            numpy or torch.
+        fps: frames per second; default the motion's (20 for t2m).
+        bone_lengths: for arrays: "target" (the t2m target skeleton) or "mean" (the motion's
+            mean lengths, for joints that do not have the target lengths).
+        contacts: for joints: optional (T, 4) foot contact channels (see `fit_skeleton`).
     Returns:
         A `BvhMotion` (write it with `write_bvh`).
     """
     skel = T2M
-    joints = _as_t2m_joints(motion)
-    num, parents = skel.num_joints, skel.parents
-    fps = float(skel.fps if fps is None else fps)
+    if isinstance(motion, RigidMotion):
+        rigid = motion
+    else:
+        rigid = fit_skeleton(motion, contacts, fps=fps, bone_lengths=bone_lengths)
+    fps = float(rigid.fps if fps is None else fps)
     if not fps > 0:
         raise ValueError(f"fps must be > 0, got {fps}")
+    num, parents = skel.num_joints, skel.parents
     idx = skel.index
     children = [[c for c in range(num) if parents[c] == j] for j in range(num)]
-    if bone_lengths == "target":
-        lengths = np.asarray(skel.target_bone_lengths, dtype=np.float64)
-    elif bone_lengths == "mean":
-        bones = joints[:, 1:] - joints[:, list(parents[1:])]
-        lengths = np.concatenate(([0.0], np.linalg.norm(bones, axis=-1).mean(axis=0)))
-    else:
-        raise ValueError(f"bone_lengths must be 'target' or 'mean', got {bone_lengths!r}")
-
-    directions = T2M_BVH_REST_DIRECTIONS.copy()
-    for name, (left, right, up) in _T2M_FRAME_CHILDREN.items():
-        j = idx(name)
-        directions[children[j]] = _body_frame_directions(
-            joints, j, idx(left), idx(right), idx(up), children[j]
-        )
-    offsets = directions * lengths[:, None]
-    offsets[skel.root] = 0.0
-
-    # global rotation of every joint, parents first (chain order)
-    frames = joints.shape[0]
-    glob = np.empty((frames, num, 3, 3))
+    offsets = rigid.offsets
+    local = rigid.local_rotations
     order = _hierarchy_order(parents)
-    for j in order:
-        kids, p = children[j], parents[j]
-        parent_rot = glob[:, p] if p >= 0 else np.broadcast_to(np.eye(3), (frames, 3, 3))
-        if len(kids) >= 2:
-            observed = joints[:, kids] - joints[:, j : j + 1]
-            glob[:, j] = best_fit_rotation(offsets[kids], observed)
-        elif len(kids) == 1:
-            c = kids[0]
-            predicted = np.einsum("tab,b->ta", parent_rot, offsets[c])
-            swing = quat_to_matrix(qbetween(predicted, joints[:, c] - joints[:, j]))
-            glob[:, j] = swing @ parent_rot
-        else:
-            glob[:, j] = parent_rot
-    local = glob.copy()
-    for j in range(num):
-        if parents[j] >= 0:
-            local[:, j] = np.swapaxes(glob[:, parents[j]], -1, -2) @ glob[:, j]
 
     end_names = [n for n in skel.joint_names if n in T2M_BVH_END_SITES]
     end_offsets = np.array([T2M_BVH_END_SITES[n] for n in end_names], dtype=np.float64)
@@ -741,8 +649,7 @@ def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target"
 
     # rest height so that the rest pose stands on y = 0 (only the rest pose uses it: the root's
     # position channels replace its OFFSET)
-    rest, _ = tree_forward_kinematics(parents, offsets[None], np.eye(3)[None, None].repeat(num, 1))
-    root_offset = np.array([0.0, -rest[0, :, 1].min(), 0.0])
+    root_offset = np.array([0.0, -rigid.rest_positions[:, 1].min(), 0.0])
 
     # assemble in file (depth-first) order
     new_index = {j: k for k, j in enumerate(order)}
@@ -753,7 +660,7 @@ def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target"
         angles = euler[:, j]
         rot_names = tuple(f"{axis}rotation" for axis in euler_orders[j])
         if parents[j] < 0:
-            columns += [joints[:, j], angles]
+            columns += [rigid.root_translation, angles]
             chans.append(("Xposition", "Yposition", "Zposition", *rot_names))
         else:
             columns.append(angles)
@@ -773,18 +680,21 @@ def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target"
     )
 
 
-def write_bvh(path: str | os.PathLike, motion, *, fps: float | None = None) -> None:
+def write_bvh(path: str | os.PathLike, motion, *, fps: float | None = None,
+              contacts=None) -> None:  # fmt: skip
     """Write a BVH file atomically.
 
     Args:
         path: destination.
-        motion: a `BvhMotion`, or t2m joints (T, 22, 3) / HumanML3D features (T, 263), which
-            are converted with `t2m_to_bvh` (see there for the skeleton and rotations).
+        motion: a `BvhMotion`, a `RigidMotion`, or t2m joints (T, 22, 3) / HumanML3D features
+            (T, 263), which are converted with `t2m_to_bvh` (see there for the skeleton and
+            rotations).
         fps: for arrays only: frames per second (default 20, the t2m rate).
+        contacts: for joints only: (T, 4) foot contact channels (see `fit_skeleton`).
     """
     if isinstance(motion, BvhMotion):
         if fps is not None:
             raise ValueError("fps applies to joint/feature arrays; a BvhMotion has its frame_time")
     else:
-        motion = t2m_to_bvh(motion, fps=fps)
+        motion = t2m_to_bvh(motion, fps=fps, contacts=contacts)
     atomic_write_text(path, format_bvh(motion))

@@ -1,0 +1,144 @@
+"""The rigid skeleton fit: rigid joints come back exactly, generated joints get the skeleton's
+bone lengths with the hands and feet where the model put them, planted feet stand still."""
+
+import numpy as np
+import pytest
+
+from dcmotion.motion import T2M, MotionShapeError, feature_layout, features_to_joints
+from dcmotion.motion.fit import RigidMotion, fit_skeleton, foot_targets
+from tests.conftest import HUMANML3D_REF, require
+from tests.test_bvh import synthetic_t2m_joints
+
+MM, CM = 1e-3, 1e-2
+END_EFFECTORS = [T2M.index(n) for n in ("left_wrist", "right_wrist", "left_ankle",
+                                          "right_ankle", "left_foot", "right_foot")]  # fmt: skip
+FEET = list(T2M.foot_joints)
+
+#: 12 varied sentences nobody tuned the fit to.
+SENTENCES = [
+    "a person walks forward and then turns around.", "a man waves with his right hand.",
+    "someone jumps up and down twice.", "a person kicks with the left leg.",
+    "a person runs in a circle.", "a person sits down on a chair.",
+    "the person raises both arms above the head.", "a person walks backwards slowly.",
+    "a man dances happily.", "a person crawls on the floor.",
+    "someone throws a ball with the right hand.",
+    "a person stretches the arms to the sides and bends forward.",
+]  # fmt: skip
+
+
+def _bone_lengths(joints: np.ndarray) -> np.ndarray:
+    parents = [max(p, 0) for p in T2M.parents]
+    return np.linalg.norm(joints - joints[:, parents], axis=-1)[:, 1:]
+
+
+@pytest.fixture(scope="module")
+def generated() -> list[np.ndarray]:
+    """Features (T, 263) of the 12 sentences from the bundled model, one thread."""
+    import torch
+
+    try:
+        from dcmotion.app.assets import default_model
+        from dcmotion.pipelines import TextToMotion
+    except ImportError:
+        from dcmotion.cli import default_model
+        from dcmotion.pipeline import TextToMotion
+
+    torch.set_num_threads(1)
+    model = default_model()
+    assert model is not None, "the bundled model is missing"
+    pipe = TextToMotion.from_pretrained(model)
+    return [pipe(text, seed=i).features[0].astype(np.float64) for i, text in enumerate(SENTENCES)]
+
+
+def test_rigid_synthetic_joints_come_back_exactly():
+    joints = synthetic_t2m_joints(frames=80, turn=np.pi)
+    rigid = fit_skeleton(joints)
+    assert isinstance(rigid, RigidMotion)
+    assert np.abs(rigid.joints - joints).max() < 1 * MM
+    np.testing.assert_allclose(rigid.root_translation, joints[:, 0], atol=1e-9)
+    # rotations are proper and the leaves carry none of their own
+    det = np.linalg.det(rigid.local_rotations)
+    np.testing.assert_allclose(det, 1.0, atol=1e-9)
+    for leaf in ("head", "left_wrist", "right_wrist", "left_foot", "right_foot"):
+        assert (rigid.local_rotations[:, T2M.index(leaf)] == np.eye(3)).all()
+
+
+def test_real_humanml3d_clip_comes_back_below_a_millimetre():
+    joints = np.load(require(HUMANML3D_REF / "new_joints" / "000000.npy")).astype(np.float64)
+    rigid = fit_skeleton(joints)
+    assert np.abs(rigid.joints - joints).max() < 1 * MM  # measured 4e-7 m
+
+
+def test_noisy_real_clip_keeps_the_skeleton_and_removes_noise():
+    clean = np.load(require(HUMANML3D_REF / "new_joints" / "000000.npy")).astype(np.float64)
+    noisy = clean + np.random.default_rng(0).normal(0.0, 1 * CM, clean.shape)
+    rigid = fit_skeleton(noisy)
+    np.testing.assert_allclose(_bone_lengths(rigid.joints),
+                               np.broadcast_to(T2M.target_bone_lengths[1:], (len(clean), 21)),
+                               atol=1 * MM)  # fmt: skip
+    err_noisy = np.linalg.norm(noisy - clean, axis=-1).mean()
+    err_fit = np.linalg.norm(rigid.joints - clean, axis=-1).mean()
+    assert err_fit < 0.8 * err_noisy, (err_fit, err_noisy)
+    ends = np.linalg.norm(rigid.joints - noisy, axis=-1)[:, END_EFFECTORS]
+    assert ends.mean() < 1.5 * CM
+
+
+def test_generated_motions_bone_lengths_end_effectors_and_planted_feet(generated):
+    contact = feature_layout("t2m")["foot_contact"]
+    errors, raw_bone_err = [], []
+    for features in generated:
+        joints = features_to_joints(features)
+        rigid = fit_skeleton(features)
+        raw_bone_err.append(np.abs(_bone_lengths(joints) - T2M.target_bone_lengths[1:]).max())
+        # bone lengths: the skeleton's, by construction
+        assert np.abs(_bone_lengths(rigid.joints) - T2M.target_bone_lengths[1:]).max() < 1 * MM
+        ends = np.linalg.norm(rigid.joints - joints, axis=-1)[:, END_EFFECTORS]
+        errors.append(ends)
+        # feet the fit pins (contact channel on, consistent with the joints) stand still
+        _, pinned = foot_targets(joints, features[:, contact], FEET,
+                                 step_limit=T2M.contact_threshold)  # fmt: skip
+        both = (pinned[1:] > 0) & (pinned[:-1] > 0)
+        moves = np.linalg.norm(np.diff(rigid.joints[:, FEET], axis=0), axis=-1)
+        if both.any():
+            assert moves[both].max() < 1 * CM
+        # smooth: no more acceleration than the generated joints had (plus a little)
+        acc = lambda x: np.linalg.norm(np.diff(x, 2, axis=0), axis=-1).mean()  # noqa: E731
+        assert acc(rigid.joints) < 1.25 * acc(joints) + 1 * MM
+    assert max(raw_bone_err) > 5 * CM  # the generated skeletons are far from rigid
+    all_errors = np.concatenate([e.ravel() for e in errors])
+    assert all_errors.mean() < 2 * CM  # measured 1.0 cm
+    assert all_errors.max() < 12 * CM  # measured 9.8 cm (a pinned foot)
+
+
+def test_planted_foot_pin_is_still_and_fades_out():
+    frames = 30
+    joints = np.zeros((frames, 22, 3))
+    joints[:, FEET[0], 0] = np.linspace(0.0, 0.06, frames)  # slides 6 cm over the clip
+    contacts = np.zeros((frames, 4))
+    contacts[5:20, 0] = 1.0
+    targets, pinned = foot_targets(joints, contacts, FEET, blend=4)
+    run = targets[5:20, FEET[0]]
+    np.testing.assert_allclose(run, run.mean(0, keepdims=True).repeat(15, 0), atol=1e-12)
+    assert pinned[5:20, 0].all() and not pinned[:5, 0].any() and not pinned[20:, 0].any()
+    np.testing.assert_allclose(targets[25:, FEET[0]], joints[25:, FEET[0]], atol=1e-12)
+    assert np.abs(np.diff(targets[:, FEET[0], 0])).max() < 0.01
+    # a foot that slides far while labelled planted is left alone
+    joints[:, FEET[1], 0] = np.linspace(0.0, 1.0, frames)
+    contacts[:, 1] = 1.0
+    targets, pinned = foot_targets(joints, contacts, FEET, step_limit=0.002, max_spread=0.1)
+    assert not pinned[:, 1].any()
+    np.testing.assert_allclose(targets[:, FEET[1]], joints[:, FEET[1]])
+
+
+def test_bad_motions_are_refused():
+    joints = synthetic_t2m_joints(frames=10)
+    with pytest.raises(MotionShapeError, match=r"\(T, 22, 3\)"):
+        fit_skeleton(joints[:, :21])
+    bad = joints.copy()
+    bad[3, 4, 1] = np.nan
+    with pytest.raises(MotionShapeError, match="finite"):
+        fit_skeleton(bad)
+    with pytest.raises(MotionShapeError, match="at least 1 frame"):
+        fit_skeleton(joints[:0])
+    with pytest.raises(ValueError, match="fps"):
+        fit_skeleton(joints, fps=0)
