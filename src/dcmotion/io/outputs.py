@@ -6,7 +6,11 @@ in the middle of a batch leaves the output folder exactly as it was (earlier out
 half-written sample). The final moves are renames within one file system.
 
 `write_motion` writes one sample: features `.npy` (T, F), joints `.npy` (T, J, 3), an animation
-(`.gif` or `.mp4`), a `.bvh` (t2m skeleton only; metres, Y up) and a `.json` record.
+(`.gif` or `.mp4`), a `.bvh` and a `.glb` (t2m skeleton only; metres, Y up) and a `.json`
+record. For t2m, the joints, the animation, the BVH and the GLB all show one motion: the rigid
+skeleton fitted to the model's joints (`dcmotion.motion.fit.fit_skeleton`, planted feet from
+the features' contact channels); the features `.npy` stays what the model produced (evaluation
+reads features, as HumanML3D does).
 """
 
 from __future__ import annotations
@@ -34,11 +38,12 @@ def motion_stem(index: int, text: str, sample: int | None = None, width: int = 4
 
 
 def motion_files(stem: str, video: str = "gif", bvh: bool = True) -> dict[str, str]:
-    """kind -> file name of one sample's outputs."""
+    """kind -> file name of one sample's outputs (`bvh`: also the BVH and the GLB, t2m only)."""
     files = {"features": f"{stem}.npy", "joints": f"{stem}_joints.npy",
              "animation": f"{stem}.{video}", "record": f"{stem}.json"}  # fmt: skip
     if bvh:
         files["bvh"] = f"{stem}.bvh"
+        files["glb"] = f"{stem}.glb"
     return files
 
 
@@ -121,19 +126,40 @@ def write_motion(outputs: StagedOutputs, stem: str, features: np.ndarray, joints
                  video: str = "gif") -> dict[str, str]:  # fmt: skip
     """Write one sample's files into `outputs`; returns kind -> file name (also in the record).
 
-    features (T, F) de-normalised; joints (T, J, 3) in the skeleton's unit; `record` is written
-    as `<stem>.json` together with the file names.
+    features (T, F) de-normalised, as the model produced them; joints (T, J, 3) in the
+    skeleton's unit. For t2m the joints are replaced by the fitted rigid skeleton's (module
+    docstring) in every other file, and the record gets "skeleton_fit": how far the fitted
+    joints are from the model's (metres). `record` is written as `<stem>.json` together with
+    the file names.
     """
     from dcmotion.io.bvh import write_bvh
     from dcmotion.io.files import save_npy
+    from dcmotion.io.gltf import write_glb
     from dcmotion.io.render import render_motion
 
     files = motion_files(stem, video, bvh=skeleton == "t2m")
+    rigid = None
+    extra: dict[str, Any] = {}
+    if skeleton == "t2m":
+        from dcmotion.motion.fit import fit_skeleton
+        from dcmotion.motion.layout import feature_layout
+
+        feats = np.asarray(features, dtype=np.float64)
+        layout = feature_layout("t2m")
+        contacts = (feats[:, layout["foot_contact"]]
+                    if feats.ndim == 2 and feats.shape[1] == layout.dim else None)  # fmt: skip
+        model_joints = np.asarray(joints, dtype=np.float64)
+        rigid = fit_skeleton(model_joints, contacts, fps=fps)
+        joints = rigid.joints
+        err = np.linalg.norm(rigid.joints - model_joints, axis=-1)
+        extra["skeleton_fit"] = {"mean_error_m": round(float(err.mean()), 5),
+                                 "max_error_m": round(float(err.max()), 5)}  # fmt: skip
     save_npy(outputs.path(files["features"]), np.asarray(features, dtype=np.float32))
     save_npy(outputs.path(files["joints"]), np.asarray(joints, dtype=np.float32))
     render_motion(outputs.path(files["animation"]), joints, skeleton, caption=caption, fps=fps)
-    if "bvh" in files:
-        write_bvh(outputs.path(files["bvh"]), np.asarray(joints, dtype=np.float64), fps=fps)
-    data = {**record, "files": files}
+    if rigid is not None:
+        write_bvh(outputs.path(files["bvh"]), rigid, fps=fps)
+        write_glb(outputs.path(files["glb"]), rigid, fps=fps)
+    data = {**record, **extra, "files": files}
     outputs.path(files["record"]).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
     return files
