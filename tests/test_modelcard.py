@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from dcmotion.modelcard import (
+from dcmotion.pipelines.card import (
     absolute_paths, copy_dataset_card, load_evaluation, model_card, portable, source_names,
 )  # fmt: skip
 

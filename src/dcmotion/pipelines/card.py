@@ -16,7 +16,7 @@ a model hub. Two things make it fit for that:
   --json` files), and known limits.
 
 Everything here reads and returns plain data (dicts, strings); the file writing is
-`pipeline.bundle_pipeline`'s.
+`pipelines.folders.bundle_pipeline`'s.
 """
 
 from __future__ import annotations
@@ -235,7 +235,7 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
 
     lines = ["# dcmotion text-to-motion model", ""]
     lines += [
-        "A DC-Motion pipeline (`TextToMotion`): a sentence in, a 22-joint "
+        "A DC-Motion pipeline (`dcmotion.pipelines.TextToMotion`): a sentence in, a 22-joint "
         "skeleton motion out, as HumanML3D features (T, 263) and joint positions (T, 22, 3) "
         "in metres, Y up"
         + (f", {dataset['fps']:g} fps" if "fps" in dataset else "") + ".",
@@ -351,7 +351,8 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
               "(`source_sha256`); each `STAGE/model.json` holds the stage's full training "
               "configuration. Paths outside this folder are recorded by their last component "
               "only.", ""]  # fmt: skip
-    return "\n".join(lines)
+    # paths inside free text (an evaluator named by its folder, a recorded command) as well
+    return _ABSOLUTE.sub(lambda m: Path(m.group().replace("\\", "/")).name, "\n".join(lines))
 
 
 def _length_range(metas: dict[str, dict]) -> tuple[int, int] | None:
