@@ -357,6 +357,83 @@ def test_bundle_sets_the_tokenizer_output_smoothing(runs, tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+EVALUATION = {  # a `dcmotion evaluate --json` file, as that command writes it (rows shortened)
+    "command": ["evaluate", "--model", "/home/me/runs/bundle", "--data",
+                "/home/me/.cache/dcmotion/datasets/tiny", "--split", "test", "--replications",
+                "3"],
+    "evaluator": "dcmotion evaluator /home/me/runs/evaluator",
+    "protocol": {"split": "test", "replications": 3, "data": "/home/me/.cache/tiny"},
+    "rows": {"Real": {"r_precision_top1": {"mean": 0.7931, "ci95": 0.009},
+                      "fid": {"mean": 0.0094, "ci95": 0.0004}},
+             "DC-Motion (GT lengths)": {"r_precision_top1": {"mean": 0.6172, "ci95": 0.011},
+                                        "fid": {"mean": 2.0741, "ci95": 0.06}}},
+}  # fmt: skip
+
+
+def test_bundle_writes_a_model_card_and_names_no_absolute_path(runs, tmp_path):
+    from dcmotion.pipelines.card import absolute_paths
+
+    evaluation = tmp_path / "eval.json"
+    evaluation.write_text(json.dumps(EVALUATION))
+    out = tmp_path / "bundle"
+    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
+                 "--metrics", str(evaluation)]) == 0  # fmt: skip
+    assert absolute_paths(out) == []  # every file, the weights' headers included
+    card = (out / "README.md").read_text(encoding="utf-8")
+    # metrics: the evaluation's rows, with the command that produced them (paths shortened)
+    assert "`dcmotion evaluate --model bundle --data tiny --split test --replications 3`" in card
+    assert "| DC-Motion (GT lengths) | 0.617±0.011 | 2.074±0.060 |" in card
+    assert "| Real | 0.793±0.009 | 0.009±0.000 |" in card
+    assert "evaluator: dcmotion evaluator evaluator" in card and "Not evaluated" not in card
+    # how long each stage trained: its checkpoint's step and epoch, and the configured steps
+    for name in ("tokenizer", "generator", "diffusion", "length"):
+        meta = json.loads((out / name / "model.json").read_text())
+        steps = meta["config"]["train"]["max_steps"]
+        assert f"| {name} | {meta['step']} | {meta['epoch']} | {steps} |" in card
+        assert "source" not in meta["extra"]
+    spec = json.loads((out / PIPELINE_FILE).read_text())
+    assert all(set(e) == {"path", "sha256", "source_sha256"} for e in spec["stages"].values())
+    # the diffusion's parents are the bundled copies, by folder name and new hash
+    parents = json.loads((out / "diffusion" / "model.json").read_text())["parents"]
+    assert parents["length"]["path"] == "length"
+    assert parents["length"]["sha256"] == spec["stages"]["length"]["sha256"]
+    assert TextToMotion.from_pretrained(out)("walk", 24, steps=2, diffusion_steps=2).lengths == [24]
+
+
+def test_bundle_carries_the_dataset_card_licence_and_a_rebundle_keeps_it(runs, tmp_path):
+    from dcmotion.pipelines import bundle_pipeline
+    from dcmotion.pipelines.card import absolute_paths
+
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "README.md").write_text("# Tiny motions\n\n**License: CC BY-NC 4.0.**\n")
+    (data / "dataset.json").write_text(json.dumps({
+        "name": "tiny (HumanML3D format)", "license": "CC BY-NC 4.0", "fps": 20, "clips": 12,
+        "per_content": {"walk": 8, "wave": 4}, "missing": [["/srv/raw/x.json", "no BVH"]]}))  # fmt: skip
+    out = bundle_pipeline(tmp_path / "first", resolve_stages(runs["diffusion"]), dataset_card=data)
+    card = (out / "README.md").read_text(encoding="utf-8")
+    assert "**CC BY-NC 4.0**, the licence of the training data" in card
+    assert "**tiny (HumanML3D format)**" in card and "2 actions (walk, wave)" in card
+    assert "Not evaluated" in card
+    assert absolute_paths(out) == []
+    # bundling a bundle again: the dataset card comes from the bundle itself
+    again = tmp_path / "second"
+    assert main(["bundle", "--model", str(out), "--out", str(again)]) == 0
+    assert json.loads((again / "dataset" / "dataset.json").read_text())["license"] == "CC BY-NC 4.0"
+    assert "**CC BY-NC 4.0**" in (again / "README.md").read_text(encoding="utf-8")
+    assert absolute_paths(again) == []
+
+
+def test_bundle_refuses_an_evaluation_file_that_is_not_one(runs, tmp_path, capsys):
+    bad = tmp_path / "table.json"
+    bad.write_text("[1, 2]")
+    out = tmp_path / "bundle"
+    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
+                 "--metrics", str(bad)]) == 2  # fmt: skip
+    assert "table.json: not a `dcmotion evaluate --json` file" in capsys.readouterr().err
+    assert not out.exists() and not list(tmp_path.glob(".bundle*"))
+
+
 def test_bundle_sets_the_diffusion_guidance_default(runs, tmp_path):
     """`--diffusion-guidance G` becomes the bundle's default: generating without the argument
     equals generating with G, and the record names G; an explicit value still wins."""

@@ -94,8 +94,10 @@ def resolve_stages(path: str | Path) -> dict[str, Path]:
 def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: bool = False,
                     dataset_card: str | Path | None = None, force: bool = False,
                     sampling_steps: int | None = None, sampling_guidance: float | None = None,
-                    output_smoothing: float | None = None) -> Path:  # fmt: skip
-    """Write a self-contained pipeline folder: one checkpoint folder per stage, `pipeline.json`.
+                    output_smoothing: float | None = None,
+                    evaluations: list[dict] | None = None) -> Path:  # fmt: skip
+    """Write a self-contained pipeline folder: one checkpoint folder per stage, `pipeline.json`,
+    the model card README.md (`dcmotion.pipelines.card`), and no absolute path in any file.
 
     Args:
         stages: stage name ("tokenizer", "generator", "diffusion", "length") -> checkpoint or
@@ -104,18 +106,25 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
             loaded). The weights hashes change; each copied checkpoint's parents are rewritten
             to the bundled files, and the source hashes are kept as `source_sha256`.
         dataset_card: a dataset folder whose README.md and dataset.json are copied to
-            `dataset/` (what the model was trained on).
+            `dataset/` (what the model was trained on; the card reads them).
         sampling_steps: the bundled diffusion's default DDIM steps (None: as trained).
         sampling_guidance: the bundled diffusion's default guidance on the text (None: as
             trained).
         output_smoothing: the bundled tokenizer's Gaussian filter on decoded motion, sigma in
             frames (`TokenizerModelConfig.output_smoothing`; None: as trained).
+        evaluations: `card.load_evaluation` results (`dcmotion evaluate --json` files) for the
+            card's metrics (None: "not evaluated").
+    Paths in the checkpoints' metadata become portable (`card.portable`): a bundled stage by
+    its folder name, anything else by its last component; the hashes say which files they were.
     The folder is written beside `out` and renamed into place, so a failed bundle leaves
     nothing half-written.
     """
     import shutil
     import tempfile
 
+    from dcmotion.pipelines.card import (
+        CARD_FILE, copy_dataset_card, model_card, portable, source_names,
+    )  # fmt: skip
     from dcmotion.training.checkpoint import load_checkpoint, save_checkpoint
 
     out = Path(out)
@@ -133,7 +142,11 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
         new_sha: dict[str, str] = {}
         old_sha: dict[str, str] = {}
         entries = {}
-        for name in [s for s in STAGE_ORDER if s in stages]:
+        headers = {name: load_checkpoint(stages[name], weights=False) for name in stages}
+        known = {}  # absolute source paths -> the stage's name in the bundle
+        for name, header in headers.items():
+            known.update(source_names(name, header.path))
+        for name in _parents_first(headers):
             ckpt = load_checkpoint(stages[name])
             old_sha[name] = ckpt.sha256
             state = {k: (v.half() if half and v.is_floating_point() else v)
@@ -162,25 +175,22 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
             if output_smoothing is not None and name == "tokenizer":
                 config = json.loads(json.dumps(config))
                 config["model"]["output_smoothing"] = float(output_smoothing)
-            save_checkpoint(tmp / name, state, stage=meta["stage"], config=config,
+            extra = {k: v for k, v in meta.get("extra", {}).items() if k != "source"}
+            save_checkpoint(tmp / name, state, stage=meta["stage"], config=portable(config, known),
                             kind=meta.get("kind"), step=meta.get("step", 0),
                             epoch=meta.get("epoch", 0), metrics=meta.get("metrics"),
-                            extra={**meta.get("extra", {}), "source": str(ckpt.path),
-                                   "source_sha256": ckpt.sha256, "half": half},
-                            parents=parents)  # fmt: skip
+                            extra={**portable(extra, known), "source_sha256": ckpt.sha256,
+                                   "half": half},
+                            parents=portable(parents, known))  # fmt: skip
             new_sha[name] = load_checkpoint(tmp / name).sha256
-            entries[name] = {"path": name, "sha256": new_sha[name], "source": str(ckpt.path),
-                             "source_sha256": ckpt.sha256}  # fmt: skip
+            entries[name] = {"path": name, "sha256": new_sha[name], "source_sha256": ckpt.sha256}
         if dataset_card is not None:
-            (tmp / "dataset").mkdir()
-            for fname in ("README.md", "dataset.json"):
-                src = Path(dataset_card) / fname
-                if src.is_file():
-                    shutil.copy2(src, tmp / "dataset" / fname)
+            copy_dataset_card(dataset_card, tmp / "dataset")
         spec = {"format": PIPELINE_FORMAT, "half": half, "sampling_steps": sampling_steps,
                 "sampling_guidance": sampling_guidance, "output_smoothing": output_smoothing,
-                "stages": entries}
+                "stages": {name: entries[name] for name in STAGE_ORDER if name in entries}}
         (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
+        (tmp / CARD_FILE).write_text(model_card(tmp, evaluations) + "\n", encoding="utf-8")
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
@@ -188,3 +198,22 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _parents_first(headers: dict) -> list[str]:
+    """The stage names in `STAGE_ORDER`, moved so that every stage comes after the stages it
+    records as parents (a diffusion names its length estimator): a copied checkpoint can then
+    point its parents at the bundled copies and their new hashes."""
+    order: list[str] = []
+    pending = [s for s in STAGE_ORDER if s in headers]
+    while pending:
+        for name in pending:
+            needs = set(headers[name].meta.get("parents", {})) & set(pending) - {name}
+            if not needs:
+                order.append(name)
+                pending.remove(name)
+                break
+        else:  # a cycle cannot come from training; keep the plain order rather than loop
+            order += pending
+            break
+    return order
