@@ -33,6 +33,8 @@ def test_real_only_evaluation_writes_json_and_table(evaluator_run, toy_folder, t
                  "--diversity-pairs", "20", "--json", str(js), "--table", str(md)]) == 0  # fmt: skip
     data = json.loads(js.read_text())
     assert set(data["rows"]) == {"Real"} and data["protocol"]["replications"] == 2
+    assert data["command"][:2] == ["evaluate", "--real-only"]  # what a model card quotes
+    assert data["command"][data["command"].index("--replications") + 1] == "2"
     assert data["rows"]["Real"]["r_precision_top1"]["ci95"] >= 0
     assert md.read_text().startswith("**train split")
     # never overwrites without --force

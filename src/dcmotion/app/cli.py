@@ -89,6 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if hasattr(args, "overrides"):
         args.overrides = list(args.overrides or []) + overrides
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what records name as the command
     try:
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:
@@ -842,13 +843,19 @@ def edit(args: argparse.Namespace) -> int:
         arg("--smoothing", type=float, metavar="SIGMA",
             help="the bundled tokenizer's Gaussian filter on decoded motion, in frames "
                  "(default: as trained; the shipped model uses 1)"),
+        arg("--metrics", type=Path, action="append", default=[], metavar="EVAL.json",
+            help="a `dcmotion evaluate --json` file of this model, reported with its command in "
+                 "the model card (repeatable; default: the card says \"not evaluated\")"),
         arg("--force", action="store_true", help="replace DIR if it exists"),
     ],
 )  # fmt: skip
 def bundle(args: argparse.Namespace) -> int:
     """Copies each stage's best checkpoint (no training state) and the dataset card, records
-    every hash in DIR/pipeline.json; `dcmotion generate --model DIR` loads it."""
+    every hash in DIR/pipeline.json and writes the model card DIR/README.md (training data and
+    steps, licence, intended use, metrics, limits); no file names an absolute path.
+    `dcmotion generate --model DIR` loads it."""
     from dcmotion.pipelines import bundle_pipeline, resolve_stages
+    from dcmotion.pipelines.card import load_evaluation
     from dcmotion.training.checkpoint import load_checkpoint
 
     stages = dict(resolve_stages(args.model)) if args.model is not None else {}
@@ -857,12 +864,17 @@ def bundle(args: argparse.Namespace) -> int:
             stages[name] = getattr(args, name)
     if "tokenizer" not in stages:
         raise CommandError("give --model RUN or --tokenizer RUN (and the other stages)")
-    card = load_checkpoint(stages["tokenizer"], weights=False).extra.get("dataset")
+    evaluations = [load_evaluation(path) for path in args.metrics]  # checked before any work
+    tokenizer = load_checkpoint(stages["tokenizer"], weights=False)
+    # the dataset the tokenizer was trained on, or the card of the bundle it comes from
+    card = tokenizer.extra.get("dataset")
     card = card if card and Path(card).is_dir() else None
+    if card is None and (tokenizer.path.parent / "dataset" / "dataset.json").is_file():
+        card = tokenizer.path.parent / "dataset"
     out = bundle_pipeline(args.out, stages, half=args.half, dataset_card=card, force=args.force,
                           sampling_steps=args.sampling_steps,
                           sampling_guidance=args.diffusion_guidance,
-                          output_smoothing=args.smoothing)
+                          output_smoothing=args.smoothing, evaluations=evaluations)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"bundled {', '.join(stages)} -> {out} ({size / 2**20:.1f} MiB"
           f"{', float16' if args.half else ''})")

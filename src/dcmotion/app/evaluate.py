@@ -59,7 +59,8 @@ def evaluate(args: argparse.Namespace) -> int:
     if workers > 1:
         print(f"{args.replications} replications in {workers} processes: {seconds:.0f} s")
     if args.json is not None:
-        data = {"model": model, "evaluator": evaluator_name, "protocol": protocol, "rows": rows,
+        data = {"command": getattr(args, "argv", None),
+                "model": model, "evaluator": evaluator_name, "protocol": protocol, "rows": rows,
                 "runs": {m: r["replications"] for m, r in results.items()},
                 "seconds": sum(r["seconds"] for r in results.values()) if workers == 1
                 else seconds, "workers": workers}  # fmt: skip
