@@ -187,7 +187,8 @@ function start(gltf) {
   duration = clip.duration;
   // frames: the longest track's keys (one key per frame, as dcmotion writes them)
   frames = Math.max(...clip.tracks.map((t) => t.times.length));
-  fps = frames > 1 && duration > 0 ? (frames - 1) / duration : 20;
+  // (rounded: key times are float32, so 20 fps reads back as 19.9999995)
+  fps = frames > 1 && duration > 0 ? Math.round(((frames - 1) / duration) * 1000) / 1000 : 20;
 
   // the root's path on the ground, one point per frame
   const points = [];
@@ -207,7 +208,7 @@ function start(gltf) {
   walked = pathLine(points.map((q) => q.clone().setY(0.006)), WALKED, false);
 
   // a three-quarter front view of the whole path and a standing body (1.8 m)
-  const distance = Math.max(extent, 1.8) * 1.1 + 1.6;
+  const distance = Math.max(extent, 2.0) * 1.1 + 1.8;
   controls.target.set(center.x, 0.9, center.z);
   camera.position.set(center.x + distance * 0.55, 1.5, center.z + distance * 0.85);
   controls.update();
