@@ -3,16 +3,19 @@
 Two tabs:
 
 - Generate: a prompt, a duration (seconds, rounded to multiples of 4 frames as `dcmotion
-  generate` does), a seed, the token generator's guidance and steps. The page shows the motion
-  as a GIF and offers the files `dcmotion generate` writes for one sample (BVH, features and
-  joints `.npy`, the GIF, the JSON record), written by the same `write_motion`.
+  generate` does), a seed, the token generator's guidance and steps. The page plays the motion
+  in a 3D viewer (`dcmotion.app.viewer`: three.js from the package, playing the GLB; orbit,
+  play/pause, a time slider) and offers the files `dcmotion generate` writes for one sample
+  (BVH, GLB, features and joints `.npy`, the GIF, the JSON record), written by the same
+  `write_motion`.
 - Edit: regenerate a time range of a motion (an uploaded `.npy` / `.bvh`, or the last motion
   made in this browser session) with a new prompt (`dcmotion.pipelines.editing.edit`).
 
 Everything runs offline: no share link, no telemetry (GRADIO_ANALYTICS_ENABLED=False, set
 before Gradio is imported), no run history (it offers Hugging Face storage), and the default
-theme's fonts are Gradio's own files (`LocalFont`), so the page loads no font, script or style
-from another host (tests/test_browser.py checks every request the page makes).
+theme's fonts are Gradio's own files (`LocalFont`) and the viewer's scripts are the package's,
+so the page loads no font, script or style from another host (tests/test_browser.py checks
+every request the page makes).
 
 Requests go through Gradio's queue one at a time (`concurrency_id="model"`: one model, and on
 a CPU two generations at once would only halve each one's speed); each browser session keeps
@@ -46,6 +49,7 @@ import gradio as gr  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dcmotion.app.records import edit_record, generation_record  # noqa: E402
+from dcmotion.app.viewer import viewer_dir, viewer_html  # noqa: E402
 
 __all__ = ["build_app", "serve", "launch", "wait", "DemoHandlers", "SessionMotion"]
 
@@ -55,7 +59,7 @@ log = logging.getLogger(__name__)
 #: their files into its own cache by then, which `delete_cache` empties on the same schedule).
 KEEP_FILES_S = 3600
 #: The order of the download list: what most people want first.
-DOWNLOAD_ORDER = ("bvh", "features", "joints", "animation", "record")
+DOWNLOAD_ORDER = ("bvh", "glb", "features", "joints", "animation", "record")
 
 EXAMPLE_PROMPTS = [
     "a person walks forward and turns left.",
@@ -70,12 +74,13 @@ class SessionMotion:
     """The last motion of one browser session (kept in `gr.State`, never shared).
 
     joints: (T, 22, 3) float32 positions in metres, Y up. fps: frames per second.
-    text: the prompt it was made from.
+    text: the prompt it was made from. glb: the GLB written for it (the 3D viewer plays it).
     """
 
     joints: np.ndarray
     fps: float
     text: str
+    glb: str | None = None
 
     def describe(self) -> str:
         frames = self.joints.shape[0]
@@ -175,9 +180,9 @@ class DemoHandlers:
         result = self.pipe(text, frames, seed=seed, guidance=guidance, steps=steps)
         gen_s = time.perf_counter() - t0
         record = generation_record(text, result, self.model, self.hashes, gen_s)
-        animation, downloads = self._write(text, result.features[0], result.joints[0],
-                                           result.fps, record)  # fmt: skip
-        motion = SessionMotion(np.asarray(result.joints[0], np.float32), result.fps, text)
+        animation, downloads, glb = self._write(text, result.features[0], result.joints[0],
+                                                result.fps, record)  # fmt: skip
+        motion = SessionMotion(np.asarray(result.joints[0], np.float32), result.fps, text, glb)
         status = (f"\u201c{_escape(text)}\u201d: {frames} frames ({frames / result.fps:.1f} s "
                   f"at {result.fps:g} fps), seed {seed}, guidance {guidance:g}, {steps} steps; "
                   f"generated in {gen_s:.1f} s")  # fmt: skip
@@ -225,8 +230,9 @@ class DemoHandlers:
                   "regenerate_s": [[start, end]]},
             timings_s={"total": round(gen_s, 4)},
         )  # fmt: skip
-        animation, downloads = self._write(text, result.features, joints, result.fps, record)
-        motion = SessionMotion(joints, float(result.fps), text)
+        animation, downloads, glb = self._write(text, result.features, joints, result.fps,
+                                                record)  # fmt: skip
+        motion = SessionMotion(joints, float(result.fps), text, glb)
         status = (f"{_escape(source_name)}: {start:g}\u2013{end:g} s regenerated as "
                   f"\u201c{_escape(text)}\u201d ({frames} frames, seed {seed}); "
                   f"edited in {gen_s:.1f} s")  # fmt: skip
@@ -234,7 +240,8 @@ class DemoHandlers:
 
     # -- files ----------------------------------------------------------------------------------
     def _write(self, text: str, features, joints, fps: float, record: dict[str, Any]):
-        """One request's files in a folder of its own -> (GIF path, download paths)."""
+        """One request's files in a folder of its own -> (GIF path, download paths, GLB path or
+        None)."""
         from dcmotion.io.outputs import StagedOutputs, motion_stem, write_motion
 
         self._prune()
@@ -247,7 +254,8 @@ class DemoHandlers:
             shutil.rmtree(folder, ignore_errors=True)
             raise
         downloads = [str(folder / files[k]) for k in DOWNLOAD_ORDER if k in files]
-        return str(folder / files["animation"]), downloads
+        glb = str(folder / files["glb"]) if "glb" in files else None
+        return str(folder / files["animation"]), downloads, glb
 
     def _prune(self) -> None:
         cutoff = time.time() - KEEP_FILES_S
@@ -297,12 +305,16 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
     """The demo page around a loaded `TextToMotion` (`launch` serves it).
 
     API names (for `gradio_client`): "/generate" (prompt, seconds, seed, guidance, steps) and
-    "/edit" (upload or None, start_s, end_s, prompt, seed); each returns (GIF, [BVH, features
-    .npy, joints .npy, GIF, JSON record], status, what the Edit tab will edit next). A client's
+    "/edit" (upload or None, start_s, end_s, prompt, seed); each returns (GIF, [BVH, GLB,
+    features .npy, joints .npy, GIF, JSON record], status, what the Edit tab will edit next). A client's
     session keeps its last motion, as a browser's does. `max_queue`: requests waiting at most,
     beyond which a new one is refused ("queue full").
     """
     handlers = DemoHandlers(pipe, model=model, workdir=workdir)
+    # served as they are through Gradio's file route: the viewer's page and scripts (package
+    # data), and the request folders, whose GLBs the viewer fetches (and whose files the
+    # downloads link to, without copies in Gradio's cache)
+    gr.set_static_paths([p for p in (viewer_dir(), handlers.workdir) if p is not None])
     lo_s, hi_s = handlers.seconds_range
     step_s = handlers.pipe.frame_unit / handlers.fps
 
@@ -337,13 +349,15 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
                     button = gr.Button("Generate", variant="primary", elem_id="generate")
                     gr.Examples(EXAMPLE_PROMPTS, inputs=[prompt], label="Examples")
                 with gr.Column():
-                    animation = gr.Image(label="Animation", type="filepath", format="gif",
-                                         interactive=False, elem_id="animation",
-                                         buttons=["download", "fullscreen"])  # fmt: skip
+                    viewer = gr.HTML(viewer_html(None), elem_id="viewer")
                     status = gr.Markdown(elem_id="status")
-                    downloads = gr.File(label="Downloads: BVH, features .npy, joints .npy, GIF, "
-                                        "JSON record", file_count="multiple", interactive=False,
-                                        elem_id="downloads")  # fmt: skip
+                    downloads = gr.File(label="Downloads: BVH, GLB, features .npy, joints .npy, "
+                                        "GIF, JSON record", file_count="multiple",
+                                        interactive=False, elem_id="downloads")  # fmt: skip
+                    with gr.Accordion("Animation (GIF)", open=False):
+                        animation = gr.Image(label="Animation", type="filepath", format="gif",
+                                             interactive=False, elem_id="animation",
+                                             buttons=["download", "fullscreen"])  # fmt: skip
         with gr.Tab("Edit"):
             with gr.Row():
                 with gr.Column():
@@ -364,12 +378,14 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
                     edit_button = gr.Button("Regenerate the range", variant="primary",
                                             elem_id="edit")  # fmt: skip
                 with gr.Column():
-                    edit_animation = gr.Image(label="Edited motion", type="filepath", format="gif",
-                                              interactive=False,
-                                              buttons=["download", "fullscreen"])  # fmt: skip
+                    edit_viewer = gr.HTML(viewer_html(None), elem_id="edit-viewer")
                     edit_status = gr.Markdown()
                     edit_downloads = gr.File(label="Downloads", file_count="multiple",
                                              interactive=False)  # fmt: skip
+                    with gr.Accordion("Edited motion (GIF)", open=False):
+                        edit_animation = gr.Image(label="Edited motion", type="filepath",
+                                                  format="gif", interactive=False,
+                                                  buttons=["download", "fullscreen"])  # fmt: skip
 
         # Each button first checks its inputs (no outputs, and no waiting for the model: a bad
         # input is answered at once and the last result stays on the page), then runs the model
@@ -381,19 +397,27 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
         def check_edit(*inputs) -> None:
             handlers.check_edit(*inputs)
 
+        # the viewer follows the session's last motion (the API's outputs stay as they were)
+        def show(motion: SessionMotion | None) -> str:
+            return viewer_html(None if motion is None else motion.glb)
+
         quick = dict(outputs=None, concurrency_limit=None, api_visibility="private")
         model_step = dict(concurrency_id="model", concurrency_limit=1)
         gen_inputs = [prompt, seconds, seed, guidance, steps]
         outputs = [animation, downloads, status, last, source_info]
         generate = _user_errors(handlers.generate)
+        viewer_step = dict(concurrency_limit=None, api_visibility="private")
         button.click(_user_errors(check_generate), gen_inputs, **quick).success(
-            generate, gen_inputs, outputs, api_name="generate", **model_step)
+            generate, gen_inputs, outputs, api_name="generate", **model_step).success(
+            show, [last], [viewer], **viewer_step)  # fmt: skip
         prompt.submit(_user_errors(check_generate), gen_inputs, **quick).success(  # Enter
-            generate, gen_inputs, outputs, api_visibility="private", **model_step)
+            generate, gen_inputs, outputs, api_visibility="private", **model_step).success(
+            show, [last], [viewer], **viewer_step)  # fmt: skip
         edit_inputs = [upload, last, start_s, end_s, edit_prompt, edit_seed]
         edit_outputs = [edit_animation, edit_downloads, edit_status, last, source_info]
         edit_button.click(_user_errors(check_edit), edit_inputs, **quick).success(
-            _user_errors(handlers.edit), edit_inputs, edit_outputs, api_name="edit", **model_step)
+            _user_errors(handlers.edit), edit_inputs, edit_outputs, api_name="edit",
+            **model_step).success(show, [last], [edit_viewer], **viewer_step)  # fmt: skip
     demo.queue(max_size=max_queue, default_concurrency_limit=1)
     return demo
 
