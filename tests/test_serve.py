@@ -215,3 +215,29 @@ def test_one_request_at_a_time_reaches_the_model(server):
     demo = server[1]
     fns = [f for f in demo.fns.values() if f.name in ("generate", "edit")]
     assert fns and all(f.concurrency_id == "model" and f.concurrency_limit == 1 for f in fns)
+
+
+def test_the_viewer_page_its_scripts_and_the_glb_are_served_by_the_demo(server, tmp_path):
+    """The 3D viewer's files come from the package through the demo's own address, as the
+    iframe asks for them: page, module scripts with a JavaScript type, and the motion's GLB."""
+    import re
+    import urllib.request
+    from urllib.parse import unquote
+
+    from dcmotion.app.viewer import viewer_dir, viewer_html
+
+    url = server[0].rstrip("/") + "/"
+    _, files, _, _ = generate(client(server, tmp_path), "a person walks forward")
+    glb = next(p for p in files if p.endswith(".glb"))
+    # the demo's own request folder, as the viewer is told it (the client downloaded a copy)
+    served_glb = next(server[1].dcmotion_handlers.workdir.glob(f"request-*/{os.path.basename(glb)}"))
+    src = re.search(r'src="([^"]+)"', viewer_html(served_glb)).group(1).replace("&amp;", "&")
+    page, query = src.split("?glb=")
+    assert page == "gradio_api/file=" + str(viewer_dir() / "viewer.html")
+    for name, kind in (("viewer.html", "text/html"), ("viewer.js", "javascript"),
+                       ("three.min.js", "javascript")):  # fmt: skip
+        with urllib.request.urlopen(url + "gradio_api/file=" + str(viewer_dir() / name)) as r:
+            assert r.status == 200 and kind in r.headers["Content-Type"], name
+    with urllib.request.urlopen(url + "gradio_api/file=" + unquote(query)) as r:
+        assert r.read(4) == b"glTF"  # the binary glTF magic
+    assert "viewer.html" in viewer_html(None) and "?glb=" not in viewer_html(None)
