@@ -44,12 +44,22 @@ function glbUrl() {
 }
 
 // -- the scene ----------------------------------------------------------------------------------
-const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+const NO_WEBGL = "This browser cannot draw 3D (WebGL is off or has no graphics driver); " +
+                 "the GIF and the downloads still work.";
+let renderer;
+try {
+  renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+} catch (err) {
+  setState("error", NO_WEBGL);
+  throw err;
+}
 renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
 stage.appendChild(renderer.domElement);
-renderer.domElement.addEventListener("webglcontextlost", () =>
-  setState("error", "This browser cannot draw 3D (WebGL is off or has no graphics driver); " +
-                    "the GIF and the downloads still work."));
+let contextLost = false;
+renderer.domElement.addEventListener("webglcontextlost", () => {
+  contextLost = true;
+  setState("error", NO_WEBGL);
+});
 const scene = new THREE.Scene();
 scene.background = new THREE.Color(BACKGROUND);
 scene.add(new THREE.HemisphereLight(0xffffff, 0x8a8a8a, 2.2));
@@ -220,7 +230,7 @@ function start(gltf) {
   time = 0;
   showTime();
   setPlaying(true);
-  setState("ready", "");
+  if (!contextLost) setState("ready", ""); // a lost context draws nothing: keep saying so
 }
 
 const url = glbUrl();
