@@ -349,15 +349,6 @@ def _initial_rotations(targets: np.ndarray, parents, offsets: np.ndarray) -> np.
     return local
 
 
-def _skew(d: np.ndarray) -> np.ndarray:
-    """(..., 3) -> (..., 3, 3) with skew(d) @ a = d × a."""
-    out = np.zeros(d.shape + (3,))
-    out[..., 0, 1], out[..., 0, 2] = -d[..., 2], d[..., 1]
-    out[..., 1, 0], out[..., 1, 2] = d[..., 2], -d[..., 0]
-    out[..., 2, 0], out[..., 2, 1] = -d[..., 1], d[..., 0]
-    return out
-
-
 def fit_skeleton(
     motion, contacts=None, *, skeleton: str | Skeleton = "t2m", fps: float | None = None,
     bone_lengths="target", iterations: int = 6, damping: float = 1e-4, max_spread: float = 0.1,
@@ -440,6 +431,10 @@ def fit_skeleton(
     w_rows = np.repeat(weights, 3, axis=1)  # (T, 3J)
     n_par = 3 * (1 + len(rotating))
     eye_par = np.eye(n_par)
+    # Jacobian layout [frame, joint, row, block, column]: block 0 the root translation (the
+    # identity for every joint), block 1 + i the rotation of joint rotating[i]
+    jac = np.zeros((frames, num, 3, 1 + len(rotating), 3))
+    jac[:, :, [0, 1, 2], 0, [0, 1, 2]] = 1.0
 
     def cost(pos):
         return (weights * ((targets - pos) ** 2).sum(-1)).sum(-1)  # (T,)
@@ -449,14 +444,14 @@ def fit_skeleton(
     mu = np.full(frames, damping)
     for _ in range(iterations):
         resid = (targets - pos).reshape(frames, 3 * num)
-        lever = pos[:, :, None, :] - pos[:, None, rotating, :]  # (T, J, K, 3)
-        jac_rot = -_skew(lever) * ancestor[None, :, :, None, None]  # (T, J, K, 3, 3)
-        jac = np.concatenate(
-            (np.broadcast_to(np.eye(3), (frames, num, 1, 3, 3)), jac_rot), axis=2
-        )  # (T, J, 1+K, 3, 3): [t, j, block, row, col]
-        jac = jac.transpose(0, 1, 3, 2, 4).reshape(frames, 3 * num, n_par)
-        jw = jac * w_rows[..., None]
-        normal = np.swapaxes(jw, 1, 2) @ jac
+        # d/da_k p_j = a_k x (p_j - p_k) = -[p_j - p_k]_x for every ancestor k of j
+        lever = (pos[:, :, None, :] - pos[:, None, rotating, :]) * ancestor[None, :, :, None]
+        jac[:, :, 0, 1:, 1], jac[:, :, 0, 1:, 2] = lever[..., 2], -lever[..., 1]
+        jac[:, :, 1, 1:, 0], jac[:, :, 1, 1:, 2] = -lever[..., 2], lever[..., 0]
+        jac[:, :, 2, 1:, 0], jac[:, :, 2, 1:, 1] = lever[..., 1], -lever[..., 0]
+        jac_flat = jac.reshape(frames, 3 * num, n_par)
+        jw = jac_flat * w_rows[..., None]
+        normal = np.swapaxes(jw, 1, 2) @ jac_flat
         normal = normal + mu[:, None, None] * (eye_par * normal.diagonal(0, 1, 2)[:, None, :]
                                                + eye_par * 1e-3)  # fmt: skip
         step = np.linalg.solve(normal, (np.swapaxes(jw, 1, 2) @ resid[..., None]))[..., 0]
