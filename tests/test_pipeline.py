@@ -366,7 +366,8 @@ EVALUATION = {  # a `dcmotion evaluate --json` file, as that command writes it (
     "rows": {"Real": {"r_precision_top1": {"mean": 0.7931, "ci95": 0.009},
                       "fid": {"mean": 0.0094, "ci95": 0.0004}},
              "DC-Motion (GT lengths)": {"r_precision_top1": {"mean": 0.6172, "ci95": 0.011},
-                                        "fid": {"mean": 2.0741, "ci95": 0.06}}},
+                                        "fid": {"mean": 2.0741, "ci95": 0.06},
+                                        "skate_ratio": {"mean": 0.2441, "ci95": 0.001}}},
 }  # fmt: skip
 
 
@@ -384,6 +385,7 @@ def test_bundle_writes_a_model_card_and_names_no_absolute_path(runs, tmp_path):
     assert "`dcmotion evaluate --model bundle --data tiny --split test --replications 3`" in card
     assert "| DC-Motion (GT lengths) | 0.617±0.011 | 2.074±0.060 |" in card
     assert "| Real | 0.793±0.009 | 0.009±0.000 |" in card
+    assert "| row | skate_ratio |" in card and "| Real | - |" in card  # physical plausibility
     assert "evaluator: dcmotion evaluator evaluator" in card and "Not evaluated" not in card
     # how long each stage trained: its checkpoint's step and epoch, and the configured steps
     for name in ("tokenizer", "generator", "diffusion", "length"):

@@ -174,7 +174,7 @@ def _cell(metric: Any) -> str:
 
 
 def _metrics_section(evaluations: list[dict]) -> list[str]:
-    from dcmotion.evaluation.t2m import METRICS
+    from dcmotion.evaluation.t2m import METRICS, PHYSICAL
 
     if not evaluations:
         return ["Not evaluated: no evaluation was given when this folder was bundled "
@@ -191,11 +191,18 @@ def _metrics_section(evaluations: list[dict]) -> list[str]:
             facts.append(f"{protocol['replications']} replications, mean ± 95% CI")
         lines += ["; ".join(facts) + ".", ""]
         if "rows" in ev:
-            keys = [k for k in METRICS if any(k in row for row in ev["rows"].values())]
-            lines.append("| row | " + " | ".join(METRICS[k][0] for k in keys) + " |")
-            lines.append("| --- |" + " --- |" * len(keys))
-            for name, row in ev["rows"].items():
-                lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in keys) + " |")
+            # the protocol's table, then the physical-plausibility one (as `evaluate` prints)
+            for titles in ({k: v[0] for k, v in METRICS.items()}, {k: k for k in PHYSICAL}):
+                keys = [k for k in titles if any(k in row for row in ev["rows"].values())]
+                if not keys:
+                    continue
+                lines.append("| row | " + " | ".join(titles[k] for k in keys) + " |")
+                lines.append("| --- |" + " --- |" * len(keys))
+                for name, row in ev["rows"].items():
+                    lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in keys)
+                                 + " |")  # fmt: skip
+                lines.append("")
+            lines.pop()
         else:
             recon = ev["reconstruction"]
             lines.append("| metric | value |")
