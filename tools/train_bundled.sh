@@ -54,4 +54,8 @@ echo "== evaluate $(date -u +%FT%TZ)"
 "$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test_unseen --replications 20 \
     --lengths gt --diversity-pairs 60 --mm-prompts 0 --json "$RUNS/eval_unseen.json" \
     --table "$RUNS/eval_unseen.md" --force
+echo "== model card with the measured metrics $(date -u +%FT%TZ)"
+"$DCMOTION" bundle --model "$RUNS/diff" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
+    --half --sampling-steps 10 --diffusion-guidance 1 --smoothing 1 --force \
+    --metrics "$RUNS/eval_test.json" --metrics "$RUNS/eval_unseen.json"
 echo "== done $(date -u +%FT%TZ)"
