@@ -106,8 +106,8 @@ def test_generated_motions_bone_lengths_end_effectors_and_planted_feet(generated
         assert acc(rigid.joints) < 1.25 * acc(joints) + 1 * MM
     assert max(raw_bone_err) > 5 * CM  # the generated skeletons are far from rigid
     all_errors = np.concatenate([e.ravel() for e in errors])
-    assert all_errors.mean() < 2 * CM  # measured 1.0 cm
-    assert all_errors.max() < 12 * CM  # measured 9.8 cm (a pinned foot)
+    assert all_errors.mean() < 2 * CM  # measured 0.6 cm
+    assert all_errors.max() < 6 * CM  # measured 4.3 cm
 
 
 def test_planted_foot_pin_is_still_and_fades_out():

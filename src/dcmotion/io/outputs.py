@@ -146,9 +146,16 @@ def write_motion(outputs: StagedOutputs, stem: str, features: np.ndarray, joints
 
         feats = np.asarray(features, dtype=np.float64)
         layout = feature_layout("t2m")
-        contacts = (feats[:, layout["foot_contact"]]
-                    if feats.ndim == 2 and feats.shape[1] == layout.dim else None)  # fmt: skip
         model_joints = np.asarray(joints, dtype=np.float64)
+        contacts = None
+        if feats.ndim == 2 and feats.shape[1] == layout.dim:
+            contacts = feats[:, layout["foot_contact"]]
+            # features of T joints computed from the joints have T - 1 rows (HumanML3D's
+            # velocities): the last frame keeps the last label
+            if len(contacts) == len(model_joints) - 1:
+                contacts = np.concatenate((contacts, contacts[-1:]))
+            elif len(contacts) != len(model_joints):
+                contacts = None
         rigid = fit_skeleton(model_joints, contacts, fps=fps)
         joints = rigid.joints
         err = np.linalg.norm(rigid.joints - model_joints, axis=-1)

@@ -11,8 +11,8 @@ The skeleton (`RigidMotion.offsets`, the rest pose): every bone has the skeleton
 (`Skeleton.target_bone_lengths`). Bones from joints with one child point along
 `T2M_REST_DIRECTIONS` (a T-pose, Y up, facing +Z, left on +X). The children of the pelvis (hips,
 spine1) and of spine3 (neck, collars) are rigid with their parent, at directions that differ
-from subject to subject, so their rest directions are the motion's own mean directions in the
-frame those children span (`_body_frame_directions`).
+from subject to subject, so their rest directions are the motion's own typical (median)
+directions in the frame those children span (`_body_frame_directions`).
 
 Rotations: joint j's rotation `local_rotations[:, j]` (relative to its parent's frame) turns the
 offsets of all its children; globally G_j = G_parent(j) L_j and p_c = p_j + G_j offsets[c]
@@ -55,7 +55,7 @@ the run's mean position and weights it 200, so the foot stands still; around the
 correction fades out linearly over `blend` frames, so the foot does not jump when it lifts
 (`foot_targets`). This is the usual foot-lock of animation pipelines, driven by the model's own
 contact labels (Guo et al. 2022, "Generating Diverse and Natural 3D Human Motions from Text",
-Sec. 3 for the labels). A run whose foot strays more than `max_spread` (10 cm) from its mean is
+Sec. 3 for the labels). A run whose foot strays more than `max_spread` (3 cm) from its mean is
 not pinned: there the labels disagree with the joints (a body that glides with all four
 contacts on), pinning would pull the body far from the generated motion, and the fix that
 belongs there is moving the root (`dcmotion.motion.contact.remove_foot_sliding`, the
@@ -205,17 +205,19 @@ def _rodrigues(a: np.ndarray) -> np.ndarray:
 
 
 def _body_frame_directions(joints: np.ndarray, j: int, left: int, right: int, up: int, kids):
-    """Mean directions (unit) of the bones j -> kids in the body frame spanned by the children.
+    """Typical directions (unit) of the bones j -> kids in the body frame the children span.
 
     The frame: x from the right child to the left child, y the up child's direction made
-    orthogonal to x, z = x × y (forward). Averaged over frames.
+    orthogonal to x, z = x × y (forward). The per-component median over frames, normalised: for
+    a rigid body every frame gives the same directions, and for an edit (a real motion with a
+    generated part whose girdle has another shape) the majority of frames decides.
     """
     x = _unit(joints[:, left] - joints[:, right])
     u = joints[:, up] - joints[:, j]
     y = _unit(u - (u * x).sum(-1, keepdims=True) * x)
     frame = np.stack((x, y, np.cross(x, y)), axis=-1)  # (T, 3, 3), columns x y z
     local = np.einsum("tba,tkb->tka", frame, _unit(joints[:, kids] - joints[:, j : j + 1]))
-    return _unit(local.mean(axis=0))
+    return _unit(np.median(local, axis=0))
 
 
 def as_joints_and_contacts(motion, skeleton: str | Skeleton = "t2m"):
@@ -253,7 +255,7 @@ def as_joints_and_contacts(motion, skeleton: str | Skeleton = "t2m"):
 
 
 def foot_targets(joints: np.ndarray, contacts: np.ndarray, feet, *, threshold: float = 0.5,
-                 step_limit: float = 0.002, max_spread: float = 0.1,
+                 step_limit: float = 0.002, max_spread: float = 0.03,
                  blend: int = 4) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """Targets with planted feet pinned, and which foot joints are pinned.
 
@@ -351,7 +353,7 @@ def _initial_rotations(targets: np.ndarray, parents, offsets: np.ndarray) -> np.
 
 def fit_skeleton(
     motion, contacts=None, *, skeleton: str | Skeleton = "t2m", fps: float | None = None,
-    bone_lengths="target", iterations: int = 6, damping: float = 1e-4, max_spread: float = 0.1,
+    bone_lengths="target", iterations: int = 6, damping: float = 1e-4, max_spread: float = 0.03,
     blend: int = 4,
 ) -> RigidMotion:  # fmt: skip
     """Fit the rigid skeleton's rotations and root path to joints (see the module docstring).
