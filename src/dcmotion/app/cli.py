@@ -291,26 +291,66 @@ def prepare(args: argparse.Namespace) -> int:
 # --- export --------------------------------------------------------------------------------------
 @command(
     "export",
-    "write a t2m motion .npy (features or joints) as a BVH file for Blender and other tools",
+    "write a t2m motion .npy (features or joints) as BVH, glTF binary (.glb) or FBX for Blender, "
+    "game engines and other tools",
     [
         arg("file", type=Path, metavar="FILE.npy", help="features (T, 263) or joints (T, 22, 3)"),
-        arg("-o", "--output", type=Path, required=True, metavar="OUT.bvh"),
+        arg("-o", "--output", type=Path, required=True, metavar="OUT.bvh|OUT.glb|OUT.fbx",
+            help="the format follows the suffix; .fbx converts the .glb with Blender (headless), "
+                 "which must be installed"),
         arg("--mean", type=Path, help="Mean.npy, if the features are normalised"),
         arg("--std", type=Path, help="Std.npy, if the features are normalised"),
         arg("--fps", type=_positive_float, default=None, help="frame rate (default 20)"),
         arg("--force", action="store_true", help="overwrite an existing output"),
     ],
-)
+)  # fmt: skip
 def export(args: argparse.Namespace) -> int:
-    """Metres, Y up, the t2m target skeleton as the rest pose; Blender imports it at 1:1 scale
-    with its default settings."""
-    _check_output(args.output, args.force, (".bvh",))
+    """Metres, Y up, facing +Z: the rigid t2m skeleton fitted to the motion (bone lengths of the
+    t2m target skeleton, planted feet from the features' contact channels), the same motion
+    `generate` writes. Blender imports the BVH and the GLB at 1:1 scale with its default
+    settings."""
+    suffix = args.output.suffix.lower()
+    _check_output(args.output, args.force, (".bvh", ".glb", ".fbx"))
+    import numpy as np
+
+    from dcmotion.io.blender import INSTALL_HINT, BlenderMissing, find_blender
+
+    if suffix == ".fbx" and find_blender() is None:
+        raise BlenderMissing(f"{args.output}: FBX output converts through Blender, which was not "
+                             f"found: {INSTALL_HINT}")  # fmt: skip
     from dcmotion.io.bvh import write_bvh
+    from dcmotion.io.gltf import write_glb
     from dcmotion.io.render import load_joints
+    from dcmotion.motion.fit import fit_skeleton
+    from dcmotion.motion.layout import feature_layout
 
     joints, skel = load_joints(args.file, "t2m", mean=args.mean, std=args.std)
-    write_bvh(args.output, joints, fps=args.fps)
-    print(f"bvh  {args.output}  ({joints.shape[0]} frames, {skel.name})")
+    raw = np.load(args.file)  # checked by load_joints
+    contacts = None
+    if raw.ndim == 2:  # features: their contact channels pin planted feet
+        channels = feature_layout("t2m")["foot_contact"]
+        contacts = raw[:, channels].astype(np.float64)
+        if args.mean is not None:
+            contacts = (contacts * np.load(args.std)[channels].astype(np.float64)
+                        + np.load(args.mean)[channels])  # fmt: skip
+    rigid = fit_skeleton(joints, contacts, fps=args.fps)
+    if suffix == ".bvh":
+        write_bvh(args.output, rigid)
+    elif suffix == ".glb":
+        write_glb(args.output, rigid)
+    else:
+        import tempfile
+
+        from dcmotion.io.blender import glb_to_fbx
+
+        with tempfile.TemporaryDirectory(prefix="dcmotion-fbx-") as tmp:
+            glb = Path(tmp) / f"{args.output.stem}.glb"
+            write_glb(glb, rigid)
+            glb_to_fbx(glb, args.output, rigid.fps)
+    moved = np.linalg.norm(rigid.joints - joints, axis=-1)
+    print(f"{suffix[1:]}  {args.output}  ({joints.shape[0]} frames, {skel.name}; rigid skeleton: "
+          f"joints within {moved.max() * 100:.1f} cm of the file's, {moved.mean() * 100:.1f} cm "
+          "on average)")  # fmt: skip
     return 0
 
 

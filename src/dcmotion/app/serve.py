@@ -55,7 +55,7 @@ log = logging.getLogger(__name__)
 #: their files into its own cache by then, which `delete_cache` empties on the same schedule).
 KEEP_FILES_S = 3600
 #: The order of the download list: what most people want first.
-DOWNLOAD_ORDER = ("bvh", "features", "joints", "animation", "record")
+DOWNLOAD_ORDER = ("bvh", "glb", "features", "joints", "animation", "record")
 
 EXAMPLE_PROMPTS = [
     "a person walks forward and turns left.",
