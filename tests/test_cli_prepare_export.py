@@ -8,6 +8,8 @@ import numpy as np
 from dcmotion.app.cli import main
 from dcmotion.data import HumanML3DFolder
 from dcmotion.io.bvh import read_bvh
+from dcmotion.motion import canonicalize_joints
+from dcmotion.motion.fit import fit_skeleton
 from tests.conftest import HUMANML3D_REF, require
 
 
@@ -36,7 +38,12 @@ def test_export_then_prepare_bvh_round_trip(tmp_path):
     folder = HumanML3DFolder(out)
     joints = folder.read_joints("kick")
     assert joints.shape == (115, 22, 3)
-    assert np.abs(joints - ref_joints[:-1]).max() < 1e-3
+    # the BVH holds the rigid skeleton fitted to the features (planted feet pinned by their
+    # contact channels), which for this real clip is the clip itself within a centimetre
+    fitted = fit_skeleton(np.load(feats)).joints
+    assert np.abs(fitted - ref_joints).max() < 0.01
+    # prepare puts the first frame at the origin facing +Z again (HumanML3D's canonical frame)
+    assert np.abs(joints - canonicalize_joints(fitted)[:-1]).max() < 1e-3
     assert [c.caption for c in folder.read_captions("kick")] == [
         "a person kicks with the left leg", "someone kicks forward"]  # fmt: skip
     # a second run skips the finished clip

@@ -229,8 +229,11 @@ def test_cli_edit_and_sequence_write_files(source, tmp_path, capsys):
     rec = json.loads((out / "000_a_person_waves_edit.json").read_text())
     assert rec["frames"] == len(source) and rec["kept_frames"] == len(source) - 30
     assert rec["segments"][0]["start"] == 20 and rec["sources"] == [str(src)]
-    np.testing.assert_allclose(np.load(out / "000_a_person_waves_edit_joints.npy")[:20],
-                               source[:20], atol=1e-5)  # fmt: skip
+    # the written joints are the rigid skeleton fitted to the whole edit (as every output):
+    # the kept frames stay within a centimetre of the source (measured 6 mm)
+    kept = np.load(out / "000_a_person_waves_edit_joints.npy")[:20]
+    assert np.linalg.norm(kept - source[:20], axis=-1).max() < 0.01
+    assert (out / "000_a_person_waves_edit.glb").is_file()
     # bad input: exit 2, a message, nothing written
     bad_out = tmp_path / "bad"
     assert main(["edit", str(src), "a person waves.", "--regenerate", "4.0-9.0", "-o",

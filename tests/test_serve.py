@@ -21,6 +21,7 @@ from gradio_client.exceptions import AppError  # noqa: E402
 
 from dcmotion.io.bvh import read_bvh  # noqa: E402
 from dcmotion.io.outputs import motion_files, motion_stem  # noqa: E402
+from tests.test_bvh import synthetic_t2m_joints  # noqa: E402
 from tests.conftest import free_port, synthetic_motion  # noqa: E402
 
 # gradio's queue statistics use pandas options that pandas 3 deprecates (not ours to fix)
@@ -137,7 +138,8 @@ def test_bad_requests_show_a_message_and_the_server_carries_on(server, tmp_path)
 
 
 def test_edit_regenerates_a_range_of_an_uploaded_motion(server, tmp_path):
-    source = synthetic_motion("t2m", frames=60, seed=2).astype(np.float32)  # 3 s at 20 fps
+    # a rigid body (as real motions are), 3 s at 20 fps
+    source = synthetic_t2m_joints(frames=60, turn=0.5, seed=2).astype(np.float32)
     path = tmp_path / "source_joints.npy"
     np.save(path, source)
     c = client(server, tmp_path)
@@ -145,9 +147,11 @@ def test_edit_regenerates_a_range_of_an_uploaded_motion(server, tmp_path):
         handle_file(str(path)), 1.0, 2.0, "a person raises both hands", 5, api_name="/edit")
     joints = np.load(by_suffix(files)["joints"])
     assert joints.shape == (60, 22, 3)
-    # frames outside the edited range are the source's own; inside, new motion
-    np.testing.assert_allclose(joints[:20], source[:20], atol=1e-5)
-    np.testing.assert_allclose(joints[40:], source[40:], atol=1e-5)
+    # frames outside the edited range are the source's own, up to the rigid skeleton fitted to
+    # the whole edit (which every written motion is: planted feet pinned, by 3 cm at most);
+    # inside, new motion
+    assert np.linalg.norm(joints[:20] - source[:20], axis=-1).max() < 0.03
+    assert np.linalg.norm(joints[40:] - source[40:], axis=-1).max() < 0.03
     assert np.abs(joints[20:40] - source[20:40]).max() > 0.05
     assert read_bvh(by_suffix(files)["bvh"]).values.shape[0] == 60
     record = json.loads(open(by_suffix(files)["json"], encoding="utf-8").read())
