@@ -327,7 +327,8 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
             "Describe a motion in a sentence; the model draws a 22-joint skeleton doing it "
             "(DC-Motion: structural tokens, then a residual diffusion). The bundled model knows "
             "walking, running, raising and waving hands, bowing and a few single actions, in "
-            "styles such as *happy*, *tired* or *elderly*. Left limbs are blue, right orange."
+            "styles such as *happy*, *tired* or *elderly*. Left limbs are blue; right limbs "
+            "are red in the 3D view (drag to orbit) and orange in the GIF."
         )  # fmt: skip
         with gr.Tab("Generate"):
             with gr.Row():
