@@ -21,6 +21,7 @@ from gradio_client.exceptions import AppError  # noqa: E402
 
 from dcmotion.io.bvh import read_bvh  # noqa: E402
 from dcmotion.io.outputs import motion_files, motion_stem  # noqa: E402
+from tests.test_bvh import synthetic_t2m_joints  # noqa: E402
 from tests.conftest import free_port, synthetic_motion  # noqa: E402
 
 # gradio's queue statistics use pandas options that pandas 3 deprecates (not ours to fix)
@@ -137,7 +138,8 @@ def test_bad_requests_show_a_message_and_the_server_carries_on(server, tmp_path)
 
 
 def test_edit_regenerates_a_range_of_an_uploaded_motion(server, tmp_path):
-    source = synthetic_motion("t2m", frames=60, seed=2).astype(np.float32)  # 3 s at 20 fps
+    # a rigid body (as real motions are), 3 s at 20 fps
+    source = synthetic_t2m_joints(frames=60, turn=0.5, seed=2).astype(np.float32)
     path = tmp_path / "source_joints.npy"
     np.save(path, source)
     c = client(server, tmp_path)
@@ -145,9 +147,11 @@ def test_edit_regenerates_a_range_of_an_uploaded_motion(server, tmp_path):
         handle_file(str(path)), 1.0, 2.0, "a person raises both hands", 5, api_name="/edit")
     joints = np.load(by_suffix(files)["joints"])
     assert joints.shape == (60, 22, 3)
-    # frames outside the edited range are the source's own; inside, new motion
-    np.testing.assert_allclose(joints[:20], source[:20], atol=1e-5)
-    np.testing.assert_allclose(joints[40:], source[40:], atol=1e-5)
+    # frames outside the edited range are the source's own, up to the rigid skeleton fitted to
+    # the whole edit (which every written motion is: planted feet pinned, by 3 cm at most);
+    # inside, new motion
+    assert np.linalg.norm(joints[:20] - source[:20], axis=-1).max() < 0.03
+    assert np.linalg.norm(joints[40:] - source[40:], axis=-1).max() < 0.03
     assert np.abs(joints[20:40] - source[20:40]).max() > 0.05
     assert read_bvh(by_suffix(files)["bvh"]).values.shape[0] == 60
     record = json.loads(open(by_suffix(files)["json"], encoding="utf-8").read())
@@ -215,3 +219,29 @@ def test_one_request_at_a_time_reaches_the_model(server):
     demo = server[1]
     fns = [f for f in demo.fns.values() if f.name in ("generate", "edit")]
     assert fns and all(f.concurrency_id == "model" and f.concurrency_limit == 1 for f in fns)
+
+
+def test_the_viewer_page_its_scripts_and_the_glb_are_served_by_the_demo(server, tmp_path):
+    """The 3D viewer's files come from the package through the demo's own address, as the
+    iframe asks for them: page, module scripts with a JavaScript type, and the motion's GLB."""
+    import re
+    import urllib.request
+    from urllib.parse import unquote
+
+    from dcmotion.app.viewer import viewer_dir, viewer_html
+
+    url = server[0].rstrip("/") + "/"
+    _, files, _, _ = generate(client(server, tmp_path), "a person walks forward")
+    glb = next(p for p in files if p.endswith(".glb"))
+    # the demo's own request folder, as the viewer is told it (the client downloaded a copy)
+    served_glb = next(server[1].dcmotion_handlers.workdir.glob(f"request-*/{os.path.basename(glb)}"))
+    src = re.search(r'src="([^"]+)"', viewer_html(served_glb)).group(1).replace("&amp;", "&")
+    page, query = src.split("?glb=")
+    assert page == "gradio_api/file=" + str(viewer_dir() / "viewer.html")
+    for name, kind in (("viewer.html", "text/html"), ("viewer.js", "javascript"),
+                       ("three.min.js", "javascript")):  # fmt: skip
+        with urllib.request.urlopen(url + "gradio_api/file=" + str(viewer_dir() / name)) as r:
+            assert r.status == 200 and kind in r.headers["Content-Type"], name
+    with urllib.request.urlopen(url + "gradio_api/file=" + unquote(query)) as r:
+        assert r.read(4) == b"glTF"  # the binary glTF magic
+    assert "viewer.html" in viewer_html(None) and "?glb=" not in viewer_html(None)

@@ -89,6 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
     if hasattr(args, "overrides"):
         args.overrides = list(args.overrides or []) + overrides
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # what records name as the command
     try:
         return int(args.handler(args) or 0)
     except KeyboardInterrupt:
@@ -291,26 +292,66 @@ def prepare(args: argparse.Namespace) -> int:
 # --- export --------------------------------------------------------------------------------------
 @command(
     "export",
-    "write a t2m motion .npy (features or joints) as a BVH file for Blender and other tools",
+    "write a t2m motion .npy (features or joints) as BVH, glTF binary (.glb) or FBX for Blender, "
+    "game engines and other tools",
     [
         arg("file", type=Path, metavar="FILE.npy", help="features (T, 263) or joints (T, 22, 3)"),
-        arg("-o", "--output", type=Path, required=True, metavar="OUT.bvh"),
+        arg("-o", "--output", type=Path, required=True, metavar="OUT.bvh|OUT.glb|OUT.fbx",
+            help="the format follows the suffix; .fbx converts the .glb with Blender (headless), "
+                 "which must be installed"),
         arg("--mean", type=Path, help="Mean.npy, if the features are normalised"),
         arg("--std", type=Path, help="Std.npy, if the features are normalised"),
         arg("--fps", type=_positive_float, default=None, help="frame rate (default 20)"),
         arg("--force", action="store_true", help="overwrite an existing output"),
     ],
-)
+)  # fmt: skip
 def export(args: argparse.Namespace) -> int:
-    """Metres, Y up, the t2m target skeleton as the rest pose; Blender imports it at 1:1 scale
-    with its default settings."""
-    _check_output(args.output, args.force, (".bvh",))
+    """Metres, Y up, facing +Z: the rigid t2m skeleton fitted to the motion (bone lengths of the
+    t2m target skeleton, planted feet from the features' contact channels), the same motion
+    `generate` writes. Blender imports the BVH and the GLB at 1:1 scale with its default
+    settings."""
+    suffix = args.output.suffix.lower()
+    _check_output(args.output, args.force, (".bvh", ".glb", ".fbx"))
+    import numpy as np
+
+    from dcmotion.io.blender import INSTALL_HINT, BlenderMissing, find_blender
+
+    if suffix == ".fbx" and find_blender() is None:
+        raise BlenderMissing(f"{args.output}: FBX output converts through Blender, which was not "
+                             f"found: {INSTALL_HINT}")  # fmt: skip
     from dcmotion.io.bvh import write_bvh
+    from dcmotion.io.gltf import write_glb
     from dcmotion.io.render import load_joints
+    from dcmotion.motion.fit import fit_skeleton
+    from dcmotion.motion.layout import feature_layout
 
     joints, skel = load_joints(args.file, "t2m", mean=args.mean, std=args.std)
-    write_bvh(args.output, joints, fps=args.fps)
-    print(f"bvh  {args.output}  ({joints.shape[0]} frames, {skel.name})")
+    raw = np.load(args.file)  # checked by load_joints
+    contacts = None
+    if raw.ndim == 2:  # features: their contact channels pin planted feet
+        channels = feature_layout("t2m")["foot_contact"]
+        contacts = raw[:, channels].astype(np.float64)
+        if args.mean is not None:
+            contacts = (contacts * np.load(args.std)[channels].astype(np.float64)
+                        + np.load(args.mean)[channels])  # fmt: skip
+    rigid = fit_skeleton(joints, contacts, fps=args.fps)
+    if suffix == ".bvh":
+        write_bvh(args.output, rigid)
+    elif suffix == ".glb":
+        write_glb(args.output, rigid)
+    else:
+        import tempfile
+
+        from dcmotion.io.blender import glb_to_fbx
+
+        with tempfile.TemporaryDirectory(prefix="dcmotion-fbx-") as tmp:
+            glb = Path(tmp) / f"{args.output.stem}.glb"
+            write_glb(glb, rigid)
+            glb_to_fbx(glb, args.output, rigid.fps)
+    moved = np.linalg.norm(rigid.joints - joints, axis=-1)
+    print(f"{suffix[1:]}  {args.output}  ({joints.shape[0]} frames, {skel.name}; rigid skeleton: "
+          f"joints within {moved.max() * 100:.1f} cm of the file's, {moved.mean() * 100:.1f} cm "
+          "on average)")  # fmt: skip
     return 0
 
 
@@ -842,13 +883,19 @@ def edit(args: argparse.Namespace) -> int:
         arg("--smoothing", type=float, metavar="SIGMA",
             help="the bundled tokenizer's Gaussian filter on decoded motion, in frames "
                  "(default: as trained; the shipped model uses 1)"),
+        arg("--metrics", type=Path, action="append", default=[], metavar="EVAL.json",
+            help="a `dcmotion evaluate --json` file of this model, reported with its command in "
+                 "the model card (repeatable; default: the card says \"not evaluated\")"),
         arg("--force", action="store_true", help="replace DIR if it exists"),
     ],
 )  # fmt: skip
 def bundle(args: argparse.Namespace) -> int:
     """Copies each stage's best checkpoint (no training state) and the dataset card, records
-    every hash in DIR/pipeline.json; `dcmotion generate --model DIR` loads it."""
+    every hash in DIR/pipeline.json and writes the model card DIR/README.md (training data and
+    steps, licence, intended use, metrics, limits); no file names an absolute path.
+    `dcmotion generate --model DIR` loads it."""
     from dcmotion.pipelines import bundle_pipeline, resolve_stages
+    from dcmotion.pipelines.card import load_evaluation
     from dcmotion.training.checkpoint import load_checkpoint
 
     stages = dict(resolve_stages(args.model)) if args.model is not None else {}
@@ -857,12 +904,17 @@ def bundle(args: argparse.Namespace) -> int:
             stages[name] = getattr(args, name)
     if "tokenizer" not in stages:
         raise CommandError("give --model RUN or --tokenizer RUN (and the other stages)")
-    card = load_checkpoint(stages["tokenizer"], weights=False).extra.get("dataset")
+    evaluations = [load_evaluation(path) for path in args.metrics]  # checked before any work
+    tokenizer = load_checkpoint(stages["tokenizer"], weights=False)
+    # the dataset the tokenizer was trained on, or the card of the bundle it comes from
+    card = tokenizer.extra.get("dataset")
     card = card if card and Path(card).is_dir() else None
+    if card is None and (tokenizer.path.parent / "dataset" / "dataset.json").is_file():
+        card = tokenizer.path.parent / "dataset"
     out = bundle_pipeline(args.out, stages, half=args.half, dataset_card=card, force=args.force,
                           sampling_steps=args.sampling_steps,
                           sampling_guidance=args.diffusion_guidance,
-                          output_smoothing=args.smoothing)
+                          output_smoothing=args.smoothing, evaluations=evaluations)
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
     print(f"bundled {', '.join(stages)} -> {out} ({size / 2**20:.1f} MiB"
           f"{', float16' if args.half else ''})")
