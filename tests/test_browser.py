@@ -78,7 +78,7 @@ def test_generate_in_the_browser_then_download_the_bvh(page, tmp_path):
     assert "40 frames (2.0 s at 20 fps)" in status.inner_text()
     links = page.locator("#downloads a[download]")
     names = sorted(links.evaluate_all("els => els.map(e => e.getAttribute('download'))"))
-    assert [n.rsplit(".", 1)[1] for n in names] == ["bvh", "gif", "json", "npy", "npy"]
+    assert [n.rsplit(".", 1)[1] for n in names] == ["bvh", "gif", "glb", "json", "npy", "npy"]
 
     bvh_link = page.locator("#downloads a[download$='.bvh']")
     with page.expect_download() as info:

@@ -311,13 +311,25 @@ def export(args: argparse.Namespace) -> int:
     settings."""
     suffix = args.output.suffix.lower()
     _check_output(args.output, args.force, (".bvh", ".glb", ".fbx"))
-    import numpy as np
-
-    from dcmotion.io.blender import INSTALL_HINT, BlenderMissing, find_blender
+    from dcmotion.io.blender import INSTALL_HINT, BlenderError, find_blender
 
     if suffix == ".fbx" and find_blender() is None:
-        raise BlenderMissing(f"{args.output}: FBX output converts through Blender, which was not "
-                             f"found: {INSTALL_HINT}")  # fmt: skip
+        # a missing program, not a bad argument: exit 1
+        print(f"dcmotion: error: {args.output}: FBX output converts through Blender, which was "
+              f"not found: {INSTALL_HINT}", file=sys.stderr)  # fmt: skip
+        return 1
+    try:
+        return _export(args, suffix)
+    except BlenderError as exc:
+        if args.debug:
+            raise
+        print(f"dcmotion: error: {_one_line(exc)}", file=sys.stderr)
+        return 1
+
+
+def _export(args: argparse.Namespace, suffix: str) -> int:
+    import numpy as np
+
     from dcmotion.io.bvh import write_bvh
     from dcmotion.io.gltf import write_glb
     from dcmotion.io.render import load_joints

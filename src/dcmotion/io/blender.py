@@ -22,7 +22,7 @@ from pathlib import Path
 
 from dcmotion.io.files import MotionFileError, atomic_path
 
-__all__ = ["BlenderMissing", "INSTALL_HINT", "find_blender", "glb_to_fbx", "sample_joints"]
+__all__ = ["BlenderError", "BlenderMissing", "INSTALL_HINT", "find_blender", "glb_to_fbx", "sample_joints"]
 
 #: How to get Blender, for error messages.
 INSTALL_HINT = ("install Blender (Debian/Ubuntu: `apt-get install blender`; other systems: "
@@ -30,7 +30,11 @@ INSTALL_HINT = ("install Blender (Debian/Ubuntu: `apt-get install blender`; othe
                 "DCMOTION_BLENDER to its executable")  # fmt: skip
 
 
-class BlenderMissing(MotionFileError):
+class BlenderError(MotionFileError):
+    """Blender failed, or did not finish in time."""
+
+
+class BlenderMissing(BlenderError):
     """Blender is needed (FBX output) and is not installed."""
 
 
@@ -105,10 +109,10 @@ def _run(script: str, args: list[str], what: str, timeout: float) -> None:
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
-        raise MotionFileError(f"{what}: Blender did not finish in {timeout:.0f} s") from None
+        raise BlenderError(f"{what}: Blender did not finish in {timeout:.0f} s") from None
     if done.returncode != 0:
         tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-8:])
-        raise MotionFileError(f"{what}: Blender ({blender}) failed with exit code "
+        raise BlenderError(f"{what}: Blender ({blender}) failed with exit code "
                               f"{done.returncode}:\n{tail}")  # fmt: skip
 
 
@@ -118,12 +122,12 @@ def glb_to_fbx(glb: str | os.PathLike, fbx: str | os.PathLike, fps: float,
 
     Raises:
         BlenderMissing: no Blender (the message says how to install it).
-        MotionFileError: Blender failed (its last output lines are in the message).
+        BlenderError: Blender failed (its last output lines are in the message).
     """
     with atomic_path(fbx, suffix=".fbx") as tmp:
         _run(_TO_FBX, [str(glb), str(tmp), repr(float(fps))], f"{fbx}", timeout)
         if not tmp.is_file() or tmp.stat().st_size == 0:
-            raise MotionFileError(f"{fbx}: Blender wrote no FBX file")
+            raise BlenderError(f"{fbx}: Blender wrote no FBX file")
 
 
 def sample_joints(path: str | os.PathLike, fps: float, timeout: float = 300.0) -> dict:
