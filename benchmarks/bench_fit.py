@@ -64,7 +64,8 @@ def main() -> None:
           f"{fit_min * 1000:.0f} ms wall; median {cpu_med * 1000:.0f} ms CPU time")
     print(f"glb_bytes: median {glb_med * 1000:.0f} ms, best {glb_min * 1000:.0f} ms, "
           f"{len(blob) / 1024:.0f} KiB")
-    print(f"fitted joints vs the model's: mean {err.mean() * 100:.2f} cm, max {err.max() * 100:.2f} cm")
+    print(f"fitted joints vs the model's: mean {err.mean() * 100:.2f} cm, "
+          f"max {err.max() * 100:.2f} cm")
 
 
 if __name__ == "__main__":

@@ -18,8 +18,8 @@ except ImportError:
     from dcmotion.cli import main
 
 pytestmark = pytest.mark.slow
-needs_blender = pytest.mark.skipif(find_blender() is None,
-                                   reason="Blender is not installed (apt-get install blender)")  # fmt: skip
+needs_blender = pytest.mark.skipif(
+    find_blender() is None, reason="Blender is not installed (apt-get install blender)")
 SENTENCES = ["a person walks forward and then turns around.", "a man dances happily."]
 
 

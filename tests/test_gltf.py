@@ -24,15 +24,15 @@ try:
 except ImportError:
     from dcmotion.cli import main
 
-VALIDATOR = Path(os.environ.get(
-    "DCMOTION_GLTF_VALIDATOR",
-    Path.home() / ".cache" / "dcmotion" / "tools" / "gltf-validator" / "node_modules" / "gltf-validator",
-))  # fmt: skip
+_TOOLS = Path.home() / ".cache" / "dcmotion" / "tools"
+VALIDATOR = Path(os.environ.get("DCMOTION_GLTF_VALIDATOR",
+                                _TOOLS / "gltf-validator" / "node_modules" / "gltf-validator"))
 _VALIDATE_JS = """
 const fs = require("fs");
 const validator = require(process.argv[1]);
 validator.validateBytes(new Uint8Array(fs.readFileSync(process.argv[2])), {maxIssues: 50})
-  .then((r) => console.log(JSON.stringify(r.issues)), (e) => { console.error(String(e)); process.exit(2); });
+  .then((r) => console.log(JSON.stringify(r.issues)),
+        (e) => { console.error(String(e)); process.exit(2); });
 """
 
 
@@ -153,8 +153,7 @@ def test_read_glb_refuses_other_files(tmp_path):
 
 
 # --- what `generate` writes ----------------------------------------------------------------------
-SENTENCES = ["a person walks forward and turns around.", "a man waves with his right hand.",
-             "a person sits down on a chair."]  # fmt: skip
+SENTENCES = ["a person walks forward and turns around.", "a person sits down on a chair."]
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,9 @@ from pathlib import Path
 
 from dcmotion.io.files import MotionFileError, atomic_path
 
-__all__ = ["BlenderError", "BlenderMissing", "INSTALL_HINT", "find_blender", "glb_to_fbx", "sample_joints"]
+__all__ = [
+    "BlenderError", "BlenderMissing", "INSTALL_HINT", "find_blender", "glb_to_fbx", "sample_joints",
+]  # fmt: skip
 
 #: How to get Blender, for error messages.
 INSTALL_HINT = ("install Blender (Debian/Ubuntu: `apt-get install blender`; other systems: "
