@@ -60,8 +60,15 @@ def test_fbx_through_blender(generated, tmp_path):
     data = (tmp_path / "clip.fbx").read_bytes()
     assert data.startswith(b"Kaydara FBX Binary")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.fbx"]  # no temporary left
-    # Blender reads it back with the same joint names
-    assert all(name.encode() in data for name in T2M.joint_names)
+    # Blender reads it back: the same joints, animated (the conversion bakes every frame)
+    written = np.load(str(glb.with_suffix("")) + "_joints.npy").astype(np.float64)
+    seen = sample_joints(tmp_path / "clip.fbx", fps=20.0)
+    error = np.linalg.norm(_as_array(seen["frames"]) - written, axis=-1)
+    assert error.shape == written.shape[:2]
+    # measured: mean 1.3 mm, up to 5 cm in a few frames of fast knee motion (Blender's FBX
+    # exporter re-orients the bones and bakes Euler curves)
+    assert error.mean() < 0.01
+    assert any(m["armature_modifier"] for m in seen["meshes"])
 
 
 def test_no_blender_is_a_clear_error(tmp_path, monkeypatch):

@@ -6,7 +6,7 @@ and exports it again (`blender -b --factory-startup --python-expr ...`). Nothing
 Blender: without it, asking for FBX fails with `BlenderMissing`, which names the program and how
 to install it.
 
-`sample_joints` imports a BVH or GLB with Blender's default importer settings and returns every
+`sample_joints` imports a BVH, GLB or FBX with Blender's default importer settings and returns every
 bone's head at every frame, converted back to the files' axes (Blender is Z up, the files Y up:
 (x, y, z)_file = (x, z, -y)_Blender); the tests use it to check the files as Blender reads them.
 """
@@ -70,7 +70,8 @@ arm = [o for o in scene.objects if o.type == 'ARMATURE'][0]
 start, end = arm.animation_data.action.frame_range
 scene.frame_start, scene.frame_end = int(start), int(round(end))
 bpy.ops.export_scene.fbx(filepath=args[1], bake_anim=True, add_leaf_bones=False,
-                         bake_anim_use_all_actions=False, bake_anim_simplify_factor=0.0)
+                         bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False,
+                         bake_anim_simplify_factor=0.0)
 """
 
 _SAMPLE = _PRELUDE + """
@@ -85,6 +86,8 @@ if args[0].lower().endswith('.bvh'):
         bpy.ops.import_anim.bvh(filepath=args[0])
     finally:
         builtins.open = _open
+elif args[0].lower().endswith('.fbx'):
+    bpy.ops.import_scene.fbx(filepath=args[0])
 else:
     bpy.ops.import_scene.gltf(filepath=args[0])
 arm = [o for o in scene.objects if o.type == 'ARMATURE'][0]
@@ -133,7 +136,7 @@ def glb_to_fbx(glb: str | os.PathLike, fbx: str | os.PathLike, fps: float,
 
 
 def sample_joints(path: str | os.PathLike, fps: float, timeout: float = 300.0) -> dict:
-    """A BVH or GLB as Blender's default importer reads it.
+    """A BVH, GLB or FBX as Blender's default importer reads it.
 
     Returns:
         {"frames": per frame {bone name: head [x, y, z] in the file's axes (Y up), metres},
