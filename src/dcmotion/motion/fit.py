@@ -1,7 +1,7 @@
 """A rigid skeleton fitted to joint positions: one motion behind every file format.
 
 Generated joints are not rigid: the model predicts every joint's position, not a pose of a
-skeleton, so bone lengths drift (by up to ~16 cm on generated t2m motions) and the hips,
+skeleton, so bone lengths drift (by up to 20 cm on the bundled model's motions) and the hips,
 spine3, neck and collars, which SMPL keeps rigid with each other, change shape. Animation files
 (BVH, glTF, FBX) store one rotation per joint on a skeleton of fixed bones, so something has to
 choose rotations that bring a rigid skeleton as close as possible to the joints. `fit_skeleton`
@@ -40,9 +40,10 @@ once.
   identity (the geometric Jacobian of robotics; Buss, "Introduction to Inverse Kinematics with
   Jacobian Transpose, Pseudoinverse and Damped Least Squares methods", 2004, Sec. 4). The
   (T, 66, 54) Jacobian and the T normal equations (54 x 54) are built and solved as batched
-  array operations, no loop over frames. The damping keeps the steps small where a direction
-  does not change positions (the twist of a bone about itself), so twist stays where the
-  initialisation put it.
+  array operations, no loop over frames. Each frame accepts a step only when it lowers E_t and
+  adapts its own damping (x0.3 after a success, x10 after a failure). The damping keeps the
+  steps small where a direction does not change positions (the twist of a bone about itself),
+  so twist stays where the initialisation put it.
 Why this and not gradient descent (Adam) on all frames: the problem is a small nonlinear least
 squares per frame, which Gauss-Newton solves in a handful of steps to machine precision, where
 first-order methods need hundreds of steps and a learning rate; each step here costs a few
