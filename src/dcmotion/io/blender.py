@@ -6,7 +6,7 @@ and exports it again (`blender -b --factory-startup --python-expr ...`). Nothing
 Blender: without it, asking for FBX fails with `BlenderMissing`, which names the program and how
 to install it.
 
-`sample_joints` imports a BVH or GLB with Blender's default importer settings and returns every
+`sample_joints` imports a BVH, GLB or FBX with Blender's default importer settings and returns every
 bone's head at every frame, converted back to the files' axes (Blender is Z up, the files Y up:
 (x, y, z)_file = (x, z, -y)_Blender); the tests use it to check the files as Blender reads them.
 """
@@ -22,7 +22,9 @@ from pathlib import Path
 
 from dcmotion.io.files import MotionFileError, atomic_path
 
-__all__ = ["BlenderMissing", "INSTALL_HINT", "find_blender", "glb_to_fbx", "sample_joints"]
+__all__ = [
+    "BlenderError", "BlenderMissing", "INSTALL_HINT", "find_blender", "glb_to_fbx", "sample_joints",
+]  # fmt: skip
 
 #: How to get Blender, for error messages.
 INSTALL_HINT = ("install Blender (Debian/Ubuntu: `apt-get install blender`; other systems: "
@@ -30,7 +32,11 @@ INSTALL_HINT = ("install Blender (Debian/Ubuntu: `apt-get install blender`; othe
                 "DCMOTION_BLENDER to its executable")  # fmt: skip
 
 
-class BlenderMissing(MotionFileError):
+class BlenderError(MotionFileError):
+    """Blender failed, or did not finish in time."""
+
+
+class BlenderMissing(BlenderError):
     """Blender is needed (FBX output) and is not installed."""
 
 
@@ -64,7 +70,8 @@ arm = [o for o in scene.objects if o.type == 'ARMATURE'][0]
 start, end = arm.animation_data.action.frame_range
 scene.frame_start, scene.frame_end = int(start), int(round(end))
 bpy.ops.export_scene.fbx(filepath=args[1], bake_anim=True, add_leaf_bones=False,
-                         bake_anim_use_all_actions=False, bake_anim_simplify_factor=0.0)
+                         bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False,
+                         bake_anim_simplify_factor=0.0)
 """
 
 _SAMPLE = _PRELUDE + """
@@ -79,6 +86,8 @@ if args[0].lower().endswith('.bvh'):
         bpy.ops.import_anim.bvh(filepath=args[0])
     finally:
         builtins.open = _open
+elif args[0].lower().endswith('.fbx'):
+    bpy.ops.import_scene.fbx(filepath=args[0])
 else:
     bpy.ops.import_scene.gltf(filepath=args[0])
 arm = [o for o in scene.objects if o.type == 'ARMATURE'][0]
@@ -105,10 +114,10 @@ def _run(script: str, args: list[str], what: str, timeout: float) -> None:
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
-        raise MotionFileError(f"{what}: Blender did not finish in {timeout:.0f} s") from None
+        raise BlenderError(f"{what}: Blender did not finish in {timeout:.0f} s") from None
     if done.returncode != 0:
         tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-8:])
-        raise MotionFileError(f"{what}: Blender ({blender}) failed with exit code "
+        raise BlenderError(f"{what}: Blender ({blender}) failed with exit code "
                               f"{done.returncode}:\n{tail}")  # fmt: skip
 
 
@@ -118,16 +127,16 @@ def glb_to_fbx(glb: str | os.PathLike, fbx: str | os.PathLike, fps: float,
 
     Raises:
         BlenderMissing: no Blender (the message says how to install it).
-        MotionFileError: Blender failed (its last output lines are in the message).
+        BlenderError: Blender failed (its last output lines are in the message).
     """
     with atomic_path(fbx, suffix=".fbx") as tmp:
         _run(_TO_FBX, [str(glb), str(tmp), repr(float(fps))], f"{fbx}", timeout)
         if not tmp.is_file() or tmp.stat().st_size == 0:
-            raise MotionFileError(f"{fbx}: Blender wrote no FBX file")
+            raise BlenderError(f"{fbx}: Blender wrote no FBX file")
 
 
 def sample_joints(path: str | os.PathLike, fps: float, timeout: float = 300.0) -> dict:
-    """A BVH or GLB as Blender's default importer reads it.
+    """A BVH, GLB or FBX as Blender's default importer reads it.
 
     Returns:
         {"frames": per frame {bone name: head [x, y, z] in the file's axes (Y up), metres},
