@@ -6,7 +6,6 @@ source within 1 mm.
 """
 
 import json
-from collections import Counter
 
 import numpy as np
 import pytest
@@ -40,10 +39,18 @@ def test_every_clip_converted_or_reported(built):
     card = json.loads((out / "dataset.json").read_text())
     assert card["clips"] == 2656 and card["license"] == "CC BY-NC 4.0"
     assert len(card["test_unseen_combinations"]) == 4
-    # every converted clip has its content label, and the labels count as the card says
-    labels = HumanML3DFolder(out).labels()
-    assert len(labels) == card["clips"]
-    assert dict(Counter(labels.values())) == card["per_content"]
+    # every written clip (a long clip's pieces included) has its source clip's content label
+    folder = HumanML3DFolder(out)
+    labels = folder.labels()
+    assert set(labels) == set(folder.read_split("all")) and len(labels) == card["files"]
+    assert set(labels.values()) == set(card["per_content"])
+    # the clips of 10 s or more are written as pieces the T2M loaders keep (every kick, slash
+    # and dance clip is that long)
+    assert card["files"] > card["clips"]
+    assert all(np.load(out / "new_joint_vecs" / f"{n}.npy", mmap_mode="r").shape[0] < 200
+               for n in labels)
+    for label in ("kick", "slash", "dance-short"):
+        assert label in {labels[e.clip] for e in Text2MotionDataset(out, "all", seed=0).entries}
 
 
 def test_canonical_placement_and_skeleton(built):
@@ -60,7 +67,10 @@ def test_canonical_placement_and_skeleton(built):
         across = j[0, r_hip] - j[0, l_hip] + j[0, r_sdr] - j[0, l_sdr]
         forward = np.cross([0.0, 1.0, 0.0], across)
         forward /= np.linalg.norm(forward)
-        worst["facing"] = max(worst["facing"], np.abs(forward - [0, 0, 1]).max())
+        # a later piece of a long clip starts in the features' own frame, which follows
+        # HumanML3D's time-smoothed facing (as a loader crop does), not the facing of that frame
+        if not name[-3:-2] == "_" or name.endswith("_00"):
+            worst["facing"] = max(worst["facing"], np.abs(forward - [0, 0, 1]).max())
         bones = np.linalg.norm(j[:, 1:] - j[:, parents], axis=-1)
         worst["bones"] = max(worst["bones"], np.abs(bones - T2M.target_bone_lengths[1:]).max())
     assert worst["foot"] < 0.02, worst  # lowest foot within 2 cm of the floor, every clip
@@ -75,10 +85,16 @@ def test_recovery_equals_retargeted_source(built):
     clips, _ = list_clips(find_parts(BANDAI_NAMCO, cache))
     rng = np.random.default_rng(0)
     worst = 0.0
-    for i in rng.choice(len(clips), size=150, replace=False):
+    long = [i for i, c in enumerate(clips) if not folder.motion_path(c.name).is_file()]
+    assert long  # the clips written as pieces
+    for i in [*rng.choice(len(clips), size=150, replace=False), *long[:5]]:
         clip = clips[i]
         source = canonicalize_joints(bvh_to_t2m_joints(clip.bvh, "bandai_namco"))
-        worst = max(worst, np.abs(folder.read_joints(clip.name) - source[:-1]).max())
+        if i in long:  # the first piece starts where the clip starts
+            stored = folder.read_joints(f"{clip.name}_00")
+            worst = max(worst, np.abs(stored - source[: len(stored)]).max())
+        else:
+            worst = max(worst, np.abs(folder.read_joints(clip.name) - source[:-1]).max())
     assert worst < 1e-3, worst
 
 
@@ -91,6 +107,10 @@ def test_splits_and_loader(built):
     assert 0.75 < len(train) / (len(folder.read_split("all")) - len(unseen)) < 0.85
     combo = {n: tuple(n.split("_")[1:3]) for n in folder.read_split("all")}
     assert not {combo[n] for n in unseen} & {combo[n] for n in train}
+    # the pieces of a long clip stay in the split of their clip
+    stem = {n: n.rsplit("_", 1)[0] if n.rsplit("_", 1)[-1].isdigit() and len(n.rsplit("_", 1)[-1]) == 2 else n
+            for n in folder.read_split("all")}  # fmt: skip
+    assert not {stem[n] for n in train} & {stem[n] for n in test | unseen}
     dataset = Text2MotionDataset(out, "test", seed=0)
     assert len(dataset) > 100
     item = dataset[0]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dcmotion.data import HumanML3DFolder, read_captions
-from dcmotion.motion import canonicalize_joints, features_to_joints
+from dcmotion.motion import canonicalize_joints, features_to_joints, joints_to_features
 from dcmotion.prepare.builder import ClipJob, build_dataset, segment_windows
 from dcmotion.prepare.bvh_folder import prepare_bvh_folder, read_captions_table
 from dcmotion.io.files import MotionFileError
@@ -58,14 +58,63 @@ def test_build_reports_failures_and_keeps_the_rest(tmp_path, workers):
     assert "missing MOTION" in reasons["bad"] and "bad.bvh" in reasons["bad"]
     assert "too short" in reasons["short"]
     folder = HumanML3DFolder(out)
-    assert folder.read_split("train") == ["good", "long"]  # failed clips left out
+    pieces = [f"long_{k:02d}" for k in range(4)]
+    assert folder.read_split("train") == ["good", *pieces]  # failed clips left out
     assert not (out / "new_joint_vecs" / "bad.npy").exists()
     # no temporary files left behind
     assert not [p for p in out.rglob(".*") if p.is_file()]
-    # long clips: full features, captions on 9-second windows
-    caps = read_captions(out / "texts" / "long.txt")
-    assert len(caps) == 4 and all(c.end - c.start == 9 for c in caps)
-    assert folder.read_motion("long").shape == (599, 263)
+    # a 29.95-s clip (599 feature rows) is written as four 9-s pieces at 0, 7, 13, 20 s,
+    # each with the whole clip's caption, because the T2M loaders drop clips of 200 rows or more
+    assert not (out / "new_joint_vecs" / "long.npy").exists()
+    whole = joints_to_features(synthetic_motion("t2m", frames=600, seed=2, turn_degrees=300)
+                               .astype(np.float64), "t2m", fix_heading_wrap=True)  # fmt: skip
+    for piece, start in zip(pieces, (0, 7, 13, 20)):
+        caps = read_captions(out / "texts" / f"{piece}.txt")
+        assert [(c.caption, c.start, c.end) for c in caps] == [("a person walks.", 0.0, 0.0)]
+        rows = folder.read_motion(piece)
+        assert rows.shape == (180, 263)
+        np.testing.assert_allclose(rows, whole[20 * start: 20 * start + 180], atol=1e-5)
+        assert np.abs(features_to_joints(rows) - folder.read_joints(piece)).max() < 1e-5
+    assert {r.name: r.clips for r in report.results}["long"] == tuple(pieces)
+
+
+def test_a_long_clip_written_whole_before_is_cut_on_the_next_run(tmp_path):
+    jobs = _jobs(tmp_path, {"long": "2 300"})
+    out = tmp_path / "out"
+    # what an earlier version wrote: the whole 15-s clip as one file
+    from dcmotion.data import write_clip
+
+    write_clip(out, "long", np.zeros((299, 263), np.float32), None, np.zeros((299, 22, 3), np.float32))
+    (out / "texts").mkdir(exist_ok=True)
+    (out / "texts" / "long.txt").write_text("a person walks.#a/DET#0.0#0.0\n")
+    report = build_dataset(jobs, out, FakeSource(), splits={"train": ["long"]}, workers=1,
+                           progress=False)  # fmt: skip
+    assert report.results[0].status == "converted"
+    assert HumanML3DFolder(out).read_split("train") == ["long_00", "long_01"]
+    assert not (out / "new_joint_vecs" / "long.npy").exists()
+    # and a third run skips the pieces
+    again = build_dataset(jobs, out, FakeSource(), splits={"train": ["long"]}, workers=1,
+                          progress=False)  # fmt: skip
+    assert again.results[0].status == "skipped" and again.results[0].clips == ("long_00", "long_01")
+    assert HumanML3DFolder(out).read_split("train") == ["long_00", "long_01"]
+
+
+def test_a_timed_caption_goes_to_the_piece_that_holds_it_or_the_clip_fails(tmp_path):
+    path = tmp_path / "src" / "long.bvh"
+    path.parent.mkdir()
+    path.write_text("2 300")
+    walk = ("a/DET", "walk/VERB")
+    ok = ClipJob("long", path, (("a walk.", walk, 0.0, 0.0), ("a turn.", walk, 7.0, 10.0)))
+    out = tmp_path / "out"
+    assert build_dataset([ok], out, FakeSource(), workers=1, progress=False).ok
+    # 14.95 s (299 rows) -> pieces at 0 and 5 s; 7-10 s lies in the second, shifted to 2-5 s
+    second = read_captions(out / "texts" / "long_01.txt")
+    assert [(c.caption, c.start, c.end) for c in second] == [("a walk.", 0.0, 0.0),
+                                                               ("a turn.", 2.0, 5.0)]
+    assert len(read_captions(out / "texts" / "long_00.txt")) == 1
+    bad = ClipJob("wide", path, (("a walk.", walk, 1.0, 14.0),))
+    report = build_dataset([bad], tmp_path / "out2", FakeSource(), workers=1, progress=False)
+    assert not report.ok and "no 9-second piece" in report.results[0].reason
 
 
 def test_written_clip_is_consistent(tmp_path):

@@ -124,16 +124,12 @@ def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits,
                 map_path: Path) -> None:  # fmt: skip
     converted = {r.name: r for r in report.results if r.status != "failed"}
     kept = [c for c in clips if c.name in converted]
-    frames = {}
-    for c in kept:
-        r = converted[c.name]
-        if r.frames:
-            frames[c.name] = r.frames
-        else:  # skipped: count from the file
-            import numpy as np
+    import numpy as np
 
-            frames[c.name] = int(np.load(out / "new_joint_vecs" / f"{c.name}.npy", mmap_mode="r").shape[0])
-    total = sum(frames.values())
+    written = {c.name: converted[c.name].clips or (c.name,) for c in kept}
+    # rows in the folder (the pieces of a long clip overlap a little: builder module docstring)
+    total = sum(int(np.load(out / "new_joint_vecs" / f"{n}.npy", mmap_mode="r").shape[0])
+                for names in written.values() for n in names)
     card = {
         "name": "bandai-namco (HumanML3D format)",
         "source": ATTRIBUTION,
@@ -143,12 +139,13 @@ def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits,
         "skeleton": "t2m",
         "fps": 20,
         "clips": len(kept),
+        "files": sum(len(names) for names in written.values()),
         "frames": total,
         "hours": round(total / 20 / 3600, 3),
         "per_part": dict(Counter(c.part for c in kept)),
         "per_content": dict(sorted(Counter(c.content for c in kept).items())),
         "per_style": dict(sorted(Counter(c.style for c in kept).items())),
-        "splits": {k: len(v) for k, v in splits.items()},
+        "splits": {k: sum(len(written.get(n, ())) for n in v) for k, v in splits.items()},
         "test_unseen_combinations": [list(p) for p in unseen],
         "captions_per_clip": CAPTIONS_PER_CLIP,
         # Many raise-hand clips last 1.2-2 s; HumanML3D's 40-frame minimum would drop 15% of
@@ -158,14 +155,16 @@ def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits,
             "joint_map": map_path.name,
             "features": "HumanML3D process_file with fix_heading_wrap=True (see "
                         "docs/representation.md, quirk Q5)",
-            "long_clips": "full features kept; captions on windows of at most 9 s",
+            "long_clips": "clips of 10 s or more written as 9-second pieces NAME_00, NAME_01, ... "
+                          "(the T2M loaders drop clips of 200 rows or more)",
         },
         "failed": [[r.name, r.reason] for r in report.of("failed")],
         "missing": [list(m) for m in report.missing],
     }
     atomic_write_text(out / "dataset.json", json.dumps(card, indent=2) + "\n")
     # the content label of every clip, for repeat-factor sampling (`data.repeat_threshold`)
-    atomic_write_text(out / "labels.txt", "".join(f"{c.name} {c.content}\n" for c in kept))
+    atomic_write_text(out / "labels.txt", "".join(
+        f"{n} {c.content}\n" for c in kept for n in written[c.name]))
     lines = [
         "# Bandai-Namco motion dataset, HumanML3D format",
         "",

@@ -10,6 +10,15 @@ exist in the folder.
 Per clip: BVH -> t2m joints (retargeted, metres, Y up, 20 fps) -> `joints_to_features` with the
 heading-wrap fix (docs/representation.md, Q5) -> `new_joints` = `features_to_joints(features)`,
 exactly as HumanML3D's `new_joints` are the recovery of its features.
+
+Long clips: the T2M loaders drop every clip of 200 rows (10 s) or more, with all its captions
+(T2M's `Text2MotionDataset`: `len(motion) >= 200: continue`), so a source clip of
+`MAX_CLIP_FRAMES` rows or more is written as pieces `<name>_00`, `<name>_01`, ... of
+`MAX_SEGMENT_SECONDS` each, evenly spaced from its start to its end (`segment_windows`), every
+piece a clip of its own with the whole clip's captions (timed captions go to the piece that
+holds them). The features of a piece are the rows of the whole clip's features (they are
+relative to the root's own frame, so a piece is valid as it is, as a loader crop is), and its
+joints are their recovery.
 """
 
 from __future__ import annotations
@@ -32,11 +41,12 @@ from dcmotion.motion import T2M, compute_statistics, features_to_joints, joints_
 
 __all__ = [
     "ClipJob", "ClipResult", "BuildReport", "BvhToT2MJoints", "segment_windows", "convert_clip",
-    "build_dataset", "MAX_SEGMENT_SECONDS",
+    "build_dataset", "MAX_SEGMENT_SECONDS", "MAX_CLIP_FRAMES",
 ]  # fmt: skip
 
-#: HumanML3D clips are at most 10 s (the loaders drop clips of 200 rows or more); longer source
-#: clips keep their full features and get captions on windows of at most this many seconds.
+#: Source clips of this many rows or more are written as pieces (the T2M loaders drop them).
+MAX_CLIP_FRAMES = 200
+#: The length of those pieces (whole seconds keep `int(t * 20)` exact in the loaders).
 MAX_SEGMENT_SECONDS = 9.0
 #: Shortest clip converted, in seconds (shorter clips are reported as failed).
 MIN_SECONDS = 0.5
@@ -50,7 +60,7 @@ class ClipJob:
         name: output file stem.
         source: the BVH file.
         captions: (caption text, "word/POS" tokens, start s, end s); start = end = 0 describes
-            the whole clip (long clips then get it on several windows, see `segment_windows`).
+            the whole clip (each piece of a long clip then gets it, module docstring).
         labels: free-form labels recorded in the dataset card (e.g. content, style).
     """
 
@@ -65,7 +75,8 @@ class ClipResult:
     name: str
     status: str  # "converted", "skipped" (already complete) or "failed"
     reason: str = ""
-    frames: int = 0  # feature rows (20 fps)
+    frames: int = 0  # feature rows of the source clip (20 fps)
+    clips: tuple[str, ...] = ()  # the clips written: (name,), or the pieces of a long clip
 
 
 @dataclass
@@ -96,11 +107,11 @@ class BuildReport:
 
 
 def segment_windows(num_frames: int, fps: float, max_seconds: float = MAX_SEGMENT_SECONDS):
-    """Caption windows (start, end) in whole seconds covering a long clip, or [(0, 0)].
+    """Windows (start, end) in whole seconds covering a long clip, or [(0, 0)] (the whole clip).
 
-    Clips up to `max_seconds` are captioned whole (0#0, HumanML3D's convention). Longer clips
-    get ceil(duration / max_seconds) windows of `max_seconds`, evenly spaced from start to end
-    (overlapping where needed). Whole seconds keep `int(t * 20)` exact in the loaders.
+    Clips up to `max_seconds` stay whole (0#0, HumanML3D's convention). Longer clips get
+    ceil(duration / max_seconds) windows of `max_seconds`, evenly spaced from start to end
+    (overlapping where needed): the pieces a long clip is written as.
     """
     duration = num_frames / fps
     if duration <= max_seconds:
@@ -112,11 +123,51 @@ def segment_windows(num_frames: int, fps: float, max_seconds: float = MAX_SEGMEN
     return [(float(s), float(s + width)) for s in starts]
 
 
-def _is_complete(out: Path, name: str) -> bool:
-    return all(
-        (out / d / f"{name}{ext}").is_file()
-        for d, ext in ((MOTION_DIR, ".npy"), (JOINTS_DIR, ".npy"), (TEXT_DIR, ".txt"))
-    )
+def _clip_files(out: Path, name: str) -> list[Path]:
+    return [out / d / f"{name}{ext}"
+            for d, ext in ((MOTION_DIR, ".npy"), (JOINTS_DIR, ".npy"), (TEXT_DIR, ".txt"))]  # fmt: skip
+
+
+def _complete(out: Path, name: str) -> tuple[str, ...]:
+    """The clips already written for source clip `name` ((name,) or its pieces), or () when it
+    must be converted: a file is missing, or a whole clip too long for the loaders (written
+    before long clips were cut) is there instead of its pieces."""
+    whole = _clip_files(out, name)
+    if all(p.is_file() for p in whole):
+        rows = np.load(whole[0], mmap_mode="r").shape[0]
+        return (name,) if rows < MAX_CLIP_FRAMES else ()
+    pieces = sorted(p.stem for p in (out / MOTION_DIR).glob(f"{name}_[0-9][0-9].npy"))
+    if pieces and all(f.is_file() for n in pieces for f in _clip_files(out, n)):
+        return tuple(pieces)
+    return ()
+
+
+def _pieces(job: ClipJob, features: np.ndarray, fps: float):
+    """[(name, features rows, captions)]: the clip itself, or its pieces (module docstring)."""
+    windows = segment_windows(features.shape[0], fps)
+    if features.shape[0] < MAX_CLIP_FRAMES or windows == [(0.0, 0.0)]:
+        captions = [Caption(text, tuple(tokens), a, b) for text, tokens, a, b in job.captions]
+        return [(job.name, features, captions)]
+    out, placed = [], set()
+    for k, (start, end) in enumerate(windows):
+        a, b = int(round(start * fps)), min(int(round(end * fps)), features.shape[0])
+        captions = []
+        for i, (text, tokens, c0, c1) in enumerate(job.captions):
+            if c0 == c1 == 0:
+                captions.append(Caption(text, tuple(tokens), 0.0, 0.0))
+            elif start <= c0 and c1 <= end and i not in placed:
+                placed.add(i)
+                captions.append(Caption(text, tuple(tokens), c0 - start, c1 - start))
+        out.append((f"{job.name}_{k:02d}", features[a:b], captions))
+    timed = {i for i, (_, _, c0, c1) in enumerate(job.captions) if not c0 == c1 == 0}
+    if timed - placed:
+        i = min(timed - placed)
+        _, _, c0, c1 = job.captions[i]
+        raise ValueError(f"caption {job.captions[i][0]!r} spans {c0:g}-{c1:g} s, which no "
+                         f"{MAX_SEGMENT_SECONDS:g}-second piece of this "
+                         f"{features.shape[0] / fps:.1f}-second clip holds (pieces start at "
+                         f"{', '.join(f'{w[0]:g}' for w in windows)} s)")
+    return out
 
 
 def convert_clip(
@@ -124,8 +175,9 @@ def convert_clip(
     min_seconds: float = MIN_SECONDS,
 ) -> ClipResult:  # fmt: skip
     """Convert one clip and write it; never raises for a bad clip (the reason is returned)."""
-    if not force and _is_complete(out, job.name):
-        return ClipResult(job.name, "skipped")
+    written = () if force else _complete(out, job.name)
+    if written:
+        return ClipResult(job.name, "skipped", clips=written)
     try:
         joints = load_joints(job.source)  # (T, 22, 3) metres at T2M.fps
         if joints.shape[0] < max(2, round(min_seconds * T2M.fps)):
@@ -135,15 +187,15 @@ def convert_clip(
                 f"at least {min_seconds} s expected"
             )
         features = joints_to_features(joints.astype(np.float64), "t2m", fix_heading_wrap=True)
-        new_joints = features_to_joints(features, "t2m")
-        windows = segment_windows(features.shape[0], T2M.fps)
-        captions = []
-        for text, tokens, start, end in job.captions:
-            spans = windows if start == end == 0 else [(start, end)]
-            captions += [Caption(text, tuple(tokens), a, b) for a, b in spans]
-        write_clip(out, job.name, features.astype(np.float32), captions,
-                   new_joints.astype(np.float32), skeleton="t2m")  # fmt: skip
-        return ClipResult(job.name, "converted", frames=int(features.shape[0]))
+        pieces = _pieces(job, features, T2M.fps)
+        for name, rows, captions in pieces:
+            write_clip(out, name, rows.astype(np.float32), captions,
+                       features_to_joints(rows, "t2m").astype(np.float32), skeleton="t2m")  # fmt: skip
+        if len(pieces) > 1:  # a whole clip written before long clips were cut
+            for stale in _clip_files(out, job.name):
+                stale.unlink(missing_ok=True)
+        return ClipResult(job.name, "converted", frames=int(features.shape[0]),
+                          clips=tuple(name for name, _, _ in pieces))
     except KeyboardInterrupt:
         raise
     except Exception as exc:  # a bad clip is reported, the others proceed
@@ -240,14 +292,13 @@ def build_dataset(
     bar.close()
     report.results.sort(key=lambda r: r.name)
 
-    done = {r.name for r in report.results if r.status != "failed"}
+    written = {r.name: r.clips or (r.name,) for r in report.results if r.status != "failed"}
+    done = sorted(n for clips in written.values() for n in clips)
     if done:
         from dcmotion.io.files import load_npy
 
-        stats = compute_statistics(
-            (load_npy(out / MOTION_DIR / f"{n}.npy") for n in sorted(done)), "t2m"
-        )
+        stats = compute_statistics((load_npy(out / MOTION_DIR / f"{n}.npy") for n in done), "t2m")
         write_statistics(out, *stats, skeleton="t2m")
-    for split, members in (splits or {}).items():
-        write_split(out, split, [n for n in members if n in done])
+    for split, members in (splits or {}).items():  # a long clip's pieces go where it goes
+        write_split(out, split, [n for m in members if m in written for n in written[m]])
     return report
