@@ -310,3 +310,20 @@ def test_presets_are_two_phase_configs(preset):
     assert movement.train.batch_size >= matching.train.batch_size == 32  # T2M: 128 and 32
     assert matching.matching.margin == 10.0 and matching.data.feat_bias == 25.0
     assert movement.autoencoder.window_size == 24
+
+
+def test_the_run_config_names_every_evaluator_size_once_with_the_released_defaults():
+    """EvaluatorModelConfig + the derived fields are exactly EvaluatorConfig's fields, and a
+    default config builds the released evaluator's sizes."""
+    from dataclasses import asdict, fields
+
+    from dcmotion.evaluation.models import EvaluatorConfig
+    from dcmotion.evaluation.stage import DERIVED_EVALUATOR_FIELDS, EvaluatorModelConfig
+
+    free = [f.name for f in fields(EvaluatorModelConfig)]
+    assert sorted(free + list(DERIVED_EVALUATOR_FIELDS)) == sorted(f.name for f in fields(EvaluatorConfig))
+    released = EvaluatorConfig()
+    assert asdict(EvaluatorModelConfig()) == {name: getattr(released, name) for name in free}
+    assert pickle.loads(pickle.dumps(EvaluatorModelConfig(dim_text_hidden=8))).dim_text_hidden == 8
+    with pytest.raises(ValueError, match="dim_coemb_hidden must be a positive int"):
+        EvaluatorModelConfig(dim_coemb_hidden=0).validate()

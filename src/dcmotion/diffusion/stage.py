@@ -33,11 +33,11 @@ import torch
 
 from dcmotion.diffusion.denoiser import DenoiserConfig, ResidualDenoiser
 from dcmotion.diffusion.schedule import add_noise, ddim_sample, train_scheduler
-from dcmotion.generators.stage import FrozenTokenizerStage, TextConfig, check_parents
 from dcmotion.motion import get_skeleton
 from dcmotion.tokenizer.model import RESIDUAL_KINDS
-from dcmotion.tokenizer.stage import DataConfig, mpjpe
+from dcmotion.tokenizer.stage import mpjpe
 from dcmotion.training.checkpoint import CheckpointError, load_checkpoint
+from dcmotion.training.common import DataConfig, FrozenTokenizerStage, TextConfig, check_parents
 from dcmotion.training.loop import TrainConfig
 
 __all__ = ["DiffusionStageConfig", "DiffusionStage", "load_diffusion", "diffusion_target"]

@@ -65,7 +65,7 @@ import copy
 import hashlib
 import json
 import os
-from dataclasses import asdict, dataclass, field, fields, make_dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
@@ -89,8 +89,8 @@ from dcmotion.evaluation.words import (
 )  # fmt: skip
 from dcmotion.motion.layout import feature_layout
 from dcmotion.motion.normalizer import Normalizer
-from dcmotion.tokenizer.stage import DataConfig
 from dcmotion.training.checkpoint import Checkpoint, CheckpointError, load_checkpoint
+from dcmotion.training.common import DataConfig
 from dcmotion.training.config import ConfigError, from_dict
 from dcmotion.training.loop import RunResult, TrainConfig, fit
 
@@ -134,22 +134,24 @@ class WordsConfig:
 DERIVED_EVALUATOR_FIELDS = ("dataset", "dim_word", "dim_pos_ohot", "max_motion_length")
 
 
-def _validate_sizes(self) -> None:
-    for name, value in asdict(self).items():
-        if value < 1:
-            raise ValueError(f"{name} must be a positive int, got {value}")
+@dataclass
+class EvaluatorModelConfig:
+    """The free sizes of `EvaluatorConfig` (T2M's option names; defaults: the released ones,
+    read from `EvaluatorConfig` itself). Its other fields are DERIVED_EVALUATOR_FIELDS; a test
+    checks that the two lists together are `EvaluatorConfig`'s fields."""
 
+    dim_text_hidden: int = EvaluatorConfig.dim_text_hidden
+    dim_coemb_hidden: int = EvaluatorConfig.dim_coemb_hidden
+    dim_motion_hidden: int = EvaluatorConfig.dim_motion_hidden
+    dim_movement_enc_hidden: int = EvaluatorConfig.dim_movement_enc_hidden
+    dim_movement_dec_hidden: int = EvaluatorConfig.dim_movement_dec_hidden
+    dim_movement_latent: int = EvaluatorConfig.dim_movement_latent
+    max_text_len: int = EvaluatorConfig.max_text_len
 
-#: The free sizes of `EvaluatorConfig` (T2M's option names; defaults: the released ones), made
-#: from EvaluatorConfig's own fields so the two cannot drift apart.
-EvaluatorModelConfig = make_dataclass(
-    "EvaluatorModelConfig",
-    [(f.name, int, field(default=f.default)) for f in fields(EvaluatorConfig)
-     if f.name not in DERIVED_EVALUATOR_FIELDS],
-    namespace={"validate": _validate_sizes,
-               "__doc__": "The free sizes of `EvaluatorConfig` (see DERIVED_EVALUATOR_FIELDS)."},
-)  # fmt: skip
-EvaluatorModelConfig.__module__ = __name__
+    def validate(self) -> None:
+        for name, value in asdict(self).items():
+            if value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value}")
 
 
 @dataclass

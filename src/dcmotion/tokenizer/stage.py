@@ -21,9 +21,10 @@ from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
 from dcmotion.motion import Normalizer, get_skeleton
 from dcmotion.tokenizer.model import Tokenizer, TokenizerModelConfig
 from dcmotion.training.checkpoint import Checkpoint, load_checkpoint
+from dcmotion.training.common import DataConfig
 from dcmotion.training.loop import TrainConfig
 
-__all__ = ["DataConfig", "TokenizerConfig", "TokenizerStage", "load_tokenizer", "mpjpe"]
+__all__ = ["TokenizerConfig", "TokenizerStage", "load_tokenizer", "mpjpe"]
 
 #: Noise (in residual standard deviations) for the robustness metric "noisy residual".
 ROBUSTNESS_NOISE = 0.5
@@ -48,22 +49,6 @@ def _foot_lift(joints: torch.Tensor, mask: torch.Tensor, feet: list[int]) -> flo
     hi = torch.where(mask[..., None], y, -big).amax(1)
     lo = torch.where(mask[..., None], y, big).amin(1)
     return float((hi - lo).clamp_min(0).sum())
-
-
-@dataclass
-class DataConfig:
-    """Where the training data is and how it is read."""
-
-    dir: str | None = None  # a HumanML3D-format folder (set by --data)
-    train_split: str = "train"
-    val_split: str = "val"
-    min_motion_len: int | None = None  # None: the folder's protocol, else 40 (t2m) / 24 (kit)
-    max_motion_length: int = 196
-    feat_bias: float = 1.0  # HumanML3D's Mean/Std as released
-
-    def validate(self) -> None:
-        if self.max_motion_length < 4:
-            raise ValueError(f"max_motion_length must be at least 4, got {self.max_motion_length}")
 
 
 @dataclass

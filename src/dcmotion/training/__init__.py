@@ -1,4 +1,6 @@
-"""The training framework every stage shares: typed configs, one checkpoint format, one loop."""
+"""The training framework every stage shares: typed configs, one checkpoint format, one loop,
+and (in `training.common`) the data and text config sections and the frozen parents of the
+stages trained on a tokenizer."""
 
 from dcmotion.training.checkpoint import Checkpoint, CheckpointError, load_checkpoint, save_checkpoint
 from dcmotion.training.config import ConfigError, from_dict, load_config, to_dict
