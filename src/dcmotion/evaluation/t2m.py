@@ -32,7 +32,8 @@ import torch
 from dcmotion.evaluation.metrics import diversity, fid_from_embeddings, multimodality, text_motion_matching
 from dcmotion.evaluation.protocol import format_mean_ci, mean_confidence_interval
 
-__all__ = ["ProtocolConfig", "evaluate_model", "merge_results", "format_table", "METRICS"]
+__all__ = ["ProtocolConfig", "evaluate_model", "merge_results", "format_table", "embed_motions",
+           "METRICS"]
 
 #: metric key -> (column title, better)
 METRICS = {
@@ -108,8 +109,9 @@ class ProtocolConfig:
                              f"({self.mm_pairs}) and 2")  # fmt: skip
 
 
-def _embed_motions(evaluator, features: list[np.ndarray], device) -> torch.Tensor:
-    """Embed de-normalised motions (each (T_i, F)) with the evaluator's own statistics."""
+def embed_motions(evaluator, features: list[np.ndarray], device) -> torch.Tensor:
+    """Embed de-normalised motions (each (T_i, F)) with the evaluator's own statistics -> (B, D)
+    motion embeddings on the CPU (D: the evaluator's `dim_coemb_hidden`)."""
     lengths = [f.shape[0] for f in features]
     width = max(lengths)
     batch = np.zeros((len(features), width, features[0].shape[1]), dtype=np.float32)
@@ -205,7 +207,7 @@ def evaluate_model(
             tokens = [it.tokens for it in items]
             text = _embed_texts(evaluator, vectorizer, tokens, device)
             feats, joints = make_motion(items)
-            return text, _embed_motions(evaluator, feats, device), joints
+            return text, embed_motions(evaluator, feats, device), joints
 
         def real_motion(items):
             from dcmotion.motion import features_to_joints
@@ -253,7 +255,7 @@ def evaluate_model(
                 it = ds[int(p)]
                 lengths = [it.length] * config.mm_repeats if config.lengths == "gt" else None
                 feats, _ = generate([it.caption] * config.mm_repeats, lengths, seed * 7919 + int(p))
-                mm.append(_embed_motions(evaluator, feats, device).numpy())
+                mm.append(embed_motions(evaluator, feats, device).numpy())
             per_rep["Model"][-1]["multimodality"] = multimodality(np.stack(mm), config.mm_pairs,
                                                                   seed=seed)  # fmt: skip
         log(f"replication {rep + 1}/{config.replications}: " + ", ".join(

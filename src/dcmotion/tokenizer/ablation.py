@@ -104,7 +104,7 @@ def reconstruction_fid(model, loader, evaluator) -> float:
     """FID between the evaluator's embeddings of real clips and of their reconstructions
     (MoMask's reconstruction FID: the same crops, decoded from what the tokenizer transmits)."""
     from dcmotion.evaluation.metrics import fid_from_embeddings
-    from dcmotion.evaluation.t2m import _embed_motions
+    from dcmotion.evaluation.t2m import embed_motions
     from dcmotion.tokenizer.stage import reconstruction_latent
 
     norm = model.normalizer
@@ -117,7 +117,7 @@ def reconstruction_fid(model, loader, evaluator) -> float:
                 real.append(norm.denormalize(x[i, :n]).numpy())
                 recon.append(norm.denormalize(out[i, :n]).numpy())
     def embed(clips):
-        return torch.cat([_embed_motions(evaluator, clips[k: k + 64], "cpu")
+        return torch.cat([embed_motions(evaluator, clips[k: k + 64], "cpu")
                           for k in range(0, len(clips), 64)]).numpy()  # fmt: skip
     return fid_from_embeddings(embed(recon), embed(real))
 
