@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 __all__ = ["PipelineError", "PIPELINE_FILE", "PIPELINE_FORMAT", "STAGE_ORDER", "resolve_stages",
-           "bundle_pipeline"]
+           "bundle_pipeline", "write_pipeline_folder"]
 
 #: The file that makes a folder a pipeline folder.
 PIPELINE_FILE = "pipeline.json"
@@ -113,6 +113,28 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
     The folder is written beside `out` and renamed into place, so a failed bundle leaves
     nothing half-written.
     """
+    from dcmotion.training.checkpoint import load_checkpoint
+
+    unknown = set(stages) - set(STAGE_ORDER)
+    if unknown or "tokenizer" not in stages:
+        raise PipelineError(f"bundle: stages must include 'tokenizer' and be among "
+                            f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
+    loaded = {name: load_checkpoint(stages[name]) for name in STAGE_ORDER if name in stages}
+    return write_pipeline_folder(out, {name: (ckpt.state_dict, ckpt) for name, ckpt in loaded.items()},
+                                 half=half, dataset_card=dataset_card, force=force,
+                                 sampling_steps=sampling_steps, sampling_guidance=sampling_guidance,
+                                 output_smoothing=output_smoothing)  # fmt: skip
+
+
+def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]], *,
+                          half: bool = False, dataset_card: str | Path | None = None,
+                          force: bool = False, sampling_steps: int | None = None,
+                          sampling_guidance: float | None = None,
+                          output_smoothing: float | None = None) -> Path:  # fmt: skip
+    """Write a pipeline folder from stage name -> (weights, the `Checkpoint` they came from:
+    its config, metadata and hash); `bundle_pipeline` has the arguments. `TextToMotion.
+    save_pretrained` passes the weights of the loaded modules, `bundle_pipeline` those of the
+    checkpoint files."""
     import shutil
     import tempfile
 
@@ -134,10 +156,10 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
         old_sha: dict[str, str] = {}
         entries = {}
         for name in [s for s in STAGE_ORDER if s in stages]:
-            ckpt = load_checkpoint(stages[name])
+            weights, ckpt = stages[name]
             old_sha[name] = ckpt.sha256
             state = {k: (v.half() if half and v.is_floating_point() else v)
-                     for k, v in ckpt.state_dict.items()}  # fmt: skip
+                     for k, v in weights.items()}  # fmt: skip
             parents = {}
             for pname, info in ckpt.meta.get("parents", {}).items():
                 info = dict(info)

@@ -167,11 +167,35 @@ class TextToMotion:
                                     "length estimator")  # fmt: skip
         return cls(tok, encoder, gen, diff, est, device=device)
 
+    def save_pretrained(self, path: str | Path, *, half: bool = False, force: bool = False
+                        ) -> Path:  # fmt: skip
+        """Write this pipeline as a pipeline folder that `from_pretrained(path)` loads: the
+        loaded modules' current weights (float16 with `half`), each with the config and
+        provenance of the checkpoint it was loaded from, and `pipeline.json` with the hashes.
+        Written beside `path` and renamed into place; an existing `path` needs `force`.
+        PipelineError for a module that was not loaded from a checkpoint (its training
+        config is unknown: train it with `dcmotion train`, or use `bundle_pipeline`)."""
+        from dcmotion.pipelines.folders import write_pipeline_folder
+
+        stages = {}
+        for name, module in self._stages().items():
+            ckpt = getattr(module, "checkpoint", None)
+            if ckpt is None:
+                raise PipelineError(f"save_pretrained: the {name} was not loaded from a checkpoint, "
+                                    "so its training config is unknown")  # fmt: skip
+            stages[name] = (module.state_dict(), ckpt)
+        return write_pipeline_folder(path, stages, half=half, force=force)
+
+    def _stages(self) -> dict[str, torch.nn.Module]:
+        """Stage name (as in a pipeline folder) -> loaded module, for the stages present."""
+        modules = {"tokenizer": self.tokenizer, "generator": self.generator,
+                   "diffusion": self.diffusion, "length": self.length_estimator}  # fmt: skip
+        return {name: module for name, module in modules.items() if module is not None}
+
     def hashes(self) -> dict[str, str]:
         """sha256 of every loaded stage's weights (for the records `generate` writes)."""
         out = {}
-        for name, module in (("tokenizer", self.tokenizer), ("generator", self.generator),
-                             ("diffusion", self.diffusion), ("length", self.length_estimator)):  # fmt: skip
+        for name, module in self._stages().items():
             ckpt = getattr(module, "checkpoint", None)
             if ckpt is not None:
                 out[name] = ckpt.sha256
