@@ -3,7 +3,7 @@
 import numpy as np
 
 from dcmotion.app.cli import main
-from dcmotion.tokenizer.ablation import ablation_rows
+from dcmotion.recipes.tokenizer_ablation import ablation_rows
 from tests.test_tokenizer import tiny_folder  # noqa: F401  (module-scoped fixture)
 
 TINY = ["model.num_tokens=4", "model.dim=16", "model.num_codes=8", "model.num_layers=3",
@@ -66,7 +66,7 @@ def test_reconstruction_fid_is_zero_for_a_perfect_tokenizer_and_grows_with_error
     from dcmotion.app.assets import default_evaluator
     from dcmotion.evaluation.stage import load_evaluator
     from dcmotion.motion import Normalizer
-    from dcmotion.tokenizer.ablation import reconstruction_fid
+    from dcmotion.tokenizer.reconstruction import reconstruction_fid
     from dcmotion.tokenizer.model import Encoding
 
     evaluator = load_evaluator(default_evaluator())

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from dcmotion.app.cli import main
-from dcmotion.evaluation.tables import (DEFAULT_STEPS, JOBS, TABLES, parse_overrides,
-                                        parse_steps, plan)  # fmt: skip
+from dcmotion.recipes.paper import DEFAULT_STEPS, JOBS, TABLES, plan
+from dcmotion.recipes.tables import parse_overrides, parse_steps
 from tests.test_ablation import TINY as TINY_TOKENIZER
 from tests.test_evaluation_stage import toy_folder  # noqa: F401
 from tests.test_generator_stage import SMALL
@@ -33,7 +33,7 @@ def test_every_row_of_a_written_table_has_the_header_s_cells(name, tmp_path):
     Markdown has as many unescaped '|' as its header."""
     import re
 
-    from dcmotion.evaluation.tables import write_table
+    from dcmotion.recipes.markdown import write_table
 
     dest = write_table(name, tmp_path / "runs", tmp_path / f"{name}.md", command="x",
                        steps=dict(DEFAULT_STEPS), held_out="test_unseen")  # fmt: skip
@@ -64,8 +64,8 @@ def test_tokenizer_table_adds_each_row_s_reconstruction(toy_folder, tmp_path, ca
     """Table III: one reconstruction evaluation per tokenizer (shared by the rows on it), its
     MPJPE and FID in the row beside the generation scores; the classic VQ-VAE row trains the
     ablation's VQ-VAE overrides."""
-    from dcmotion.evaluation.tables import write_table
-    from dcmotion.tokenizer.ablation import CLASSIC_VQ, ablation_rows
+    from dcmotion.recipes.markdown import write_table
+    from dcmotion.recipes.tokenizer_ablation import CLASSIC_VQ, ablation_rows
 
     assert CLASSIC_VQ == next(r.overrides for r in ablation_rows(8, 8) if r.name == "VQ-VAE")
     assert JOBS["tok_vq_classic"].overrides == CLASSIC_VQ
@@ -167,7 +167,7 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
 
 
 def test_include_tables_puts_the_written_tables_in_one_document(tmp_path):
-    from dcmotion.evaluation.tables import include_tables
+    from dcmotion.recipes.markdown import include_tables
 
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "a.md").write_text("# Table A\n\n| x |\n| --- |\n| 1 |\n")

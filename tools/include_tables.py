@@ -9,7 +9,7 @@ that file as `dcmotion tables` / `dcmotion ablate` last wrote it (headings two l
 import sys
 from pathlib import Path
 
-from dcmotion.evaluation.tables import include_tables
+from dcmotion.recipes.markdown import include_tables
 
 if __name__ == "__main__":
     doc = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results.md")

@@ -398,9 +398,9 @@ def train(args: argparse.Namespace) -> int:
     ],
 )
 def ablate(args: argparse.Namespace) -> int:
-    """Every row is trained with the same preset and budget; see dcmotion.tokenizer.ablation."""
+    """Every row is trained with the same preset and budget (dcmotion.recipes.tokenizer_ablation)."""
     from dcmotion.io.files import atomic_write_text
-    from dcmotion.tokenizer.ablation import format_table, run_tokenizer_ablation
+    from dcmotion.recipes.tokenizer_ablation import format_table, run_tokenizer_ablation
 
     if args.steps is not None and args.steps < 1:
         raise CommandError(f"--steps {args.steps}: expected at least 1")
@@ -475,8 +475,8 @@ def ablate(args: argparse.Namespace) -> int:
     ],
 )
 def tables(args: argparse.Namespace) -> int:
-    """See dcmotion.evaluation.tables: the rows, the stand-ins and the shared budget."""
-    from dcmotion.evaluation.tables import parse_overrides, parse_steps, run_tables
+    """See dcmotion.recipes.tables: the rows, the stand-ins and the shared budget."""
+    from dcmotion.recipes.tables import parse_overrides, parse_steps, run_tables
 
     try:
         steps = parse_steps(args.steps)

@@ -73,8 +73,8 @@ def evaluate_reconstruction(args: argparse.Namespace) -> int:
     """`evaluate --reconstruction`: one tokenizer run's Table III numbers, printed as a one-row
     table and written to --json {"model", "evaluator", "protocol", "reconstruction"}."""
     from dcmotion.io.files import atomic_write_text
-    from dcmotion.tokenizer.ablation import RECONSTRUCTION_COLUMNS
-    from dcmotion.tokenizer.ablation import evaluate_reconstruction as reconstruction_metrics
+    from dcmotion.tokenizer.reconstruction import RECONSTRUCTION_COLUMNS
+    from dcmotion.tokenizer.reconstruction import evaluate_reconstruction as reconstruction_metrics
 
     if args.model is None:
         raise ValueError("--reconstruction needs --model RUN (a `dcmotion train tokenizer` run)")

@@ -33,27 +33,18 @@ from pathlib import Path
 
 import torch
 
-from dcmotion.data import collate
+from dcmotion.tokenizer.reconstruction import reconstruction_metrics
 from dcmotion.training.checkpoint import load_checkpoint
 from dcmotion.training.config import load_config
 from dcmotion.training.loop import fit
 
-__all__ = ["AblationRow", "CLASSIC_VQ", "RECONSTRUCTION_COLUMNS", "ablation_rows",
-           "evaluate_reconstruction", "run_tokenizer_ablation", "format_table"]  # fmt: skip
+__all__ = ["AblationRow", "CLASSIC_VQ", "ablation_rows", "run_tokenizer_ablation", "format_table"]
 
 # The classic VQ-VAE objective (van den Oord et al. 2017): the codebook learned by its own loss
 # (no EMA, no dead-code reset), commitment weight 0.25. Table III's VQ-VAE row here and in
 # `dcmotion tables tokenizer`.
 CLASSIC_VQ = ("model.kind=vq", "model.ema=false", "model.dead_code_threshold=0",
               "model.commitment_weight=0.25", "model.codebook_weight=1.0")  # fmt: skip
-
-
-# Table III's reconstruction columns: (metric key, column heading, format)
-RECONSTRUCTION_COLUMNS = (("val/mpjpe_mm", "MPJPE mm", ".1f"), ("recon_fid", "recon FID", ".3f"),
-                          ("val/mpjpe_mm_prototype", "MPJPE z_q only", ".1f"),
-                          ("val/feature_l1", "feature L1", ".3f"),
-                          ("val/codebook_usage", "usage", ".2f"),
-                          ("val/perplexity", "perplexity", ".0f"))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -65,7 +56,7 @@ class AblationRow:
 
 def ablation_rows(dim: int, codes: int, token_mode: str = "global") -> list[AblationRow]:
     """Table III's rows relative to a preset with latent size `dim`, `codes` codes and tokens
-    laid out as `token_mode`; the last row is the other layout (NOTES.md, section 3.7)."""
+    laid out as `token_mode`; the last row is the other layout (docs/tokenizer.md)."""
     if token_mode == "temporal":  # the `cpu` preset: the paper's 16 global tokens as the extra row
         layout = AblationRow("DC-VAE, global tokens", (
             "model.token_mode=global", "model.num_tokens=16", "model.decoder_reach=null"),
@@ -98,66 +89,6 @@ def _finished(run_dir: Path, steps: int) -> bool:
         return load_checkpoint(run_dir / "last", verify=False).step >= steps
     except Exception:
         return False
-
-
-def reconstruction_fid(model, loader, evaluator) -> float:
-    """FID between the evaluator's embeddings of real clips and of their reconstructions
-    (MoMask's reconstruction FID: the same crops, decoded from what the tokenizer transmits)."""
-    from dcmotion.evaluation.metrics import fid_from_embeddings
-    from dcmotion.evaluation.t2m import embed_motions
-    from dcmotion.tokenizer.stage import reconstruction_latent
-
-    norm = model.normalizer
-    real, recon = [], []
-    with torch.no_grad():
-        for batch in loader:
-            x, lengths = batch.motion, batch.lengths
-            out = model.decode(reconstruction_latent(model.encode(x, lengths)), lengths)
-            for i, n in enumerate(lengths.tolist()):
-                real.append(norm.denormalize(x[i, :n]).numpy())
-                recon.append(norm.denormalize(out[i, :n]).numpy())
-    def embed(clips):
-        return torch.cat([embed_motions(evaluator, clips[k: k + 64], "cpu")
-                          for k in range(0, len(clips), 64)]).numpy()  # fmt: skip
-    return fid_from_embeddings(embed(recon), embed(real))
-
-
-def _evaluate(stage, run_dir: Path, split: str, evaluator=None) -> dict:
-    """The stage's validation metrics on `split` for the best checkpoint of a run, and with an
-    evaluator the reconstruction FID."""
-    from dcmotion.tokenizer.stage import load_tokenizer
-
-    model = load_tokenizer(run_dir)
-    ds = stage._dataset(split, seed=777)
-    ds.set_epoch(0)
-    loader = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=False,
-                                         collate_fn=lambda items: collate(items, trim=True))  # fmt: skip
-    with torch.no_grad():
-        metrics = stage.validate(model, loader)
-    metrics["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
-    if evaluator is not None:
-        metrics["recon_fid"] = reconstruction_fid(model, loader, evaluator)
-    return metrics
-
-
-def evaluate_reconstruction(run: str | Path, data: str | Path, split: str = "test",
-                            evaluator=None) -> dict:  # fmt: skip
-    """Reconstruction metrics of a trained tokenizer run (its best checkpoint) on `split` of the
-    HumanML3D-format folder `data`: {"val/mpjpe_mm", "val/feature_l1", ... , "params_m"} as in
-    Table III, and with an `Evaluator` "recon_fid". The crops are fixed (seed 777), so two calls
-    give the same numbers. Raises ValueError for a folder without the split."""
-    from dcmotion.data import HumanML3DFolder
-    from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
-    from dcmotion.training.config import from_dict
-
-    run = Path(run)
-    ckpt = load_checkpoint(run / "best" if (run / "best").is_dir() else run, stage="tokenizer",
-                           weights=False)  # fmt: skip
-    config = from_dict(TokenizerConfig, ckpt.config, where=f"{ckpt.path} config")
-    config.data.dir = str(data)
-    if not HumanML3DFolder(data).split_path(split).is_file():
-        raise ValueError(f"{data}: no split {split!r} ({split}.txt)")
-    return _evaluate(TokenizerStage(config), run, split, evaluator)
 
 
 def run_tokenizer_ablation(
@@ -193,7 +124,7 @@ def run_tokenizer_ablation(
             started = time.perf_counter()
             fit(stage, config, run_dir, resume=(run_dir / "last").exists())
             (run_dir / "train_seconds.txt").write_text(f"{time.perf_counter() - started:.1f}\n")
-        metrics = _evaluate(stage, run_dir, split, evaluator)
+        metrics = reconstruction_metrics(stage, run_dir, split, evaluator)
         (run_dir / f"eval_{split}.json").write_text(json.dumps(metrics, indent=2) + "\n")
         results.append((row, metrics))
     return sorted(results, key=lambda rm: rows.index(rm[0]))

@@ -1,0 +1,190 @@
+"""The Markdown of the paper's tables: one file per table from the evaluation JSONs of its rows,
+and `include_tables`, which copies the written tables into one document."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+from pathlib import Path
+
+from dcmotion.recipes.paper import EXTRA_COLUMNS, TABLES, eval_json, recon_json, tokenizer_job
+from dcmotion.tokenizer.reconstruction import RECONSTRUCTION_COLUMNS
+
+__all__ = ["write_table", "include_tables"]
+
+
+def _cell(text: str) -> str:
+    """Text for a Markdown table cell: a '|' (as in "z | text", diffusion of z given the text)
+    would end the cell, so it is escaped."""
+    return text.replace("|", "\\|")
+
+
+def _train_seconds_per_step(run: Path) -> float | None:
+    """Median wall seconds per training step from RUN/metrics.jsonl (train records' times)."""
+    import numpy as np
+
+    points = []
+    try:
+        for line in (run / "metrics.jsonl").read_text().splitlines():
+            rec = json.loads(line)
+            if "time" in rec and "step" in rec and not any(k.startswith("val/") for k in rec):
+                points.append((rec["step"], rec["time"]))
+    except (OSError, ValueError):
+        return None
+    rates = [(t1 - t0) / (s1 - s0) for (s0, t0), (s1, t1) in zip(points, points[1:]) if s1 > s0]
+    return float(np.median(rates)) if rates else None
+
+
+def _params(run: Path) -> int | None:
+    from dcmotion.training.checkpoint import load_checkpoint
+
+    try:
+        ckpt = load_checkpoint(run / "best", verify=False)
+    except Exception:  # noqa: BLE001
+        return None
+    return sum(v.numel() for k, v in ckpt.state_dict.items() if not k.endswith("target_std"))
+
+
+def _recon_cell(runs: Path, job: str, column: str) -> str:
+    """A reconstruction cell of job's tokenizer ("not run" without its evaluation)."""
+    key = {"recon_mpjpe": "val/mpjpe_mm", "recon_fid": "recon_fid"}[column]
+    spec = next(fmt for k, _, fmt in RECONSTRUCTION_COLUMNS if k == key)
+    try:
+        value = json.loads(recon_json(runs, tokenizer_job(job)).read_text())["reconstruction"][key]
+    except (OSError, ValueError, KeyError, TypeError):
+        return "not run"
+    return format(value, spec)
+
+
+def _read_evaluation(path: Path) -> tuple[dict, dict | None, dict] | None:
+    """(model row, Real row, protocol) of a `dcmotion evaluate --json` file (rows "Real" and
+    "<name> (GT lengths)"); None when it is missing, unreadable or holds no model row."""
+    try:
+        res = json.loads(path.read_text())
+        model = next(v for k, v in res["rows"].items() if k != "Real")
+        return model, res["rows"].get("Real"), res["protocol"]
+    except (OSError, ValueError, KeyError, TypeError, StopIteration):
+        return None
+
+
+def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, command: str,
+                steps: dict[str, int], preset: str = "cpu", held_out: str | None = None,
+                subsets: bool = True) -> Path:  # fmt: skip
+    """Write TABLES[name] from RUNS/evaluations/*.json to `dest` (atomically); rows without an
+    evaluation say "not run"."""
+    from dcmotion.evaluation.t2m import METRICS
+    from dcmotion.evaluation.protocol import format_mean_ci
+    from dcmotion.io.files import atomic_write_text
+
+    import torch
+
+    table, runs, dest = TABLES[name], Path(runs), Path(dest)
+    results, real, proto, ddim = {}, None, None, set()
+    for row in table.rows:
+        found = _read_evaluation(eval_json(runs, row.model))
+        if found is not None:
+            results[row.name] = found[0]
+            real, proto = real or found[1], proto or found[2]
+            if found[2].get("diffusion_steps") is not None:
+                ddim.add((found[2]["diffusion_steps"], found[2].get("diffusion_guidance")))
+    keys = list(METRICS)
+    cols = [METRICS[k][0] for k in keys] + [EXTRA_COLUMNS[e] for e in table.extra]
+    lines = [f"# {table.title}", "", f"Command: `{command}`", "",
+             f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
+             f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job. "
+             "Ground-truth lengths; mean ± 95% CI over the protocol's replications"
+             + (f" ({proto['replications']} replications, split `{proto['split']}`, "
+                f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"
+                if proto else "") + "."
+             + (" Diffusion rows sampled with " + " / ".join(
+                 f"{n} DDIM steps" + ("" if g is None else f", text guidance {g:g}")
+                 for n, g in sorted(ddim, key=str)) + "." if ddim else ""), "",
+             "| Method | " + " | ".join(cols) + " | note |",
+             "| --- | " + " | ".join("---" for _ in cols) + " | --- |"]  # fmt: skip
+
+    def cells(summary):
+        return [("-" if summary.get(k) is None else
+                 format_mean_ci(summary[k]["mean"], summary[k]["ci95"], 3)) for k in keys]  # fmt: skip
+
+    if real:
+        lines.append("| Real | " + " | ".join(cells(real) + ["" for _ in table.extra]) + " | |")
+    for row in table.rows:
+        extra = []
+        for e in table.extra:
+            if e == "train_s_per_step":
+                v = _train_seconds_per_step(runs / row.model)
+                extra.append("-" if v is None else f"{v:.2f}")
+            elif e in ("recon_mpjpe", "recon_fid"):
+                extra.append(_recon_cell(runs, row.model, e))
+            else:
+                v = _params(runs / row.model)
+                extra.append("-" if v is None else f"{v / 1e6:.2f}")
+        scores = cells(results[row.name]) if row.name in results else ["not run" for _ in keys]
+        lines.append(f"| {row.name} | " + " | ".join(scores + extra) + f" | {_cell(row.note)} |")
+    if held_out:
+        lines += ["", f"Held-out content-style combinations (split `{held_out}`, never trained on; "
+                  "Diversity and MultiModality over the smaller split):", "",
+                  "| Method | " + " | ".join(METRICS[k][0] for k in keys) + " |",
+                  "| --- | " + " | ".join("---" for _ in keys) + " |"]  # fmt: skip
+        real_h = None
+        rows_h = []
+        for row in table.rows:
+            found = _read_evaluation(eval_json(runs, row.model, held_out))
+            if found is None:
+                rows_h.append(f"| {row.name} | " + " | ".join("not run" for _ in keys) + " |")
+                continue
+            real_h = real_h or found[1]
+            rows_h.append(f"| {row.name} | " + " | ".join(cells(found[0])) + " |")
+        if real_h:
+            lines.append("| Real | " + " | ".join(cells(real_h)) + " |")
+        lines += rows_h
+    if table.subsets and subsets:
+        heads = ["overall"] + list(table.subsets)
+        lines += ["", "R@1 and FID on the subsets (ours: long = entries of at least 6 s, complex = "
+                  "entries whose caption has two or more verbs, only those captions):", "",
+                  "| Method | " + " | ".join(f"R@1 {h} | FID {h}" for h in heads) + " |",
+                  "| --- | " + " | ".join("--- | ---" for _ in heads) + " |"]  # fmt: skip
+        for row in table.rows:
+            cells_s = []
+            for subset in [None, *table.subsets]:
+                found = _read_evaluation(eval_json(runs, row.model, subset=subset))
+                if found is None:
+                    cells_s += ["not run", "not run"]
+                    continue
+                cells_s += [format_mean_ci(found[0][k]["mean"], found[0][k]["ci95"], 3)
+                            for k in ("r_precision_top1", "fid")]  # fmt: skip
+            lines.append(f"| {row.name} | " + " | ".join(cells_s) + " |")
+    lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
+    atomic_write_text(dest, "\n".join(lines))
+    return dest
+
+
+_INCLUDE = re.compile(r"(<!-- include: (?P<file>[^ ]+\.md) -->\n)(?P<body>.*?)(<!-- end include -->)",
+                      re.DOTALL)  # fmt: skip
+
+
+def include_tables(doc: str | os.PathLike) -> list[str]:
+    """Refresh every block of `doc` between `<!-- include: FILE.md -->` and `<!-- end include -->`
+    with FILE.md (relative to doc's folder, its headings two levels down), so that one Markdown
+    file holds the written tables. Returns the files included; the doc is rewritten atomically;
+    a missing FILE raises FileNotFoundError naming it (and the doc is left as it was)."""
+    from dcmotion.io.files import atomic_write_text
+
+    doc = Path(doc)
+    text, names = doc.read_text(), []
+
+    def body(match: re.Match) -> str:
+        source = doc.parent / match["file"]
+        if not source.is_file():
+            raise FileNotFoundError(f"{doc}: included file {source} does not exist")
+        names.append(match["file"])
+        lines = [("##" + line if line.startswith("#") else line)
+                 for line in source.read_text().strip("\n").splitlines()]  # fmt: skip
+        return match[1] + "\n".join(lines) + "\n" + match[4]
+
+    new = _INCLUDE.sub(body, text)
+    if new != text:
+        atomic_write_text(doc, new)
+    return names
