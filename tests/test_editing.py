@@ -114,6 +114,7 @@ class RigidPipe:
 
     skeleton = "t2m"
     length_range = (40, 196)
+    frame_unit = 4
     fps = 20.0
 
     def __init__(self, motion, angle=1.2, shift=(3.0, 0.0, -2.0)):

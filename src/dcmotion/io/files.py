@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MotionFileError", "atomic_path", "atomic_write_bytes", "atomic_write_text",
-           "save_npy", "load_npy"]  # fmt: skip
+__all__ = ["MotionFileError", "atomic_path", "atomic_dir", "atomic_write_bytes",
+           "atomic_write_text", "save_npy", "load_npy"]  # fmt: skip
 
 
 class MotionFileError(ValueError):
@@ -50,6 +50,41 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        raise
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield an empty temporary folder beside `path`; on success its files are flushed to disk
+    and it replaces `path` (a previous `path` is moved aside first and removed after), so a
+    reader sees the old folder or the new one, never a mixture. On any exception the temporary
+    folder is removed and `path` is left as it was. Checkpoints and pipeline folders are
+    written through it."""
+    import shutil
+    import time
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.tmp-", dir=path.parent))
+    try:
+        yield tmp
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; the result is an ordinary folder
+        for p in tmp.iterdir():
+            if p.is_file():
+                with open(p, "rb") as fh:
+                    os.fsync(fh.fileno())
+                os.chmod(p, 0o666 & ~umask)
+        old = None
+        if path.exists():
+            old = path.parent / f".{path.name}.old-{os.getpid()}-{time.monotonic_ns()}"
+            os.replace(path, old)
+        os.replace(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
         raise
 
 

@@ -243,9 +243,11 @@ def _fit(candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int 
 def _generate(pipe, text: str, frames: int, count: int, seed: int, sampling: dict,
               extra: int = 0) -> np.ndarray:  # fmt: skip
     """(count, L, J, 3) candidates of L >= frames frames, `extra` more when the model's range
-    allows (room to choose the window's start); L a multiple of 4 in the model's range."""
+    allows (room to choose the window's start); L a multiple of `pipe.frame_unit` in the model's
+    range."""
     lo, hi = pipe.length_range
-    length = int(math.ceil(max(frames + extra, lo) / 4.0)) * 4
+    unit = pipe.frame_unit
+    length = int(math.ceil(max(frames + extra, lo) / unit)) * unit
     if length > hi:
         if frames > hi:
             raise EditError(f"a span of {frames} frames ({frames / pipe.fps:.2f} s) is longer "

@@ -136,8 +136,8 @@ def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]
     save_pretrained` passes the weights of the loaded modules, `bundle_pipeline` those of the
     checkpoint files."""
     import shutil
-    import tempfile
 
+    from dcmotion.io.files import atomic_dir
     from dcmotion.training.checkpoint import load_checkpoint, save_checkpoint
 
     out = Path(out)
@@ -150,8 +150,7 @@ def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]
     if out.exists() and not force:
         raise PipelineError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_dir(out) as tmp:
         new_sha: dict[str, str] = {}
         old_sha: dict[str, str] = {}
         entries = {}
@@ -203,10 +202,4 @@ def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]
                 "sampling_guidance": sampling_guidance, "output_smoothing": output_smoothing,
                 "stages": entries}
         (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out

@@ -22,8 +22,6 @@ import hashlib
 import json
 import os
 import random
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +32,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from dcmotion import __version__
+from dcmotion.io.files import atomic_dir
 
 __all__ = [
     "CheckpointError", "Checkpoint", "save_checkpoint", "load_checkpoint", "file_sha256",
@@ -90,28 +89,6 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def _fsync_dir_contents(folder: Path) -> None:
-    for p in folder.iterdir():
-        with open(p, "rb") as fh:
-            os.fsync(fh.fileno())
-
-
-def _replace_dir(tmp: Path, dest: Path) -> None:
-    """Move folder `tmp` onto `dest` (the previous `dest`, if any, is removed after)."""
-    old = None
-    if dest.exists():
-        old = dest.parent / f".{dest.name}.old-{os.getpid()}-{time.monotonic_ns()}"
-        os.replace(dest, old)
-    os.replace(tmp, dest)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
-def _tmp_dir(dest: Path) -> Path:
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
-
-
 def save_checkpoint(
     dest: str | os.PathLike,
     state_dict: dict[str, torch.Tensor],
@@ -136,8 +113,7 @@ def save_checkpoint(
         train_state: (tensors, json) from `save_train_state`, for resuming.
     """
     dest = Path(dest)
-    tmp = _tmp_dir(dest)
-    try:
+    with atomic_dir(dest) as tmp:
         tensors = {k: v.detach().to("cpu").contiguous() for k, v in state_dict.items()}
         # no safetensors metadata: its key order is not stable between writes, and the file hash
         # must depend on the tensors alone (the JSON beside it says what the file is)
@@ -163,16 +139,6 @@ def save_checkpoint(
             save_file({k: v.contiguous() for k, v in t_tensors.items()}, str(tmp / TRAIN_TENSORS))
             t_meta = dict(t_meta, tensors_sha256=file_sha256(tmp / TRAIN_TENSORS))
             (tmp / TRAIN_META).write_text(json.dumps(t_meta, default=_json_default) + "\n")
-        _fsync_dir_contents(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a checkpoint is an ordinary folder
-        for p in tmp.iterdir():
-            os.chmod(p, 0o666 & ~umask)
-        _replace_dir(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dest
 
 
