@@ -1,5 +1,7 @@
 # Two entry points: `make demo` (the main job) and `make test` (the suite).
-# Both create .venv and install what they need on a fresh clone.
+# Both create .venv and install what they need on a fresh clone: the package with every extra
+# (demo: the web demo, prepare: dataset preparation, test: the suite) at the exact versions of
+# constraints.txt.
 PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
@@ -10,10 +12,10 @@ DEMO_SECONDS ?= 6
 
 .PHONY: demo test venv clean bench
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e '.[demo,prepare,test]'
 	touch $(STAMP)
 
 venv: $(STAMP)

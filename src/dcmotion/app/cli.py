@@ -11,10 +11,12 @@ Adding a subcommand is one decorated function:
         ...
         return 0
 
-Errors the package raises on purpose (ValueError and its subclasses such as MotionShapeError
-and MotionFileError, and OSError from the file system) are printed as one line,
-`dcmotion: error: ...`, with exit status 2; `--debug` shows the traceback instead. Ctrl-C exits
-with 130. Outputs are written atomically by the package, so neither leaves a partial file.
+Errors the package raises on purpose (ValueError and its subclasses such as MotionShapeError and
+MotionFileError, and OSError from the file system) are printed as one line, `dcmotion: error: ...`,
+with exit status 2; `--debug` shows the traceback instead. A command that needs an optional
+dependency which is not installed names the extra to install (`pip install 'dcmotion[demo]'`) and
+exits with 1. Ctrl-C exits with 130. Outputs are written atomically by the package, so neither
+leaves a partial file.
 """
 
 from __future__ import annotations
@@ -29,10 +31,13 @@ from dcmotion import __version__
 from dcmotion.app.assets import default_evaluator, load_model, model_or_default
 from dcmotion.app.runtime import set_threads
 from dcmotion.app.stages import TRAIN_STAGES
+from dcmotion.extras import MissingExtraError
 
 __all__ = ["main", "build_parser", "command", "arg", "CommandError"]
 
 EXIT_ERROR = 2
+#: a command needs an optional dependency that is not installed (the message names the extra)
+EXIT_MISSING_EXTRA = 1
 EXIT_INTERRUPTED = 130
 
 
@@ -94,6 +99,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dcmotion: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except MissingExtraError as exc:
+        if args.debug:
+            raise
+        print(f"dcmotion: error: {exc}", file=sys.stderr)
+        return EXIT_MISSING_EXTRA
     except (ValueError, OSError, CommandError) as exc:
         if args.debug:
             raise
@@ -268,6 +278,9 @@ def prepare(args: argparse.Namespace) -> int:
     proceed; the exit status is 1 when any clip failed."""
     if args.workers is not None and args.workers < 1:
         raise CommandError(f"--workers {args.workers}: expected at least 1")
+    from dcmotion.prepare.captions import load_tagger
+
+    load_tagger()  # before any clip is converted: a missing `dcmotion[prepare]` is said at once
     start = time.perf_counter()
     if args.source == "bandai-namco":
         from dcmotion.prepare.bandai_namco import prepare_bandai_namco

@@ -42,10 +42,12 @@ from functools import wraps  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
-import gradio as gr  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dcmotion.app.records import edit_record, generation_record  # noqa: E402
+from dcmotion.extras import require  # noqa: E402
+
+gr = require("gradio", "demo", "the web demo (dcmotion serve)")
 
 __all__ = ["build_app", "serve", "launch", "wait", "DemoHandlers", "SessionMotion"]
 
