@@ -573,8 +573,8 @@ def _read_prompts(path: Path) -> list[str]:
 
 #: --precision of generate and evaluate (TextToMotion.__call__)
 PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="float32",
-                    help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX "
-                         "(other CPUs not measured; docs/performance.md)")  # fmt: skip
+                    help="network arithmetic; bfloat16 is faster on CPUs with bfloat16 units "
+                         "and gives other samples than float32 (docs/performance.md)")  # fmt: skip
 
 
 @command(

@@ -2,8 +2,8 @@
 
 Section III-D of the paper: a network predicts the noise added to the scaled residual r from the
 noisy r_t, the timestep t, the text c and the structural prototype z_q. The paper gives no
-architecture; this one is MLD's denoiser (model-facts.md B.1) widened from MLD's one latent token
-to our N:
+architecture; this one is MLD's denoiser (mld/models/architectures/mld_denoiser.py) widened from
+MLD's one latent token to our N:
 
     sequence = [time token, text token, length token, (structure tokens), x_t tokens]
 

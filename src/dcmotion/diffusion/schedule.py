@@ -4,7 +4,8 @@ The paper (Diffusion Settings): DDPM with T_train = 1000 steps, betas that "grow
 8.5e-4 to 0.012, following MLD", T_infer = 50 at inference. MLD's config actually uses diffusers'
 `scaled_linear` betas (linspace(sqrt(b0), sqrt(b1), T)^2) with those end points, a DDPM
 scheduler for training and a DDIM one for sampling with `clip_sample=False`,
-`set_alpha_to_one=False`, `steps_offset=1`, eta 0 (../shared/paper/model-facts.md B.3). Both
+`set_alpha_to_one=False`, `steps_offset=1`, eta 0 (MLD's configs/modules/scheduler.yaml,
+ChenFengYe/motion-latent-diffusion @ 081ce31). Both
 beta schedules are offered (`beta_schedule`); every run records which one it used in its config.
 
 diffusers is imported only here and only when a scheduler is built (the import takes seconds).
@@ -81,7 +82,7 @@ def train_scheduler(config: NoiseScheduleConfig):
 
 
 def sampling_scheduler(config: NoiseScheduleConfig):
-    """diffusers.DDIMScheduler with MLD's sampling settings (model-facts.md B.3)."""
+    """diffusers.DDIMScheduler with MLD's sampling settings (MLD configs/modules/scheduler.yaml)."""
     from diffusers import DDIMScheduler
 
     return DDIMScheduler(

@@ -26,7 +26,7 @@ __all__ = [
     "multimodality", "per_joint_error", "r_precision", "text_motion_matching",
 ]  # fmt: skip
 
-# The T2M protocol's sizes (final_evaluations.py; humanml3d-facts.md section F.1).
+# The T2M protocol's sizes (T2M's final_evaluations.py, EricGuo5513/text-to-motion @ 72df96e).
 R_PRECISION_BATCH = 32
 TOP_K = 3
 DIVERSITY_PAIRS = 300
@@ -161,7 +161,8 @@ def text_motion_matching(
 
     Choices:
     - The last N mod batch_size pairs are dropped, as the reference does (its loaders use
-      drop_last=True, humanml3d-facts.md F.1-F.2), and MM Dist is averaged over the same pairs.
+      drop_last=True: T2M final_evaluations.py, MoMask utils/eval_t2m.py), and MM Dist is averaged
+      over the same pairs.
       The reference also shuffles the test set, so pass the pairs in a random order: which pairs
       share a batch changes R-precision.
     - Distances are computed directly (scipy cdist) instead of the reference's
@@ -346,10 +347,11 @@ def mpjpe(
 ) -> float:
     """Mean per-joint position error in millimetres, frame-weighted over valid frames.
 
-    Follows MoMask's `calculate_mpjpe` / `evaluation_vqvae_plus_mpjpe` (humanml3d-facts.md F.3):
-    both skeletons are translated so that their root joint is at the origin in every frame, the
-    per-joint L2 distance is averaged over joints, then over all valid frames of all clips (a long
-    clip weighs more than a short one). MoMask's code reports metres; this returns millimetres.
+    Follows MoMask's `calculate_mpjpe` / `evaluation_vqvae_plus_mpjpe` (EricGuo5513/momask-codes @
+    94a6636, utils/eval_t2m.py): both skeletons are translated so that their root joint is at the
+    origin in every frame, the per-joint L2 distance is averaged over joints, then over all valid
+    frames of all clips (a long clip weighs more than a short one). MoMask's code reports metres;
+    this returns millimetres.
 
     Args:
         pred_joints, true_joints: (B, T, J, 3) or (T, J, 3) positions in metres (KIT-ML joints

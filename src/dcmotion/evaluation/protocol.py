@@ -16,7 +16,7 @@ _Z95 = 1.96
 
 def mean_confidence_interval(values, confidence: float = 0.95):
     """Mean and confidence half-width over repeated runs, exactly as T2M's
-    `get_metric_statistics` (final_evaluations.py; humanml3d-facts.md F.1).
+    `get_metric_statistics` (T2M's final_evaluations.py).
 
     half-width = z * std / sqrt(n), with std the population standard deviation (np.std, ddof 0,
     as the reference; not the sample std) and z = 1.96 for confidence 0.95 (the reference's

@@ -1,6 +1,6 @@
 """Training a T2M-style text-motion evaluator: `dcmotion train evaluator --data DIR --out RUN`.
 
-T2M trains its evaluator (`Evaluator`, humanml3d-facts.md E) in two phases, and so does this
+T2M trains its evaluator (`Evaluator`: T2M networks/modules.py, train_tex_mot_match.py) in two phases, and so does this
 stage; each phase is one ordinary `fit` run with the one checkpoint format:
 
     RUN/movement   phase "movement": the movement autoencoder. `MovementConvEncoder` (features
@@ -30,7 +30,7 @@ from the data folder, `dim_word` from the word vectorizer.
 
 Normalisation. T2M trains both phases (and runs its evaluator) on features normalised with
 Mean / Std, the std of the root and foot-contact groups divided by 25 (feat_bias 5 applied twice,
-humanml3d-facts.md C.4); so `data.feat_bias` is 25 here. The movement run's statistics travel in
+T2M train_comp_v6.py, MoMask train_vq.py); so `data.feat_bias` is 25 here. The movement run's statistics travel in
 its checkpoint, the matching phase reuses them, and `load_evaluator` returns them as
 `evaluator.normalizer`: feed the evaluator `evaluator.normalizer.normalize(raw_features)`.
 
@@ -105,7 +105,7 @@ __all__ = [
 
 #: The phases, in the order `train_evaluator` runs them (also the sub-folders of a run).
 PHASES = ("movement", "matching")
-#: T2M's effective feat_bias of the evaluator statistics (5, applied twice; facts C.4).
+#: T2M's effective feat_bias of the evaluator statistics (5, applied twice: T2M train_comp_v6.py).
 T2M_FEAT_BIAS = 25.0
 #: Seed of the validation shuffles (which pairs share a gallery), the same at every validation.
 VAL_SHUFFLE_SEED = 0

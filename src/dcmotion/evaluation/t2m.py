@@ -1,6 +1,6 @@
 """The T2M evaluation protocol: replications of FID, R-precision, MM-Dist, Diversity, MModality.
 
-What one replication does (T2M's final_evaluations.py, ../shared/paper/humanml3d-facts.md F.1):
+What one replication does (T2M's final_evaluations.py, EricGuo5513/text-to-motion @ 72df96e):
 1. The split is read with the standard loader (`Text2MotionDataset`: length filter, random crop
    to a multiple of 4 frames, one random caption per clip), seeded per replication, in a random
    order, in batches of 32; the last incomplete batch is dropped (T2M's drop_last).

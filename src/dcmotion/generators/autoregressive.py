@@ -1,17 +1,17 @@
 """The left-to-right baseline of Table VI: a causal transformer over the structural tokens.
 
-T2M-GPT's recipe (model-facts.md D.2) on our tokens and conditioning: the sequence
-[text token, length token, y_1, ..., y_{N-1}] predicts y_1, ..., y_N, each output seeing only
-what is to its left. N is fixed for every motion, so there is no end token and no padding: the
-target length is a condition (the same length token as the masked generator), not something the
-model decides by stopping.
+T2M-GPT's recipe (Mael-zys/T2M-GPT @ b1446f1: models/t2m_trans.py, train_t2m_trans.py) on our
+tokens and conditioning: the sequence [text token, length token, y_1, ..., y_{N-1}] predicts y_1,
+..., y_N, each output seeing only what is to its left. N is fixed for every motion, so there is no
+end token and no padding: the target length is a condition (the same length token as the masked
+generator), not something the model decides by stopping.
 
 Training (`loss`): teacher forcing; each input token is kept with probability `pkeep` and
 otherwise replaced by a random code (T2M-GPT's corruption, which makes the model robust to its
 own mistakes at inference); condition dropout as in the masked generator; cross-entropy over
 all N positions. Inference (`generate`): N steps, one token each, with guidance, top-k,
 temperature and Gumbel-max sampling from a `torch.Generator`. There is no key/value cache: at
-N = 16 recomputing the prefix is cheap (measured in the report of issue 5).
+N = 16 recomputing the prefix is cheap (benchmarks/bench_generators.py measures it).
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ UNIT_LENGTH = 4
 MIN_LENGTH_UNITS = 5
 #: Longest length accepted, in units (196 frames, the padded length of the loaders).
 MAX_LENGTH_UNITS = 49
-#: Tolerance of the estimator's accuracy metric, in frames (issue 5).
+#: Tolerance of the estimator's accuracy metric, in frames (two units of 4 frames).
 ACCURACY_TOLERANCE = 8
 
 
@@ -88,7 +88,7 @@ def length_accuracy(pred_frames: Tensor, true_frames: Tensor,
 
 @dataclass
 class LengthEstimatorConfig:
-    """MoMask's length estimator MLP (model-facts.md C.4) with the input size of our text vector."""
+    """MoMask's length estimator MLP (models/vq/model.py `LengthEstimator`) with the input size of our text vector."""
 
     cond_dim: int = 384  # C: the text encoder's pooled size (MiniLM 384; MoMask's CLIP 512)
     hidden: tuple[int, ...] = (512, 256, 128)

@@ -5,7 +5,7 @@ tokens y (B, N) of the tokenizer, some replaced by [MASK] (id K); the output is 
 over the K codes at every position. Text and target length enter as two prefix tokens
 (`transformer.py`), optionally also through cross-attention to per-word features.
 
-Training (`loss`), MoMask's recipe (model-facts.md C.2) for the paper's "mask with ratio rho,
+Training (`loss`), MoMask's recipe (models/mask_transformer/transformer.py) for the paper's "mask with ratio rho,
 cross-entropy on the masked positions":
 1. per sample u ~ U(0, 1), masked fraction gamma(u) of the config's schedule; the number masked
    is max(1, round(N gamma(u))), the positions the first ones of a random permutation;

@@ -37,7 +37,7 @@ class GeneratorConfig:
     """Sizes shared by the masked and the autoregressive generator.
 
     The paper gives none for its generator; the defaults are MoMask's masked transformer (d 384,
-    8 layers, 6 heads, ff 1024; model-facts.md C.2) with the paper's K and N.
+    8 layers, 6 heads, ff 1024; MoMask options/train_option.py) with the paper's K and N.
     """
 
     num_codes: int = 2048  # K, the tokenizer's codebook size

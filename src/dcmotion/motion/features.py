@@ -273,7 +273,7 @@ def features_to_joints(features, skeleton: str | Skeleton = "t2m", *, method: st
         joints = torch.cat((root[..., None, :], ric), dim=-2)
     elif method == "rot":
         rot6d = x[..., layout["rotations"]].reshape(*x.shape[:-1], skel.num_joints - 1, 6)
-        # the root's rotation enters as r_rot itself, not its inverse (humanml3d-facts B.4)
+        # the root's rotation enters as r_rot itself, not its inverse (HumanML3D motion_process.py, `recover_root_rot_pos`)
         local = torch.cat((r_rot[..., None, :], cont6d_to_quat(rot6d)), dim=-2)
         joints = forward_kinematics(local, root, skel, skel.target_offsets)
     else:

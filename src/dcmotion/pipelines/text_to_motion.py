@@ -239,9 +239,8 @@ class TextToMotion:
         """Generate one motion per text (`generate` has the arguments and settings).
 
         precision: "float32", or "bfloat16" to run the networks under `torch.autocast` in
-            bfloat16 (2.4x faster on the development machine's Xeon, which has AMX; CPUs
-            without bfloat16 units were not measured; the samples differ from float32 ones:
-            docs/performance.md compares the protocol's metrics).
+            bfloat16, faster on CPUs with bfloat16 units such as AMX; the samples differ from
+            float32 ones (docs/performance.md has the speed and the protocol's metrics of both).
         """
         if precision not in PRECISIONS:
             raise PipelineError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")

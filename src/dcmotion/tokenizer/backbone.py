@@ -3,15 +3,16 @@
 The paper builds E and D on "the identical transformer backbone with the MLD tokenizer": nine
 post-norm transformer layers with four heads and U-Net-style long skips, latent z of N x D =
 16 x 256 (dc-motion.tex, "Implementation Details"). The facts taken from MLD
-(ChenFengYe/motion-latent-diffusion @ 081ce31; see ../shared/paper/model-facts.md section A) are
-credited where they are used; the code is our own.
+(ChenFengYe/motion-latent-diffusion @ 081ce31: mld/models/operator/cross_attention.py,
+mld/models/architectures/mld_vae.py) are credited where they are used; the code is our own.
 
 What differs from MLD:
 - N latent tokens instead of MLD's 1 (plus a second one for the variance: DC-VAE has no KL term,
   so there is no distribution and the encoder returns z itself).
 - The decoder's memory gets a learned token-position embedding: with N > 1 tokens the decoder
   must know their order, and MLD's single token needed none.
-- `token_mode="temporal"` (our addition, NOTES.md section 3 item 7): token i reads only the
+- `token_mode="temporal"` (our addition; the paper calls N the "downsampled sequence
+  length", which suggests tokens with a time span: docs/tokenizer.md): token i reads only the
   frames of its own span of the clip, and the decoder is told where each frame and each token lie
   in normalised time, so the N tokens form a temporal layout that can be edited by time range.
 

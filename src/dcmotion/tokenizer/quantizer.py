@@ -8,7 +8,8 @@ what its decoder sees: the plain VQ-VAE baseline decodes `straight_through`, DC-
 z_q + r / s, and the RVQ baseline (MoMask) stacks levels, each quantising what the earlier levels
 left over.
 
-Codebook learning follows MoMask / T2M-GPT's QuantizeEMAReset by default (model-facts C.1, D.1):
+Codebook learning follows MoMask / T2M-GPT's QuantizeEMAReset by default (MoMask
+models/vq/quantizer.py, T2M-GPT models/quantize_cnn.py):
 
 * the codebook is initialised from the first training batch's encoder vectors (`init="data"`);
 * each code is an exponential moving average (decay 0.99) of the vectors assigned to it: an EMA
@@ -21,7 +22,8 @@ the codebook loss ||sg[z] - z_q||²), with the same init and dead-code rules.
 
 Why this is written here rather than taken from vector-quantize-pytorch: the library's defaults
 and rules differ from those the baselines were published with, and some change between releases
-(model-facts E.1): EMA decay 0.8, rotation-trick gradients on by default, a dead-code rule that in
+(lucidrains/vector-quantize-pytorch @ 0d7d1aa, vector_quantize_pytorch.py): EMA decay 0.8,
+rotation-trick gradients on by default, a dead-code rule that in
 1.34 became "below a ratio of the *mean* cluster size", k-means init that runs on the first eval
 call, and quantize dropout that is always on instead of MoMask's 20%. The rules here are short
 enough to own exactly, together with what tokenizer training needs from them under DDP: every
