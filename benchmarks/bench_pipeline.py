@@ -105,7 +105,7 @@ def steps_sweep(run: str, data: str) -> None:
     from dcmotion.data import Text2MotionDataset, collate
     from dcmotion.diffusion.schedule import ddim_sample
     from dcmotion.pipelines import TextToMotion
-    from dcmotion.tokenizer.stage import mpjpe
+    from dcmotion.evaluation.metrics import mpjpe_sum as mpjpe
 
     pipe = TextToMotion.from_pretrained(run)
     tok, d = pipe.tokenizer, pipe.diffusion

@@ -296,6 +296,23 @@ def test_mpjpe_is_frame_weighted_over_the_mask():
     assert mpjpe(pred, true, mask=mask) == pytest.approx((10 * 10 + 30 * 20) / 40)
 
 
+def test_mpjpe_sums_over_batches_give_the_mpjpe_of_all_of_them():
+    """The training stages' validation adds (sum, frames) over batches; torch input works."""
+    from dcmotion.evaluation.metrics import mpjpe_sum
+
+    true = np.zeros((2, 40, J, 3))
+    pred = true.copy()
+    pred[0, :, 1:, 1] = 0.010 * J / (J - 1)
+    pred[1, :, 1:, 1] = 0.020 * J / (J - 1)
+    mask = np.zeros((2, 40), dtype=bool)
+    mask[0, :10], mask[1, :30] = True, True
+    parts = [mpjpe_sum(torch.from_numpy(pred[i : i + 1]), torch.from_numpy(true[i : i + 1]),
+                       torch.from_numpy(mask[i : i + 1])) for i in range(2)]  # fmt: skip
+    assert parts[0] == (pytest.approx(10 * 0.010), 10) and parts[1][1] == 30
+    total = sum(p[0] for p in parts) / sum(p[1] for p in parts) * 1000
+    assert total == pytest.approx(mpjpe(pred, true, mask=mask))
+
+
 def test_mpjpe_rejects_bad_input():
     true = _pose_sequence()
     with pytest.raises(ValueError, match="shapes differ"):

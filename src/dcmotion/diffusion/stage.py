@@ -33,9 +33,9 @@ import torch
 
 from dcmotion.diffusion.denoiser import DenoiserConfig, ResidualDenoiser
 from dcmotion.diffusion.schedule import add_noise, ddim_sample, train_scheduler
+from dcmotion.evaluation.metrics import mpjpe_sum
 from dcmotion.motion import get_skeleton
 from dcmotion.tokenizer.model import RESIDUAL_KINDS
-from dcmotion.tokenizer.stage import mpjpe
 from dcmotion.training.checkpoint import CheckpointError, load_checkpoint
 from dcmotion.training.common import DataConfig, FrozenTokenizerStage, TextConfig, check_parents
 from dcmotion.training.loop import TrainConfig
@@ -201,7 +201,7 @@ class DiffusionStage(FrozenTokenizerStage):
                 variants = {"sampled": self.tokenizer.decode(latent, lengths),
                             "prototype": self.tokenizer.decode(structure, lengths)}
                 for name, recon in variants.items():
-                    s, k = mpjpe(self.tokenizer.joints(recon), truth, mask)
+                    s, k = mpjpe_sum(self.tokenizer.joints(recon), truth, mask)
                     sums[name] = sums.get(name, 0.0) + s
                 frames += k
         out = {"val/loss": loss_sum / max(count * len(grid), 1)}

@@ -366,6 +366,17 @@ def mpjpe(
     return float(_joint_errors(pred_joints, true_joints, mask, align_root, root).mean() * 1000.0)
 
 
+def mpjpe_sum(
+    pred_joints, true_joints, mask=None, align_root: bool = True, root: int = T2M.root
+) -> tuple[float, int]:
+    """(sum over the valid frames of each frame's mean per-joint error, in the joints' units;
+    the number of valid frames), the two parts of `mpjpe`, for averaging over many batches:
+    MPJPE = sum of the sums / sum of the frames (x 1000 for mm from metres). Arguments as in
+    `mpjpe`."""
+    err = _joint_errors(pred_joints, true_joints, mask, align_root, root)  # (frames, J)
+    return float(err.mean(-1).sum()), int(err.shape[0])
+
+
 def per_joint_error(
     pred_joints, true_joints, mask=None, align_root: bool = True, root: int = T2M.root
 ) -> np.ndarray:

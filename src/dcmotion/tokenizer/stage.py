@@ -18,13 +18,14 @@ import numpy as np
 import torch
 
 from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
+from dcmotion.evaluation.metrics import mpjpe_sum
 from dcmotion.motion import Normalizer, get_skeleton
 from dcmotion.tokenizer.model import Tokenizer, TokenizerModelConfig
 from dcmotion.training.checkpoint import Checkpoint, load_checkpoint
 from dcmotion.training.common import DataConfig
 from dcmotion.training.loop import TrainConfig
 
-__all__ = ["TokenizerConfig", "TokenizerStage", "load_tokenizer", "mpjpe"]
+__all__ = ["TokenizerConfig", "TokenizerStage", "load_tokenizer"]
 
 #: Noise (in residual standard deviations) for the robustness metric "noisy residual".
 ROBUSTNESS_NOISE = 0.5
@@ -56,17 +57,6 @@ class TokenizerConfig:
     model: TokenizerModelConfig = field(default_factory=TokenizerModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-
-
-def mpjpe(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
-    """Sum of per-frame root-aligned mean joint errors and the frame count (MoMask's MPJPE).
-
-    pred, target: (B, T, J, 3); mask (B, T). Returns (sum over valid frames, frames).
-    """
-    pred = pred - pred[..., :1, :]
-    target = target - target[..., :1, :]
-    per_frame = (pred - target).norm(dim=-1).mean(-1)  # (B, T)
-    return float(per_frame[mask].sum()), int(mask.sum())
 
 
 def load_tokenizer(path: str | Path, map_location: str = "cpu") -> Tokenizer:
@@ -208,7 +198,7 @@ class TokenizerStage:
                 variants["_noisy_residual"] = model.decode_tokens(enc.tokens, lengths, r + noise)
             for suffix, recon in variants.items():
                 joints = model.joints(recon)
-                s, n = mpjpe(joints, target, mask)
+                s, n = mpjpe_sum(joints, target, mask)
                 sums[suffix] = sums.get(suffix, 0.0) + s
                 if suffix == "":
                     lift_rec += _foot_lift(joints, mask, feet)
