@@ -10,7 +10,7 @@ from dcmotion.data.captions import (
     parse_captions, read_captions, write_captions,
 )  # fmt: skip
 from dcmotion.data.dataset import (
-    Entry, MotionBatch, MotionItem, MotionWindowDataset, Text2MotionDataset, build_entries,
+    Entry, TrainingBatch, MotionItem, MotionWindowDataset, Text2MotionDataset, build_entries,
     collate,
 )  # fmt: skip
 from dcmotion.data.folder import (
@@ -20,7 +20,7 @@ from dcmotion.data.folder import (
 
 __all__ = [
     "BadClip", "Caption", "CaptionFormatError", "Clip", "DataFolderError", "Entry",
-    "HumanML3DFolder", "LoadedSplit", "MotionBatch", "MotionItem", "MotionWindowDataset",
+    "HumanML3DFolder", "LoadedSplit", "TrainingBatch", "MotionItem", "MotionWindowDataset",
     "SplitNotFoundError", "Text2MotionDataset", "build_entries", "collate", "format_caption_line",
     "format_captions", "parse_caption_line", "parse_captions", "read_captions",
     "skeleton_for_dim", "write_captions", "write_clip", "write_split", "write_statistics",

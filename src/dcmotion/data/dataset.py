@@ -55,7 +55,7 @@ from dcmotion.data.captions import Caption
 from dcmotion.data.folder import BadClip, Clip, HumanML3DFolder, OnError
 from dcmotion.motion.normalizer import Normalizer
 
-__all__ = ["Text2MotionDataset", "MotionWindowDataset", "MotionItem", "MotionBatch", "Entry",
+__all__ = ["Text2MotionDataset", "MotionWindowDataset", "MotionItem", "TrainingBatch", "Entry",
            "collate", "build_entries", "MIN_MOTION_LEN", "MAX_MOTION_LEN", "MAX_MOTION_LENGTH",
            "UNIT_LENGTH", "FPS_FACTOR", "WINDOW_SIZE"]  # fmt: skip
 
@@ -98,7 +98,7 @@ class MotionItem:
 
 
 @dataclass
-class MotionBatch:
+class TrainingBatch:
     """A batch from `collate`.
 
     Attributes:
@@ -116,24 +116,24 @@ class MotionBatch:
     def __len__(self) -> int:
         return int(self.motion.shape[0])
 
-    def to(self, device: torch.device | str, non_blocking: bool = False) -> MotionBatch:
-        return MotionBatch(
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> TrainingBatch:
+        return TrainingBatch(
             motion=self.motion.to(device, non_blocking=non_blocking),
             lengths=self.lengths.to(device, non_blocking=non_blocking),
             mask=self.mask.to(device, non_blocking=non_blocking),
             captions=self.captions, tokens=self.tokens, names=self.names,
         )  # fmt: skip
 
-    def pin_memory(self) -> MotionBatch:
+    def pin_memory(self) -> TrainingBatch:
         """Called by DataLoader(pin_memory=True)."""
-        return MotionBatch(
+        return TrainingBatch(
             self.motion.pin_memory(), self.lengths.pin_memory(), self.mask.pin_memory(),
             self.captions, self.tokens, self.names,
         )  # fmt: skip
 
 
-def collate(items: Sequence[MotionItem], trim: bool = False) -> MotionBatch:
-    """Stack items into a `MotionBatch` (use as `DataLoader(collate_fn=collate)`).
+def collate(items: Sequence[MotionItem], trim: bool = False) -> TrainingBatch:
+    """Stack items into a `TrainingBatch` (use as `DataLoader(collate_fn=collate)`).
 
     Args:
         items: items of the same feature size F; their padded lengths may differ.
@@ -155,7 +155,7 @@ def collate(items: Sequence[MotionItem], trim: bool = False) -> MotionBatch:
         n = min(width, it.length)
         motion[i, :n] = it.motion[:n]
     mask = torch.arange(width)[None, :] < lengths[:, None]
-    return MotionBatch(
+    return TrainingBatch(
         motion=motion,
         lengths=lengths,
         mask=mask,

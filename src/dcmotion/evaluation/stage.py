@@ -76,7 +76,7 @@ from torch.nn import functional as F
 from torch.utils.data import Dataset
 
 from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
-from dcmotion.data.dataset import MotionBatch, MotionWindowDataset
+from dcmotion.data.dataset import TrainingBatch, MotionWindowDataset
 from dcmotion.evaluation.metrics import (
     R_PRECISION_BATCH, TOP_K, as_float_array, text_motion_matching,
 )  # fmt: skip
@@ -291,7 +291,7 @@ def margin_loss(text_emb: Tensor, motion_emb: Tensor, negative: bool, margin: fl
 class MatchingBatch(NamedTuple):
     """A matching batch: the T2M loader's motions (padded to max_motion_length) and captions."""
 
-    motion: MotionBatch
+    motion: TrainingBatch
     text: CaptionBatch
 
     def __len__(self) -> int:
