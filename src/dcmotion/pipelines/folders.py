@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 __all__ = ["PipelineError", "PIPELINE_FILE", "PIPELINE_FORMAT", "STAGE_ORDER", "resolve_stages",
-           "bundle_pipeline"]
+           "bundle_pipeline", "write_pipeline_folder"]
 
 #: The file that makes a folder a pipeline folder.
 PIPELINE_FILE = "pipeline.json"
@@ -119,9 +119,30 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
     The folder is written beside `out` and renamed into place, so a failed bundle leaves
     nothing half-written.
     """
-    import shutil
-    import tempfile
+    from dcmotion.training.checkpoint import load_checkpoint
 
+    unknown = set(stages) - set(STAGE_ORDER)
+    if unknown or "tokenizer" not in stages:
+        raise PipelineError(f"bundle: stages must include 'tokenizer' and be among "
+                            f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
+    loaded = {name: load_checkpoint(stages[name]) for name in STAGE_ORDER if name in stages}
+    return write_pipeline_folder(out, {name: (ckpt.state_dict, ckpt) for name, ckpt in loaded.items()},
+                                 half=half, dataset_card=dataset_card, force=force,
+                                 sampling_steps=sampling_steps, sampling_guidance=sampling_guidance,
+                                 output_smoothing=output_smoothing, evaluations=evaluations)  # fmt: skip
+
+
+def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]], *,
+                          half: bool = False, dataset_card: str | Path | None = None,
+                          force: bool = False, sampling_steps: int | None = None,
+                          sampling_guidance: float | None = None,
+                          output_smoothing: float | None = None,
+                          evaluations: list[dict] | None = None) -> Path:  # fmt: skip
+    """Write a pipeline folder from stage name -> (weights, the `Checkpoint` they came from:
+    its config, metadata and hash); `bundle_pipeline` has the arguments. `TextToMotion.
+    save_pretrained` passes the weights of the loaded modules, `bundle_pipeline` those of the
+    checkpoint files."""
+    from dcmotion.io.files import atomic_dir
     from dcmotion.pipelines.card import (
         CARD_FILE, copy_dataset_card, model_card, portable, source_names,
     )  # fmt: skip
@@ -137,20 +158,19 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
     if out.exists() and not force:
         raise PipelineError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with atomic_dir(out) as tmp:
         new_sha: dict[str, str] = {}
         old_sha: dict[str, str] = {}
         entries = {}
-        headers = {name: load_checkpoint(stages[name], weights=False) for name in stages}
+        headers = {name: ckpt for name, (_, ckpt) in stages.items()}
         known = {}  # absolute source paths -> the stage's name in the bundle
         for name, header in headers.items():
             known.update(source_names(name, header.path))
         for name in _parents_first(headers):
-            ckpt = load_checkpoint(stages[name])
+            weights, ckpt = stages[name]
             old_sha[name] = ckpt.sha256
             state = {k: (v.half() if half and v.is_floating_point() else v)
-                     for k, v in ckpt.state_dict.items()}  # fmt: skip
+                     for k, v in weights.items()}  # fmt: skip
             parents = {}
             for pname, info in ckpt.meta.get("parents", {}).items():
                 info = dict(info)
@@ -191,12 +211,6 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
                 "stages": {name: entries[name] for name in STAGE_ORDER if name in entries}}
         (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
         (tmp / CARD_FILE).write_text(model_card(tmp, evaluations) + "\n", encoding="utf-8")
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

@@ -18,12 +18,14 @@ import numpy as np
 import torch
 
 from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
+from dcmotion.evaluation.metrics import mpjpe_sum
 from dcmotion.motion import Normalizer, get_skeleton
 from dcmotion.tokenizer.model import Tokenizer, TokenizerModelConfig
 from dcmotion.training.checkpoint import Checkpoint, load_checkpoint
+from dcmotion.training.common import DataConfig
 from dcmotion.training.loop import TrainConfig
 
-__all__ = ["DataConfig", "TokenizerConfig", "TokenizerStage", "load_tokenizer", "mpjpe"]
+__all__ = ["TokenizerConfig", "TokenizerStage", "load_tokenizer"]
 
 #: Noise (in residual standard deviations) for the robustness metric "noisy residual".
 ROBUSTNESS_NOISE = 0.5
@@ -51,50 +53,10 @@ def _foot_lift(joints: torch.Tensor, mask: torch.Tensor, feet: list[int]) -> flo
 
 
 @dataclass
-class DataConfig:
-    """Where the training data is and how it is read."""
-
-    dir: str | None = None  # a HumanML3D-format folder (set by --data)
-    train_split: str = "train"
-    val_split: str = "val"
-    min_motion_len: int | None = None  # None: the folder's protocol, else 40 (t2m) / 24 (kit)
-    max_motion_length: int = 196
-    feat_bias: float = 1.0  # HumanML3D's Mean/Std as released
-    # repeat-factor sampling of the training split by the folder's labels.txt (LVIS's t,
-    # `dcmotion.data.dataset.repeat_factors`): clips of labels rarer than this fraction are
-    # listed more often; 0: off (every clip once per epoch, as T2M trains)
-    repeat_threshold: float = 0.0
-
-    def validate(self) -> None:
-        if self.max_motion_length < 4:
-            raise ValueError(f"max_motion_length must be at least 4, got {self.max_motion_length}")
-        if not 0.0 <= self.repeat_threshold <= 1.0:
-            raise ValueError(f"repeat_threshold must be in [0, 1], got {self.repeat_threshold}")
-
-    def training_set(self, dataset):
-        """The training split as the stages see it: `dataset` with rare labels repeated when
-        repeat_threshold > 0 (`Text2MotionDataset.repeat_rare`)."""
-        if self.repeat_threshold > 0:
-            dataset.repeat_rare(self.repeat_threshold)
-        return dataset
-
-
-@dataclass
 class TokenizerConfig:
     model: TokenizerModelConfig = field(default_factory=TokenizerModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-
-
-def mpjpe(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> tuple[float, int]:
-    """Sum of per-frame root-aligned mean joint errors and the frame count (MoMask's MPJPE).
-
-    pred, target: (B, T, J, 3); mask (B, T). Returns (sum over valid frames, frames).
-    """
-    pred = pred - pred[..., :1, :]
-    target = target - target[..., :1, :]
-    per_frame = (pred - target).norm(dim=-1).mean(-1)  # (B, T)
-    return float(per_frame[mask].sum()), int(mask.sum())
 
 
 def load_tokenizer(path: str | Path, map_location: str = "cpu") -> Tokenizer:
@@ -237,7 +199,7 @@ class TokenizerStage:
                 variants["_noisy_residual"] = model.decode_tokens(enc.tokens, lengths, r + noise)
             for suffix, recon in variants.items():
                 joints = model.joints(recon)
-                s, n = mpjpe(joints, target, mask)
+                s, n = mpjpe_sum(joints, target, mask)
                 sums[suffix] = sums.get(suffix, 0.0) + s
                 if suffix == "":
                     lift_rec += _foot_lift(joints, mask, feet)
