@@ -6,22 +6,21 @@ What a viewer sees, and why:
   distinct for colour-blind viewers); a small legend says which is which. "Left" is the
   skeleton's own definition, `face_joints` and `foot_joints_left/right` (the indices the features
   are built from), not the joint names, which are informative only for KIT.
-- The data is Y up and right-handed; matplotlib's vertical axis is z, so a data point (x, y, z)
-  is drawn at (x, -z, y). That is a rotation (determinant +1), not an axis swap, so the figure is
-  not mirrored: a body facing +Z with its left at +X shows its left on the viewer's right when
-  seen from the front.
+- The data is Y up and right-handed, and the camera (`fastrender.Camera`) is a rotation of it,
+  never a mirror image: a body facing +Z with its left at +X shows its left on the viewer's
+  right when seen from the front. `elev` / `azim` keep matplotlib's meaning on the axes
+  (x, -z, y) (matplotlib's vertical axis is z), the convention the earlier matplotlib figure
+  used, so the default view is unchanged.
 - The camera, the bounds (equal aspect, from the whole clip) and the ground are fixed for the
   clip, so the figure never jumps. The ground is the plane y = 0 with a 0.5 m grid; the root's
   path is drawn on it, the part already walked in a darker line.
 - Positions are converted to metres with `skeleton.unit_scale` first (KIT is in millimetre-ish
   units), so the grid and the camera mean the same for every skeleton.
 
-Speed: one figure per clip, drawn once with the static parts (ground, grid, path, title, legend);
-each frame restores that background and draws only the bones, their shadows, the walked path and
-the clock (matplotlib blitting). 116 frames at 480 x 480 take about 0.7 s to draw (1.0 s when
-redrawing the whole figure each frame) and 1.4 s to a finished GIF on two CPU cores. Frames
-stream into the writers, so a long clip needs no more memory than a few frames (MP4) or one byte
-a pixel (GIF).
+Speed: the scene is projected and drawn in 2-D with Pillow (`dcmotion.io.fastrender`, which
+says how); the static parts are drawn once per clip. 196 frames at 480 x 480 take about 0.3 s
+to a finished GIF on one core (the matplotlib 3-D figure this replaces took 2-3.5 s;
+docs/performance.md). Frames stream into the MP4 writer; a GIF holds one byte a pixel.
 
 Writing goes through `dcmotion.io.files.atomic_path`: an interrupted or failed render leaves no
 file, and an earlier file of the same name intact.
@@ -55,11 +54,7 @@ CENTER_COLOR = (51, 51, 51)
 #: Output formats `render_motion` chooses from the file's suffix.
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
-_GROUND_COLOR = (0.93, 0.93, 0.93)
-_GRID_COLOR = (0.75, 0.75, 0.75)
-_PATH_COLOR = (0.55, 0.55, 0.55)
-_GRID_STEP_M = 0.5
-_DPI = 100
+_DPI = 100  # the contact sheet's header (matplotlib text)
 
 
 def _hex(rgb: tuple[int, int, int]) -> str:
@@ -208,11 +203,6 @@ def load_joints(
 
 
 # --- the scene -----------------------------------------------------------------------------------
-def _to_plot(points: np.ndarray) -> np.ndarray:
-    """Data (x, y, z), Y up -> matplotlib (x, -z, y), Z up: a rotation, so nothing is mirrored."""
-    return np.stack((points[..., 0], -points[..., 2], points[..., 1]), axis=-1)
-
-
 def _bounds(joints_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fixed (lo, hi) per data axis in metres for the whole clip, with a margin and a floor.
 
@@ -234,170 +224,20 @@ def _bounds(joints_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-class _Scene:
-    """One matplotlib figure for a whole clip; `frame(t)` returns frame t as (H, W, 3) uint8."""
+def _scene(joints_m: np.ndarray, skel: Skeleton, *, fps: float, caption: str | None,
+           size: tuple[int, int], elev: float, azim: float, show_clock: bool = True,
+           show_legend: bool = True):  # fmt: skip
+    """The clip's `fastrender.Scene`: joints (T, J, 3) in metres, the skeleton's chains and
+    sides, the fixed bounds."""
+    from dcmotion.io.fastrender import Scene
 
-    def __init__(
-        self,
-        joints_m: np.ndarray,
-        skel: Skeleton,
-        *,
-        fps: float,
-        caption: str | None,
-        size: tuple[int, int],
-        elev: float,
-        azim: float,
-        show_clock: bool = True,
-        show_legend: bool = True,
-    ) -> None:
-        # Figure and the Agg canvas directly, never pyplot: no global state, no screen needed.
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-        from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
-        self.joints = joints_m
-        self.fps = fps
-        self.size = size
-        self.chains = [list(c) for c in skel.kinematic_chains]
-        self.root = skel.root
-        width, height = size
-        if width < 64 or height < 64:
-            raise ValueError(f"size must be at least 64 x 64 pixels, got {width} x {height}")
-        self.fig = Figure(figsize=(width / _DPI, height / _DPI), dpi=_DPI)
-        self.canvas = FigureCanvasAgg(self.fig)
-        font = max(7.0, min(11.0, width / 48))
-        title_lines = 0
-        if caption:
-            chars = max(20, int(width / (font * _DPI / 72 * 0.52)))
-            wrapped = textwrap.fill(caption.strip(), width=chars, max_lines=3, placeholder=" ...")
-            title_lines = wrapped.count("\n") + 1
-            self.fig.suptitle(wrapped, fontsize=font, y=0.99, va="top")
-        text_h = font / 72 * _DPI / height  # one line of text, in figure fraction
-        top = 1.0 - (title_lines * 1.35 * text_h + 4 / height) if caption else 1.0
-        bottom = 1.6 * text_h  # the legend and the clock live below the scene
-        ax = self.fig.add_axes((0.0, bottom, 1.0, top - bottom), projection="3d")
-        self.ax = ax
-        ax.set_axis_off()
-        ax.patch.set_visible(False)
-        ax.computed_zorder = False  # explicit layers: ground < path < bones
-        ax.set_proj_type("persp", focal_length=2.0)
-        ax.view_init(elev=elev, azim=azim)
-
-        lo, hi = _bounds(joints_m)
-        plo, phi = _to_plot(lo), _to_plot(hi)
-        plo, phi = np.minimum(plo, phi), np.maximum(plo, phi)
-        ax.set_xlim(plo[0], phi[0])
-        ax.set_ylim(plo[1], phi[1])
-        ax.set_zlim(plo[2], phi[2])
-        # ground: a light plane at y = 0 and a grid every 0.5 m
-        x0, x1, z0, z1 = lo[0], hi[0], lo[2], hi[2]
-        corners = _to_plot(np.array([[x0, 0, z0], [x1, 0, z0], [x1, 0, z1], [x0, 0, z1]]))
-        self._fit_camera(plo, phi, np.concatenate((corners, _to_plot(joints_m.reshape(-1, 3)))))
-        ax.add_collection3d(
-            Poly3DCollection([corners], facecolors=[_GROUND_COLOR], edgecolors="none", zorder=0)
-        )
-        for x in np.arange(np.ceil(x0 / _GRID_STEP_M), np.floor(x1 / _GRID_STEP_M) + 1):
-            seg = _to_plot(np.array([[x * _GRID_STEP_M, 0, z0], [x * _GRID_STEP_M, 0, z1]]))
-            ax.plot(*seg.T, color=_GRID_COLOR, lw=0.6, zorder=1)
-        for z in np.arange(np.ceil(z0 / _GRID_STEP_M), np.floor(z1 / _GRID_STEP_M) + 1):
-            seg = _to_plot(np.array([[x0, 0, z * _GRID_STEP_M], [x1, 0, z * _GRID_STEP_M]]))
-            ax.plot(*seg.T, color=_GRID_COLOR, lw=0.6, zorder=1)
-
-        # the root's whole path on the ground, faint; the walked part is redrawn per frame
-        path = joints_m[:, self.root].copy()
-        path[:, 1] = 0.0
-        self.path = _to_plot(path)
-        ax.plot(*self.path.T, color=_PATH_COLOR, lw=1.0, ls=(0, (2, 2)), zorder=2)
-
-        if show_legend:
-            _legend(self.fig, font, 0.02, 0.5 * text_h)
-
-        # animated artists, drawn per frame on top of the saved background
-        (self.walked,) = ax.plot([], [], [], color=(0.3, 0.3, 0.3), lw=1.6, zorder=3, animated=True)
-        lw = max(2.0, width / 160)
-        colors = {"left": LEFT_COLOR, "right": RIGHT_COLOR, "center": CENTER_COLOR}
-        # the skeleton's shadow on the ground (straight down): a foot on the ground touches it
-        self.shadows = []
-        for _ in self.chains:
-            (shadow,) = ax.plot([], [], [], color=(0.78, 0.78, 0.78), lw=lw, zorder=3,
-                                solid_capstyle="round", animated=True)  # fmt: skip
-            self.shadows.append(shadow)
-        self.bones = []
-        for side in chain_sides(skel):
-            (line,) = ax.plot(
-                [], [], [], color=_hex(colors[side]), lw=lw, solid_capstyle="round", zorder=4,
-                animated=True,
-            )  # fmt: skip
-            self.bones.append(line)
-        (self.head,) = ax.plot(
-            [], [], [], "o", color=_hex(CENTER_COLOR), ms=lw * 2.2, zorder=5, animated=True
-        )
-        self.head_joint = skel.kinematic_chains[_spine_chain(skel)][-1]
-        self.clock = (
-            self.fig.text(0.98, 0.5 * text_h, "", ha="right", fontsize=font * 0.9, color="0.35",
-                          animated=True)  # fmt: skip
-            if show_clock
-            else None
-        )
-        # direction towards the camera in data coordinates, to draw near chains last
-        e, a = np.deg2rad(elev), np.deg2rad(azim)
-        self.towards_camera = np.array([np.cos(e) * np.cos(a), np.sin(e), -np.cos(e) * np.sin(a)])
-
-        for artist in (*ax.collections, *ax.lines):
-            artist.set_clip_on(False)  # panning moved the axes box; the fit keeps all in view
-        self.canvas.draw()
-        self.background = self.canvas.copy_from_bbox(self.fig.bbox)
-
-    def _fit_camera(self, plo: np.ndarray, phi: np.ndarray, content: np.ndarray) -> None:
-        """Equal aspect, then zoom and pan so that `content` fills the space below the title.
-
-        `content` (N, 3), in drawn coordinates, is every joint of every frame plus the ground's
-        corners, so the whole motion stays in view whatever the camera angle. Zoom scales the
-        picture about the axes' centre, so panning moves the axes themselves; perspective makes
-        both slightly non-linear, hence a few refinements.
-        """
-        from mpl_toolkits.mplot3d import proj3d
-
-        ax, fig = self.ax, self.fig
-        area = ax.get_position(original=True).transformed(fig.transFigure)  # pixels
-        zoom = 1.0
-        for _ in range(4):
-            ax.set_box_aspect(phi - plo, zoom=zoom)  # sides proportional to ranges: equal aspect
-            ax.apply_aspect()
-            xs, ys, _ = proj3d.proj_transform(*content.T, ax.get_proj())
-            xy = ax.transData.transform(np.stack((xs, ys), axis=-1))
-            lo, hi = xy.min(0), xy.max(0)
-            scale = 0.94 * min(area.width / (hi[0] - lo[0]), area.height / (hi[1] - lo[1]))
-            zoom *= scale
-            centre = np.array([(ax.bbox.x0 + ax.bbox.x1) / 2, (ax.bbox.y0 + ax.bbox.y1) / 2])
-            after = centre + ((lo + hi) / 2 - centre) * scale
-            shift = np.array([(area.x0 + area.x1) / 2, (area.y0 + area.y1) / 2]) - after
-            pos = ax.get_position(original=True)
-            ax.set_position(pos.translated(shift[0] / fig.bbox.width, shift[1] / fig.bbox.height))
-        ax.set_box_aspect(phi - plo, zoom=zoom)
-
-    def frame(self, t: int) -> np.ndarray:
-        self.canvas.restore_region(self.background)
-        pose = self.joints[t]
-        self.walked.set_data_3d(*self.path[: t + 1].T)
-        self.ax.draw_artist(self.walked)
-        flat = pose.copy()
-        flat[:, 1] = 0.0
-        for shadow, chain in zip(self.shadows, self.chains):
-            shadow.set_data_3d(*_to_plot(flat[chain]).T)
-            self.ax.draw_artist(shadow)
-        depth = [pose[chain].mean(0) @ self.towards_camera for chain in self.chains]
-        for i in np.argsort(depth):  # far chains first, so the near limb is on top
-            self.bones[i].set_data_3d(*_to_plot(pose[self.chains[i]]).T)
-            self.ax.draw_artist(self.bones[i])
-        head = _to_plot(pose[[self.head_joint]])
-        self.head.set_data_3d(*head.T)
-        self.ax.draw_artist(self.head)
-        if self.clock is not None:
-            n = len(self.joints)
-            self.clock.set_text(f"{t / self.fps:5.2f} s   {t + 1}/{n}")
-            self.fig.draw_artist(self.clock)
-        return np.asarray(self.canvas.buffer_rgba())[..., :3].copy()
+    colors = {"left": LEFT_COLOR, "right": RIGHT_COLOR, "center": CENTER_COLOR}
+    return Scene(
+        joints_m, chains=[list(c) for c in skel.kinematic_chains], sides=chain_sides(skel),
+        colors=colors, root=skel.root, head=skel.kinematic_chains[_spine_chain(skel)][-1],
+        bounds=_bounds(joints_m), fps=fps, caption=caption, size=size, elev=elev, azim=azim,
+        show_clock=show_clock, show_legend=show_legend,
+    )  # fmt: skip
 
 
 def _spine_chain(skel: Skeleton) -> int:
@@ -448,7 +288,7 @@ def render_frames(
     for i in indices:
         if not 0 <= i < len(joints):
             raise ValueError(f"frame index {i} out of range for a motion of {len(joints)} frames")
-    scene = _Scene(
+    scene = _scene(
         joints * skel.unit_scale, skel, fps=_check_fps(fps, skel), caption=caption, size=size,
         elev=elev, azim=azim, show_clock=show_clock, show_legend=show_legend,
     )  # fmt: skip
@@ -459,30 +299,23 @@ def render_frames(
     return out
 
 
-def _write_video(path: Path, scene: _Scene, fps: float, suffix: str) -> None:
-    """Draw every frame of `scene` into `path`, one frame at a time (long clips fit in memory)."""
-    frames = (scene.frame(t) for t in range(len(scene.joints)))
+def _write_video(path: Path, scene, fps: float, suffix: str) -> None:
+    """Draw every frame of `scene` (a `fastrender.Scene`) into `path`, one frame at a time."""
+    n = len(scene.joints)
     if suffix == ".gif":
-        # one palette for the whole clip (no flicker), from a few frames spread over it
-        step = max(1, len(scene.joints) // 8)
-        sample = [scene.frame(t) for t in range(0, len(scene.joints), step)]
-        _write_gif(path, frames, fps, np.concatenate(sample, axis=0))
+        _write_gif(path, (scene.image(t) for t in range(n)), fps)
     else:
-        _write_mp4(path, frames, fps, scene.size)
+        _write_mp4(path, (scene.frame(t) for t in range(n)), fps, scene.size)
 
 
-def _write_gif(path: Path, frames: Iterator[np.ndarray], fps: float, sample: np.ndarray) -> None:
-    """Pillow directly, with one palette: about 4x faster than quantising each frame on its own,
-    and one byte a pixel in memory. GIF stores delays in 1/100 s: exact for 20 and 12.5 fps."""
-    from PIL import Image
-
-    palette = Image.fromarray(sample).quantize(colors=255, method=Image.Quantize.MAXCOVERAGE)
-    images = [
-        Image.fromarray(f).quantize(palette=palette, dither=Image.Dither.NONE) for f in frames
-    ]
+def _write_gif(path: Path, images: Iterator, fps: float) -> None:
+    """Palette images sharing one palette (no flicker, no per-frame quantising), one byte a
+    pixel; Pillow stores each frame as the rectangle that changed. GIF stores delays in
+    1/100 s: exact for 20 and 12.5 fps."""
+    images = list(images)
     images[0].save(
         path, format="GIF", save_all=True, append_images=images[1:],
-        duration=round(1000.0 / fps), loop=0,
+        duration=round(1000.0 / fps), loop=0, optimize=False,  # the palette is already minimal
     )  # fmt: skip
 
 
@@ -494,7 +327,7 @@ def _write_mp4(
 
     writer = imageio_ffmpeg.write_frames(
         str(path), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p", quality=8,
-        macro_block_size=2, ffmpeg_log_level="error",
+        macro_block_size=2, ffmpeg_log_level="error", output_params=["-preset", "veryfast"],
     )  # fmt: skip
     writer.send(None)  # start ffmpeg
     try:
@@ -538,7 +371,7 @@ def render_motion(
     if suffix == ".mp4":
         size = (size[0] // 2 * 2, size[1] // 2 * 2)
     with atomic_path(path) as tmp:  # checks the folder before the (slower) drawing
-        scene = _Scene(
+        scene = _scene(
             joints * skel.unit_scale, skel, fps=fps, caption=caption, size=size, elev=elev,
             azim=azim,
         )  # fmt: skip
