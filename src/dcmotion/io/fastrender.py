@@ -254,7 +254,7 @@ class Scene:
         self.clock_index = np.arange(256 - len(ramp) - 1, 256, dtype=np.uint8)
         for rgb in ramp:
             palette += list(rgb)
-        base.putpalette(palette)
+        base.putpalette(bytes(palette))
         self.base = base
         # the clock's patch: lower right, as wide as its longest text
         self.clock_font = _font(font_px * 0.9)
