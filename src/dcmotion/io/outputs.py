@@ -6,7 +6,12 @@ in the middle of a batch leaves the output folder exactly as it was (earlier out
 half-written sample). The final moves are renames within one file system.
 
 `write_motion` writes one sample: features `.npy` (T, F), joints `.npy` (T, J, 3), an animation
-(`.gif` or `.mp4`), a `.bvh` (t2m skeleton only; metres, Y up) and a `.json` record.
+(`.gif` or `.mp4`, or none), a `.bvh` (t2m skeleton only; metres, Y up) and a `.json` record.
+
+Files off the hot path: with `StagedOutputs(..., workers=N)` the animation and the BVH (the slow
+files: a 196-frame GIF takes a few tenths of a second) are written by N background threads while
+the caller generates the next motion; `commit` waits for them, and an error in any of them
+fails the whole batch like an error in the caller (nothing is moved into the folder).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import os
 import re
 import shutil
 import tempfile
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +29,10 @@ import numpy as np
 
 from dcmotion.io.files import MotionFileError
 
-__all__ = ["StagedOutputs", "write_motion", "motion_stem", "motion_files"]
+__all__ = ["StagedOutputs", "write_motion", "motion_stem", "motion_files", "VIDEO_FORMATS"]
+
+#: `--format` choices: the animation's suffix, or "none" for no animation.
+VIDEO_FORMATS = ("gif", "mp4", "none")
 
 
 def motion_stem(index: int, text: str, sample: int | None = None, width: int = 40) -> str:
@@ -33,10 +42,14 @@ def motion_stem(index: int, text: str, sample: int | None = None, width: int = 4
     return stem if sample is None else f"{stem}_s{sample}"
 
 
-def motion_files(stem: str, video: str = "gif", bvh: bool = True) -> dict[str, str]:
-    """kind -> file name of one sample's outputs."""
-    files = {"features": f"{stem}.npy", "joints": f"{stem}_joints.npy",
-             "animation": f"{stem}.{video}", "record": f"{stem}.json"}  # fmt: skip
+def motion_files(stem: str, video: str | None = "gif", bvh: bool = True) -> dict[str, str]:
+    """kind -> file name of one sample's outputs (no "animation" for video None or "none")."""
+    if video not in (*VIDEO_FORMATS, None):
+        raise ValueError(f"video format {video!r}: expected one of {VIDEO_FORMATS}")
+    files = {"features": f"{stem}.npy", "joints": f"{stem}_joints.npy"}
+    if video not in (None, "none"):
+        files["animation"] = f"{stem}.{video}"
+    files["record"] = f"{stem}.json"
     if bvh:
         files["bvh"] = f"{stem}.bvh"
     return files
@@ -47,13 +60,52 @@ class StagedOutputs:
 
     Use as a context manager: leaving the block normally commits, an exception (including
     KeyboardInterrupt) removes the staging folder and re-raises.
+
+    workers: background threads for `submit` (0: `submit` runs the job at once).
     """
 
-    def __init__(self, folder: str | os.PathLike, force: bool = False) -> None:
+    def __init__(self, folder: str | os.PathLike, force: bool = False, workers: int = 0) -> None:
         self.folder = Path(folder)
         self.force = force
         self.names: list[str] = []
         self._staging: Path | None = None
+        self.workers = int(workers)
+        self._pool: ThreadPoolExecutor | None = None
+        self._jobs: list[Future] = []
+
+    def submit(self, fn, *args, **kwargs) -> None:
+        """Run `fn(*args, **kwargs)` (it writes to `path(...)` names) in a background thread;
+        `commit` waits for it and re-raises its error. Without workers, it runs now."""
+        if self.workers < 1:
+            fn(*args, **kwargs)
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="dcmotion-files")
+        self._jobs.append(self._pool.submit(fn, *args, **kwargs))
+        # an early failure stops the batch at the next sample, not after all of them
+        for job in self._jobs:
+            if job.done() and job.exception() is not None:
+                self._wait()
+
+    def _wait(self) -> None:
+        """Finish every background job; the first error is raised (after the others ended)."""
+        error = None
+        for job in self._jobs:
+            try:
+                job.result()
+            except BaseException as exc:  # noqa: BLE001 - re-raised below
+                error = error or exc
+        self._jobs = []
+        if error is not None:
+            raise error
+
+    def _stop(self) -> None:
+        """Cancel the jobs not started and wait for the running ones (they write only inside
+        the staging folder, which is removed next)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        self._jobs = []
 
     def check(self, names: list[str]) -> None:
         """Refuse (before any work) an output folder that is a file or an existing output."""
@@ -89,8 +141,10 @@ class StagedOutputs:
         return self._staging / name
 
     def commit(self) -> list[Path]:
-        """Move every staged file into the folder (replacing old ones only with force)."""
+        """Wait for the background jobs, then move every staged file into the folder
+        (replacing old ones only with force)."""
         assert self._staging is not None
+        self._wait()
         moved = []
         for name in self.names:
             dest = self.folder / name
@@ -107,9 +161,11 @@ class StagedOutputs:
             try:
                 self.commit()
             finally:
+                self._stop()
                 if self._staging is not None:
                     shutil.rmtree(self._staging, ignore_errors=True)
             return False
+        self._stop()
         if self._staging is not None:
             shutil.rmtree(self._staging, ignore_errors=True)
             self._staging = None
@@ -118,22 +174,28 @@ class StagedOutputs:
 
 def write_motion(outputs: StagedOutputs, stem: str, features: np.ndarray, joints: np.ndarray,
                  skeleton: str, fps: float, caption: str, record: dict[str, Any],
-                 video: str = "gif") -> dict[str, str]:  # fmt: skip
+                 video: str | None = "gif") -> dict[str, str]:  # fmt: skip
     """Write one sample's files into `outputs`; returns kind -> file name (also in the record).
 
     features (T, F) de-normalised; joints (T, J, 3) in the skeleton's unit; `record` is written
-    as `<stem>.json` together with the file names.
+    as `<stem>.json` together with the file names; video "gif", "mp4" or None / "none" (no
+    animation). The animation and the BVH go through `outputs.submit` (in the background when
+    `outputs` has workers); the arrays are copied first, so the caller may reuse its own.
     """
     from dcmotion.io.bvh import write_bvh
     from dcmotion.io.files import save_npy
     from dcmotion.io.render import render_motion
 
     files = motion_files(stem, video, bvh=skeleton == "t2m")
-    save_npy(outputs.path(files["features"]), np.asarray(features, dtype=np.float32))
-    save_npy(outputs.path(files["joints"]), np.asarray(joints, dtype=np.float32))
-    render_motion(outputs.path(files["animation"]), joints, skeleton, caption=caption, fps=fps)
+    features = np.array(features, dtype=np.float32)
+    joints = np.array(joints, dtype=np.float32)
+    save_npy(outputs.path(files["features"]), features)
+    save_npy(outputs.path(files["joints"]), joints)
+    if "animation" in files:
+        outputs.submit(render_motion, outputs.path(files["animation"]), joints, skeleton,
+                       caption=caption, fps=fps)  # fmt: skip
     if "bvh" in files:
-        write_bvh(outputs.path(files["bvh"]), np.asarray(joints, dtype=np.float64), fps=fps)
+        outputs.submit(write_bvh, outputs.path(files["bvh"]), joints.astype(np.float64), fps=fps)
     data = {**record, "files": files}
     outputs.path(files["record"]).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
     return files
