@@ -1,5 +1,7 @@
-"""How many CPU threads torch should use: the cores that are free now, not all of them.
+"""The CPU as torch should use it: threads for the cores that are free now, and whether the
+CPU computes bfloat16 natively.
 
+Threads. 
 torch starts one intra-op thread per core. On a machine where another program keeps a core
 busy, every parallel operation then waits for the thread that shares the busy core (it runs
 only when the scheduler gives it a slice), and the small networks here run 5-14x slower than
@@ -15,6 +17,10 @@ the usable cores are taken as free.
 
 An explicit count (`--threads N`, or `OMP_NUM_THREADS` set in the environment) is always used
 as given.
+
+bfloat16: `native_bfloat16()` is True where the CPU has bfloat16 arithmetic (x86 `avx512_bf16`
+or `amx_bf16` in /proc/cpuinfo's flags; oneDNN then runs bfloat16 matrix products at about twice
+the float32 rate, docs/performance.md); elsewhere bfloat16 is emulated and not faster.
 """
 
 from __future__ import annotations
@@ -24,7 +30,11 @@ import time
 from dataclasses import dataclass
 
 __all__ = ["LoadSample", "usable_cores", "free_cores", "choose_threads", "set_threads",
-           "MIN_WINDOW_S"]  # fmt: skip
+           "native_bfloat16", "MIN_WINDOW_S", "BFLOAT16_FLAGS"]  # fmt: skip
+
+#: /proc/cpuinfo flags of CPUs with bfloat16 arithmetic (AVX512-BF16: AMD Zen 4, Intel Cooper
+#: Lake and later; AMX: Intel Sapphire Rapids and later).
+BFLOAT16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
 
 #: Shortest measuring window; shorter windows see too few scheduler ticks (10 ms each).
 MIN_WINDOW_S = 0.15
@@ -134,3 +144,15 @@ def set_threads(requested: int | None = None) -> int:
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     return threads
+
+
+def native_bfloat16(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether the CPU computes bfloat16 natively (module docstring); False where unknown."""
+    try:
+        with open(cpuinfo, encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return bool(BFLOAT16_FLAGS & set(line.split(":", 1)[1].split()))
+    except OSError:
+        pass
+    return False

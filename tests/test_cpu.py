@@ -1,13 +1,14 @@
-"""What `dcmotion.threads` promises: free cores from the machine's busy time minus our own, one
-thread per free core (at least one), and an explicit count always used as given."""
+"""What `dcmotion.cpu` promises: free cores from the machine's busy time minus our own, one
+thread per free core (at least one), an explicit count always used as given, and bfloat16
+arithmetic read from the CPU flags."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from dcmotion import threads
-from dcmotion.threads import LoadSample, choose_threads, free_cores, set_threads
+from dcmotion import cpu as threads  # the module under test
+from dcmotion.cpu import LoadSample, choose_threads, free_cores, set_threads
 
 
 @pytest.mark.parametrize("free, cores, expected", [
@@ -85,3 +86,15 @@ def test_the_default_uses_the_measured_free_cores(monkeypatch):
         assert set_threads(None) == 1 and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("flags, expected", [
+    ("fpu sse avx2 avx512f avx512bw", False),
+    ("fpu avx512f avx512_bf16 avx512_vnni", True),
+    ("fpu amx_tile amx_bf16 amx_int8", True),
+])  # fmt: skip
+def test_native_bfloat16_reads_the_cpu_flags(tmp_path, flags, expected):
+    info = tmp_path / "cpuinfo"
+    info.write_text(f"processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: {flags}\n\n")
+    assert threads.native_bfloat16(str(info)) is expected
+    assert threads.native_bfloat16(str(tmp_path / "missing")) is False
