@@ -90,7 +90,7 @@ def child(policy: str, model: str | None, sentences: int, frames: int) -> dict:
         threads = torch.get_num_threads()
     else:
         threads = set_threads(None if policy == "auto" else int(policy))
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     if model is None:  # the bundled model
         from importlib import resources

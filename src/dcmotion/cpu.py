@@ -127,11 +127,13 @@ def choose_threads(free: float, cores: int | None = None) -> int:
     return int(min(cores, max(1, int(free + 1.0 - FREE_SHARE))))
 
 
-def set_threads(requested: int | None = None) -> int:
+def set_threads(requested: int | None = None, reserve: int = 0) -> int:
     """Import torch and set its intra-op threads; returns the count.
 
     `requested` (or `OMP_NUM_THREADS` when set) is used as given; otherwise the load is
-    measured while torch is imported (module docstring) and the free cores are used.
+    measured while torch is imported (module docstring) and the free cores are used, less
+    `reserve` cores the caller keeps for its own other threads (e.g. files written in the
+    background), at least 1.
     """
     if requested is not None and requested < 1:
         raise ValueError(f"threads must be at least 1, got {requested}")
@@ -140,7 +142,10 @@ def set_threads(requested: int | None = None) -> int:
     start = LoadSample.now()
     import torch
 
-    threads = requested if requested is not None else choose_threads(free_cores(start))
+    if requested is None:
+        threads = choose_threads(free_cores(start) - max(0, reserve))
+    else:
+        threads = requested
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     return threads

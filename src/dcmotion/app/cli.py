@@ -27,7 +27,7 @@ from pathlib import Path
 
 from dcmotion import __version__
 from dcmotion.app.assets import default_evaluator, load_model, model_or_default
-from dcmotion.app.runtime import set_threads
+from dcmotion.app.runtime import resolve_precision, set_threads
 from dcmotion.app.stages import TRAIN_STAGES
 
 __all__ = ["main", "build_parser", "command", "arg", "CommandError"]
@@ -559,9 +559,19 @@ def _read_prompts(path: Path) -> list[str]:
 
 
 #: --precision of generate and evaluate (TextToMotion.__call__)
-PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="float32",
-                    help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX "
-                         "(other CPUs not measured; docs/performance.md)")  # fmt: skip
+PRECISION_ARG = arg("--precision", type=resolve_precision, choices=["float32", "bfloat16"],
+                    default="float32", metavar="{float32,bfloat16,auto}",
+                    help="network arithmetic; auto: bfloat16 where the CPU computes it natively "
+                         "(AVX512-BF16 or AMX), else float32. bfloat16 changes the samples a "
+                         "little and is about 2x faster on such CPUs (docs/performance.md)")  # fmt: skip
+
+#: --format of generate and edit (dcmotion.io.outputs.VIDEO_FORMATS, not imported here: numpy)
+FORMAT_ARG = arg("--format", choices=["gif", "mp4", "none"], default="gif",
+                 help="animation format; none writes no animation (the fastest)")
+#: --threads of generate and edit
+THREADS_ARG = arg("--threads", type=int, metavar="N",
+                  help="CPU threads for torch (default: the cores other programs leave free, "
+                       "measured at start; docs/performance.md)")  # fmt: skip
 
 
 @command(
@@ -593,10 +603,8 @@ PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="flo
             help="a pipeline folder, diffusion run or generator run (default: the bundled model)"),
         arg("-o", "--out", type=Path, default=Path("generated"), metavar="OUTDIR",
             help="output folder (default ./generated)"),
-        arg("--format", choices=["gif", "mp4"], default="gif", help="animation format"),
-        arg("--threads", type=int, metavar="N",
-            help="CPU threads for torch (default: torch's choice; 1 is fastest when other "
-                 "programs keep the cores busy, see docs/performance.md)"),
+        FORMAT_ARG,
+        THREADS_ARG,
         arg("--force", action="store_true", help="overwrite existing outputs"),
     ],
 )  # fmt: skip
@@ -633,11 +641,14 @@ def generate(args: argparse.Namespace) -> int:
 
     jobs = [(i, k, p) for i, p in enumerate(prompts) for k in range(args.num_samples)]
     stems = [motion_stem(i, p, k if args.num_samples > 1 else None) for i, k, p in jobs]
-    outputs = StagedOutputs(args.out, force=args.force)
+    # with several motions, the slow files (animation, BVH) of one are written in the
+    # background while the next is generated, on a core kept free for them
+    background = 1 if len(jobs) > 1 else 0
+    outputs = StagedOutputs(args.out, force=args.force, workers=background)
     outputs.check([n for s in stems for n in motion_files(s, args.format).values()])
 
     start = time.perf_counter()
-    set_threads(args.threads)
+    set_threads(args.threads, reserve=background)
     pipe = load_model(args.model)
     load_s = time.perf_counter() - start
     pipe_fps = pipe.fps
@@ -673,9 +684,10 @@ def generate(args: argparse.Namespace) -> int:
             written += 1
             if len(jobs) < 2 or not sys.stderr.isatty():
                 stages = ", ".join(f"{n} {v:.3f}" for n, v in result.timings.items())
+                files_s = ("in the background" if background else
+                           f"in {time.perf_counter() - t1:.1f} s")  # fmt: skip
                 print(f"{prompt!r}: {result.lengths[0]} frames ({result.lengths[0] / result.fps:.1f} s)"
-                      f"; generated in {gen_s:.2f} s ({stages} s); files written in "
-                      f"{time.perf_counter() - t1:.1f} s")  # fmt: skip
+                      f"; generated in {gen_s:.2f} s ({stages} s); files written {files_s}")  # fmt: skip
                 for kind, name in motion_files(stem, args.format).items():
                     print(f"  {kind:<10} {args.out / name}")
     print(f"wrote {written} motion(s) to {args.out}/ (model {model}, loaded in {load_s:.1f} s; "
@@ -773,8 +785,8 @@ def _generate_sequence(args: argparse.Namespace) -> int:
         arg("--model", type=Path, metavar="RUN", help="pipeline folder (default: the bundled one)"),
         arg("-o", "--out", type=Path, default=Path("edited"), metavar="OUTDIR",
             help="output folder (default ./edited)"),
-        arg("--format", choices=["gif", "mp4"], default="gif", help="animation format"),
-        arg("--threads", type=int, metavar="N", help="CPU threads for torch"),
+        FORMAT_ARG,
+        THREADS_ARG,
         arg("--force", action="store_true", help="overwrite existing outputs"),
     ],
 )  # fmt: skip

@@ -2,18 +2,28 @@
 
 from __future__ import annotations
 
-__all__ = ["set_threads", "check_port"]
+__all__ = ["set_threads", "resolve_precision", "check_port"]
 
 
-def set_threads(threads: int | None) -> None:
-    """torch's CPU threads (None: leave torch's choice); ValueError below 1."""
-    if threads is None:
-        return
-    if threads < 1:
+def set_threads(threads: int | None, reserve: int = 0) -> int:
+    """torch's CPU threads: `threads` as given, or (None) the cores other programs leave free,
+    less `reserve` cores kept for our own background work (`dcmotion.cpu.set_threads`; at
+    least 1). Returns the count; ValueError below 1."""
+    from dcmotion.cpu import set_threads as set_cpu_threads
+
+    if threads is not None and threads < 1:
         raise ValueError(f"--threads must be at least 1, got {threads}")
-    import torch
+    return set_cpu_threads(threads, reserve=reserve)
 
-    torch.set_num_threads(threads)
+
+def resolve_precision(name: str) -> str:
+    """--precision: "float32", "bfloat16", or "auto" (bfloat16 where the CPU computes it
+    natively, `dcmotion.cpu.native_bfloat16`, else float32)."""
+    if name == "auto":
+        from dcmotion.cpu import native_bfloat16
+
+        return "bfloat16" if native_bfloat16() else "float32"
+    return name
 
 
 def check_port(host: str, port: int) -> None:
