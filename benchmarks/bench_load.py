@@ -13,6 +13,8 @@ includes the warm-up, where contention hurts most. Policies:
   `dcmotion generate` does without --threads), with OMP_NUM_THREADS removed from the
   environment;
 - `torch`: torch's own default (one thread per core), what dcmotion did before;
+- `passive`: torch's default threads with `OMP_WAIT_POLICY=PASSIVE` (waiting threads sleep
+  instead of spinning);
 - a number N: N threads (`--threads N`).
 
 Under `load`, a competing process trains a small transformer layer with
@@ -84,7 +86,7 @@ def child(policy: str, model: str | None, sentences: int, frames: int) -> dict:
     start = time.perf_counter()
     from dcmotion.cpu import set_threads
 
-    if policy == "torch":
+    if policy in ("torch", "passive"):
         import torch
 
         threads = torch.get_num_threads()
@@ -109,8 +111,11 @@ def child(policy: str, model: str | None, sentences: int, frames: int) -> dict:
 
 def run_child(policy: str, args) -> dict:
     env = dict(os.environ)
-    if policy in ("auto", "torch"):
+    env.pop("OMP_WAIT_POLICY", None)
+    if policy in ("auto", "torch", "passive"):
         env.pop("OMP_NUM_THREADS", None)
+        if policy == "passive":
+            env["OMP_WAIT_POLICY"] = "PASSIVE"
     else:
         env["OMP_NUM_THREADS"] = policy
     env["PYTHONPATH"] = str(ROOT / "src") + os.pathsep + env.get("PYTHONPATH", "")
