@@ -19,8 +19,8 @@ What a viewer sees, and why:
 
 Speed: the scene is projected and drawn in 2-D with Pillow (`dcmotion.io.fastrender`, which
 says how); the static parts are drawn once per clip. 196 frames at 480 x 480 take about 0.3 s
-to a finished GIF on one core (the matplotlib 3-D figure this replaces took 2-3.5 s;
-docs/performance.md). Frames stream into the MP4 writer; a GIF holds one byte a pixel.
+to a finished GIF on one core, about a tenth of a matplotlib 3-D figure's time
+(docs/performance.md). Frames stream into the MP4 writer; a GIF holds one byte a pixel.
 
 Writing goes through `dcmotion.io.files.atomic_path`: an interrupted or failed render leaves no
 file, and an earlier file of the same name intact.
