@@ -21,6 +21,8 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from dcmotion.seeding import Generators, randn
+
 __all__ = ["NoiseScheduleConfig", "train_scheduler", "sampling_scheduler", "ddim_sample",
            "add_noise"]  # fmt: skip
 
@@ -98,7 +100,7 @@ def add_noise(scheduler, x0: Tensor, noise: Tensor, timesteps: Tensor) -> Tensor
 
 def ddim_sample(
     eps_fn: Callable[[Tensor, Tensor], Tensor], shape: tuple[int, ...], config: NoiseScheduleConfig,
-    *, steps: int | None = None, generator: torch.Generator | None = None,
+    *, steps: int | None = None, generator: Generators = None,
     device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
     noise: Tensor | None = None,
 ) -> Tensor:  # fmt: skip
@@ -110,7 +112,8 @@ def ddim_sample(
         steps: DDIM steps (None: config.sampling_steps). With "leading" spacing and
             steps_offset 1, 50 steps visit t = 981, 961, ..., 1.
         generator: the start noise (and DDIM's own noise when eta > 0) come from it, drawn on the
-            CPU so a seed gives the same sample on every device.
+            CPU so a seed gives the same sample on every device; one per sample
+            (`dcmotion.seeding`) draws row b from generator b.
         noise: the start x_T instead of drawing it.
     """
     steps = config.sampling_steps if steps is None else steps
@@ -118,7 +121,7 @@ def ddim_sample(
     scheduler = sampling_scheduler(config)
     scheduler.set_timesteps(steps)
     if noise is None:
-        noise = torch.randn(shape, generator=generator, dtype=torch.float32)
+        noise = randn(shape, generator, dtype=torch.float32)
     elif tuple(noise.shape) != tuple(shape):
         raise ValueError(f"noise must have shape {tuple(shape)}, got {tuple(noise.shape)}")
     x = (noise * scheduler.init_noise_sigma).to(device=device, dtype=dtype)
@@ -127,6 +130,6 @@ def ddim_sample(
         eps = eps_fn(x, t_batch)
         variance_noise = None
         if config.eta > 0:
-            variance_noise = torch.randn(shape, generator=generator).to(device=device, dtype=dtype)
+            variance_noise = randn(shape, generator).to(device=device, dtype=dtype)
         x = scheduler.step(eps, int(t), x, eta=config.eta, variance_noise=variance_noise).prev_sample
     return x

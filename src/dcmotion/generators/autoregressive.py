@@ -29,6 +29,7 @@ from dcmotion.generators.transformer import (
     ConditionalTransformer, GeneratorConfig, check_condition, check_tokens,
     check_training_batch, drop_condition, guided_logits, init_weights,
 )  # fmt: skip
+from dcmotion.seeding import Generators
 
 __all__ = ["AutoregressiveGeneratorConfig", "AutoregressiveGenerator"]
 
@@ -126,12 +127,13 @@ class AutoregressiveGenerator(nn.Module):
     def generate(
         self, cond: Tensor, lengths: Tensor | Sequence[int], *, words: Tensor | None = None,
         word_mask: Tensor | None = None, guidance: float = 1.0, temperature: float = 1.0,
-        topk: int | None = None, generator: torch.Generator | None = None,
+        topk: int | None = None, generator: Generators = None,
     ) -> Tensor:  # fmt: skip
         """Tokens (B, N) int64 for text (B, C) and lengths (B,) frames, left to right.
 
         Token i is drawn from the logits of the prefix y_1..y_{i-1} alone; sampling settings as
-        in `MaskedStructuralGenerator.generate` (T2M-GPT uses no guidance: the default 1).
+        in `MaskedStructuralGenerator.generate` (T2M-GPT uses no guidance: the default 1);
+        `generator` may be one per sample (`dcmotion.seeding`).
         Runs in eval mode (no dropout) and restores the previous mode.
         """
         c = self.config

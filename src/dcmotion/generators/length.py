@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from dcmotion.seeding import Generators, multinomial
+
 __all__ = [
     "LengthEstimator", "LengthEstimatorConfig", "check_lengths", "class_to_frames",
     "frames_to_class", "length_accuracy", "UNIT_LENGTH", "MIN_LENGTH_UNITS", "MAX_LENGTH_UNITS",
@@ -167,10 +169,10 @@ class LengthEstimator(nn.Module):
 
     @torch.no_grad()
     def predict(self, cond: Tensor, mode: Literal["sample", "argmax"] = "sample",
-                generator: torch.Generator | None = None) -> Tensor:  # fmt: skip
+                generator: Generators = None) -> Tensor:  # fmt: skip
         """Lengths in frames (B,) int64 for text vectors (B, C): drawn from the predicted
         distribution (`"sample"`, MoMask's choice) or its most likely class (`"argmax"`).
-        Runs in eval mode (no dropout) and restores the previous mode."""
+        generator: one, or one per sample (`dcmotion.seeding`). Runs in eval mode (no dropout) and restores the previous mode."""
         if mode not in ("sample", "argmax"):
             raise ValueError(f"mode must be 'sample' or 'argmax', got {mode!r}")
         was_training = self.training
@@ -182,5 +184,5 @@ class LengthEstimator(nn.Module):
         if mode == "argmax":
             classes = logits.argmax(-1)
         else:
-            classes = torch.multinomial(logits.softmax(-1), 1, generator=generator).squeeze(-1)
+            classes = multinomial(logits.softmax(-1), generator)
         return class_to_frames(classes, self.config.unit_length)

@@ -42,6 +42,7 @@ from dcmotion.generators.transformer import (
     ConditionalTransformer, GeneratorConfig, check_condition, check_tokens,
     check_training_batch, drop_condition, guided_logits, init_weights,
 )  # fmt: skip
+from dcmotion.seeding import Generators, rand
 
 __all__ = ["MaskedGeneratorConfig", "MaskedStructuralGenerator", "FREE"]
 
@@ -160,7 +161,7 @@ class MaskedStructuralGenerator(nn.Module):
         self, cond: Tensor, lengths: Tensor | Sequence[int], *, words: Tensor | None = None,
         word_mask: Tensor | None = None, steps: int = 10, guidance: float = 4.0,
         temperature: float = 1.0, topk: int | None = None, schedule: Schedule | None = None,
-        generator: torch.Generator | None = None, fixed_tokens: Tensor | None = None,
+        generator: Generators = None, fixed_tokens: Tensor | None = None,
         return_history: bool = False,
     ) -> Tensor | tuple[Tensor, Tensor]:  # fmt: skip
         """Structural tokens for text (B, C) and lengths (B,) frames by S masked steps.
@@ -171,7 +172,10 @@ class MaskedStructuralGenerator(nn.Module):
             temperature: of the sampling (0 = argmax).
             topk: keep this many logits per position (None: all; MoMask keeps ceil(0.1 K)).
             schedule: "cos2" (paper) or "cos" (MoMask); None = the training schedule.
-            generator: all randomness comes from it, so a seeded one gives the same tokens.
+            generator: all randomness comes from it, so a seeded one gives the same tokens; one
+                per sample (`dcmotion.seeding`) makes each sample's tokens independent of the
+                batch (every step then draws each sample's noise, even a step the batch
+                skips, so a sample's stream advances as it would alone).
             fixed_tokens: (B, N) ids to keep, FREE (-1) at positions to generate (editing);
                 the schedule then runs over each sample's free positions.
             return_history: also return the tokens after every step.
@@ -202,13 +206,17 @@ class MaskedStructuralGenerator(nn.Module):
         cache = {f: masked_counts(f, steps, schedule) for f in set(free)}
         remaining = torch.tensor([cache[f] for f in free], dtype=torch.long, device=device)
 
+        per_sample = generator is not None and not isinstance(generator, torch.Generator)
         was_training = self.training
         self.eval()
         history = []
         try:
             for t in range(steps):
                 target = remaining[:, t]
-                if bool((masked.sum(dim=1) > target).any()):
+                if not bool((masked.sum(dim=1) > target).any()):
+                    if per_sample and temperature != 0:  # advance each stream as alone
+                        rand((batch, n, c.num_codes), generator, device=device)
+                else:
                     logits = self._guided_logits(tokens, cond, units, words, word_mask, guidance)
                     ids, confidence = sample_logits(logits, temperature, topk, generator)
                     # known tokens rank above every new one, so only new ones can be re-masked

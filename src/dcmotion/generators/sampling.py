@@ -2,14 +2,18 @@
 
 Pure tensor functions shared by both generators. Sampling is Gumbel-max (argmax of logits / T
 plus Gumbel noise), which draws exactly from softmax(logits / T) and takes its randomness from a
-`torch.Generator`, so a seeded generator gives the same ids on every run. MoMask's evaluation
-samples the same way (its `gsample`).
+`torch.Generator` (or one per row of a batch: `dcmotion.seeding`), so a seeded generator gives
+the same ids on every run. MoMask's evaluation samples the same way (its `gsample`).
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
+
+from dcmotion.seeding import Generators, rand
 
 __all__ = ["guide", "top_k_filter", "sample_logits"]
 
@@ -35,22 +39,25 @@ def top_k_filter(logits: Tensor, k: int | None) -> Tensor:
 
 def sample_logits(
     logits: Tensor, temperature: float = 1.0, topk: int | None = None,
-    generator: torch.Generator | None = None,
+    generator: Generators = None,
 ) -> tuple[Tensor, Tensor]:  # fmt: skip
     """Draw one id per row of `logits` (..., K).
+
+    generator: one for the whole tensor, or one per entry of the first axis (B generators for
+    logits (B, ..., K): sample b's noise then comes from generator b alone).
 
     Returns (ids (...) int64, confidence (...)): the confidence is the probability of the drawn
     id under softmax(logits), i.e. before temperature and top-k (MoMask's rule), so the
     sampling settings change what is drawn but not how sure the model was of it.
     temperature 0 takes the argmax of the filtered logits (no randomness used).
     """
-    if temperature < 0:
-        raise ValueError(f"temperature must be >= 0, got {temperature}")
+    if not (math.isfinite(temperature) and temperature >= 0):
+        raise ValueError(f"temperature must be a finite number >= 0, got {temperature}")
     filtered = top_k_filter(logits, topk)
     if temperature == 0:
         ids = filtered.argmax(dim=-1)
     else:
-        u = torch.rand(logits.shape, generator=generator, device=logits.device, dtype=logits.dtype)
+        u = rand(logits.shape, generator, device=logits.device, dtype=logits.dtype)
         gumbel = -torch.log(-torch.log(u.clamp(min=torch.finfo(u.dtype).tiny)))
         ids = (filtered / temperature + gumbel).argmax(dim=-1)
     confidence = logits.softmax(dim=-1).gather(-1, ids.unsqueeze(-1)).squeeze(-1)
