@@ -15,10 +15,13 @@ The same class runs the paper's variants, whichever stages the checkpoints hold:
 (VQ-only: z^ = z_q^), full-latent diffusion (z^ drawn directly, no tokens), raw-motion diffusion
 (the features drawn directly), or the autoregressive generator instead of the masked one.
 
-Determinism: all randomness comes from one torch.Generator seeded with `seed` (on the CPU), so
-the same texts, lengths, settings and seed give the same motion. A sample depends on the whole
-batch it was drawn in (the random draws are shared): generate one prompt at a time to get the
-same motion for a prompt regardless of its neighbours.
+Determinism: every sample draws its length, tokens and diffusion noise from its own
+torch.Generator on the CPU, seeded from (seed, text, sample index) by sha256
+(`dcmotion.seeding`), so a motion depends on its text, length, settings, seed and sample index
+only, never on the other texts of the batch: a batch gives the motions of one-at-a-time calls
+(the same tokens; features equal up to the float32 rounding of batched matrix products, which
+oneDNN can order differently for another batch size). The sample index defaults to how often
+the same text came earlier in the batch, so a repeated prompt gives different samples.
 
 Loading (`from_pretrained`): a *pipeline folder* (a `pipeline.json` naming one checkpoint folder
 per stage, with their hashes: what `dcmotion bundle` writes and the package ships), or a training
@@ -29,6 +32,7 @@ runs it belongs to), or a generator run (tokens only, no residual).
 from __future__ import annotations
 
 import json
+import math
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -39,6 +43,7 @@ import numpy as np
 import torch
 
 from dcmotion.motion.skeleton import get_skeleton
+from dcmotion.seeding import check_seed, occurrence_indices, randn, sample_generators
 from dcmotion.tokenizer.model import RESIDUAL_KINDS
 
 __all__ = ["TextToMotion", "MotionBatch", "PipelineError", "PIPELINE_FILE", "bundle_pipeline",
@@ -50,6 +55,12 @@ PIPELINE_FORMAT = "dcmotion-pipeline"
 STAGE_ORDER = ("tokenizer", "generator", "diffusion", "length")
 #: Arithmetic the networks can run in (`TextToMotion.__call__`).
 PRECISIONS = ("float32", "bfloat16")
+#: Bounds of the sampling settings `generate` accepts: far beyond any useful value (guidance
+#: 1-10 and temperature 0-2 are the useful ranges), tight enough that a typo such as 1e30 is an
+#: error instead of a motion whose every token is the same.
+GUIDANCE_MAX = 100.0
+TEMPERATURE_MAX = 100.0
+STEPS_MAX = 1000
 
 
 class PipelineError(ValueError):
@@ -241,6 +252,7 @@ class TextToMotion:
         guidance: float = 4.0, steps: int = 10, temperature: float = 1.0, topk: int | None = None,
         diffusion_steps: int | None = None, diffusion_guidance: float | None = None,
         length_mode: Literal["sample", "argmax"] = "sample", foot_cleanup: bool = False,
+        samples: int | list[int] | None = None,
     ) -> MotionBatch:  # fmt: skip
         """Generate one motion per text.
 
@@ -249,7 +261,11 @@ class TextToMotion:
                 warning by the text encoder).
             lengths: frames per prompt (one int for all, or B ints), inside `length_range`;
                 None draws them from the length estimator (`length_mode`).
-            seed: all randomness (lengths, tokens, diffusion noise) comes from it.
+            seed: an integer in [0, 2**64 - 1]; all randomness (lengths, tokens, diffusion
+                noise) comes from it, sample by sample (module docstring).
+            samples: the sample index of each text (one int for all, or B ints; None: how
+                often the same text came earlier in `texts`). Sample k of a text is the same
+                motion whichever batch it is drawn in.
             guidance, steps, temperature, topk: the token generator's classifier-free guidance,
                 masked steps S, sampling temperature and top-k.
             diffusion_steps: DDIM steps (None: the model's default, 50 in the paper).
@@ -268,8 +284,17 @@ class TextToMotion:
         if not texts:
             raise PipelineError("no texts given")
         batch = len(texts)
+        seed = check_seed(seed)
+        _check_sampling(guidance, steps, temperature, topk, diffusion_steps, diffusion_guidance)
+        if samples is None:
+            samples = occurrence_indices(texts)
+        elif isinstance(samples, int | np.integer):
+            samples = [int(samples)] * batch
+        if len(samples) != batch:
+            raise PipelineError(f"samples has {len(samples)} entries for {batch} texts")
+        samples = [int(k) for k in samples]
         timer = _Timer()
-        rng = torch.Generator().manual_seed(int(seed))
+        rng = sample_generators(seed, texts, samples)  # one stream per sample
         dev = self.device
 
         with timer("text"):
@@ -333,13 +358,18 @@ class TextToMotion:
                 else:
                     shape = (batch, c.num_tokens, c.in_dim)
                 structure = prototype if c.uses_structure else None
+                start_noise = None
+                if c.target == "motion":  # each sample's noise at its own length, zero padded
+                    start_noise = torch.zeros(shape)
+                    for i, n in enumerate(frames.tolist()):
+                        start_noise[i, :n] = randn((n, c.in_dim), rng[i])
 
                 def eps_fn(x_t, t):
                     return d.guided_eps(x_t, t, cond, structure, units, frame_mask,
                                         diffusion_guidance)  # fmt: skip
 
                 sample = ddim_sample(eps_fn, shape, c.noise, steps=diffusion_steps, generator=rng,
-                                     device=dev) * d.target_std  # fmt: skip
+                                     device=dev, noise=start_noise) * d.target_std  # fmt: skip
                 if c.target == "residual":
                     residual = sample
                 elif c.target == "latent":
@@ -365,7 +395,7 @@ class TextToMotion:
                 f = feats[i][:n]
                 out_feats.append(f.numpy().astype(np.float32))
                 out_joints.append(features_to_joints(f, self.skeleton).numpy().astype(np.float32))
-        settings = dict(seed=int(seed), guidance=guidance, steps=steps, temperature=temperature,
+        settings = dict(seed=seed, samples=samples, guidance=guidance, steps=steps, temperature=temperature,
                         topk=topk, diffusion_steps=diffusion_steps or (
                             self.diffusion.config.noise.sampling_steps if self.diffusion else None),
                         diffusion_guidance=diffusion_guidance if self.diffusion else None,
@@ -376,6 +406,34 @@ class TextToMotion:
             tokens=None if tokens is None else tokens.cpu().numpy(), timings=timer.times,
             settings=settings, skeleton=self.skeleton, fps=self.fps,
         )  # fmt: skip
+
+
+def _check_sampling(guidance, steps, temperature, topk, diffusion_steps,
+                    diffusion_guidance) -> None:  # fmt: skip
+    """PipelineError naming the first sampling setting that is not a usable number: NaN or an
+    infinite guidance / temperature would give every token the same id without complaint."""
+
+    def number(name, value, lo, hi=GUIDANCE_MAX):
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number):
+            raise PipelineError(f"{name} {value!r}: expected a number in [{lo:g}, {hi:g}]")
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise PipelineError(f"{name} {value!r}: expected a finite number in "
+                                f"[{lo:g}, {hi:g}]")  # fmt: skip
+
+    def integer(name, value, lo, hi):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or not (
+                lo <= value <= hi):  # fmt: skip
+            raise PipelineError(f"{name} {value!r}: expected an integer in [{lo}, {hi}]")
+
+    number("guidance", guidance, 0.0)
+    number("temperature", temperature, 0.0, TEMPERATURE_MAX)
+    integer("steps", steps, 1, STEPS_MAX)
+    if topk is not None:
+        integer("topk", topk, 1, 2**31 - 1)
+    if diffusion_steps is not None:
+        integer("diffusion steps", diffusion_steps, 1, STEPS_MAX)
+    if diffusion_guidance is not None:
+        number("diffusion guidance", diffusion_guidance, 0.0)
 
 
 # -- resolving a model path -------------------------------------------------------------------------
