@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from dcmotion.io.files import MotionFileError, atomic_write_text
+from dcmotion.io.limits import MAX_FRAME_TIME_S, MIN_FRAME_TIME_S, check_positions
 from dcmotion.motion.features import MotionShapeError, features_to_joints
 from dcmotion.motion.layout import feature_layout
 from dcmotion.motion.rotation import (
@@ -420,6 +421,11 @@ def parse_bvh(data: bytes | str, *, scale: float = 1.0, source: str = "<string>"
     if frame_time is None or not (np.isfinite(frame_time) and frame_time > 0):
         raise MotionFileError(f"{source}: line {line_of(pos)}: expected 'Frame Time: <seconds>' "
                               "with a positive number")  # fmt: skip
+    if not MIN_FRAME_TIME_S <= frame_time <= MAX_FRAME_TIME_S:
+        raise MotionFileError(f"{source}: line {line_of(pos)}: Frame Time {frame_time:g} s "
+                              f"({1 / frame_time:.3g} fps); expected {MIN_FRAME_TIME_S:g} to "
+                              f"{MAX_FRAME_TIME_S:g} s per frame ({1 / MAX_FRAME_TIME_S:g} to "
+                              f"{1 / MIN_FRAME_TIME_S:g} fps)")  # fmt: skip
     body_start = tm.end()
     width = sum(len(c) for c in channels)
     values = _parse_frames(data, body_start, num_frames, width, names, channels, source, line_of)
@@ -681,10 +687,12 @@ def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target"
     """
     skel = T2M
     joints = _as_t2m_joints(motion)
+    check_positions(joints, "motion", MotionShapeError)  # finite, within 10 km
     num, parents = skel.num_joints, skel.parents
     fps = float(skel.fps if fps is None else fps)
-    if not fps > 0:
-        raise ValueError(f"fps must be > 0, got {fps}")
+    if not 1 / MAX_FRAME_TIME_S <= fps <= 1 / MIN_FRAME_TIME_S:
+        raise ValueError(f"fps {fps:g}: expected {1 / MAX_FRAME_TIME_S:g} to "
+                         f"{1 / MIN_FRAME_TIME_S:g} frames per second")  # fmt: skip
     idx = skel.index
     children = [[c for c in range(num) if parents[c] == j] for j in range(num)]
     if bone_lengths == "target":

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["MotionFileError", "atomic_path", "atomic_write_bytes", "atomic_write_text",
-           "save_npy", "load_npy"]  # fmt: skip
+           "save_npy", "load_npy", "read_npy_header"]  # fmt: skip
 
 
 class MotionFileError(ValueError):
@@ -70,12 +70,39 @@ def save_npy(path: str | os.PathLike, array: np.ndarray) -> None:
             np.save(fh, np.asarray(array), allow_pickle=False)
 
 
-def load_npy(path: str | os.PathLike, *, ndim: int | None = None) -> np.ndarray:
-    """Load a numeric `.npy` file, raising `MotionFileError` that names the file on any problem.
+def read_npy_header(path: str | os.PathLike) -> tuple[tuple[int, ...], np.dtype, int]:
+    """(shape, dtype, data offset in bytes) from a `.npy` file's header, without reading the
+    data; `MotionFileError` naming the file when the header is damaged."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
+            offset = fh.tell()
+    except Exception as exc:  # noqa: BLE001 - numpy raises ValueError/EOFError/SyntaxError
+        raise MotionFileError(f"{path}: not a readable .npy header ({type(exc).__name__}: "
+                              f"{exc}); the file may be damaged or of another format") from None  # fmt: skip
+    return tuple(int(n) for n in shape), dtype, offset
+
+
+def load_npy(path: str | os.PathLike, *, ndim: int | None = None, max_frames: int | None = None,
+             max_mb: float | None = None) -> np.ndarray:  # fmt: skip
+    """Load a real numeric `.npy` file, raising `MotionFileError` that names the file on any
+    problem.
+
+    The header is checked before any data is read: a real (not complex), numeric dtype, and a
+    shape whose bytes the file really holds (a damaged header claiming 1e9 frames is refused
+    instead of allocated).
 
     Args:
         path: the file.
         ndim: if given, the number of dimensions expected.
+        max_frames: if given, the most entries along the first axis (frames) accepted
+            (`dcmotion.io.limits.max_frames`: the message gives the limit in seconds).
+        max_mb: if given, the largest file accepted, in MiB.
     """
     path = Path(path)
     if not path.is_file():
@@ -87,6 +114,29 @@ def load_npy(path: str | os.PathLike, *, ndim: int | None = None) -> np.ndarray:
             f"{path}: not a .npy file (it does not start with the NumPy magic bytes); expected an "
             "array saved with numpy.save"
         )
+    if max_mb is not None:
+        from dcmotion.io.limits import check_file_size
+
+        check_file_size(path, MotionFileError, max_mb)
+    shape, dtype, offset = read_npy_header(path)
+    if dtype.hasobject or not np.issubdtype(dtype, np.number):
+        raise MotionFileError(f"{path}: expected a numeric array, got dtype {dtype}")
+    if np.issubdtype(dtype, np.complexfloating):
+        raise MotionFileError(f"{path}: complex dtype {dtype}; expected real numbers (float or "
+                              "int)")  # fmt: skip
+    if ndim is not None and len(shape) != ndim:
+        raise MotionFileError(f"{path}: expected a {ndim}-d array, got shape {shape}")
+    if max_frames is not None and shape and shape[0] > max_frames:
+        from dcmotion.io.limits import check_frames
+
+        check_frames(shape[0], f"{path} (shape {shape})", MotionFileError)
+    need = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
+    have = path.stat().st_size - offset
+    if need > have:
+        raise MotionFileError(f"{path}: not a readable .npy array: the header claims shape "
+                              f"{shape} of {dtype} ({need:,} "
+                              f"bytes) but the file holds {have:,} bytes; it is truncated or "
+                              "damaged")  # fmt: skip
     try:
         array = np.load(path, allow_pickle=False)
     except Exception as exc:  # numpy raises ValueError/EOFError/OSError/UnpicklingError
@@ -96,6 +146,4 @@ def load_npy(path: str | os.PathLike, *, ndim: int | None = None) -> np.ndarray:
         ) from None
     if not isinstance(array, np.ndarray) or not np.issubdtype(array.dtype, np.number):
         raise MotionFileError(f"{path}: expected a numeric array, got dtype {array.dtype}")
-    if ndim is not None and array.ndim != ndim:
-        raise MotionFileError(f"{path}: expected a {ndim}-d array, got shape {array.shape}")
     return array

@@ -130,6 +130,7 @@ def load_joints(
     mean: str | os.PathLike | None = None,
     std: str | os.PathLike | None = None,
     min_frames: int = 2,
+    limits: bool = True,
 ) -> tuple[np.ndarray, Skeleton]:
     """Read a motion `.npy` holding features (T, F) or joints (T, J, 3), as joints.
 
@@ -139,13 +140,20 @@ def load_joints(
         mean, std: `Mean.npy` / `Std.npy` (F,); when given, the features are normalised and are
             de-normalised (`Normalizer.denormalize`) before `features_to_joints`.
         min_frames: fewer frames than this is an error.
+        limits: refuse files beyond `dcmotion.io.limits` (5 minutes of motion, 64 MiB, joints
+            within 10 km), checked from the header before the data is read.
     Returns:
         (joints (T, J, 3) in the skeleton's units, float32; the skeleton).
     Raises:
         MotionFileError naming the file, the value found and what was expected.
     """
+    from dcmotion.io import limits as lim
+
     path = Path(path)
-    array = load_npy(path)
+    if limits:
+        array = load_npy(path, max_frames=lim.max_frames(), max_mb=lim.MAX_MOTION_FILE_MB)
+    else:
+        array = load_npy(path)
     inferred = infer_skeleton(array.shape)
     if skeleton is None:
         if inferred is None:
@@ -204,6 +212,9 @@ def load_joints(
         joints = features_to_joints(np.asarray(array, dtype=np.float32), skel)
     else:
         joints = np.asarray(array, dtype=np.float32)
+    if limits:
+        lim.check_frames(len(joints), path, MotionFileError, skel.fps)
+        lim.check_positions(joints * skel.unit_scale, path, MotionFileError)
     return joints, skel
 
 

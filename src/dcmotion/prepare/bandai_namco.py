@@ -235,7 +235,13 @@ def prepare_bandai_namco(
         for c, group in zip(clips, texts)
     ]
     labelled = [LabelledClip(c.name, c.content, c.style) for c in clips]
-    splits = make_splits(labelled, unseen=unseen if limit is None else 0, seed=seed)
+    try:
+        splits = make_splits(labelled, unseen=unseen if limit is None else 0, seed=seed)
+    except ValueError as exc:
+        if "can be held out" not in str(exc):
+            raise
+        raise ValueError(f"{src}: {exc}; pass a smaller --unseen (the held-out test_unseen "
+                         "combinations; --unseen 0 holds none out)") from None  # fmt: skip
     held = sorted({(c.content, c.style) for c in clips if c.name in set(splits["test_unseen"])})
     splits["train_val"] = sorted(splits["train"] + splits["val"])
     report = build_dataset(jobs, out, loader, splits=splits, workers=workers, force=force,

@@ -223,6 +223,10 @@ def build_dataset(
     names = [j.name for j in jobs]
     if len(set(names)) != len(names):
         raise ValueError("clip names must be unique")
+    from dcmotion.data.folder import _check_name
+
+    for split in splits or {}:  # before any clip is converted: a split name becomes a file name
+        _check_name(split, "split name")
     report = BuildReport(out)
     workers = max(1, min(workers or os.cpu_count() or 1, len(jobs) or 1))
     bar = tqdm(total=len(jobs), desc="converting", unit="clip", disable=not progress)

@@ -16,9 +16,11 @@ the source skeleton becomes the 22 t2m joints.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
+import re
 from collections import defaultdict
 from pathlib import Path
 from typing import NamedTuple
@@ -33,6 +35,8 @@ from dcmotion.prepare.splits import LabelledClip, make_splits
 __all__ = ["CaptionRow", "read_captions_table", "prepare_bvh_folder"]
 
 _COLUMNS = ("file", "caption", "start", "end", "split")
+#: What a split name may be: it names the file <split>.txt in the dataset folder.
+_SPLIT_NAME = re.compile(r"[A-Za-z0-9_-]+")
 
 
 class CaptionRow(NamedTuple):
@@ -72,24 +76,38 @@ def read_captions_table(path: str | os.PathLike) -> list[CaptionRow]:
             raise MotionFileError(f"{path}: expected a JSON list of objects with {_COLUMNS}")
         numbered = [(i + 1, r) for i, r in enumerate(rows)]
     else:
-        reader = csv.DictReader(text.splitlines())
+        # the csv module, not a split by lines: a quoted caption may hold a line break
+        reader = csv.DictReader(io.StringIO(text, newline=""))
         if reader.fieldnames is None or not {"file", "caption"} <= set(reader.fieldnames):
             raise MotionFileError(
                 f"{path}: expected a CSV header with at least 'file,caption' (optional start, "
                 f"end, split), got {reader.fieldnames}"
             )
-        numbered = [(i + 2, r) for i, r in enumerate(reader)]
+        try:
+            numbered = [(reader.line_num, r) for r in reader]
+        except csv.Error as exc:
+            raise MotionFileError(f"{path}, line {reader.line_num}: not valid CSV ({exc})") from None
     out = []
     for number, row in numbered:
         where = f"{path}, row {number}"
-        file, caption = (row.get("file") or "").strip(), (row.get("caption") or "").strip()
+        if not all(isinstance(row.get(k, ""), str | int | float | type(None)) for k in _COLUMNS):
+            raise MotionFileError(f"{where}: expected text or numbers in {_COLUMNS}, got {row}")
+        file = str(row.get("file") or "").strip()
+        # a caption is one line of texts/<clip>.txt: line breaks inside it become spaces
+        caption = " ".join(str(row.get("caption") or "").split())
         if not file or not caption:
             raise MotionFileError(f"{where}: 'file' and 'caption' must not be empty, got {row}")
+        if Path(file).is_absolute() or ".." in Path(file).parts:
+            raise MotionFileError(f"{where}: file {file!r} points outside the BVH folder; expected "
+                                  "a path relative to it")  # fmt: skip
         start = _seconds(row.get("start"), where, "start")
         end = _seconds(row.get("end"), where, "end")
         if end < start or (end == start and start != 0):
             raise MotionFileError(f"{where}: end {end} must be after start {start}")
-        split = (row.get("split") or "").strip() or None
+        split = str(row.get("split") or "").strip() or None
+        if split is not None and not _SPLIT_NAME.fullmatch(split):
+            raise MotionFileError(f"{where}: split {split!r} is not a split name; expected letters, "
+                                  "digits, '_' or '-' (it names the file <split>.txt)")  # fmt: skip
         out.append(CaptionRow(file, caption.lower(), start, end, split))
     if not out:
         raise MotionFileError(f"{path}: no captions")

@@ -500,6 +500,18 @@ def load_text_encoder(
         path: a local folder (or, for clip, a hub id in the HF cache); None = the default model.
         device: where the model runs and the features are returned.
     """
+    import pickle
+    import warnings
+
     if name not in TEXT_ENCODERS:
         raise ValueError(f"unknown text encoder {name!r}; choose one of {sorted(TEXT_ENCODERS)}")
-    return TEXT_ENCODERS[name](path, device=device)
+    try:
+        with warnings.catch_warnings():  # torch's note on the pickle protocol of a refused file
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            return TEXT_ENCODERS[name](path, device=device)
+    except pickle.UnpicklingError:
+        # transformers loads .bin weights with torch.load(weights_only=True), which refuses a
+        # pickle of Python objects (it could run code); say so in one line
+        raise ValueError(f"{path}: the {name} text encoder's weights (pytorch_model.bin) are a "
+                         "pickle of Python objects, not plain tensors, and were refused (loading "
+                         "them could run code); save the model as model.safetensors") from None  # fmt: skip

@@ -38,7 +38,7 @@ from dcmotion import __version__
 __all__ = [
     "CheckpointError", "Checkpoint", "save_checkpoint", "load_checkpoint", "file_sha256",
     "save_train_state", "load_train_state", "restore_optimizer", "rng_state", "set_rng_state",
-    "FORMAT",
+    "FORMAT", "recover_partial_writes",
 ]  # fmt: skip
 
 FORMAT = "dcmotion-checkpoint"
@@ -105,6 +105,28 @@ def _replace_dir(tmp: Path, dest: Path) -> None:
     os.replace(tmp, dest)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def recover_partial_writes(run_dir: str | os.PathLike, names: tuple[str, ...] = ("last", "best"),
+                           ) -> list[Path]:  # fmt: skip
+    """Tidy what a run killed while writing a checkpoint leaves in `run_dir`: the hidden
+    `.NAME.tmp-*` folders (an unfinished new checkpoint) are removed, and `.NAME.old-*` (the
+    previous checkpoint, moved aside by `_replace_dir`) is moved back to NAME when the kill came
+    between the two renames, or removed when NAME is in place. Returns the folders removed.
+    Call it only when no other process writes to `run_dir` (the start of a run)."""
+    run_dir = Path(run_dir)
+    removed = []
+    if not run_dir.is_dir():
+        return removed
+    for name in names:
+        olds = sorted(run_dir.glob(f".{name}.old-*"), key=lambda p: p.stat().st_mtime)
+        dest = run_dir / name
+        if olds and not dest.exists():
+            os.replace(olds.pop(), dest)  # the newest previous checkpoint is the valid one
+        for stale in olds + sorted(run_dir.glob(f".{name}.tmp-*")):
+            shutil.rmtree(stale, ignore_errors=True)
+            removed.append(stale)
+    return removed
 
 
 def _tmp_dir(dest: Path) -> Path:

@@ -210,7 +210,32 @@ def load_config(cls: type[C], stage: str, preset: str | Path, overrides=()) -> C
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
     data = apply_overrides(data, list(overrides))
-    return from_dict(cls, data, where=str(path))
+    try:
+        return from_dict(cls, data, where=str(path))
+    except ConfigError as exc:
+        raise _blame_override(exc, str(path), list(overrides)) from None
+
+
+def _blame_override(exc: ConfigError, where: str, overrides: list[str]) -> ConfigError:
+    """The error of a config built from `where` plus `overrides`, naming the override at fault
+    instead of the preset file when the bad key or section is one an override set."""
+    message = str(exc)
+    if not message.startswith(where + "."):
+        return exc
+    located = message[len(where) + 1:]  # "train.lr: expected a number, got 'abc'"
+    spot = located.split(":", 1)[0]
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        section = key.rsplit(".", 1)[0] if "." in key else ""
+        leaf = key.rsplit(".", 1)[-1]
+        if (spot == key or spot.startswith(key + "[") or spot.startswith(key + ".")
+                or (spot == section and repr(leaf) in located)):  # fmt: skip
+            return ConfigError(f"override {item!r}: {located}")
+    touched = [o for o in overrides if o.split("=", 1)[0].strip().startswith(spot + ".")]
+    if touched:
+        return ConfigError(f"{message} (after the override{'s' if len(touched) > 1 else ''} "
+                           f"{', '.join(map(repr, touched))})")  # fmt: skip
+    return exc
 
 
 def config_hash(obj) -> str:

@@ -27,8 +27,8 @@ import yaml
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from dcmotion.training.checkpoint import (
-    CheckpointError, load_checkpoint, load_train_state, restore_optimizer, save_checkpoint,
-    save_train_state,
+    CheckpointError, load_checkpoint, load_train_state, recover_partial_writes, restore_optimizer,
+    save_checkpoint, save_train_state,
 )  # fmt: skip
 from dcmotion.training.config import ConfigError, from_dict, to_dict
 from dcmotion.training.distributed import (
@@ -202,6 +202,8 @@ def fit(
     if main:
         if run_dir.exists() and not run_dir.is_dir():
             raise NotADirectoryError(f"{run_dir}: run folder is a file, expected a directory")
+        # a kill during a checkpoint write leaves hidden .last.tmp-* / .last.old-* folders
+        recover_partial_writes(run_dir)
         if not resume and (run_dir / "last").exists():
             raise CheckpointError(
                 f"{run_dir}: already holds a run (last/); pass --resume to continue it or choose "
