@@ -47,7 +47,7 @@ from dcmotion.seeding import check_seed, occurrence_indices, randn, sample_gener
 from dcmotion.tokenizer.model import RESIDUAL_KINDS
 
 __all__ = ["TextToMotion", "MotionBatch", "PipelineError", "PIPELINE_FILE", "bundle_pipeline",
-           "resolve_stages"]
+           "resolve_stages", "inside_folder"]
 
 #: The file that makes a folder a pipeline folder.
 PIPELINE_FILE = "pipeline.json"
@@ -150,13 +150,16 @@ class TextToMotion:
         Raises PipelineError / CheckpointError naming the path when something is missing,
         damaged or from mismatched stages."""
         paths = resolve_stages(path)
-        return cls.from_checkpoints(**paths, device=device)
+        root = Path(path) if (Path(path) / PIPELINE_FILE).is_file() else None
+        return cls.from_checkpoints(**paths, device=device, root=root)
 
     @classmethod
     def from_checkpoints(cls, tokenizer, generator=None, diffusion=None, length=None,
-                         device: str | torch.device = "cpu") -> TextToMotion:  # fmt: skip
+                         device: str | torch.device = "cpu",
+                         root: str | Path | None = None) -> TextToMotion:  # fmt: skip
         """Load each stage from its checkpoint (or run) folder; parents are checked (a stage
-        trained with another tokenizer or text encoder is refused)."""
+        trained with another tokenizer or text encoder is refused). `root`: the pipeline
+        folder the stages come from; a text-encoder path they record must lie inside it."""
         from dcmotion.diffusion.stage import load_diffusion
         from dcmotion.generators.stage import load_generator
         from dcmotion.text import load_text_encoder
@@ -168,7 +171,13 @@ class TextToMotion:
         if first is None:
             raise PipelineError(f"{tokenizer}: a pipeline needs a generator or a diffusion model")
         text_cfg = load_checkpoint(first, weights=False).config.get("text", {})
-        encoder = load_text_encoder(text_cfg.get("encoder", "minilm"), text_cfg.get("path"))
+        text_path = text_cfg.get("path")
+        if root is not None and text_path is not None:
+            # inside the pipeline folder, or a hub id of the Hugging Face cache ("org/name",
+            # which names no folder here); never an absolute path or one leading out of it
+            inside = inside_folder(Path(root), str(text_path), f"{first}: text encoder")
+            text_path = inside if inside.exists() else str(text_path)
+        encoder = load_text_encoder(text_cfg.get("encoder", "minilm"), text_path)
         gen = None
         if generator is not None:
             gen = load_generator(generator, tokenizer=tok, text_encoder=encoder)
@@ -448,13 +457,19 @@ def _read_pipeline_file(folder: Path) -> dict[str, Path]:
     if not isinstance(spec, dict) or spec.get("format") != PIPELINE_FORMAT:
         raise PipelineError(f"{file}: not a {PIPELINE_FORMAT} file")
     stages = spec.get("stages", {})
+    if not isinstance(stages, dict):
+        raise PipelineError(f"{file}: 'stages' is {stages!r}; expected an object of stage name -> "
+                            "{path, sha256}")  # fmt: skip
     unknown = set(stages) - set(STAGE_ORDER)
     if unknown or "tokenizer" not in stages:
         raise PipelineError(f"{file}: stages must include 'tokenizer' and be among "
                             f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
     paths = {}
     for name, entry in stages.items():
-        sub = folder / entry["path"]
+        if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
+            raise PipelineError(f"{file}: stage {name!r} is {entry!r}; expected an object "
+                                '{"path": "<folder inside the model folder>", "sha256": ...}')  # fmt: skip
+        sub = inside_folder(folder, entry["path"], f"{file}: stage {name!r}")
         # the recorded hash here; the file itself is verified against it when the stage loads
         ckpt = load_checkpoint(sub, weights=False)
         if entry.get("sha256") and ckpt.sha256 != entry["sha256"]:
@@ -462,6 +477,17 @@ def _read_pipeline_file(folder: Path) -> dict[str, Path]:
                                 f"{entry['sha256'][:12]}... recorded in {file}")  # fmt: skip
         paths[name] = sub
     return paths
+
+
+def inside_folder(folder: Path, relative: str, what: str) -> Path:
+    """folder / relative, refused (PipelineError naming `what` and the path) when it resolves
+    outside `folder`: a model folder is self-contained and never points elsewhere on disk."""
+    root = Path(folder).resolve()
+    target = (root / relative).resolve()
+    if Path(relative).is_absolute() or not target.is_relative_to(root):
+        raise PipelineError(f"{what}: path {relative!r} points outside the model folder {folder}; "
+                            "a pipeline folder's paths must stay inside it")  # fmt: skip
+    return Path(folder) / relative
 
 
 def resolve_stages(path: str | Path) -> dict[str, Path]:
