@@ -268,3 +268,29 @@ def test_pickled_text_encoder_weights_are_refused_without_running_them(tmp_path)
                                          r"\(pytorch_model\.bin\) are a pickle"):
         load_text_encoder("minilm", folder)
     assert not marker.exists()
+
+
+# -- output folders -------------------------------------------------------------------------------
+def test_output_path_through_a_missing_folder_leaves_no_stray_folder(tmp_path):
+    from dcmotion.io.files import atomic_write_text
+    from dcmotion.io.outputs import StagedOutputs
+
+    (tmp_path / "a").mkdir()
+    with StagedOutputs(tmp_path / "a" / "missing" / ".." / "b") as out:
+        out.path("x.txt").write_text("x")
+    atomic_write_text(tmp_path / "a" / "gone" / ".." / "c" / "y.txt", "y")
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == [
+        "a", "a/b", "a/b/x.txt", "a/c", "a/c/y.txt"]  # fmt: skip
+
+
+def test_a_failed_write_removes_the_folders_it_made(tmp_path):
+    from dcmotion.io.files import atomic_path
+    from dcmotion.io.outputs import StagedOutputs
+
+    with pytest.raises(KeyboardInterrupt):
+        with StagedOutputs(tmp_path / "new" / "deeper"):
+            raise KeyboardInterrupt
+    with pytest.raises(RuntimeError):
+        with atomic_path(tmp_path / "other" / "f.npy"):
+            raise RuntimeError("writer failed")
+    assert list(tmp_path.iterdir()) == []

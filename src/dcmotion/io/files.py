@@ -30,10 +30,11 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     On any exception the temporary file is removed and `path` is left as it was. `suffix`
     defaults to the destination's suffix (some writers choose the format from it).
     """
-    path = Path(path)
+    path = Path(os.path.normpath(path))  # "a/missing/../b.gif" is a/b.gif: no stray a/missing
     parent = path.parent if str(path.parent) else Path(".")
     if parent.exists() and not parent.is_dir():
         raise MotionFileError(f"{parent}: output folder is a file, expected a directory")
+    created = [p for p in (parent, *parent.parents) if not p.exists()]  # deepest first
     parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(
         prefix=f".{path.name}.", suffix=suffix if suffix is not None else path.suffix, dir=parent
@@ -50,6 +51,11 @@ def atomic_path(path: str | os.PathLike, suffix: str | None = None) -> Iterator[
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp_path.unlink()
+        for folder in created:  # folders made for this file only
+            try:
+                folder.rmdir()
+            except OSError:
+                break
         raise
 
 

@@ -50,10 +50,12 @@ class StagedOutputs:
     """
 
     def __init__(self, folder: str | os.PathLike, force: bool = False) -> None:
-        self.folder = Path(folder)
+        # "a/missing/../b" is a/b: normalised before mkdir, which would create a/missing too
+        self.folder = Path(os.path.normpath(folder))
         self.force = force
         self.names: list[str] = []
         self._staging: Path | None = None
+        self._created: list[Path] = []  # folders made by __enter__, removed again on error
 
     def check(self, names: list[str]) -> None:
         """Refuse (before any work) an output folder that is a file or an existing output."""
@@ -72,8 +74,10 @@ class StagedOutputs:
                 raise MotionFileError(f"{self.folder / n}: is a directory, expected a file")
 
     def __enter__(self) -> StagedOutputs:
+        missing = [p for p in (self.folder, *self.folder.parents) if not p.exists()]
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
+            self._created = missing  # deepest first
             self._staging = Path(tempfile.mkdtemp(prefix=".dcmotion-staging-", dir=self.folder))
         except OSError as exc:
             raise MotionFileError(f"{self.folder}: cannot write here ({exc.strerror or exc})") from None
@@ -113,6 +117,11 @@ class StagedOutputs:
         if self._staging is not None:
             shutil.rmtree(self._staging, ignore_errors=True)
             self._staging = None
+        for folder in self._created:  # leave the disk as it was: no new empty folders
+            try:
+                folder.rmdir()
+            except OSError:
+                break
         return False
 
 
