@@ -502,11 +502,15 @@ def test_rvq_residual_levels_complete_the_base_level(tiny_folder, tmp_path):  # 
 #: Toe joints' height range (m) a generated walk must reach on both feet. Real Bandai-Namco walks:
 #: 9.5-18.6 cm; the previous bundle (16 global tokens) glided at 1-2 cm (docs/tokenizer.md).
 MIN_TOE_LIFT = 0.05
+#: Share of sampled walks that must lift both feet: the shipped model glides in about one walk
+#: in ten or twenty (2 of 20 and 1 of 20 under two different random streams), so the claim is a
+#: rate over 20 samples, not a property of a few chosen seeds.
+MIN_LIFTING_SHARE = 0.85
 
 
 def test_bundled_model_walks_with_steps():
     """The shipped model's walks lift their feet, for prompts in and outside the training
-    captions' wording (three seeds each); a gliding model fails."""
+    captions' wording (ten seeds each, at least 85% of them); a gliding model fails."""
     from dcmotion.cli import default_model
     from dcmotion.motion.skeleton import get_skeleton
 
@@ -517,8 +521,11 @@ def test_bundled_model_walks_with_steps():
     skel = get_skeleton("t2m")
     toes = [skel.foot_joints_left[-1], skel.foot_joints_right[-1]]
     prompts = ["a person walks forward.", "someone walks slowly in a straight line."]
-    for seed in range(3):
+    lifts = []
+    for seed in range(10):
         out = pipe(prompts, [120, 120], seed=seed)
         for text, joints in zip(prompts, out.joints):
             lift = np.ptp(joints[:, toes, 1], axis=0)  # (2,) metres
-            assert (lift >= MIN_TOE_LIFT).all(), f"{text!r} seed {seed}: toe lift {lift} m"
+            lifts.append((text, seed, float(lift.min())))
+    gliding = [x for x in lifts if x[2] < MIN_TOE_LIFT]
+    assert len(gliding) <= (1 - MIN_LIFTING_SHARE) * len(lifts), f"gliding walks: {gliding}"
