@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from dcmotion.cli import main
+from dcmotion.app.cli import main
 from dcmotion.tokenizer.ablation import ablation_rows
 from tests.test_tokenizer import tiny_folder  # noqa: F401  (module-scoped fixture)
 
@@ -63,7 +63,7 @@ def test_reconstruction_fid_is_zero_for_a_perfect_tokenizer_and_grows_with_error
 
     import torch
 
-    from dcmotion.cli import default_evaluator
+    from dcmotion.app.assets import default_evaluator
     from dcmotion.evaluation.stage import load_evaluator
     from dcmotion.motion import Normalizer
     from dcmotion.tokenizer.ablation import reconstruction_fid
@@ -124,7 +124,7 @@ def test_evaluate_reconstruction_scores_one_tokenizer_run(tiny_folder, tmp_path,
                  "model.condition=text", *DIFFUSION, cache]) == 0  # fmt: skip
     assert main([*args[:-1], str(bad), "--model", str(runs / "diff")]) == 2
     assert "diffusion" in capsys.readouterr().err and not bad.exists()
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.pipelines import TextToMotion
 
     motion = TextToMotion.from_pretrained(runs / "diff")(["a person walks"], [40], seed=0,
                                                          diffusion_steps=2)  # fmt: skip

@@ -208,7 +208,7 @@ def test_a_kill_during_a_checkpoint_write_is_tidied_on_the_next_start(tmp_path):
 
 # -- model folders --------------------------------------------------------------------------------
 def _bundled_copy(tmp_path):
-    from dcmotion.cli import default_model
+    from dcmotion.app.assets import default_model
 
     bundled = default_model()
     if bundled is None:
@@ -225,7 +225,7 @@ def _bundled_copy(tmp_path):
     ({"path": "/etc"}, r"stage 'tokenizer': path '/etc' points outside the model folder"),
 ])  # fmt: skip
 def test_pipeline_file_entries_are_checked_and_stay_inside_the_folder(tmp_path, entry, message):
-    from dcmotion.pipeline import PIPELINE_FILE, PipelineError, resolve_stages
+    from dcmotion.pipelines import PIPELINE_FILE, PipelineError, resolve_stages
 
     model = _bundled_copy(tmp_path)
     spec = json.loads((model / PIPELINE_FILE).read_text())
@@ -236,7 +236,7 @@ def test_pipeline_file_entries_are_checked_and_stay_inside_the_folder(tmp_path, 
 
 
 def test_text_encoder_path_outside_the_model_folder_is_refused(tmp_path):
-    from dcmotion.pipeline import PipelineError, TextToMotion
+    from dcmotion.pipelines import PipelineError, TextToMotion
 
     model = _bundled_copy(tmp_path)
     for stage in ("generator", "diffusion", "length"):

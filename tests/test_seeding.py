@@ -78,8 +78,8 @@ def test_masked_generator_batch_equals_one_at_a_time_with_editing_masks():
 
 
 def _bundled_pipeline():
-    from dcmotion.cli import default_model
-    from dcmotion.pipeline import TextToMotion
+    from dcmotion.app.assets import default_model
+    from dcmotion.pipelines import TextToMotion
 
     bundled = default_model()
     if bundled is None:
@@ -116,7 +116,7 @@ def test_bundled_model_batch_gives_the_motions_of_one_at_a_time_generation():
     ("diffusion_guidance", float("nan")), ("steps", 0), ("seed", 2**70),
 ])  # fmt: skip
 def test_bad_sampling_settings_are_refused_naming_the_setting(setting, value):
-    from dcmotion.pipeline import PipelineError
+    from dcmotion.pipelines import PipelineError
 
     pipe = _bundled_pipeline()
     name = setting.replace("_", " ")
