@@ -11,15 +11,18 @@ Adding a subcommand is one decorated function:
         ...
         return 0
 
-Errors the package raises on purpose (ValueError and its subclasses such as MotionShapeError
-and MotionFileError, and OSError from the file system) are printed as one line,
-`dcmotion: error: ...`, with exit status 2; `--debug` shows the traceback instead. Ctrl-C exits
-with 130. Outputs are written atomically by the package, so neither leaves a partial file.
+Errors are printed as one line, `dcmotion: error: ...`; `--debug` shows the traceback instead.
+Exit status 2 is a usage error (a bad option value or combination, an output that exists:
+argparse's own errors and `CommandError`); 1 is a runtime error the package raises on purpose
+(ValueError and its subclasses such as MotionShapeError and MotionFileError: a file that cannot
+be used, a damaged model; OSError from the file system). Ctrl-C exits with 130. Outputs are
+written atomically by the package, so none of these leaves a partial file.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -32,7 +35,8 @@ from dcmotion.app.stages import TRAIN_STAGES
 
 __all__ = ["main", "build_parser", "command", "arg", "CommandError"]
 
-EXIT_ERROR = 2
+EXIT_ERROR = 1  # a runtime error: bad input data, a damaged model, the file system
+EXIT_USAGE = 2  # how the command was called (argparse uses 2 as well)
 EXIT_INTERRUPTED = 130
 
 
@@ -98,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"dcmotion: error: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_ERROR
+        return EXIT_USAGE if isinstance(exc, CommandError) else EXIT_ERROR
 
 
 def _one_line(exc: BaseException) -> str:
@@ -130,6 +134,54 @@ def _positive_float(text: str) -> float:
     if not (value > 0 and value != float("inf")):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return value
+
+
+def _number_in(lo: float, hi: float) -> Callable[[str], float]:
+    """An argparse type: a finite number in [lo, hi] (NaN, inf and 1e30 are usage errors)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = float("nan")
+        if not (math.isfinite(value) and lo <= value <= hi):
+            raise argparse.ArgumentTypeError(f"expected a finite number in [{lo:g}, {hi:g}], "
+                                             f"got {text!r}")  # fmt: skip
+        return value
+
+    return parse
+
+
+def _int_in(lo: int, hi: int) -> Callable[[str], int]:
+    """An argparse type: an integer in [lo, hi], the bounds named in the error."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer in [{lo}, {hi}], got "
+                                             f"{text!r}") from None  # fmt: skip
+        if not lo <= value <= hi:
+            shown = "2**64 - 1" if hi == SEED_MAX else str(hi)
+            raise argparse.ArgumentTypeError(f"expected an integer in [{lo}, {shown}], got "
+                                             f"{text}")  # fmt: skip
+        return value
+
+    return parse
+
+
+#: Sampling options' bounds (TextToMotion checks the same ones for library callers).
+SEED_MAX = 2**64 - 1
+_seed = _int_in(0, SEED_MAX)
+_guidance = _number_in(0.0, 100.0)
+_temperature = _number_in(0.0, 100.0)
+_steps = _int_in(1, 1000)
+#: Samples `generate` runs through the networks together: memory grows with it, about 2 MiB
+#: per 196-frame sample (a batch of 16 adds ~30 MiB to the loaded bundled model).
+GENERATE_BATCH = 16
+#: The most samples one `generate` makes: every file is staged until all are done, so
+#: (prompts x --num-samples) is bounded; split larger jobs over several runs.
+MAX_SAMPLES = 1000
 
 
 # --- render --------------------------------------------------------------------------------------
@@ -578,12 +630,16 @@ PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="flo
             help="one continuous motion of several actions in this order (with --seconds "
                  "S1 S2 ...); see dcmotion.pipelines.editing.compose"),
         arg("--num-samples", type=int, default=1, metavar="K", help="samples per prompt"),
-        arg("--seed", type=int, default=0, help="sample k of a prompt uses seed + k"),
-        arg("--guidance", type=float, default=4.0, help="token generator guidance scale"),
+        arg("--seed", type=_seed, default=0,
+            help="0 to 2**64 - 1; sample k of a prompt draws from its own stream of (seed, "
+                 "prompt, k), so it is the same motion whatever else is generated with it"),
+        arg("--guidance", type=_guidance, default=4.0,
+            help="token generator guidance scale (0 to 100)"),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
-        arg("--temperature", type=float, default=1.0, help="token sampling temperature"),
+        arg("--temperature", type=_temperature, default=1.0,
+            help="token sampling temperature (0 to 100)"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
-        arg("--diffusion-guidance", type=float, default=None,
+        arg("--diffusion-guidance", type=_guidance, default=None,
             help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
         arg("--foot-cleanup", action="store_true",
             help="move the root so that planted feet do not slide (the pose is kept; the "
@@ -601,9 +657,10 @@ PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="flo
     ],
 )  # fmt: skip
 def generate(args: argparse.Namespace) -> int:
-    """Each sample depends only on its prompt, length, settings and seed (it is generated on its
-    own). All files appear together when every sample is done; an error or Ctrl-C leaves OUTDIR
-    as it was."""
+    """Each sample depends only on its prompt, length, settings, seed and sample number (it
+    draws from its own random stream, so the samples are generated in batches without changing
+    any of them). All files appear together when every sample is done; an error or Ctrl-C
+    leaves OUTDIR as it was."""
     if args.sequence:
         return _generate_sequence(args)
     if args.seconds is not None:
@@ -622,8 +679,14 @@ def generate(args: argparse.Namespace) -> int:
             raise CommandError(f"prompt {i + 1} is empty; every prompt needs some text")
     if args.seconds is not None and args.frames is not None:
         raise CommandError("give --seconds or --frames, not both")
-    if args.num_samples < 1:
-        raise CommandError(f"--num-samples must be at least 1, got {args.num_samples}")
+    if not 1 <= args.num_samples <= MAX_SAMPLES:
+        raise CommandError(f"--num-samples must be at least 1 and at most {MAX_SAMPLES}, got "
+                           f"{args.num_samples}")  # fmt: skip
+    if len(prompts) * args.num_samples > MAX_SAMPLES:
+        raise CommandError(f"{len(prompts)} prompts x {args.num_samples} samples = "
+                           f"{len(prompts) * args.num_samples} motions; one run makes at most "
+                           f"{MAX_SAMPLES} (every file is kept until all are done): split the "
+                           "prompts over several runs")  # fmt: skip
     if args.steps < 1:
         raise CommandError(f"--steps must be at least 1, got {args.steps}")
     model = model_or_default(args.model)
@@ -655,29 +718,39 @@ def generate(args: argparse.Namespace) -> int:
 
     hashes = pipe.hashes()
     written = 0
+    todo = list(zip(jobs, stems))
     with outputs:
-        bar = tqdm(list(zip(jobs, stems)), desc="generate", unit="motion",
+        bar = tqdm(total=len(todo), desc="generate", unit="motion",
                    disable=len(jobs) < 2 or not sys.stderr.isatty())  # fmt: skip
-        for (i, k, prompt), stem in bar:
-            seed = args.seed + k
+        # batches of GENERATE_BATCH samples: sample k of a prompt draws from its own stream of
+        # (seed, prompt, k), so a batch gives the motions one-at-a-time calls give
+        for first in range(0, len(todo), GENERATE_BATCH):
+            chunk = todo[first:first + GENERATE_BATCH]
             t0 = time.perf_counter()
-            result = pipe(prompt, frames, seed=seed, guidance=args.guidance, steps=args.steps,
-                          temperature=args.temperature, diffusion_steps=args.diffusion_steps,
+            result = pipe([p for (_, _, p), _ in chunk], frames, seed=args.seed,
+                          samples=[k for (_, k, _), _ in chunk], guidance=args.guidance,
+                          steps=args.steps, temperature=args.temperature,
+                          diffusion_steps=args.diffusion_steps,
                           diffusion_guidance=args.diffusion_guidance,
                           foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
             gen_s = time.perf_counter() - t0
-            record = generation_record(prompt, result, model, hashes, gen_s)
-            t1 = time.perf_counter()
-            write_motion(outputs, stem, result.features[0], result.joints[0], result.skeleton,
-                         result.fps, prompt, record, video=args.format)  # fmt: skip
-            written += 1
-            if len(jobs) < 2 or not sys.stderr.isatty():
-                stages = ", ".join(f"{n} {v:.3f}" for n, v in result.timings.items())
-                print(f"{prompt!r}: {result.lengths[0]} frames ({result.lengths[0] / result.fps:.1f} s)"
-                      f"; generated in {gen_s:.2f} s ({stages} s); files written in "
-                      f"{time.perf_counter() - t1:.1f} s")  # fmt: skip
-                for kind, name in motion_files(stem, args.format).items():
-                    print(f"  {kind:<10} {args.out / name}")
+            for b, ((i, k, prompt), stem) in enumerate(chunk):
+                record = generation_record(prompt, result, model, hashes, gen_s, index=b)
+                t1 = time.perf_counter()
+                write_motion(outputs, stem, result.features[b], result.joints[b],
+                             result.skeleton, result.fps, prompt, record, video=args.format)  # fmt: skip
+                written += 1
+                bar.update()
+                if len(jobs) < 2 or not sys.stderr.isatty():
+                    n = result.lengths[b]
+                    stages = ", ".join(f"{s} {v:.3f}" for s, v in result.timings.items())
+                    batch = f" (a batch of {len(chunk)})" if len(chunk) > 1 else ""
+                    print(f"{prompt!r}: {n} frames ({n / result.fps:.1f} s); generated in "
+                          f"{gen_s:.2f} s{batch} ({stages} s); files written in "
+                          f"{time.perf_counter() - t1:.1f} s")  # fmt: skip
+                    for kind, name in motion_files(stem, args.format).items():
+                        print(f"  {kind:<10} {args.out / name}")
+        bar.close()
     print(f"wrote {written} motion(s) to {args.out}/ (model {model}, loaded in {load_s:.1f} s; "
           f"total {time.perf_counter() - start:.1f} s)")
     return 0
@@ -761,14 +834,16 @@ def _generate_sequence(args: argparse.Namespace) -> int:
             help="in-betweening from the end of motion A to the start of motion B"),
         arg("--seconds", type=_positive_float, metavar="S",
             help="--between: the in-between's duration; --prefix/--suffix: the result's"),
-        arg("--seed", type=int, default=0),
-        arg("--candidates", type=int, default=8, help="generated candidates per edited span"),
-        arg("--blend", type=float, default=0.5, metavar="S",
+        arg("--seed", type=_seed, default=0, help="0 to 2**64 - 1"),
+        arg("--candidates", type=_int_in(1, 64), default=8,
+            help="generated candidates per edited span (1 to 64)"),
+        arg("--blend", type=_number_in(0.0, 60.0), default=0.5, metavar="S",
             help="seconds of blending inside each edited span at each seam"),
-        arg("--guidance", type=float, default=4.0, help="token generator guidance scale"),
+        arg("--guidance", type=_guidance, default=4.0,
+            help="token generator guidance scale (0 to 100)"),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
-        arg("--diffusion-guidance", type=float, default=None,
+        arg("--diffusion-guidance", type=_guidance, default=None,
             help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
         arg("--model", type=Path, metavar="RUN", help="pipeline folder (default: the bundled one)"),
         arg("-o", "--out", type=Path, default=Path("edited"), metavar="OUTDIR",
@@ -801,9 +876,10 @@ def edit(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     stem = motion_stem(0, text) + ("_between" if args.between is not None else "_edit")
     StagedOutputs(args.out, force=args.force).check(list(motion_files(stem, args.format).values()))
+    sources = args.between if args.between is not None else [Path(args.inputs[0])]
+    # a source that cannot be used is a runtime error (exit 1), checked before the model loads
+    loaded = [load_source(p) for p in sources]
     try:
-        sources = args.between if args.between is not None else [Path(args.inputs[0])]
-        loaded = [load_source(p) for p in sources]
         set_threads(args.threads)
         pipe = load_model(args.model)
         common = dict(seed=args.seed, candidates=args.candidates, blend=args.blend,
@@ -891,9 +967,9 @@ def bundle(args: argparse.Namespace) -> int:
         arg("--mm-repeats", type=int, default=30, help="MultiModality samples each (T2M: 30)"),
         arg("--mm-pairs", type=int, default=10, help="MultiModality pairs per prompt (T2M: 10)"),
         arg("--diversity-pairs", type=int, default=300, help="Diversity pairs (T2M: 300)"),
-        arg("--guidance", type=float, default=4.0), arg("--steps", type=int, default=10),
+        arg("--guidance", type=_guidance, default=4.0), arg("--steps", type=int, default=10),
         arg("--diffusion-steps", type=int, default=None),
-        arg("--diffusion-guidance", type=float, default=None,
+        arg("--diffusion-guidance", type=_guidance, default=None,
             help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
         arg("--foot-cleanup", action="store_true",
             help="score the motion after the planted-feet root correction (generate's "
@@ -907,7 +983,7 @@ def bundle(args: argparse.Namespace) -> int:
         arg("--subset", choices=["long", "complex"], default=None,
             help="score only long entries (>= 6 s) or complex ones (a caption with >= 2 verbs), "
                  "Table VI's subsets"),
-        arg("--seed", type=int, default=0),
+        arg("--seed", type=_seed, default=0),
         arg("--json", type=Path, metavar="OUT.json", help="write the full result here"),
         arg("--table", type=Path, metavar="OUT.md", help="write the Markdown table here"),
         arg("--threads", type=int, metavar="N",

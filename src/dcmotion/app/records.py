@@ -36,13 +36,19 @@ def motion_record(text: str, frames: int, fps: float, skeleton: str, settings: d
 
 
 def generation_record(text: str, result, model, hashes: dict[str, str],
-                      total_s: float) -> dict[str, Any]:  # fmt: skip
-    """The record of sample 0 of a `MotionBatch`: timings per stage in seconds and the tokens."""
+                      total_s: float, index: int = 0) -> dict[str, Any]:  # fmt: skip
+    """The record of sample `index` of a `MotionBatch`: its sample number among the prompt's
+    samples, the tokens, and timings per stage in seconds (of the whole batch, whose size is
+    `batch_size`: each sample draws from its own random stream, so the batch changes no motion)."""
+    settings = dict(result.settings)
+    if "samples" in settings:  # the batch's list -> this sample's index
+        settings["sample"] = settings.pop("samples")[index]
     return motion_record(
-        text, result.lengths[0], result.fps, result.skeleton, result.settings, model, hashes,
+        text, result.lengths[index], result.fps, result.skeleton, settings, model, hashes,
         timings_s={**{k: round(v, 4) for k, v in result.timings.items()},
                    "total": round(total_s, 4)},
-        tokens=None if result.tokens is None else result.tokens[0].tolist(),
+        batch_size=len(result.lengths),
+        tokens=None if result.tokens is None else result.tokens[index].tolist(),
     )  # fmt: skip
 
 

@@ -290,6 +290,7 @@ def parse_range(text: str) -> tuple[float, float]:
 
 
 def _check_source(source, skeleton: str = "t2m", name: str = "source") -> np.ndarray:
+    from dcmotion.io import limits
     from dcmotion.motion.skeleton import get_skeleton
 
     joints = np.asarray(source, dtype=np.float64)
@@ -302,6 +303,8 @@ def _check_source(source, skeleton: str = "t2m", name: str = "source") -> np.nda
     if not np.isfinite(joints).all():
         bad = int(np.argwhere(~np.isfinite(joints))[0][0])
         raise EditError(f"{name}: NaN or infinite positions (first at frame {bad})")
+    limits.check_frames(joints.shape[0], name, EditError, get_skeleton(skeleton).fps)
+    limits.check_positions(joints * get_skeleton(skeleton).unit_scale, name, EditError)
     return joints
 
 
@@ -511,16 +514,21 @@ def load_source(path: str | os.PathLike, skeleton: str = "t2m") -> np.ndarray:
     from dcmotion.motion.layout import feature_layout
     from dcmotion.motion.skeleton import get_skeleton
 
+    from dcmotion.io import limits
+    from dcmotion.io.files import MotionFileError, load_npy
+
     path = Path(path)
     skel = get_skeleton(skeleton)
     if not path.is_file():
         raise EditError(f"{path}: no such file")
     suffix = path.suffix.lower()
+    if suffix in (".npy", ".bvh"):  # from the file's size, before it is read
+        limits.check_file_size(path, EditError)
     if suffix == ".npy":
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise EditError(f"{path}: not a NumPy array file ({exc})") from None
+        try:  # the header first: frames within limits, a real dtype, the bytes really there
+            arr = load_npy(path, max_frames=limits.max_frames(skel.fps))
+        except MotionFileError as exc:
+            raise EditError(str(exc)) from None
         dim = feature_layout(skel).dim
         if arr.ndim == 2 and arr.shape[1] == dim:
             if not np.isfinite(arr).all():
@@ -538,6 +546,9 @@ def load_source(path: str | os.PathLike, skeleton: str = "t2m") -> np.ndarray:
             bvh = read_bvh(path)
         except Exception as exc:  # noqa: BLE001 - the parser's message names the line
             raise EditError(f"{path}: not a readable BVH file ({exc})") from None
+        # before resampling, whose memory grows with the duration
+        limits.check_frames(round(bvh.num_frames * bvh.frame_time * skel.fps), path, EditError,
+                            skel.fps)  # fmt: skip
         missing = [n for n in skel.joint_names if n not in bvh.joint_names]
         if missing:
             raise EditError(f"{path}: not on the {skeleton} skeleton (no joint {missing[0]!r}; "
