@@ -53,7 +53,7 @@ def test_ablate_writes_a_table_and_reuses_finished_rows(tiny_folder, tmp_path, c
 
 def test_ablate_unknown_row(tiny_folder, tmp_path):  # noqa: F811
     assert main(["ablate", "tokenizer", "--data", str(tiny_folder), "--runs", str(tmp_path),
-                 "--table", str(tmp_path / "t.md"), "--only", "VQ-GAN", *TINY]) == 2
+                 "--table", str(tmp_path / "t.md"), "--only", "VQ-GAN", *TINY]) == 1
 
 
 def test_reconstruction_fid_is_zero_for_a_perfect_tokenizer_and_grows_with_error():
@@ -116,13 +116,13 @@ def test_evaluate_reconstruction_scores_one_tokenizer_run(tiny_folder, tmp_path,
     assert record["reconstruction"]["recon_fid"] == ablated["recon_fid"]
     assert "val/codebook_usage" not in record["reconstruction"]  # no codebook
     bad = tmp_path / "bad.json"
-    assert main([*args[:-1], str(bad), "--split", "test_unseen"]) == 2
+    assert main([*args[:-1], str(bad), "--split", "test_unseen"]) == 1
     assert "no split 'test_unseen'" in capsys.readouterr().err and not bad.exists()
     cache = f"text.cache_dir={tmp_path / 'cache'}"
     assert main(["train", "diffusion", "--out", str(runs / "diff"), "--tokenizer",
                  str(runs / "w_o_discrete"), "--data", str(tiny_folder), "model.target=latent",
                  "model.condition=text", *DIFFUSION, cache]) == 0  # fmt: skip
-    assert main([*args[:-1], str(bad), "--model", str(runs / "diff")]) == 2
+    assert main([*args[:-1], str(bad), "--model", str(runs / "diff")]) == 1
     assert "diffusion" in capsys.readouterr().err and not bad.exists()
     from dcmotion.pipelines import TextToMotion
 

@@ -142,7 +142,9 @@ BAD = ["wrong shape", "wrong joints", "nan", "inf", "too short", "empty", "trunc
 def test_bad_input_is_one_clear_line_and_no_output(tmp_path, capsys, case):
     source, extra, expected, named = _bad_inputs(tmp_path)[case]
     out = tmp_path / "out" / "clip.gif"
-    assert main(["render", str(source), "-o", str(out), *extra]) == 2
+    # a file that cannot be used is a runtime error (1); --mean without --std a usage error (2)
+    assert main(["render", str(source), "-o", str(out), *extra]) == (2 if case == "mean alone"
+                                                                     else 1)
     err = capsys.readouterr().err
     assert err.startswith("dcmotion: error: ") and err.count("\n") == 1, err
     assert expected in err, err
@@ -159,14 +161,14 @@ def test_mismatch_names_both_skeletons(motions, capsys):
 
 
 @pytest.mark.parametrize(
-    "output, expected",
-    [("blocker/clip.gif", "output folder is a file"), ("clip.png", "expected one of .gif, .mp4"),
-     ("clip", "(no suffix)")],
+    "output, expected, code",
+    [("blocker/clip.gif", "output folder is a file", 1),
+     ("clip.png", "expected one of .gif, .mp4", 2), ("clip", "(no suffix)", 2)],
 )  # fmt: skip
-def test_bad_output_paths(motions, tmp_path, capsys, output, expected):
+def test_bad_output_paths(motions, tmp_path, capsys, output, expected, code):
     (tmp_path / "blocker").write_text("a file where a folder should be")
     before = sorted(p.name for p in tmp_path.iterdir())
-    assert main(["render", str(motions["t2m_joints"]), "-o", str(tmp_path / output)]) == 2
+    assert main(["render", str(motions["t2m_joints"]), "-o", str(tmp_path / output)]) == code
     err = capsys.readouterr().err
     assert expected in err and str(tmp_path) in err
     assert sorted(p.name for p in tmp_path.iterdir()) == before
@@ -190,7 +192,7 @@ def test_exit_codes_in_a_real_process(motions, tmp_path):
     assert ok.returncode == 0, ok.stderr
     bad = run_cli("render", str(motions["t2m_features"]), "-o", str(tmp_path / "b.gif"),
                   "--skeleton", "kit")  # fmt: skip
-    assert bad.returncode == 2
+    assert bad.returncode == 1  # a runtime error: the file is not a kit motion
     assert bad.stderr.startswith("dcmotion: error: ") and "Traceback" not in bad.stderr
     debug = run_cli("--debug", "render", str(motions["t2m_features"]), "-o",
                     str(tmp_path / "c.gif"), "--skeleton", "kit")  # fmt: skip

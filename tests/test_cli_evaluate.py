@@ -76,7 +76,7 @@ def test_workers_share_the_replications_and_give_one_process_s_result(
     assert a["runs"] == b["runs"] and a["rows"] == b["rows"] and a["protocol"] == b["protocol"]
     assert len(b["runs"]["gt"]["Model"]) == 3
     bad = [*common, "--workers", "2", "--split", "nope", "--json", str(tmp_path / "bad.json")]
-    assert main(bad) == 2
+    assert main(bad) == 1  # a runtime error: the dataset has no such split
     assert not (tmp_path / "bad.json").exists()
 
 
@@ -95,20 +95,20 @@ def test_merging_refuses_parts_that_do_not_fit():
 
 
 @pytest.mark.parametrize(
-    "extra, message",
-    [
-        (["--split", "nope"], "no split 'nope'"),
-        (["--split", "train", "--diversity-pairs", "300"], "diversity pairs"),
-        (["--official-evaluator", "x"], "needs --glove"),
-        (["--workers", "0"], "--workers must be at least 1, got 0"),
-        (["--replications", "0"], "--replications must be at least 1, got 0"),
+    "extra, message, code",
+    [  # 1: the data cannot serve the request (runtime); 2: the options are wrong (usage)
+        (["--split", "nope"], "no split 'nope'", 1),
+        (["--split", "train", "--diversity-pairs", "300"], "diversity pairs", 1),
+        (["--official-evaluator", "x"], "needs --glove", 2),
+        (["--workers", "0"], "--workers must be at least 1, got 0", 2),
+        (["--replications", "0"], "--replications must be at least 1, got 0", 2),
     ],
 )
-def test_evaluate_bad_input(evaluator_run, toy_folder, capsys, extra, message):  # noqa: F811
+def test_evaluate_bad_input(evaluator_run, toy_folder, capsys, extra, message, code):  # noqa: F811
     args = ["evaluate", "--real-only", "--data", str(toy_folder), "--replications", "1"]
     if "--official-evaluator" not in extra:
         args += ["--evaluator", str(evaluator_run)]
-    assert main([*args, *extra]) == 2
+    assert main([*args, *extra]) == code
     assert message in capsys.readouterr().err
 
 
@@ -116,4 +116,4 @@ def test_evaluate_missing_data_and_evaluator(tmp_path, capsys):
     assert main(["evaluate", "--real-only", "--data", str(tmp_path / "none")]) == 2
     assert "no such dataset folder" in capsys.readouterr().err
     assert main(["evaluate", "--real-only", "--data", str(tmp_path), "--evaluator",
-                 str(tmp_path / "nothing")]) == 2  # fmt: skip
+                 str(tmp_path / "nothing")]) == 1  # fmt: skip

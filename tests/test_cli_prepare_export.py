@@ -70,7 +70,7 @@ def test_export_refuses_overwrite_and_bad_input(tmp_path):
     out.write_text("keep")
     bad = tmp_path / "bad.npy"
     np.save(bad, np.zeros((10, 251)))
-    assert main(["export", str(bad), "-o", str(tmp_path / "b.bvh")]) == 2
+    assert main(["export", str(bad), "-o", str(tmp_path / "b.bvh")]) == 1
     assert not (tmp_path / "b.bvh").exists()
     good = tmp_path / "good.npy"
     np.save(good, np.load(require(HUMANML3D_REF / "new_joints" / "000000.npy")))

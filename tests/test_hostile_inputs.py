@@ -294,3 +294,194 @@ def test_a_failed_write_removes_the_folders_it_made(tmp_path):
         with atomic_path(tmp_path / "other" / "f.npy"):
             raise RuntimeError("writer failed")
     assert list(tmp_path.iterdir()) == []
+
+
+# -- the web demo ---------------------------------------------------------------------------------
+def test_demo_refuses_an_oversized_upload_before_the_model_runs(tmp_path):
+    """The edit check (run before the model's queue) reads only the size and the header."""
+    from dcmotion.app.serve import DemoHandlers
+
+    class NoModel:  # any call into the model would fail the test
+        fps, length_range = 20.0, (20, 196)
+
+        def hashes(self):
+            return {}
+
+        def round_frames(self, frames):
+            return int(round(frames / 4)) * 4
+
+        def __call__(self, *args, **kwargs):
+            raise AssertionError("the model ran for a refused request")
+
+    handlers = DemoHandlers(NoModel(), workdir=tmp_path / "work")
+    long = tmp_path / "long.npy"
+    np.save(long, np.zeros((max_frames() + 1, 22, 3), np.float32))
+    huge = _npy_claiming(tmp_path / "huge.npy", (1_000_000_000, 22, 3))
+    for path, message in [(long, r"long\.npy.*6001 frames.*limited to 6000 frames \(300 s\)"),
+                          (huge, r"huge\.npy.*1000000000 frames.*limited to 6000 frames")]:  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            handlers.check_edit(str(path), None, 0.5, 1.0, "a person bows", 0)
+        with pytest.raises(ValueError, match=message):
+            handlers.edit(str(path), None, 0.5, 1.0, "a person bows", 0)
+    with pytest.raises(ValueError, match=r"guidance 1e\+30: expected a finite number >= 0 and "
+                                         r"<= 100"):
+        handlers.check_generate("a person walks", 2.0, 0, 1e30, 10)
+    assert not any((tmp_path / "work").iterdir())
+
+
+# gradio's queue statistics use pandas options that pandas 3 deprecates (not ours to fix)
+@pytest.mark.filterwarnings("ignore::Warning:gradio.queueing")
+def test_demo_answers_other_users_while_an_oversized_upload_is_refused(tmp_path):
+    """Through the server: a refused edit and another session's generation, queued together;
+    the generation completes and the edit's error names the limit."""
+    pytest.importorskip("gradio_client")
+    from gradio_client import handle_file
+    from gradio_client.exceptions import AppError
+
+    from tests.conftest import free_port
+    from tests.test_serve import FAST, client
+
+    from dcmotion.app.assets import default_model
+    from dcmotion.app.serve import build_app, launch
+    from dcmotion.pipelines import TextToMotion
+
+    model = default_model()
+    if model is None:
+        pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
+    demo = build_app(TextToMotion.from_pretrained(model), model="bundled",
+                     workdir=tmp_path / "work")  # fmt: skip
+    assert demo._queue.max_size == 32  # at most 32 requests wait; more are told "queue full"
+    url = launch(demo, "127.0.0.1", free_port(), block=False)
+    try:
+        long = tmp_path / "long.npy"
+        np.save(long, np.zeros((max_frames() + 1, 22, 3), np.float32))
+        server = (url, demo)
+        other = client(server, tmp_path).submit("a person walks forward", 2.0, 0,
+                                                FAST["guidance"], FAST["steps"],
+                                                api_name="/generate")  # fmt: skip
+        refused = client(server, tmp_path).submit(handle_file(str(long)), 0.5, 1.0,
+                                                  "a person bows", 0, api_name="/edit")  # fmt: skip
+        with pytest.raises(AppError, match=r"long\.npy.*limited to 6000 frames \(300 s\)"):
+            refused.result(timeout=120)
+        _, files, _, _ = other.result(timeout=300)
+        assert any(f.endswith("_joints.npy") for f in files)
+    finally:
+        demo.close(verbose=False)
+
+
+# -- the command line: exit 2 for usage, 1 for runtime errors, nothing written ---------------------
+def _cli(argv, capsys):
+    """(exit status, stderr) of `dcmotion ARGV`, argparse's own exits included."""
+    from dcmotion.app.cli import main
+
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse: a usage error
+        code = exc.code
+    return code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("option, value", [
+    ("--guidance", "nan"), ("--temperature", "nan"), ("--guidance", "-1e30"),
+    ("--diffusion-guidance", "inf"), ("--seed", str(2**70)), ("--seed", "-1"),
+])  # fmt: skip
+def test_generate_refuses_non_finite_and_unbounded_settings_as_usage_errors(
+        tmp_path, capsys, option, value):  # fmt: skip
+    out = tmp_path / "out"
+    code, err = _cli(["generate", "a person walks.", "--frames", "40", "-o", str(out),
+                      f"{option}={value}"], capsys)  # fmt: skip
+    assert code == 2, err
+    assert f"argument {option}: expected" in err and value in err
+    assert not out.exists()
+
+
+def test_generate_bounds_the_number_of_samples_before_any_work(tmp_path, capsys):
+    out = tmp_path / "out"
+    code, err = _cli(["generate", "a person walks.", "--num-samples", "100000", "-o", str(out)],
+                     capsys)  # fmt: skip
+    assert code == 2 and "--num-samples must be at least 1 and at most 1000, got 100000" in err
+    code, err = _cli(["generate", "a", "b", "--num-samples", "600", "-o", str(out)], capsys)
+    assert code == 2 and "2 prompts x 600 samples = 1200 motions" in err
+    assert not out.exists()
+
+
+def test_generate_batch_gives_the_motions_of_one_prompt_at_a_time(tmp_path, capsys):
+    """`generate A B --num-samples 2` (one batch of four) writes, for B, the motions that
+    `generate B --num-samples 2` writes alone."""
+    from dcmotion.app.assets import default_model
+
+    if default_model() is None:
+        pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
+    common = ["--frames", "40", "--num-samples", "2", "--steps", "4", "--threads", "1"]
+    assert _cli(["generate", "a person walks.", "a person jumps.", "-o", str(tmp_path / "both"),
+                 *common], capsys)[0] == 0  # fmt: skip
+    assert _cli(["generate", "a person jumps.", "-o", str(tmp_path / "alone"), *common],
+                capsys)[0] == 0  # fmt: skip
+    for k in (0, 1):
+        both = json.loads((tmp_path / "both" / f"001_a_person_jumps_s{k}.json").read_text())
+        alone = json.loads((tmp_path / "alone" / f"000_a_person_jumps_s{k}.json").read_text())
+        assert both["tokens"] == alone["tokens"] and both["settings"]["sample"] == k
+        assert both["batch_size"] == 4 and alone["batch_size"] == 2
+        np.testing.assert_allclose(np.load(tmp_path / "both" / f"001_a_person_jumps_s{k}.npy"),
+                                   np.load(tmp_path / "alone" / f"000_a_person_jumps_s{k}.npy"),
+                                   rtol=0, atol=1e-4)  # fmt: skip
+    s0 = json.loads((tmp_path / "alone" / "000_a_person_jumps_s0.json").read_text())
+    s1 = json.loads((tmp_path / "alone" / "000_a_person_jumps_s1.json").read_text())
+    assert s0["tokens"] != s1["tokens"]  # two samples of a prompt differ
+
+
+@pytest.mark.parametrize("command", ["render", "export", "edit"])
+def test_oversized_and_damaged_motions_are_runtime_errors_naming_the_limit(
+        tmp_path, capsys, command):  # fmt: skip
+    huge = _npy_claiming(tmp_path / "huge.npy", (1_000_000_000, 263))
+    far = tmp_path / "far.npy"
+    from dcmotion.motion import joints_to_features
+
+    np.save(far, (joints_to_features(synthetic_motion(frames=30), "t2m") * 1e30).astype(np.float32))
+    cplx = tmp_path / "cplx.npy"
+    np.save(cplx, np.zeros((40, 22, 3), np.complex64))
+    out = tmp_path / "out"
+    argv = {"render": lambda f: ["render", str(f), "-o", str(out / "clip.gif")],
+            "export": lambda f: ["export", str(f), "-o", str(out / "clip.bvh")],
+            "edit": lambda f: ["edit", str(f), "a person bows", "--regenerate", "0.5-1",
+                               "-o", str(out)]}[command]  # fmt: skip
+    for path, message in [(huge, "limited to 6000 frames (300 s)"),
+                          (far, "positions are limited to +-10000 m"),
+                          (cplx, "complex dtype complex64")]:  # fmt: skip
+        code, err = _cli(argv(path), capsys)
+        assert code == 1, err
+        assert err.startswith(f"dcmotion: error: {path}") and message in err, err
+        assert err.count("\n") == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_edit_refuses_a_bvh_with_an_absurd_frame_time(tmp_path, capsys):
+    path = tmp_path / "slow.bvh"
+    path.write_text(_bvh_text(tmp_path, "100000"))
+    code, err = _cli(["edit", str(path), "a person bows", "--regenerate", "0.5-1", "-o",
+                      str(tmp_path / "out")], capsys)  # fmt: skip
+    assert code == 1 and "Frame Time 100000 s" in err and "1 to 1000 fps" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_broken_model_folder_is_a_runtime_error_in_one_line(tmp_path, capsys):
+    from dcmotion.pipelines import PIPELINE_FILE
+
+    model = _bundled_copy(tmp_path)
+    spec = json.loads((model / PIPELINE_FILE).read_text())
+    spec["stages"]["generator"] = "generator"
+    (model / PIPELINE_FILE).write_text(json.dumps(spec))
+    code, err = _cli(["generate", "a person walks.", "--model", str(model), "-o",
+                      str(tmp_path / "out")], capsys)  # fmt: skip
+    assert code == 1 and "stage 'generator' is 'generator'; expected an object" in err, err
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+def test_output_folder_through_a_missing_folder_leaves_no_stray_folder(tmp_path, capsys):
+    motion = tmp_path / "walk.npy"
+    np.save(motion, synthetic_motion(frames=20).astype(np.float32))
+    (tmp_path / "a").mkdir()
+    code, err = _cli(["export", str(motion), "-o", str(tmp_path / "a" / "missing" / ".." /
+                                                       "b.bvh")], capsys)  # fmt: skip
+    assert code == 0, err
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["b.bvh"]

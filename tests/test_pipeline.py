@@ -167,7 +167,8 @@ def test_generate_writes_every_file_and_a_record(runs, tmp_path):
                 f"{stem}.json"} <= set(names)  # fmt: skip
     assert not [n for n in names if n.startswith(".")]  # no staging left behind
     record = json.loads((out / "000_a_person_walks_forward_s1.json").read_text())
-    assert record["frames"] == 40 and record["settings"]["seed"] == 6
+    assert record["frames"] == 40 and record["settings"]["seed"] == 5
+    assert record["settings"]["sample"] == 1 and record["batch_size"] == 2
     assert set(record["hashes"]) == {"tokenizer", "generator", "diffusion", "length"}
     assert "residual" in record["timings_s"]
     feats = np.load(out / "000_a_person_walks_forward_s0.npy")
@@ -176,11 +177,15 @@ def test_generate_writes_every_file_and_a_record(runs, tmp_path):
     from dcmotion.io.bvh import read_bvh
 
     assert read_bvh(out / "000_a_person_walks_forward_s0.bvh").num_frames == 40
-    # the same prompt, length and seed give the same motion in a later run
+    # the same prompt, length, seed and sample number give the same motion in a later run,
+    # with another prompt in the batch too (tokens equal; features to float32 rounding)
     again = tmp_path / "again"
-    assert _generate(runs, again, "a person walks forward", "--frames", "40", "--seed", "6") == 0
-    np.testing.assert_array_equal(np.load(again / "000_a_person_walks_forward.npy"),
-                                  np.load(out / "000_a_person_walks_forward_s1.npy"))  # fmt: skip
+    assert _generate(runs, again, "a person jumps", "a person walks forward", "--frames", "40",
+                     "--seed", "5", "--num-samples", "2") == 0  # fmt: skip
+    np.testing.assert_allclose(np.load(again / "001_a_person_walks_forward_s1.npy"),
+                               np.load(out / "000_a_person_walks_forward_s1.npy"), atol=1e-4)
+    assert (json.loads((again / "001_a_person_walks_forward_s1.json").read_text())["tokens"]
+            == record["tokens"])  # fmt: skip
 
 
 def test_generate_foot_cleanup_flag_is_applied_and_recorded(runs, tmp_path):
@@ -242,7 +247,7 @@ def test_generate_bad_files(runs, tmp_path, capsys):
     assert "no such prompts file" in capsys.readouterr().err
     a_file = tmp_path / "file"
     a_file.write_text("x")
-    assert _generate(runs, a_file, "walk", "--frames", "24") == 2
+    assert _generate(runs, a_file, "walk", "--frames", "24") == 1
     assert "is a file" in capsys.readouterr().err
     assert main(["generate", "walk", "--model", str(tmp_path / "nothing")]) == 2
     assert "no such model folder" in capsys.readouterr().err
@@ -257,7 +262,7 @@ def test_generate_detects_a_damaged_checkpoint(runs, tmp_path, capsys):
     if not weights.exists():
         weights = copy / "last" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:-100])
-    assert main(["generate", "walk", "--model", str(copy), "-o", str(tmp_path / "o")]) == 2
+    assert main(["generate", "walk", "--model", str(copy), "-o", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err
     assert "damaged checkpoint" in err and "restore" in err
 
@@ -294,7 +299,7 @@ def test_generate_unwritable_folder(runs, tmp_path, capsys, monkeypatch):
 
     monkeypatch.setattr(tempfile, "mkdtemp", refuse)
     out = tmp_path / "locked"
-    assert _generate(runs, out, "walk", "--frames", "24") == 2
+    assert _generate(runs, out, "walk", "--frames", "24") == 1
     assert "cannot write here" in capsys.readouterr().err
     assert not out.exists() or not any(out.iterdir())
 
@@ -440,7 +445,7 @@ def test_damaged_bundled_model_says_how_to_restore_it(tmp_path, monkeypatch, cap
     weights = copy / "generator" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])  # truncated
     monkeypatch.setattr(cli, "default_model", lambda: copy)
-    assert main(["generate", "walk", "--frames", "40", "-o", str(tmp_path / "o")]) == 2
+    assert main(["generate", "walk", "--frames", "40", "-o", str(tmp_path / "o")]) == 1
     err = capsys.readouterr().err
     assert "damaged checkpoint" in err and "git checkout -- src/dcmotion/assets/model" in err
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())

@@ -204,7 +204,7 @@ def test_cli_serve_refuses_a_taken_port_before_loading_the_model(capsys):
         sock.bind(("127.0.0.1", 0))
         sock.listen()
         port = sock.getsockname()[1]
-        assert main(["serve", "--port", str(port)]) == 2
+        assert main(["serve", "--port", str(port)]) == 1  # runtime: the port is taken
     assert f"cannot listen on 127.0.0.1:{port}" in capsys.readouterr().err
     assert main(["serve", "--port", "70000"]) == 2
     assert "--port 70000: expected 1 to 65535" in capsys.readouterr().err

@@ -13,7 +13,7 @@ Adding a subcommand is one decorated function:
 
 Errors are printed as one line, `dcmotion: error: ...`; `--debug` shows the traceback instead.
 Exit status 2 is a usage error (a bad option value or combination, an output that exists:
-argparse's own errors and `CommandError`); 1 is a runtime error the package raises on purpose
+argparse's own errors, `CommandError`, `UsageError` and `OutputExistsError`); 1 is a runtime error the package raises on purpose
 (ValueError and its subclasses such as MotionShapeError and MotionFileError: a file that cannot
 be used, a damaged model; OSError from the file system). Ctrl-C exits with 130. Outputs are
 written atomically by the package, so none of these leaves a partial file.
@@ -30,7 +30,8 @@ from pathlib import Path
 
 from dcmotion import __version__
 from dcmotion.app.assets import default_evaluator, load_model, model_or_default
-from dcmotion.app.runtime import set_threads
+from dcmotion.app.runtime import UsageError, set_threads
+from dcmotion.io.files import OutputExistsError
 from dcmotion.app.stages import TRAIN_STAGES
 
 __all__ = ["main", "build_parser", "command", "arg", "CommandError"]
@@ -102,7 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"dcmotion: error: {_one_line(exc)}", file=sys.stderr)
-        return EXIT_USAGE if isinstance(exc, CommandError) else EXIT_ERROR
+        usage = isinstance(exc, CommandError | UsageError | OutputExistsError)
+        return EXIT_USAGE if usage else EXIT_ERROR
 
 
 def _one_line(exc: BaseException) -> str:
@@ -927,6 +929,12 @@ def bundle(args: argparse.Namespace) -> int:
     from dcmotion.pipelines import bundle_pipeline, resolve_stages
     from dcmotion.training.checkpoint import load_checkpoint
 
+    for flag, value in (("--smoothing", args.smoothing),
+                        ("--diffusion-guidance", args.diffusion_guidance)):  # fmt: skip
+        if value is not None and not (math.isfinite(value) and 0 <= value <= 100):
+            raise CommandError(f"{flag} {value}: expected a finite number in [0, 100]")
+    if args.sampling_steps is not None and not 1 <= args.sampling_steps <= 1000:
+        raise CommandError(f"--sampling-steps {args.sampling_steps}: expected 1 to 1000")
     stages = dict(resolve_stages(args.model)) if args.model is not None else {}
     for name in ("tokenizer", "generator", "diffusion", "length"):
         if getattr(args, name) is not None:

@@ -13,7 +13,7 @@ import json
 import time
 
 from dcmotion.app.assets import default_evaluator, model_or_default
-from dcmotion.app.runtime import set_threads
+from dcmotion.app.runtime import UsageError, set_threads
 
 __all__ = ["evaluate", "evaluate_reconstruction", "evaluate_part"]
 
@@ -77,7 +77,7 @@ def evaluate_reconstruction(args: argparse.Namespace) -> int:
     from dcmotion.tokenizer.ablation import evaluate_reconstruction as reconstruction_metrics
 
     if args.model is None:
-        raise ValueError("--reconstruction needs --model RUN (a `dcmotion train tokenizer` run)")
+        raise UsageError("--reconstruction needs --model RUN (a `dcmotion train tokenizer` run)")
     set_threads(args.threads)
     evaluator, name = None, "none"
     source = args.evaluator if args.evaluator is not None else default_evaluator()
@@ -111,7 +111,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
         from dcmotion.evaluation.words import GloveVectorizer
 
         if args.glove is None:
-            raise ValueError("--official-evaluator needs --glove DIR (its word vectors)")
+            raise UsageError("--official-evaluator needs --glove DIR (its word vectors)")
         evaluator = load_official_evaluator(args.official_evaluator)
         vectorizer = GloveVectorizer(args.glove)
         evaluator_name = f"official T2M evaluator {args.official_evaluator}"
@@ -120,7 +120,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
 
         source = args.evaluator if args.evaluator is not None else default_evaluator()
         if source is None:
-            raise ValueError("no evaluator: pass --evaluator RUN (dcmotion train evaluator) or "
+            raise UsageError("no evaluator: pass --evaluator RUN (dcmotion train evaluator) or "
                                "--official-evaluator DIR --glove DIR")  # fmt: skip
         evaluator = load_evaluator(source)
         vectorizer = load_evaluator_vectorizer(evaluator)

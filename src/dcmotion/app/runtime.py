@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-__all__ = ["set_threads", "check_port"]
+__all__ = ["set_threads", "check_port", "UsageError"]
+
+
+class UsageError(ValueError):
+    """A problem with how a command was called (an option's value or a missing companion
+    option), raised below the argument parser; the command line exits 2 for it, as for its own
+    usage errors, and 1 for other ValueErrors (bad data, a damaged model)."""
 
 
 def set_threads(threads: int | None) -> None:
@@ -21,7 +27,7 @@ def check_port(host: str, port: int) -> None:
     import socket
 
     if not 1 <= int(port) <= 65535:
-        raise ValueError(f"--port {port}: expected 1 to 65535")
+        raise UsageError(f"--port {port}: expected 1 to 65535")
     try:
         with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sock:
             # as the server will: a port in TIME_WAIT is free, one with a listener is not

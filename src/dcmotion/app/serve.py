@@ -19,7 +19,12 @@ a CPU two generations at once would only halve each one's speed); each browser s
 its own last motion (`gr.State`), and each request writes into its own temporary folder, so two
 people at once never see each other's files. A bad input (empty prompt, duration outside the
 model's range, an upload that is not a motion, an edit range outside the source) is shown in
-the page as an error naming the value; the server keeps running.
+the page as an error naming the value; the server keeps running. At most `max_queue` requests
+wait (more are refused as "queue full"), and an upload beyond `dcmotion.io.limits` (5 minutes
+of motion, 64 MiB) is refused from its size and header in the check that runs before the
+model's queue, so one person's oversized file never holds the model while others wait.
+Requests are not batched together: Gradio's batch mode shares one session state among the
+batched requests, and each session keeps its own last motion.
 """
 
 from __future__ import annotations
@@ -46,6 +51,7 @@ import gradio as gr  # noqa: E402
 import numpy as np  # noqa: E402
 
 from dcmotion.app.records import edit_record, generation_record  # noqa: E402
+from dcmotion.pipelines.text_to_motion import GUIDANCE_MAX  # noqa: E402
 
 __all__ = ["build_app", "serve", "launch", "wait", "DemoHandlers", "SessionMotion"]
 
@@ -163,7 +169,7 @@ class DemoHandlers:
         naming the first bad one. The page runs this first, without waiting for the model, so a
         bad input is answered at once and the last result stays on the page."""
         return (_check_prompt(prompt), self.frames_for(seconds), _check_seed(seed),
-                _check_number("guidance", guidance, minimum=0.0),
+                _check_number("guidance", guidance, minimum=0.0, maximum=GUIDANCE_MAX),
                 _check_int("steps", steps, minimum=1))  # fmt: skip
 
     def generate(self, prompt: str, seconds: float, seed: float, guidance: float, steps: float):
@@ -267,12 +273,15 @@ def _check_prompt(prompt) -> str:
     return text
 
 
-def _check_number(name: str, value, minimum: float | None = None) -> float:
+def _check_number(name: str, value, minimum: float | None = None,
+                  maximum: float | None = None) -> float:  # fmt: skip
     if value is None:
         raise ValueError(f"{name} is empty; expected a number")
     value = float(value)
-    if not math.isfinite(value) or (minimum is not None and value < minimum):
+    if (not math.isfinite(value) or (minimum is not None and value < minimum)
+            or (maximum is not None and value > maximum)):  # fmt: skip
         bound = f" >= {minimum:g}" if minimum is not None else ""
+        bound += f"{' and' if bound else ''} <= {maximum:g}" if maximum is not None else ""
         raise ValueError(f"{name} {value}: expected a finite number{bound}")
     return value
 

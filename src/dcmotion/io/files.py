@@ -15,12 +15,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MotionFileError", "atomic_path", "atomic_write_bytes", "atomic_write_text",
+__all__ = ["MotionFileError", "OutputExistsError", "atomic_path", "atomic_write_bytes", "atomic_write_text",
            "save_npy", "load_npy", "read_npy_header"]  # fmt: skip
 
 
 class MotionFileError(ValueError):
     """A file that cannot be used: names the file, what was found and what was expected."""
+
+
+class OutputExistsError(MotionFileError):
+    """An output that exists and may not be replaced (no --force): the command line treats it
+    as a usage error."""
 
 
 @contextlib.contextmanager

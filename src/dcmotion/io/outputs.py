@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotion.io.files import MotionFileError
+from dcmotion.io.files import MotionFileError, OutputExistsError
 
 __all__ = ["StagedOutputs", "write_motion", "motion_stem", "motion_files"]
 
@@ -64,7 +64,7 @@ class StagedOutputs:
         if not self.force:
             existing = [n for n in names if (self.folder / n).exists()]
             if existing:
-                raise MotionFileError(
+                raise OutputExistsError(
                     f"{self.folder / existing[0]}: already exists"
                     f"{f' (and {len(existing) - 1} more outputs)' if len(existing) > 1 else ''};"
                     " pass --force to overwrite"
@@ -99,7 +99,7 @@ class StagedOutputs:
         for name in self.names:
             dest = self.folder / name
             if dest.exists() and not self.force:
-                raise MotionFileError(f"{dest}: appeared while generating; pass --force")
+                raise OutputExistsError(f"{dest}: appeared while generating; pass --force")
             os.replace(self._staging / name, dest)
             moved.append(dest)
         shutil.rmtree(self._staging, ignore_errors=True)

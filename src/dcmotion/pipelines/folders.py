@@ -143,7 +143,9 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
     if output_smoothing is not None and output_smoothing < 0:
         raise PipelineError(f"bundle: output smoothing must be >= 0 frames, got {output_smoothing}")
     if out.exists() and not force:
-        raise PipelineError(f"{out}: already exists; pass --force to replace it")
+        from dcmotion.io.files import OutputExistsError
+
+        raise OutputExistsError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
