@@ -249,7 +249,7 @@ def test_generate_bad_files(runs, tmp_path, capsys):
     a_file.write_text("x")
     assert _generate(runs, a_file, "walk", "--frames", "24") == 1
     assert "is a file" in capsys.readouterr().err
-    assert main(["generate", "walk", "--model", str(tmp_path / "nothing")]) == 2
+    assert main(["generate", "walk", "--model", str(tmp_path / "nothing")]) == 1
     assert "no such model folder" in capsys.readouterr().err
 
 

@@ -991,7 +991,8 @@ def bundle(args: argparse.Namespace) -> int:
         arg("--subset", choices=["long", "complex"], default=None,
             help="score only long entries (>= 6 s) or complex ones (a caption with >= 2 verbs), "
                  "Table VI's subsets"),
-        arg("--seed", type=_seed, default=0),
+        arg("--seed", type=_int_in(0, 2**31 - 1), default=0,
+            help="0 to 2**31 - 1 (the protocol derives one seed per replication and batch)"),
         arg("--json", type=Path, metavar="OUT.json", help="write the full result here"),
         arg("--table", type=Path, metavar="OUT.md", help="write the Markdown table here"),
         arg("--threads", type=int, metavar="N",
