@@ -419,6 +419,11 @@ def train(args: argparse.Namespace) -> int:
             setattr(config, name, str(value))
     if config.data.dir is not None and not Path(config.data.dir).is_dir():
         raise CommandError(f"{config.data.dir}: no such dataset folder")
+    # missing companion options are usage errors (exit 2), found before any model is built
+    if getattr(config, "tokenizer", "") is None:
+        raise CommandError(f"train {args.stage}: give --tokenizer RUN (a trained tokenizer)")
+    if config.data.dir is None:
+        raise CommandError(f"train {args.stage}: give --data DIR (a HumanML3D-format folder)")
     if args.stage == "evaluator":  # two phases: RUN/movement, then RUN/matching on it
         from dcmotion.evaluation.stage import train_evaluator
 
