@@ -13,10 +13,12 @@ Adding a subcommand is one decorated function:
 
 Errors are printed as one line, `dcmotion: error: ...`; `--debug` shows the traceback instead.
 Exit status 2 is a usage error (a bad option value or combination, an output that exists:
-argparse's own errors, `CommandError`, `UsageError` and `OutputExistsError`); 1 is a runtime error the package raises on purpose
-(ValueError and its subclasses such as MotionShapeError and MotionFileError: a file that cannot
-be used, a damaged model; OSError from the file system). Ctrl-C exits with 130. Outputs are
-written atomically by the package, so none of these leaves a partial file.
+argparse's own errors, `CommandError`, `UsageError` and `OutputExistsError`); 1 is a runtime
+error the package raises on purpose (ValueError and its subclasses such as MotionShapeError and
+MotionFileError: a file that cannot be used, a damaged model; OSError from the file system), and
+also a command that needs an optional dependency which is not installed (the message names the
+extra to install, `pip install 'dcmotion[demo]'`). Ctrl-C exits with 130. Outputs are written
+atomically by the package, so none of these leaves a partial file.
 """
 
 from __future__ import annotations
@@ -31,13 +33,16 @@ from pathlib import Path
 from dcmotion import __version__
 from dcmotion.app.assets import default_evaluator, load_model, model_or_default
 from dcmotion.app.runtime import UsageError, set_threads
-from dcmotion.io.files import OutputExistsError
 from dcmotion.app.stages import TRAIN_STAGES
+from dcmotion.extras import MissingExtraError
+from dcmotion.io.files import OutputExistsError
 
 __all__ = ["main", "build_parser", "command", "arg", "CommandError"]
 
 EXIT_ERROR = 1  # a runtime error: bad input data, a damaged model, the file system
 EXIT_USAGE = 2  # how the command was called (argparse uses 2 as well)
+#: a command needs an optional dependency that is not installed (the message names the extra)
+EXIT_MISSING_EXTRA = 1
 EXIT_INTERRUPTED = 130
 
 
@@ -99,6 +104,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dcmotion: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except MissingExtraError as exc:
+        if args.debug:
+            raise
+        print(f"dcmotion: error: {exc}", file=sys.stderr)
+        return EXIT_MISSING_EXTRA
     except (ValueError, OSError, CommandError) as exc:
         if args.debug:
             raise
@@ -322,6 +332,9 @@ def prepare(args: argparse.Namespace) -> int:
     proceed; the exit status is 1 when any clip failed."""
     if args.workers is not None and args.workers < 1:
         raise CommandError(f"--workers {args.workers}: expected at least 1")
+    from dcmotion.prepare.captions import load_tagger
+
+    load_tagger()  # before any clip is converted: a missing `dcmotion[prepare]` is said at once
     start = time.perf_counter()
     if args.source == "bandai-namco":
         from dcmotion.prepare.bandai_namco import prepare_bandai_namco
@@ -457,9 +470,9 @@ def train(args: argparse.Namespace) -> int:
     ],
 )
 def ablate(args: argparse.Namespace) -> int:
-    """Every row is trained with the same preset and budget; see dcmotion.tokenizer.ablation."""
+    """Every row is trained with the same preset and budget (dcmotion.recipes.tokenizer_ablation)."""
     from dcmotion.io.files import atomic_write_text
-    from dcmotion.tokenizer.ablation import format_table, run_tokenizer_ablation
+    from dcmotion.recipes.tokenizer_ablation import format_table, run_tokenizer_ablation
 
     if args.steps is not None and args.steps < 1:
         raise CommandError(f"--steps {args.steps}: expected at least 1")
@@ -534,8 +547,8 @@ def ablate(args: argparse.Namespace) -> int:
     ],
 )
 def tables(args: argparse.Namespace) -> int:
-    """See dcmotion.evaluation.tables: the rows, the stand-ins and the shared budget."""
-    from dcmotion.evaluation.tables import parse_overrides, parse_steps, run_tables
+    """See dcmotion.recipes.tables: the rows, the stand-ins and the shared budget."""
+    from dcmotion.recipes.tables import parse_overrides, parse_steps, run_tables
 
     try:
         steps = parse_steps(args.steps)
@@ -619,8 +632,8 @@ def _read_prompts(path: Path) -> list[str]:
 
 #: --precision of generate and evaluate (TextToMotion.__call__)
 PRECISION_ARG = arg("--precision", choices=["float32", "bfloat16"], default="float32",
-                    help="network arithmetic; bfloat16 was 2.4x faster on a Xeon with AMX "
-                         "(other CPUs not measured; docs/performance.md)")  # fmt: skip
+                    help="network arithmetic; bfloat16 is faster on CPUs with bfloat16 units "
+                         "and gives other samples than float32 (docs/performance.md)")  # fmt: skip
 
 
 @command(

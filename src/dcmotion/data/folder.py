@@ -41,8 +41,8 @@ from dcmotion.motion.skeleton import SKELETONS, Skeleton, get_skeleton
 
 __all__ = ["HumanML3DFolder", "Clip", "LoadedSplit", "BadClip", "DataFolderError",
            "SplitNotFoundError", "skeleton_for_dim", "write_clip", "write_split",
-           "write_statistics", "MOTION_DIR", "JOINTS_DIR", "TEXT_DIR", "MEAN_FILE",
-           "STD_FILE"]  # fmt: skip
+           "write_statistics", "check_split_name", "MOTION_DIR", "JOINTS_DIR", "TEXT_DIR",
+           "MEAN_FILE", "STD_FILE"]  # fmt: skip
 
 MOTION_DIR = "new_joint_vecs"
 JOINTS_DIR = "new_joints"
@@ -130,6 +130,12 @@ def _check_name(name: str, what: str = "clip name") -> str:
             "path separators or surrounding whitespace"
         )
     return name
+
+
+def check_split_name(name: str) -> str:
+    """`name` if it can name the split file <name>.txt (no path separators, not '..'), else
+    DataFolderError naming it: checked before a dataset is built, not after."""
+    return _check_name(name, "split name")
 
 
 def _check_features(features: np.ndarray, layout: FeatureLayout, where: str) -> np.ndarray:

@@ -22,8 +22,6 @@ import hashlib
 import json
 import os
 import random
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +32,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from dcmotion import __version__
+from dcmotion.io.files import atomic_dir
 
 __all__ = [
     "CheckpointError", "Checkpoint", "save_checkpoint", "load_checkpoint", "file_sha256",
@@ -90,30 +89,15 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def _fsync_dir_contents(folder: Path) -> None:
-    for p in folder.iterdir():
-        with open(p, "rb") as fh:
-            os.fsync(fh.fileno())
-
-
-def _replace_dir(tmp: Path, dest: Path) -> None:
-    """Move folder `tmp` onto `dest` (the previous `dest`, if any, is removed after)."""
-    old = None
-    if dest.exists():
-        old = dest.parent / f".{dest.name}.old-{os.getpid()}-{time.monotonic_ns()}"
-        os.replace(dest, old)
-    os.replace(tmp, dest)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-
-
 def recover_partial_writes(run_dir: str | os.PathLike, names: tuple[str, ...] = ("last", "best"),
                            ) -> list[Path]:  # fmt: skip
     """Tidy what a run killed while writing a checkpoint leaves in `run_dir`: the hidden
     `.NAME.tmp-*` folders (an unfinished new checkpoint) are removed, and `.NAME.old-*` (the
-    previous checkpoint, moved aside by `_replace_dir`) is moved back to NAME when the kill came
-    between the two renames, or removed when NAME is in place. Returns the folders removed.
-    Call it only when no other process writes to `run_dir` (the start of a run)."""
+    previous checkpoint, moved aside by `dcmotion.io.files.atomic_dir`) is moved back to NAME
+    when the kill came between its two renames, or removed when NAME is in place. Returns the
+    folders removed. Call it only when no other process writes to `run_dir` (a run's start)."""
+    import shutil
+
     run_dir = Path(run_dir)
     removed = []
     if not run_dir.is_dir():
@@ -127,11 +111,6 @@ def recover_partial_writes(run_dir: str | os.PathLike, names: tuple[str, ...] = 
             shutil.rmtree(stale, ignore_errors=True)
             removed.append(stale)
     return removed
-
-
-def _tmp_dir(dest: Path) -> Path:
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    return Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
 
 
 def save_checkpoint(
@@ -158,8 +137,7 @@ def save_checkpoint(
         train_state: (tensors, json) from `save_train_state`, for resuming.
     """
     dest = Path(dest)
-    tmp = _tmp_dir(dest)
-    try:
+    with atomic_dir(dest) as tmp:
         tensors = {k: v.detach().to("cpu").contiguous() for k, v in state_dict.items()}
         # no safetensors metadata: its key order is not stable between writes, and the file hash
         # must depend on the tensors alone (the JSON beside it says what the file is)
@@ -185,16 +163,6 @@ def save_checkpoint(
             save_file({k: v.contiguous() for k, v in t_tensors.items()}, str(tmp / TRAIN_TENSORS))
             t_meta = dict(t_meta, tensors_sha256=file_sha256(tmp / TRAIN_TENSORS))
             (tmp / TRAIN_META).write_text(json.dumps(t_meta, default=_json_default) + "\n")
-        _fsync_dir_contents(tmp)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; a checkpoint is an ordinary folder
-        for p in tmp.iterdir():
-            os.chmod(p, 0o666 & ~umask)
-        _replace_dir(tmp, dest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return dest
 
 
