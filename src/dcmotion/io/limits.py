@@ -3,8 +3,8 @@
 A motion file is read whole into memory and every later step (forward kinematics, rendering,
 the edit's candidate search) costs time and memory in proportion to its frames, so an input
 far longer than any clip the model deals with would hold the machine (or the demo's queue) for
-minutes. The limits are far beyond a real clip (HumanML3D's longest is 10 s; a take of a
-mocap session a few minutes) and are checked from the file's size and header, before anything
+minutes. The limits are far beyond a real clip (HumanML3D's longest is 10 s; a mocap take a
+few minutes) and are checked from the file's size and header, before anything
 is allocated:
 
 - MAX_MOTION_SECONDS: 5 minutes of motion (6000 frames at t2m's 20 fps).
