@@ -12,6 +12,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from dcmotion.io.files import OutputExistsError
+
 __all__ = ["PipelineError", "PIPELINE_FILE", "PIPELINE_FORMAT", "STAGE_ORDER", "resolve_stages",
            "bundle_pipeline", "write_pipeline_folder", "inside_folder"]
 
@@ -23,6 +25,10 @@ STAGE_ORDER = ("tokenizer", "generator", "diffusion", "length")
 
 class PipelineError(ValueError):
     """A pipeline that cannot be assembled or run: names the folder or value at fault."""
+
+
+class PipelineExistsError(PipelineError, OutputExistsError):
+    """The pipeline folder to write exists and may not be replaced (no force)."""
 
 
 # -- resolving a model path -------------------------------------------------------------------------
@@ -165,9 +171,7 @@ def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]
     if output_smoothing is not None and output_smoothing < 0:
         raise PipelineError(f"bundle: output smoothing must be >= 0 frames, got {output_smoothing}")
     if out.exists() and not force:
-        from dcmotion.io.files import OutputExistsError
-
-        raise OutputExistsError(f"{out}: already exists; pass --force to replace it")
+        raise PipelineExistsError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_dir(out) as tmp:
         new_sha: dict[str, str] = {}
