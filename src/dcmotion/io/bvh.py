@@ -44,7 +44,10 @@ from pathlib import Path
 import numpy as np
 
 from dcmotion.io.files import MotionFileError, atomic_write_text
+from dcmotion.io.limits import MAX_FRAME_TIME_S, MIN_FRAME_TIME_S, check_positions
+from dcmotion.motion.features import MotionShapeError, features_to_joints
 from dcmotion.motion.fit import T2M_REST_DIRECTIONS, RigidMotion, fit_skeleton
+from dcmotion.motion.layout import feature_layout
 from dcmotion.motion.rotation import euler_to_matrix, matrix_to_euler, matrix_to_quat, unwrap_euler
 from dcmotion.motion.skeleton import T2M
 
@@ -417,6 +420,11 @@ def parse_bvh(data: bytes | str, *, scale: float = 1.0, source: str = "<string>"
     if frame_time is None or not (np.isfinite(frame_time) and frame_time > 0):
         raise MotionFileError(f"{source}: line {line_of(pos)}: expected 'Frame Time: <seconds>' "
                               "with a positive number")  # fmt: skip
+    if not MIN_FRAME_TIME_S <= frame_time <= MAX_FRAME_TIME_S:
+        raise MotionFileError(f"{source}: line {line_of(pos)}: Frame Time {frame_time:g} s "
+                              f"({1 / frame_time:.3g} fps); expected {MIN_FRAME_TIME_S:g} to "
+                              f"{MAX_FRAME_TIME_S:g} s per frame ({1 / MAX_FRAME_TIME_S:g} to "
+                              f"{1 / MIN_FRAME_TIME_S:g} fps)")  # fmt: skip
     body_start = tm.end()
     width = sum(len(c) for c in channels)
     values = _parse_frames(data, body_start, num_frames, width, names, channels, source, line_of)
@@ -592,6 +600,24 @@ _MULTI_CHILD_ORDER = "YXZ"
 _BONE_AXIS_ORDER = {0: "ZXY", 1: "XYZ", 2: "YZX"}
 
 
+def _as_t2m_joints(motion) -> np.ndarray:
+    """(T, 22, 3) float64 joints from joints or (T, 263) HumanML3D features."""
+    if hasattr(motion, "detach"):
+        motion = motion.detach().cpu().numpy()
+    arr = np.asarray(motion)
+    dim = feature_layout(T2M).dim
+    if arr.ndim == 2 and arr.shape[-1] == dim:
+        arr = features_to_joints(arr.astype(np.float64), T2M)
+    if arr.ndim != 3 or arr.shape[1:] != (T2M.num_joints, 3):
+        raise MotionShapeError(
+            f"expected t2m joints (T, {T2M.num_joints}, 3) or HumanML3D features (T, {dim}), "
+            f"got shape {arr.shape}"
+        )
+    if arr.shape[0] < 1 or not np.isfinite(arr).all():
+        raise MotionShapeError(f"motion of shape {arr.shape}: expected >= 1 frame, all finite")
+    return arr.astype(np.float64)
+
+
 def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target",
                contacts=None) -> BvhMotion:  # fmt: skip
     """A 22-joint BVH motion of the rigid t2m skeleton fitted to a motion.
@@ -623,10 +649,12 @@ def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target"
     if isinstance(motion, RigidMotion):
         rigid = motion
     else:
+        check_positions(_as_t2m_joints(motion), "motion", MotionShapeError)  # finite, within 10 km
         rigid = fit_skeleton(motion, contacts, fps=fps, bone_lengths=bone_lengths)
     fps = float(rigid.fps if fps is None else fps)
-    if not fps > 0:
-        raise ValueError(f"fps must be > 0, got {fps}")
+    if not 1 / MAX_FRAME_TIME_S <= fps <= 1 / MIN_FRAME_TIME_S:
+        raise ValueError(f"fps {fps:g}: expected {1 / MAX_FRAME_TIME_S:g} to "
+                         f"{1 / MIN_FRAME_TIME_S:g} frames per second")  # fmt: skip
     num, parents = skel.num_joints, skel.parents
     idx = skel.index
     children = [[c for c in range(num) if parents[c] == j] for j in range(num)]

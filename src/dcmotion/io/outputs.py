@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotion.io.files import MotionFileError
+from dcmotion.io.files import MotionFileError, OutputExistsError
 
 __all__ = ["StagedOutputs", "write_motion", "motion_stem", "motion_files", "VIDEO_FORMATS"]
 
@@ -71,10 +71,12 @@ class StagedOutputs:
     """
 
     def __init__(self, folder: str | os.PathLike, force: bool = False, workers: int = 0) -> None:
-        self.folder = Path(folder)
+        # "a/missing/../b" is a/b: normalised before mkdir, which would create a/missing too
+        self.folder = Path(os.path.normpath(folder))
         self.force = force
         self.names: list[str] = []
         self._staging: Path | None = None
+        self._created: list[Path] = []  # folders made by __enter__, removed again on error
         self.workers = int(workers)
         self._pool: ThreadPoolExecutor | None = None
         self._jobs: list[Future] = []
@@ -120,7 +122,7 @@ class StagedOutputs:
         if not self.force:
             existing = [n for n in names if (self.folder / n).exists()]
             if existing:
-                raise MotionFileError(
+                raise OutputExistsError(
                     f"{self.folder / existing[0]}: already exists"
                     f"{f' (and {len(existing) - 1} more outputs)' if len(existing) > 1 else ''};"
                     " pass --force to overwrite"
@@ -130,8 +132,10 @@ class StagedOutputs:
                 raise MotionFileError(f"{self.folder / n}: is a directory, expected a file")
 
     def __enter__(self) -> StagedOutputs:
+        missing = [p for p in (self.folder, *self.folder.parents) if not p.exists()]
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
+            self._created = missing  # deepest first
             self._staging = Path(tempfile.mkdtemp(prefix=".dcmotion-staging-", dir=self.folder))
         except OSError as exc:
             raise MotionFileError(f"{self.folder}: cannot write here ({exc.strerror or exc})") from None
@@ -155,7 +159,7 @@ class StagedOutputs:
         for name in self.names:
             dest = self.folder / name
             if dest.exists() and not self.force:
-                raise MotionFileError(f"{dest}: appeared while generating; pass --force")
+                raise OutputExistsError(f"{dest}: appeared while generating; pass --force")
             os.replace(self._staging / name, dest)
             moved.append(dest)
         shutil.rmtree(self._staging, ignore_errors=True)
@@ -175,6 +179,11 @@ class StagedOutputs:
         if self._staging is not None:
             shutil.rmtree(self._staging, ignore_errors=True)
             self._staging = None
+        for folder in self._created:  # leave the disk as it was: no new empty folders
+            try:
+                folder.rmdir()
+            except OSError:
+                break
         return False
 
 

@@ -12,8 +12,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from dcmotion.io.files import OutputExistsError
+
 __all__ = ["PipelineError", "PIPELINE_FILE", "PIPELINE_FORMAT", "STAGE_ORDER", "resolve_stages",
-           "bundle_pipeline", "write_pipeline_folder"]
+           "bundle_pipeline", "write_pipeline_folder", "inside_folder"]
 
 #: The file that makes a folder a pipeline folder.
 PIPELINE_FILE = "pipeline.json"
@@ -23,6 +25,10 @@ STAGE_ORDER = ("tokenizer", "generator", "diffusion", "length")
 
 class PipelineError(ValueError):
     """A pipeline that cannot be assembled or run: names the folder or value at fault."""
+
+
+class PipelineExistsError(PipelineError, OutputExistsError):
+    """The pipeline folder to write exists and may not be replaced (no force)."""
 
 
 # -- resolving a model path -------------------------------------------------------------------------
@@ -37,13 +43,19 @@ def _read_pipeline_file(folder: Path) -> dict[str, Path]:
     if not isinstance(spec, dict) or spec.get("format") != PIPELINE_FORMAT:
         raise PipelineError(f"{file}: not a {PIPELINE_FORMAT} file")
     stages = spec.get("stages", {})
+    if not isinstance(stages, dict):
+        raise PipelineError(f"{file}: 'stages' is {stages!r}; expected an object of stage name -> "
+                            "{path, sha256}")  # fmt: skip
     unknown = set(stages) - set(STAGE_ORDER)
     if unknown or "tokenizer" not in stages:
         raise PipelineError(f"{file}: stages must include 'tokenizer' and be among "
                             f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
     paths = {}
     for name, entry in stages.items():
-        sub = folder / entry["path"]
+        if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
+            raise PipelineError(f"{file}: stage {name!r} is {entry!r}; expected an object "
+                                '{"path": "<folder inside the model folder>", "sha256": ...}')  # fmt: skip
+        sub = inside_folder(folder, entry["path"], f"{file}: stage {name!r}")
         # the recorded hash here; the file itself is verified against it when the stage loads
         ckpt = load_checkpoint(sub, weights=False)
         if entry.get("sha256") and ckpt.sha256 != entry["sha256"]:
@@ -51,6 +63,17 @@ def _read_pipeline_file(folder: Path) -> dict[str, Path]:
                                 f"{entry['sha256'][:12]}... recorded in {file}")  # fmt: skip
         paths[name] = sub
     return paths
+
+
+def inside_folder(folder: Path, relative: str, what: str) -> Path:
+    """folder / relative, refused (PipelineError naming `what` and the path) when it resolves
+    outside `folder`: a model folder is self-contained and never points elsewhere on disk."""
+    root = Path(folder).resolve()
+    target = (root / relative).resolve()
+    if Path(relative).is_absolute() or not target.is_relative_to(root):
+        raise PipelineError(f"{what}: path {relative!r} points outside the model folder {folder}; "
+                            "a pipeline folder's paths must stay inside it")  # fmt: skip
+    return Path(folder) / relative
 
 
 def resolve_stages(path: str | Path) -> dict[str, Path]:
@@ -156,7 +179,7 @@ def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]
     if output_smoothing is not None and output_smoothing < 0:
         raise PipelineError(f"bundle: output smoothing must be >= 0 frames, got {output_smoothing}")
     if out.exists() and not force:
-        raise PipelineError(f"{out}: already exists; pass --force to replace it")
+        raise PipelineExistsError(f"{out}: already exists; pass --force to replace it")
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_dir(out) as tmp:
         new_sha: dict[str, str] = {}
