@@ -73,6 +73,7 @@ def evaluate_reconstruction(args: argparse.Namespace) -> int:
     """`evaluate --reconstruction`: one tokenizer run's Table III numbers, printed as a one-row
     table and written to --json {"model", "evaluator", "protocol", "reconstruction"}."""
     from dcmotion.io.files import atomic_write_text
+    from dcmotion.io.markdown import markdown_table
     from dcmotion.tokenizer.reconstruction import RECONSTRUCTION_COLUMNS
     from dcmotion.tokenizer.reconstruction import evaluate_reconstruction as reconstruction_metrics
 
@@ -87,9 +88,8 @@ def evaluate_reconstruction(args: argparse.Namespace) -> int:
         evaluator, name = load_evaluator(source), f"dcmotion evaluator {source}"
     metrics = reconstruction_metrics(args.model, args.data, args.split, evaluator)
     present = [c for c in RECONSTRUCTION_COLUMNS if c[0] in metrics]
-    print("| tokenizer | " + " | ".join(c[1] for c in present) + " |")
-    print("| --- |" + " --- |" * len(present))
-    print(f"| {args.model} | " + " | ".join(format(metrics[k], f) for k, _, f in present) + " |")
+    row = [args.model, *(format(metrics[k], f) for k, _, f in present)]
+    print("\n".join(markdown_table(["tokenizer", *(c[1] for c in present)], [row])))
     if args.json is not None:
         record = {"model": str(args.model), "evaluator": name,
                   "protocol": {"kind": "reconstruction", "split": args.split},

@@ -319,13 +319,15 @@ def format_table(results: dict[str, dict], title: str | None = None, physical: b
     (row name -> a `summary` row), mean ± 95% CI."""
     keys = list(PHYSICAL) if physical else list(METRICS)
     titles = keys if physical else [METRICS[k][0] for k in keys]
+    from dcmotion.io.markdown import markdown_table
+
     lines = [] if title is None else [f"**{title}**", ""]
-    lines.append("| Method | " + " | ".join(titles) + " |")
-    lines.append("| --- | " + " | ".join("---" for _ in keys) + " |")
+    rows = []
     for name, row in results.items():
         cells = []
         for k in keys:
             v = row.get(k)
             cells.append("-" if v is None else format_mean_ci(v["mean"], v["ci95"], 3))
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        rows.append([name, *cells])
+    lines += markdown_table(["Method", *titles], rows)
     return "\n".join(lines) + "\n"

@@ -9,16 +9,11 @@ import platform
 import re
 from pathlib import Path
 
+from dcmotion.io.markdown import markdown_table
 from dcmotion.recipes.paper import EXTRA_COLUMNS, TABLES, eval_json, recon_json, tokenizer_job
 from dcmotion.tokenizer.reconstruction import RECONSTRUCTION_COLUMNS
 
 __all__ = ["write_table", "include_tables"]
-
-
-def _cell(text: str) -> str:
-    """Text for a Markdown table cell: a '|' (as in "z | text", diffusion of z given the text)
-    would end the cell, so it is escaped."""
-    return text.replace("|", "\\|")
 
 
 def _train_seconds_per_step(run: Path) -> float | None:
@@ -100,16 +95,15 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
                 if proto else "") + "."
              + (" Diffusion rows sampled with " + " / ".join(
                  f"{n} DDIM steps" + ("" if g is None else f", text guidance {g:g}")
-                 for n, g in sorted(ddim, key=str)) + "." if ddim else ""), "",
-             "| Method | " + " | ".join(cols) + " | note |",
-             "| --- | " + " | ".join("---" for _ in cols) + " | --- |"]  # fmt: skip
+                 for n, g in sorted(ddim, key=str)) + "." if ddim else ""), ""]  # fmt: skip
 
     def cells(summary):
         return [("-" if summary.get(k) is None else
                  format_mean_ci(summary[k]["mean"], summary[k]["ci95"], 3)) for k in keys]  # fmt: skip
 
+    main = []
     if real:
-        lines.append("| Real | " + " | ".join(cells(real) + ["" for _ in table.extra]) + " | |")
+        main.append(["Real", *cells(real), *["" for _ in table.extra], ""])
     for row in table.rows:
         extra = []
         for e in table.extra:
@@ -122,30 +116,28 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
                 v = _params(runs / row.model)
                 extra.append("-" if v is None else f"{v / 1e6:.2f}")
         scores = cells(results[row.name]) if row.name in results else ["not run" for _ in keys]
-        lines.append(f"| {row.name} | " + " | ".join(scores + extra) + f" | {_cell(row.note)} |")
+        main.append([row.name, *scores, *extra, row.note])
+    lines += markdown_table(["Method", *cols, "note"], main)
     if held_out:
         lines += ["", f"Held-out content-style combinations (split `{held_out}`, never trained on; "
-                  "Diversity and MultiModality over the smaller split):", "",
-                  "| Method | " + " | ".join(METRICS[k][0] for k in keys) + " |",
-                  "| --- | " + " | ".join("---" for _ in keys) + " |"]  # fmt: skip
+                  "Diversity and MultiModality over the smaller split):", ""]  # fmt: skip
         real_h = None
         rows_h = []
         for row in table.rows:
             found = _read_evaluation(eval_json(runs, row.model, held_out))
             if found is None:
-                rows_h.append(f"| {row.name} | " + " | ".join("not run" for _ in keys) + " |")
+                rows_h.append([row.name, *["not run" for _ in keys]])
                 continue
             real_h = real_h or found[1]
-            rows_h.append(f"| {row.name} | " + " | ".join(cells(found[0])) + " |")
+            rows_h.append([row.name, *cells(found[0])])
         if real_h:
-            lines.append("| Real | " + " | ".join(cells(real_h)) + " |")
-        lines += rows_h
+            rows_h.insert(0, ["Real", *cells(real_h)])
+        lines += markdown_table(["Method", *(METRICS[k][0] for k in keys)], rows_h)
     if table.subsets and subsets:
         heads = ["overall"] + list(table.subsets)
         lines += ["", "R@1 and FID on the subsets (ours: long = entries of at least 6 s, complex = "
-                  "entries whose caption has two or more verbs, only those captions):", "",
-                  "| Method | " + " | ".join(f"R@1 {h} | FID {h}" for h in heads) + " |",
-                  "| --- | " + " | ".join("--- | ---" for _ in heads) + " |"]  # fmt: skip
+                  "entries whose caption has two or more verbs, only those captions):", ""]  # fmt: skip
+        rows_s = []
         for row in table.rows:
             cells_s = []
             for subset in [None, *table.subsets]:
@@ -155,7 +147,9 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
                     continue
                 cells_s += [format_mean_ci(found[0][k]["mean"], found[0][k]["ci95"], 3)
                             for k in ("r_precision_top1", "fid")]  # fmt: skip
-            lines.append(f"| {row.name} | " + " | ".join(cells_s) + " |")
+            rows_s.append([row.name, *cells_s])
+        lines += markdown_table(["Method", *(f"{m} {h}" for h in heads for m in ("R@1", "FID"))],
+                                rows_s)  # fmt: skip
     lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
     atomic_write_text(dest, "\n".join(lines))
     return dest

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import torch
 
+from dcmotion.io.markdown import markdown_table
 from dcmotion.tokenizer.reconstruction import reconstruction_metrics
 from dcmotion.training.checkpoint import load_checkpoint
 from dcmotion.training.config import load_config
@@ -142,20 +143,18 @@ def format_table(results, command: str, split: str, steps: int | None, preset: s
         "DC-VAE rows also decode from z_q alone and from z_q + (r + 0.5 noise) / s. Reconstruction "
         "FID: the evaluator's embeddings of the reconstructed against the real test crops (MoMask's).",
         "",
-        "| row | note | MPJPE mm | MPJPE z_q only | MPJPE noisy r | recon FID | feature L1 | "
-        "usage | perplexity | params (M) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
 
     def fmt(m, k, spec=".1f"):
         return format(m[k], spec) if k in m else "-"
 
-    for row, m in results:
-        lines.append(
-            f"| {row.name} | {row.note} | {fmt(m, 'val/mpjpe_mm')} | "
-            f"{fmt(m, 'val/mpjpe_mm_prototype')} | {fmt(m, 'val/mpjpe_mm_noisy_residual')} | "
-            f"{fmt(m, 'recon_fid', '.3f')} | {fmt(m, 'val/feature_l1', '.3f')} | {fmt(m, 'val/codebook_usage', '.2f')} | "
-            f"{fmt(m, 'val/perplexity', '.0f')} | {fmt(m, 'params_m', '.2f')} |"
-        )
+    header = ["row", "note", "MPJPE mm", "MPJPE z_q only", "MPJPE noisy r", "recon FID",
+              "feature L1", "usage", "perplexity", "params (M)"]  # fmt: skip
+    rows = [[row.name, row.note, fmt(m, "val/mpjpe_mm"), fmt(m, "val/mpjpe_mm_prototype"),
+             fmt(m, "val/mpjpe_mm_noisy_residual"), fmt(m, "recon_fid", ".3f"),
+             fmt(m, "val/feature_l1", ".3f"), fmt(m, "val/codebook_usage", ".2f"),
+             fmt(m, "val/perplexity", ".0f"), fmt(m, "params_m", ".2f")]
+            for row, m in results]  # fmt: skip
+    lines += markdown_table(header, rows)
     lines.append("")
     return "\n".join(lines)
