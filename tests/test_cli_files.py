@@ -41,7 +41,7 @@ def test_several_prompts_write_every_file(bundled, tmp_path, fmt):
     for stem in ("000_a_person_walks", "001_a_person_waves"):
         record = json.loads((out / f"{stem}.json").read_text())
         expected = {"features": f"{stem}.npy", "joints": f"{stem}_joints.npy",
-                    "record": f"{stem}.json", "bvh": f"{stem}.bvh"}  # fmt: skip
+                    "record": f"{stem}.json", "bvh": f"{stem}.bvh", "glb": f"{stem}.glb"}  # fmt: skip
         if fmt != "none":
             expected["animation"] = f"{stem}.{fmt}"
         assert record["files"] == expected

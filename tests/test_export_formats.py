@@ -1,5 +1,6 @@
 """`dcmotion export` to .glb and .fbx: the fitted rigid motion; bad input gives a clear error,
-exit 2 and nothing written (earlier outputs intact); no Blender, or a failing one, exit 1."""
+exit 1 (a runtime error: the data, not the command line, is at fault) and nothing written
+(earlier outputs intact); no Blender, or a failing one, exit 1."""
 
 from __future__ import annotations
 
@@ -40,7 +41,7 @@ def test_export_glb_from_features_is_the_fitted_motion(clip, tmp_path, capsys):
 
 @pytest.mark.parametrize("suffix", [".glb", ".bvh", ".fbx"])
 @pytest.mark.parametrize("bad", ["nan", "shape"])
-def test_bad_motion_exits_2_and_writes_nothing(tmp_path, capsys, monkeypatch, suffix, bad):
+def test_bad_motion_exits_1_and_writes_nothing(tmp_path, capsys, monkeypatch, suffix, bad):
     monkeypatch.setenv("DCMOTION_BLENDER", "/bin/true")  # FBX: fail on the motion, not Blender
     joints = synthetic_t2m_joints(frames=10)
     if bad == "nan":
@@ -50,18 +51,18 @@ def test_bad_motion_exits_2_and_writes_nothing(tmp_path, capsys, monkeypatch, su
     src = tmp_path / "bad.npy"
     np.save(src, joints)
     out = tmp_path / f"out{suffix}"
-    assert main(["export", str(src), "-o", str(out)]) == 2  # bad input: a usage error
+    assert main(["export", str(src), "-o", str(out)]) == 1  # bad data: a runtime error
     err = capsys.readouterr().err
     assert "bad.npy" in err and ("NaN" in err or "shape" in err), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.npy"]
 
 
 @pytest.mark.parametrize("suffix", [".glb", ".fbx"])
-def test_unwritable_output_exits_2(clip, tmp_path, capsys, monkeypatch, suffix):
+def test_unwritable_output_exits_1(clip, tmp_path, capsys, monkeypatch, suffix):
     monkeypatch.setenv("DCMOTION_BLENDER", "/bin/true")
     path, _ = clip
     (tmp_path / "folder").write_text("a file where a folder is expected")
-    assert main(["export", str(path), "-o", str(tmp_path / "folder" / f"x{suffix}")]) == 2
+    assert main(["export", str(path), "-o", str(tmp_path / "folder" / f"x{suffix}")]) == 1
     assert "output folder is a file" in capsys.readouterr().err
 
 

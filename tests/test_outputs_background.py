@@ -93,4 +93,5 @@ def test_an_interrupt_waits_for_running_jobs_and_leaves_nothing(tmp_path):
             outputs.submit(job, outputs.path("a.txt"))
             started.wait(10)
             raise KeyboardInterrupt
-    assert list((tmp_path / "o").iterdir()) == []
+    # the folder the block created is removed again, with nothing in it
+    assert not (tmp_path / "o").exists()

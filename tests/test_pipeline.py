@@ -452,7 +452,7 @@ def test_bundle_refuses_an_evaluation_file_that_is_not_one(runs, tmp_path, capsy
     bad.write_text("[1, 2]")
     out = tmp_path / "bundle"
     assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
-                 "--metrics", str(bad)]) == 2  # fmt: skip
+                 "--metrics", str(bad)]) == 1  # fmt: skip
     assert "table.json: not a `dcmotion evaluate --json` file" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".bundle*"))
 
