@@ -10,7 +10,7 @@ DEMO_OUT ?= demo_output
 DEMO_PROMPT ?= a person walks forward and turns left.
 DEMO_SECONDS ?= 6
 
-.PHONY: demo test venv clean bench
+.PHONY: demo test lint venv clean bench
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,8 +24,13 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/dcmotion generate "$(DEMO_PROMPT)" --seconds $(DEMO_SECONDS) -o $(DEMO_OUT) --force
 
-test: $(STAMP)
+test: $(STAMP) lint
 	$(BIN)/python -m pytest -q
+
+# ruff: the code is formatted ([tool.ruff] in pyproject.toml) and lint-free
+lint: $(STAMP)
+	$(BIN)/ruff format --check .
+	$(BIN)/ruff check .
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_motion.py

@@ -31,8 +31,20 @@ def run(prompts: list[str], fmt: str, seconds: float, extra: list[str]) -> float
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT / "src") + os.pathsep + env.get("PYTHONPATH", "")
     with tempfile.TemporaryDirectory(prefix="bench_cli_") as out:
-        cmd = [sys.executable, "-m", "dcmotion", "generate", *prompts, "--seconds", str(seconds),
-               "--format", fmt, "-o", out, *extra]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "dcmotion",
+            "generate",
+            *prompts,
+            "--seconds",
+            str(seconds),
+            "--format",
+            fmt,
+            "-o",
+            out,
+            *extra,
+        ]
         start = time.perf_counter()
         subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
         return time.perf_counter() - start
@@ -61,8 +73,11 @@ def main() -> None:
             one = min(run(prompts[:1], fmt, args.seconds, extra) for _ in range(args.repeats))
             many = min(run(prompts, fmt, args.seconds, extra) for _ in range(args.repeats))
             per = (many - one) / (args.sentences - 1)
-            print(f"--format {fmt:4s}: 1 sentence {one:.2f} s, {args.sentences} sentences "
-                  f"{many:.2f} s, each extra sentence {per:.3f} s", flush=True)  # fmt: skip
+            print(
+                f"--format {fmt:4s}: 1 sentence {one:.2f} s, {args.sentences} sentences "
+                f"{many:.2f} s, each extra sentence {per:.3f} s",
+                flush=True,
+            )
     finally:
         if competitor is not None:
             stop(competitor)

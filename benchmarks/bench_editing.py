@@ -27,24 +27,34 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     from dcmotion.app.assets import default_model
-    from dcmotion.pipelines.editing import compose, edit
     from dcmotion.pipelines import TextToMotion
+    from dcmotion.pipelines.editing import compose, edit
 
     pipe = TextToMotion.from_pretrained(default_model())
     source = pipe("a person walks forward.", 120, seed=0).joints[0]
     requests = {
         "generate 6 s (1 sample)": lambda: pipe("a person waves.", 120, seed=1),
-        "regenerate 2.0-4.0 s of 6 s (8 candidates)":
-            lambda: edit(pipe, source, "a person raises both hands.", regenerate=[(2.0, 4.0)]),
-        "continue: keep 2 s, 6 s in all": lambda: edit(pipe, source, "a person runs forward.",
-                                                       prefix=2.0),
+        "regenerate 2.0-4.0 s of 6 s (8 candidates)": lambda: edit(
+            pipe, source, "a person raises both hands.", regenerate=[(2.0, 4.0)]
+        ),
+        "continue: keep 2 s, 6 s in all": lambda: edit(
+            pipe, source, "a person runs forward.", prefix=2.0
+        ),
         "upper body of 6 s": lambda: edit(pipe, source, "a person waves.", upper_body=True),
         "sequence 3 + 3 + 2 s": lambda: compose(
-            pipe, ["a person walks forward.", "a person waves with the right hand.",
-                   "a person turns left."], [3.0, 3.0, 2.0]),
-    }  # fmt: skip
-    print(f"machine: {platform.machine()} {platform.processor() or ''} torch "
-          f"{torch.__version__}, {args.threads} thread(s), median of {args.repeats}")
+            pipe,
+            [
+                "a person walks forward.",
+                "a person waves with the right hand.",
+                "a person turns left.",
+            ],
+            [3.0, 3.0, 2.0],
+        ),
+    }
+    print(
+        f"machine: {platform.machine()} {platform.processor() or ''} torch "
+        f"{torch.__version__}, {args.threads} thread(s), median of {args.repeats}"
+    )
     print("| request | median s | min s |\n| --- | --- | --- |")
     for name, fn in requests.items():
         fn()  # warm-up

@@ -58,14 +58,22 @@ def main() -> None:
     _, cpu_med, _ = timed(lambda: fit_skeleton(features), time.process_time)
     blob, glb_med, glb_min = timed(lambda: glb_bytes(rigid))
     err = np.linalg.norm(rigid.joints - features_to_joints(features), axis=-1)
-    print(f"machine: {platform.processor() or platform.machine()}, torch threads "
-          f"{torch.get_num_threads()}, python {platform.python_version()}")
-    print(f"fit_skeleton, {args.frames} frames: median {fit_med * 1000:.0f} ms, best "
-          f"{fit_min * 1000:.0f} ms wall; median {cpu_med * 1000:.0f} ms CPU time")
-    print(f"glb_bytes: median {glb_med * 1000:.0f} ms, best {glb_min * 1000:.0f} ms, "
-          f"{len(blob) / 1024:.0f} KiB")
-    print(f"fitted joints vs the model's: mean {err.mean() * 100:.2f} cm, "
-          f"max {err.max() * 100:.2f} cm")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, torch threads "
+        f"{torch.get_num_threads()}, python {platform.python_version()}"
+    )
+    print(
+        f"fit_skeleton, {args.frames} frames: median {fit_med * 1000:.0f} ms, best "
+        f"{fit_min * 1000:.0f} ms wall; median {cpu_med * 1000:.0f} ms CPU time"
+    )
+    print(
+        f"glb_bytes: median {glb_med * 1000:.0f} ms, best {glb_min * 1000:.0f} ms, "
+        f"{len(blob) / 1024:.0f} KiB"
+    )
+    print(
+        f"fitted joints vs the model's: mean {err.mean() * 100:.2f} cm, "
+        f"max {err.max() * 100:.2f} cm"
+    )
 
 
 if __name__ == "__main__":

@@ -64,8 +64,12 @@ while True:
 def start_competitor(threads: int) -> subprocess.Popen:
     """A process training a small transformer layer with `threads` torch threads (until killed)."""
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
-    proc = subprocess.Popen([sys.executable, "-c", COMPETITOR, str(threads)], env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, "-c", COMPETITOR, str(threads)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     time.sleep(2.0)  # imported and running
     if proc.poll() is not None:
         raise RuntimeError("the competing process did not start")
@@ -105,8 +109,13 @@ def child(policy: str, model: str | None, sentences: int, frames: int) -> dict:
         t0 = time.perf_counter()
         pipe(PROMPTS[i % len(PROMPTS)], frames, seed=i)
         times.append(time.perf_counter() - t0)
-    return {"threads": threads, "load_s": load_s, "first_s": times[0],
-            "median_s": statistics.median(times[1:] or times), "times": times}  # fmt: skip
+    return {
+        "threads": threads,
+        "load_s": load_s,
+        "first_s": times[0],
+        "median_s": statistics.median(times[1:] or times),
+        "times": times,
+    }
 
 
 def run_child(policy: str, args) -> dict:
@@ -119,8 +128,16 @@ def run_child(policy: str, args) -> dict:
     else:
         env["OMP_NUM_THREADS"] = policy
     env["PYTHONPATH"] = str(ROOT / "src") + os.pathsep + env.get("PYTHONPATH", "")
-    cmd = [sys.executable, __file__, "--child", policy, "--sentences", str(args.sentences),
-           "--frames", str(args.frames)]  # fmt: skip
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        policy,
+        "--sentences",
+        str(args.sentences),
+        "--frames",
+        str(args.frames),
+    ]
     if args.model:
         cmd += ["--model", args.model]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
@@ -133,8 +150,9 @@ def main() -> None:
     parser.add_argument("--sentences", type=int, default=8)
     parser.add_argument("--frames", type=int, default=196)
     parser.add_argument("--policies", nargs="+", default=["auto", "torch", "1"])
-    parser.add_argument("--conditions", nargs="+", default=["idle", "load"],
-                        choices=["idle", "load"])  # fmt: skip
+    parser.add_argument(
+        "--conditions", nargs="+", default=["idle", "load"], choices=["idle", "load"]
+    )
     parser.add_argument("--competitor-threads", type=int, default=2)
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -154,18 +172,24 @@ def main() -> None:
                 if competitor is not None:
                     stop(competitor)
             results[condition, policy] = res
-            print(f"{condition:4s} policy {policy:5s} threads {res['threads']}: load "
-                  f"{res['load_s']:.2f} s, first sentence {res['first_s']:.3f} s, median "
-                  f"{res['median_s']:.3f} s  ({', '.join(f'{t:.3f}' for t in res['times'])})",
-                  flush=True)  # fmt: skip
+            print(
+                f"{condition:4s} policy {policy:5s} threads {res['threads']}: load "
+                f"{res['load_s']:.2f} s, first sentence {res['first_s']:.3f} s, median "
+                f"{res['median_s']:.3f} s  ({', '.join(f'{t:.3f}' for t in res['times'])})",
+                flush=True,
+            )
     if "idle" in args.conditions and "load" in args.conditions:
         base = results["idle", args.policies[0]]
-        print(f"\nloaded / idle ({args.policies[0]} idle as the base: first {base['first_s']:.3f} "
-              f"s, median {base['median_s']:.3f} s)")  # fmt: skip
+        print(
+            f"\nloaded / idle ({args.policies[0]} idle as the base: first {base['first_s']:.3f} "
+            f"s, median {base['median_s']:.3f} s)"
+        )
         for policy in args.policies:
             res = results["load", policy]
-            print(f"  {policy:5s}: first {res['first_s'] / base['first_s']:.2f}x, median "
-                  f"{res['median_s'] / base['median_s']:.2f}x")  # fmt: skip
+            print(
+                f"  {policy:5s}: first {res['first_s'] / base['first_s']:.2f}x, median "
+                f"{res['median_s'] / base['median_s']:.2f}x"
+            )
 
 
 if __name__ == "__main__":

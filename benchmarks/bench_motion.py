@@ -40,7 +40,9 @@ def main() -> None:
 
     joints_to_features(clips[:2])  # warm-up
     start = time.perf_counter()
-    feats = [joints_to_features(clips[i : i + args.chunk]) for i in range(0, len(clips), args.chunk)]
+    feats = [
+        joints_to_features(clips[i : i + args.chunk]) for i in range(0, len(clips), args.chunk)
+    ]
     j2f = time.perf_counter() - start
     feats = np.concatenate(feats)
 
@@ -49,8 +51,10 @@ def main() -> None:
         features_to_joints(feats[i : i + args.chunk])
     f2j = time.perf_counter() - start
 
-    print(f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads, python {platform.python_version()}")  # fmt: skip
+    print(
+        f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads, python {platform.python_version()}"
+    )
     print(f"clips: {len(clips)} x {args.frames} frames = {total_frames} frames, chunk {args.chunk}")
     for name, secs in (("joints_to_features", j2f), ("features_to_joints", f2j)):
         fps = total_frames / secs

@@ -32,16 +32,16 @@ VARIANTS = ["dc-motion", "full-latent", "vq-only", "dc-motion-paper"]
 
 
 def _pipeline(variant: str):
-    from dcmotion.diffusion import DenoiserConfig, ResidualDenoiser
-    from dcmotion.generators import MaskedGeneratorConfig, MaskedStructuralGenerator
+    from dcmotion.diffusion import ResidualDenoiser
+    from dcmotion.diffusion.stage import DiffusionStageConfig
+    from dcmotion.generators import MaskedStructuralGenerator
+    from dcmotion.generators.stage import MaskedStageConfig
     from dcmotion.motion import Normalizer
     from dcmotion.pipelines import TextToMotion
     from dcmotion.text import load_text_encoder
     from dcmotion.tokenizer.model import Tokenizer
-    from dcmotion.training.config import load_config
     from dcmotion.tokenizer.stage import TokenizerConfig
-    from dcmotion.generators.stage import MaskedStageConfig
-    from dcmotion.diffusion.stage import DiffusionStageConfig
+    from dcmotion.training.config import load_config
 
     preset = "paper" if variant.endswith("paper") else "cpu"
     torch.manual_seed(0)
@@ -75,12 +75,19 @@ def _time(pipe, batch: int, steps: int | None, repeats: int, precision: str = "f
         totals.append(time.perf_counter() - t0)
         stages.append(out.timings)
     keys = stages[0].keys()
-    return {"total_s": statistics.median(totals),
-            **{k: statistics.median(s[k] for s in stages) for k in keys}}  # fmt: skip
+    return {
+        "total_s": statistics.median(totals),
+        **{k: statistics.median(s[k] for s in stages) for k in keys},
+    }
 
 
-def run_variant(variant: str, threads: int, model: str | None,
-                precision: str = "float32", ddim: tuple[int, ...] = (50, 10)) -> dict:  # fmt: skip
+def run_variant(
+    variant: str,
+    threads: int,
+    model: str | None,
+    precision: str = "float32",
+    ddim: tuple[int, ...] = (50, 10),
+) -> dict:
     torch.set_num_threads(threads)
     if variant == "trained":
         from dcmotion.pipelines import TextToMotion
@@ -89,14 +96,20 @@ def run_variant(variant: str, threads: int, model: str | None,
     else:
         pipe = _pipeline(variant)
     result = {"variant": variant, "threads": threads, "precision": precision}
-    for steps in (ddim if pipe.diffusion is not None else (None,)):
+    for steps in ddim if pipe.diffusion is not None else (None,):
         tag = f"ddim{steps}" if steps else "no-diffusion"
         result[f"b1_{tag}"] = _time(pipe, 1, steps, 7, precision)
         result[f"b32_{tag}"] = _time(pipe, 32, steps, 3, precision)
     result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    params = {name: sum(p.numel() for p in m.parameters())
-              for name, m in (("tokenizer", pipe.tokenizer), ("generator", pipe.generator),
-                              ("diffusion", pipe.diffusion)) if m is not None}  # fmt: skip
+    params = {
+        name: sum(p.numel() for p in m.parameters())
+        for name, m in (
+            ("tokenizer", pipe.tokenizer),
+            ("generator", pipe.generator),
+            ("diffusion", pipe.diffusion),
+        )
+        if m is not None
+    }
     result["parameters"] = params
     return result
 
@@ -104,8 +117,8 @@ def run_variant(variant: str, threads: int, model: str | None,
 def steps_sweep(run: str, data: str) -> None:
     from dcmotion.data import Text2MotionDataset, collate
     from dcmotion.diffusion.schedule import ddim_sample
-    from dcmotion.pipelines import TextToMotion
     from dcmotion.evaluation.metrics import mpjpe_sum as mpjpe
+    from dcmotion.pipelines import TextToMotion
 
     pipe = TextToMotion.from_pretrained(run)
     tok, d = pipe.tokenizer, pipe.diffusion
@@ -118,7 +131,7 @@ def steps_sweep(run: str, data: str) -> None:
         g = torch.Generator().manual_seed(0)
         t0 = time.perf_counter()
         for start in range(0, len(items), 64):
-            batch = collate(items[start:start + 64], trim=True)
+            batch = collate(items[start : start + 64], trim=True)
             with torch.no_grad():
                 enc = tok.encode(batch.motion, batch.lengths)
                 mask = tok.mask_from_lengths(batch.lengths, batch.motion.shape[1])
@@ -129,17 +142,26 @@ def steps_sweep(run: str, data: str) -> None:
                 else:
                     cond = pipe.text_encoder.encode(list(batch.captions)).pooled
                     units = batch.lengths // d.config.unit_length
-                    r = ddim_sample(lambda x, t: d.guided_eps(x, t, cond, enc.prototype, units,
-                                                              None, 2.5),
-                                    tuple(enc.residual.shape), d.config.noise, steps=steps,
-                                    generator=g) * d.target_std  # fmt: skip
+                    r = (
+                        ddim_sample(
+                            lambda x, t: d.guided_eps(x, t, cond, enc.prototype, units, None, 2.5),
+                            tuple(enc.residual.shape),
+                            d.config.noise,
+                            steps=steps,
+                            generator=g,
+                        )
+                        * d.target_std
+                    )
                 recon = tok.decode_tokens(enc.tokens, batch.lengths, r)
                 s, n = mpjpe(tok.joints(recon), tok.joints(batch.motion), mask)
             total, frames = total + s, frames + n
         name = {None: "true residual", 0: "z_q alone"}.get(steps, f"DDIM {steps} steps")
         rows[name] = (1000 * total / frames, time.perf_counter() - t0)
-        print(f"{name:16s} MPJPE {rows[name][0]:6.1f} mm   ({rows[name][1]:.1f} s for "
-              f"{len(items)} clips)", flush=True)
+        print(
+            f"{name:16s} MPJPE {rows[name][0]:6.1f} mm   ({rows[name][1]:.1f} s for "
+            f"{len(items)} clips)",
+            flush=True,
+        )
 
 
 def main() -> None:
@@ -147,12 +169,23 @@ def main() -> None:
     ap.add_argument("--model")
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
     ap.add_argument("--variant", help=argparse.SUPPRESS)
-    ap.add_argument("--precision", choices=["float32", "bfloat16"], default="float32",
-                    help="the pipeline's network arithmetic (TextToMotion.__call__)")
-    ap.add_argument("--only", metavar="VARIANT", help="time this variant alone ('trained' with "
-                    "--model)")
-    ap.add_argument("--ddim", type=int, nargs="+", default=[50, 10], metavar="S",
-                    help="DDIM step counts to time (default 50 10)")
+    ap.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="the pipeline's network arithmetic (TextToMotion.__call__)",
+    )
+    ap.add_argument(
+        "--only", metavar="VARIANT", help="time this variant alone ('trained' with --model)"
+    )
+    ap.add_argument(
+        "--ddim",
+        type=int,
+        nargs="+",
+        default=[50, 10],
+        metavar="S",
+        help="DDIM step counts to time (default 50 10)",
+    )
     ap.add_argument("--steps-sweep", metavar="RUN")
     ap.add_argument("--data")
     args = ap.parse_args()
@@ -160,16 +193,31 @@ def main() -> None:
         steps_sweep(args.steps_sweep, args.data)
         return
     if args.variant:
-        print(json.dumps(run_variant(args.variant, args.threads, args.model, args.precision,
-                                     tuple(args.ddim))))  # fmt: skip
+        print(
+            json.dumps(
+                run_variant(
+                    args.variant, args.threads, args.model, args.precision, tuple(args.ddim)
+                )
+            )
+        )
         return
     variants = VARIANTS + (["trained"] if args.model else [])
     if args.only:
         variants = [args.only]
     print(f"threads {args.threads}; 196 frames; {args.precision}; medians (s)")
     for v in variants:
-        cmd = [sys.executable, __file__, "--variant", v, "--threads", str(args.threads),
-               "--precision", args.precision, "--ddim", *map(str, args.ddim)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--variant",
+            v,
+            "--threads",
+            str(args.threads),
+            "--precision",
+            args.precision,
+            "--ddim",
+            *map(str, args.ddim),
+        ]
         if args.model:
             cmd += ["--model", args.model]
         res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)

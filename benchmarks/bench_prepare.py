@@ -33,18 +33,23 @@ def main() -> None:
         t0 = time.perf_counter()
         find_parts(args.src, cache)
         t1 = time.perf_counter()
-        report = prepare_bandai_namco(args.src, out, cache=cache, workers=args.workers,
-                                      progress=False)  # fmt: skip
+        report = prepare_bandai_namco(
+            args.src, out, cache=cache, workers=args.workers, progress=False
+        )
         t2 = time.perf_counter()
-        again = prepare_bandai_namco(args.src, out, cache=cache, workers=args.workers,
-                                     progress=False)  # fmt: skip
+        again = prepare_bandai_namco(
+            args.src, out, cache=cache, workers=args.workers, progress=False
+        )
         t3 = time.perf_counter()
-    print(f"machine: {platform.machine()}, {os.cpu_count()} cores, python "
-          f"{platform.python_version()}")  # fmt: skip
+    print(
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}"
+    )
     print(f"unpack archives     {t1 - t0:6.1f} s")
-    print(f"convert {len(report.of('converted'))} clips  {t2 - t1:6.1f} s "
-          f"({len(report.of('converted')) / (t2 - t1):.0f} clips/s), failed "
-          f"{len(report.of('failed'))}, missing {len(report.missing)}")  # fmt: skip
+    print(
+        f"convert {len(report.of('converted'))} clips  {t2 - t1:6.1f} s "
+        f"({len(report.of('converted')) / (t2 - t1):.0f} clips/s), failed "
+        f"{len(report.of('failed'))}, missing {len(report.missing)}"
+    )
     print(f"re-run (all skipped) {t3 - t2:6.1f} s ({len(again.of('skipped'))} skipped)")
 
 

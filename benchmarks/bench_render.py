@@ -48,8 +48,10 @@ def main() -> None:
                 render_motion(path, joints, caption=caption)
                 times.append(time.perf_counter() - start)
             median = statistics.median(times)
-            print(f"{fmt}: {median:.3f} s per file (min {min(times):.3f}), "
-                  f"{1000 * median / args.frames:.2f} ms per frame, {path.stat().st_size // 1024} KiB")  # fmt: skip
+            print(
+                f"{fmt}: {median:.3f} s per file (min {min(times):.3f}), "
+                f"{1000 * median / args.frames:.2f} ms per frame, {path.stat().st_size // 1024} KiB"
+            )
 
 
 if __name__ == "__main__":

@@ -33,8 +33,11 @@ from dcmotion.training.loop import fit  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)
-    parser.add_argument("--stage", default="tokenizer",
-                        choices=["tokenizer", "generator", "ar", "length", "diffusion"])
+    parser.add_argument(
+        "--stage",
+        default="tokenizer",
+        choices=["tokenizer", "generator", "ar", "length", "diffusion"],
+    )
     parser.add_argument("--tokenizer", help="the tokenizer run (every stage but tokenizer)")
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--steps", type=int, default=60)
@@ -45,8 +48,13 @@ def main() -> None:
     warmup = 10
     # one call more than the timed steps: step k's time is from its loss call to the next one,
     # so the final validation and checkpoint that `fit` does at max_steps are not counted
-    base = [f"train.max_steps={warmup + args.steps + 1}", "train.val_every=100000",
-            "train.save_every=100000", "train.progress=false", f"train.log_every={args.steps}"]
+    base = [
+        f"train.max_steps={warmup + args.steps + 1}",
+        "train.val_every=100000",
+        "train.save_every=100000",
+        "train.progress=false",
+        f"train.log_every={args.steps}",
+    ]
     config = load_config(config_cls, args.stage, args.preset, base + overrides)
     config.data.dir = args.data
     if args.stage != "tokenizer":
@@ -68,10 +76,14 @@ def main() -> None:
     elapsed = timed[-1][0] - timed[0][0]
     frames = {"n": sum(n for _, n in timed[:-1])}
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"machine: {platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} "
-          f"threads; stage {args.stage}, preset {args.preset}, batch {config.train.batch_size}")
-    print(f"{args.steps} steps: {elapsed / args.steps:.3f} s/step, {frames['n'] / elapsed:,.0f} "
-          f"frames/s, peak RSS {peak:,.0f} MiB")
+    print(
+        f"machine: {platform.machine()}, torch {torch.__version__}, {torch.get_num_threads()} "
+        f"threads; stage {args.stage}, preset {args.preset}, batch {config.train.batch_size}"
+    )
+    print(
+        f"{args.steps} steps: {elapsed / args.steps:.3f} s/step, {frames['n'] / elapsed:,.0f} "
+        f"frames/s, peak RSS {peak:,.0f} MiB"
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,7 @@
-"""The geometric action checks on motions made in the test (real clips: test_prepare_bandai_namco)."""
+"""The geometric action checks on motions made in the test.
+
+Real clips: test_prepare_bandai_namco.
+"""
 
 import numpy as np
 import pytest

@@ -12,14 +12,21 @@ import pytest
 import torch
 
 from dcmotion.tokenizer.backbone import (
-    MotionDecoder, MotionEncoder, SkipTransformerDecoder, SkipTransformerEncoder,
-    relative_time_embedding, smooth_in_time, temporal_attention_allowed, temporal_memory_allowed,
+    MotionDecoder,
+    MotionEncoder,
+    SkipTransformerDecoder,
+    SkipTransformerEncoder,
+    relative_time_embedding,
+    smooth_in_time,
+    temporal_attention_allowed,
+    temporal_memory_allowed,
     temporal_windows,
-)  # fmt: skip
+)
 
 F = 263
-SIZES = dict(num_tokens=4, d_model=32, num_layers=3, num_heads=2, ff_size=64, dropout=0.1,
-             max_len=24)  # fmt: skip
+SIZES = dict(
+    num_tokens=4, d_model=32, num_layers=3, num_heads=2, ff_size=64, dropout=0.1, max_len=24
+)
 MODES = ("global", "temporal")
 
 
@@ -63,8 +70,9 @@ def test_lengths_and_mask_mean_the_same(mode: str) -> None:
     x, lengths = clips([9, 4]), [9, 4]
     z = enc(x, lengths)
     torch.testing.assert_close(enc(x, mask=prefix_mask(lengths, 9)), z, rtol=0, atol=0)
-    torch.testing.assert_close(dec(z, mask=prefix_mask(lengths, 9)), dec(z, lengths),
-                               rtol=0, atol=0)  # fmt: skip
+    torch.testing.assert_close(
+        dec(z, mask=prefix_mask(lengths, 9)), dec(z, lengths), rtol=0, atol=0
+    )
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -102,12 +110,17 @@ def test_encoder_padding_invariance(mode: str, grad: bool) -> None:
             torch.testing.assert_close(alone[0], tight[b], rtol=0, atol=1e-5)
 
 
-DECODER_VARIANTS = [("global", {}), ("temporal", {}), ("temporal", {"reach": 1}),
-                    ("temporal", {"reach": 1, "smoothing": 1.0})]  # fmt: skip
+DECODER_VARIANTS = [
+    ("global", {}),
+    ("temporal", {}),
+    ("temporal", {"reach": 1}),
+    ("temporal", {"reach": 1, "smoothing": 1.0}),
+]
 
 
-@pytest.mark.parametrize("mode, extra", DECODER_VARIANTS, ids=["global", "temporal", "local-read",
-                                                               "local-read-smoothed"])
+@pytest.mark.parametrize(
+    "mode, extra", DECODER_VARIANTS, ids=["global", "temporal", "local-read", "local-read-smoothed"]
+)
 @pytest.mark.parametrize("grad", [True, False], ids=["grad", "no_grad"])
 def test_decoder_padding_invariance(mode: str, extra: dict, grad: bool) -> None:
     dec = make(MotionDecoder, mode, **extra).eval()
@@ -208,7 +221,9 @@ def test_one_layer_decoder_frame_reads_only_nearby_tokens() -> None:
     diff = (dec(moved, lengths) - out).abs().amax(-1)[0].detach()
     assert float(diff[:9].max()) < 1e-6 and float(diff[9:].min()) > 1e-4
     wide = make(MotionDecoder, "temporal", num_layers=1).eval()  # no reach: every frame reads all
-    assert float((wide(moved, lengths) - wide(z, lengths)).abs().amax(-1)[0, :9].min().detach()) > 1e-4
+    assert (
+        float((wide(moved, lengths) - wide(z, lengths)).abs().amax(-1)[0, :9].min().detach()) > 1e-4
+    )
 
 
 @pytest.mark.parametrize("mode, reach", [("global", 1), ("temporal", -1)])
@@ -258,8 +273,7 @@ def test_relative_time_embedding_shape_and_range() -> None:
     assert relative_time_embedding(u, 33, 16).shape == (7, 33)
     assert (relative_time_embedding(u, 33, 16)[:, -1] == 0).all()  # odd dim: a zero column
     e = relative_time_embedding(u, 32, 16)
-    assert e.abs().max() <= 1 and torch.allclose(e[:, :16] ** 2 + e[:, 16:] ** 2,
-                                                 torch.ones(7, 16))  # fmt: skip
+    assert e.abs().max() <= 1 and torch.allclose(e[:, :16] ** 2 + e[:, 16:] ** 2, torch.ones(7, 16))
 
 
 # --- the skip structure ----------------------------------------------------------------------
@@ -270,8 +284,10 @@ def test_skip_adds_exactly_the_merge_layers(cls) -> None:
     count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     d, layers = 32, 5
     merges = (layers - 1) // 2 * (2 * d * d + d)  # Linear(2d -> d) per output block
-    assert count(make(cls, num_layers=layers)) - count(
-        make(cls, num_layers=layers, skip=False)) == merges  # fmt: skip
+    assert (
+        count(make(cls, num_layers=layers)) - count(make(cls, num_layers=layers, skip=False))
+        == merges
+    )
     assert count(make(cls, num_layers=1)) == count(make(cls, num_layers=1, skip=False))
 
 
@@ -304,8 +320,9 @@ def test_skip_decoder_padded_memory_is_as_if_absent() -> None:
     tgt, memory = torch.randn(1, 5, 16), torch.randn(1, 4, 16)
     padded = torch.cat([memory, torch.randn(1, 3, 16)], dim=1)
     padding = torch.tensor([[False] * 4 + [True] * 3])
-    torch.testing.assert_close(stack(tgt, padded, memory_key_padding_mask=padding),
-                               stack(tgt, memory), rtol=0, atol=1e-5)  # fmt: skip
+    torch.testing.assert_close(
+        stack(tgt, padded, memory_key_padding_mask=padding), stack(tgt, memory), rtol=0, atol=1e-5
+    )
 
 
 def test_weight_matrices_are_xavier_uniform() -> None:
@@ -322,8 +339,11 @@ def test_skip_encoder_accepts_every_attention_mask_form() -> None:
     padding = torch.tensor([[False] * 5, [False] * 3 + [True] * 2])
     causal = torch.ones(5, 5, dtype=torch.bool).triu(1)  # True = blocked (torch's convention)
     ref = stack(x, padding, causal)
-    forms = [causal[None].expand(2, 5, 5), causal[None].expand(4, 5, 5),
-             torch.zeros(5, 5).masked_fill(causal, float("-inf"))]  # fmt: skip
+    forms = [
+        causal[None].expand(2, 5, 5),
+        causal[None].expand(4, 5, 5),
+        torch.zeros(5, 5).masked_fill(causal, float("-inf")),
+    ]
     for form in forms:
         torch.testing.assert_close(stack(x, padding, form), ref, rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="mask must have shape"):
@@ -395,8 +415,10 @@ def test_plain_stack_may_have_an_even_depth() -> None:
         (lambda e, d: e(clips([5, 4]), [5]), r"shape \(2,\)"),
         (lambda e, d: e(clips([5]), [5], prefix_mask([5], 5)), "exactly one"),
         (lambda e, d: e(clips([5]), mask=prefix_mask([5], 4)), "mask has 4 frames"),
-        (lambda e, d: e(clips([5]), mask=torch.tensor([[True, False, True, True, True]])),
-         "True on the first"),  # fmt: skip
+        (
+            lambda e, d: e(clips([5]), mask=torch.tensor([[True, False, True, True, True]])),
+            "True on the first",
+        ),
         (lambda e, d: d(torch.randn(1, 4, 32), [30]), "exceed max_len"),
         (lambda e, d: d(torch.randn(1, 4, 32)), "exactly one"),
         (lambda e, d: d(torch.randn(1, 3, 32), [5]), r"latent must be \(B, 4, 32\)"),
@@ -419,10 +441,12 @@ def test_sine_positions_are_smooth_in_time_and_train():
     assert pe.shape == (60, 32) and torch.allclose(pe[0, 1::2], torch.ones(16))
     sim = torch.nn.functional.cosine_similarity(pe[10:11], pe, dim=-1)
     assert sim[11] > sim[14] > sim[20] and float(sim[10]) == pytest.approx(1.0)
-    enc = MotionEncoder(263, 4, 32, num_layers=3, num_heads=2, ff_size=32, max_len=64,
-                        position="sine")  # fmt: skip
-    dec = MotionDecoder(263, 4, 32, num_layers=3, num_heads=2, ff_size=32, max_len=64,
-                        position="sine")  # fmt: skip
+    enc = MotionEncoder(
+        263, 4, 32, num_layers=3, num_heads=2, ff_size=32, max_len=64, position="sine"
+    )
+    dec = MotionDecoder(
+        263, 4, 32, num_layers=3, num_heads=2, ff_size=32, max_len=64, position="sine"
+    )
     assert float(dec.frame_position.detach().abs().max()) == 0.0
     assert float(enc.position.detach()[4:].abs().max()) == 0.0
     assert float(enc.position.detach()[:4].abs().max()) > 0

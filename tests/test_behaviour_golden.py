@@ -45,10 +45,16 @@ def test_the_bundled_model_reproduces_the_stored_samples(golden, pipe):
         assert result.lengths == [frames]
         np.testing.assert_array_equal(result.tokens[0], golden[f"tokens_{i}"], err_msg=text)
         # float32 arithmetic may differ in the last bits between thread counts
-        np.testing.assert_allclose(result.joints[0], golden[f"joints_{i}"], rtol=0, atol=1e-5,
-                                   err_msg=text)  # fmt: skip
-        np.testing.assert_allclose(result.features[0][::stride], golden[f"features_{i}"],
-                                   rtol=1e-5, atol=1e-5, err_msg=text)  # fmt: skip
+        np.testing.assert_allclose(
+            result.joints[0], golden[f"joints_{i}"], rtol=0, atol=1e-5, err_msg=text
+        )
+        np.testing.assert_allclose(
+            result.features[0][::stride],
+            golden[f"features_{i}"],
+            rtol=1e-5,
+            atol=1e-5,
+            err_msg=text,
+        )
 
 
 def test_another_seed_gives_another_motion(golden, pipe):

@@ -19,7 +19,8 @@ except ImportError:
 
 pytestmark = pytest.mark.slow
 needs_blender = pytest.mark.skipif(
-    find_blender() is None, reason="Blender is not installed (apt-get install blender)")
+    find_blender() is None, reason="Blender is not installed (apt-get install blender)"
+)
 SENTENCES = ["a person walks forward and then turns around.", "a man dances happily."]
 
 
@@ -28,8 +29,10 @@ def generated(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("blender")
     prompts = out / "prompts.txt"
     prompts.write_text("\n".join(SENTENCES) + "\n")
-    assert main(["generate", "--prompts", str(prompts), "-o", str(out / "motions"),
-                 "--threads", "1"]) == 0  # fmt: skip
+    assert (
+        main(["generate", "--prompts", str(prompts), "-o", str(out / "motions"), "--threads", "1"])
+        == 0
+    )
     return out / "motions"
 
 

@@ -36,8 +36,10 @@ TIMEOUT_MS = 60_000
 def browser():
     executable = shutil.which("chromium") or shutil.which("chromium-browser")
     if executable is None:
-        pytest.skip("chromium not installed: apt-get install -y chromium (Debian's package; "
-                    ".ci/run installs it when missing)")  # fmt: skip
+        pytest.skip(
+            "chromium not installed: apt-get install -y chromium (Debian's package; "
+            ".ci/run installs it when missing)"
+        )
     with sync_api.sync_playwright() as p:
         # --no-sandbox: CI runs as root, where Chromium's sandbox refuses to start;
         # SwiftShader: WebGL on the CPU, since headless machines have no GPU to draw with
@@ -136,8 +138,9 @@ def test_edit_the_last_motion_and_refuse_an_upload_that_is_not_a_motion(page, tm
     page.get_by_text("Editing the last motion of this session").wait_for()
     page.locator("#edit-prompt textarea").fill("a person raises both hands.")
     page.locator("#edit").click()
-    page.get_by_text("the session's last motion (“a person walks forward.”): 1–2 s "
-                     "regenerated").wait_for()
+    page.get_by_text(
+        "the session's last motion (“a person walks forward.”): 1–2 s regenerated"
+    ).wait_for()
     # the Edit tab's viewer plays the edited motion
     page.locator("#edit-viewer iframe[src*='.glb']").wait_for()
 
@@ -155,8 +158,9 @@ def _viewer(page):
     frame = page.frame_locator("#viewer iframe")
     frame.locator("body[data-state='ready'], body[data-state='error']").wait_for(state="attached")
     handle = page.locator("#viewer iframe").element_handle().content_frame()
-    assert handle.evaluate("document.body.dataset.state") == "ready", \
-        handle.evaluate("document.getElementById('message').textContent")
+    assert handle.evaluate("document.body.dataset.state") == "ready", handle.evaluate(
+        "document.getElementById('message').textContent"
+    )
     return frame, handle
 
 

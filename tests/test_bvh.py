@@ -10,9 +10,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dcmotion.io.bvh import (
-    T2M_BVH_REST_DIRECTIONS, BvhMotion, format_bvh, parse_bvh, read_bvh, t2m_to_bvh,
-    tree_forward_kinematics, write_bvh,
-)  # fmt: skip
+    T2M_BVH_REST_DIRECTIONS,
+    BvhMotion,
+    format_bvh,
+    parse_bvh,
+    read_bvh,
+    t2m_to_bvh,
+    tree_forward_kinematics,
+    write_bvh,
+)
 from dcmotion.io.files import MotionFileError
 from dcmotion.motion import T2M, MotionShapeError, joints_to_features
 from dcmotion.motion.rotation import euler_to_matrix
@@ -58,8 +64,14 @@ def _write(tmp_path, text, name="clip.bvh"):
 def test_simple_file_known_forward_kinematics(tmp_path):
     bvh = read_bvh(_write(tmp_path, SIMPLE))
     assert bvh.joint_names == ("Hips", "Chest") and bvh.parents == (-1, 0)
-    assert bvh.channels[0] == ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation",
-                               "Yrotation")  # fmt: skip
+    assert bvh.channels[0] == (
+        "Xposition",
+        "Yposition",
+        "Zposition",
+        "Zrotation",
+        "Xrotation",
+        "Yrotation",
+    )
     assert bvh.num_frames == 2 and bvh.fps == 30.0  # 0.0333333 s is 30 fps
     np.testing.assert_allclose(bvh.offsets, [[0, 0, 0], [0, 1, 0]])
     # frame 0: the rest pose; frame 1: root at (1, 2, 3) turned 90° about z (x -> y), so the
@@ -78,7 +90,7 @@ def test_rotation_channel_order_is_the_multiplication_order():
             ROOT a
             {{
               OFFSET 10 0 0
-              CHANNELS 3 {' '.join(c + 'rotation' for c in order)}
+              CHANNELS 3 {" ".join(c + "rotation" for c in order)}
               JOINT b
               {{
                 OFFSET 0 0 1
@@ -147,8 +159,7 @@ def test_position_channels_replace_the_offset_on_their_axes_and_scale_applies():
     assert bvh.fps == 100.0
     np.testing.assert_allclose(bvh.local_translations[0], [[5, 5, 5], [10, -7, 30], [4, 5, 6]])
     # arm turned 90° about z: the hand's translation (4, 5, 6) becomes (-5, 4, 6)
-    np.testing.assert_allclose(bvh.positions[0], [[5, 5, 5], [15, -2, 35], [10, 2, 41]],
-                               atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(bvh.positions[0], [[5, 5, 5], [15, -2, 35], [10, 2, 41]], atol=1e-12)
     np.testing.assert_allclose(bvh.end_positions[0, 0], [10, 3, 41], atol=1e-12)
     scaled = parse_bvh(text, scale=0.01)
     np.testing.assert_allclose(scaled.positions, bvh.positions * 0.01, atol=1e-12)
@@ -184,8 +195,9 @@ def test_parsing_is_vectorised_and_fast():
     names = tuple(f"j{i}" for i in range(22))
     parents = (-1,) + tuple(range(21))
     chans = (("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation"),) * 22
-    motion = BvhMotion(names, parents, rng.normal(size=(22, 3)), chans,
-                       rng.uniform(-90, 90, (6000, 132)), 1 / 30)  # fmt: skip
+    motion = BvhMotion(
+        names, parents, rng.normal(size=(22, 3)), chans, rng.uniform(-90, 90, (6000, 132)), 1 / 30
+    )
     text = format_bvh(motion).encode()
     start = time.perf_counter()
     bvh = parse_bvh(text)
@@ -249,8 +261,12 @@ def test_bad_numbers_name_the_line_and_channel(tmp_path):
 
 
 def test_unknown_channel_name(tmp_path):
-    message = _error(tmp_path, SIMPLE.replace("Zrotation Xrotation Yrotation\n  JOINT",
-                                              "Zrotation Xrotaton Yrotation\n  JOINT"))  # fmt: skip
+    message = _error(
+        tmp_path,
+        SIMPLE.replace(
+            "Zrotation Xrotation Yrotation\n  JOINT", "Zrotation Xrotaton Yrotation\n  JOINT"
+        ),
+    )
     assert "line 5" in message and "'Xrotaton'" in message and "Xposition" in message
 
 
@@ -271,8 +287,9 @@ def _t2m_rest_offsets() -> np.ndarray:
     dirs[[12, 13, 14]] = [[0.0, 1.0, 0.05], [0.5, 0.85, -0.05], [-0.5, 0.85, -0.05]]
     dirs[0] = 0.0
     norms = np.linalg.norm(dirs, axis=-1, keepdims=True)
-    return np.divide(dirs, norms, out=np.zeros_like(dirs), where=norms > 0) * (
-        T2M.target_bone_lengths[:, None]
+    return (
+        np.divide(dirs, norms, out=np.zeros_like(dirs), where=norms > 0)
+        * (T2M.target_bone_lengths[:, None])
     )
 
 
@@ -285,8 +302,9 @@ def synthetic_t2m_joints(frames=120, turn=2 * np.pi, yaw0=0.0, seed=0) -> np.nda
     angles = 0.5 * np.sin(2 * np.pi * freq * t + phase)  # (T, 22, 3) radians
     local = euler_to_matrix(angles, "ZXY")
     yaw = yaw0 + turn * np.linspace(0, 1, frames)
-    local[:, 0] = euler_to_matrix(np.stack((yaw, 0.2 * angles[:, 0, 1], 0.2 * angles[:, 0, 2]),
-                                           -1), "YXZ")  # fmt: skip
+    local[:, 0] = euler_to_matrix(
+        np.stack((yaw, 0.2 * angles[:, 0, 1], 0.2 * angles[:, 0, 2]), -1), "YXZ"
+    )
     trans = np.broadcast_to(_t2m_rest_offsets(), (frames, 22, 3)).copy()
     trans[:, 0] = np.stack((np.sin(yaw), 0.9 + 0.03 * np.sin(6 * t[:, 0, 0]), np.cos(yaw)), -1)
     return tree_forward_kinematics(T2M.parents, trans, local)[0]
@@ -313,8 +331,9 @@ def test_written_file_has_the_t2m_skeleton(tmp_path):
     ends = {bvh.joint_names[p] for p in bvh.end_site_parents}
     assert ends == {"head", "left_wrist", "right_wrist", "left_foot", "right_foot"}
     # rest pose: Y up, facing +Z, left on +X, standing on the floor, about 1.7 m tall
-    rest = tree_forward_kinematics(bvh.parents, bvh.offsets[None],
-                                   np.eye(3)[None, None].repeat(22, 1))[0][0]  # fmt: skip
+    rest = tree_forward_kinematics(
+        bvh.parents, bvh.offsets[None], np.eye(3)[None, None].repeat(22, 1)
+    )[0][0]
     at = {n: rest[i] for i, n in enumerate(bvh.joint_names)}
     assert at["head"][1] > at["pelvis"][1] > at["left_knee"][1]
     assert at["left_shoulder"][0] > 0 > at["right_shoulder"][0]
@@ -338,7 +357,7 @@ def test_features_are_accepted_and_give_the_same_file(tmp_path):
     # features are their joints plus the foot contact channels, which pin planted feet
     joints = synthetic_t2m_joints(frames=40, turn=1.0)
     features = joints_to_features(joints, fix_heading_wrap=True)
-    from dcmotion.motion import features_to_joints, feature_layout
+    from dcmotion.motion import feature_layout, features_to_joints
 
     contacts = features[:, feature_layout("t2m")["foot_contact"]]
     assert contacts.max() == 1.0  # some foot is planted, so the contacts matter

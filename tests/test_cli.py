@@ -19,9 +19,12 @@ FRAMES = 8  # short clips: every render here takes a fraction of a second
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "dcmotion", *args], capture_output=True, text=True,
-        cwd=REPO, timeout=120,
-    )  # fmt: skip
+        [sys.executable, "-m", "dcmotion", *args],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=120,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -41,8 +44,12 @@ def motions(tmp_path_factory) -> dict:
     np.save(folder / "mean.npy", mean)
     np.save(folder / "std.npy", std)
     np.save(folder / "normalised.npy", (feats - mean) / std)
-    out.update(mean=folder / "mean.npy", std=folder / "std.npy",
-               normalised=folder / "normalised.npy", folder=folder)  # fmt: skip
+    out.update(
+        mean=folder / "mean.npy",
+        std=folder / "std.npy",
+        normalised=folder / "normalised.npy",
+        folder=folder,
+    )
     return out
 
 
@@ -66,8 +73,18 @@ def test_render_mp4_with_caption_and_fps(motions, tmp_path, capsys):
     import imageio.v3 as iio
 
     out = tmp_path / "clip.mp4"
-    argv = ["render", str(motions["kit_joints"]), "-o", str(out), "--skeleton", "kit",
-            "--caption", "a person waves", "--fps", "25"]  # fmt: skip
+    argv = [
+        "render",
+        str(motions["kit_joints"]),
+        "-o",
+        str(out),
+        "--skeleton",
+        "kit",
+        "--caption",
+        "a person waves",
+        "--fps",
+        "25",
+    ]
     assert main(argv) == 0
     assert iio.immeta(out, plugin="FFMPEG")["fps"] == pytest.approx(25.0)
     assert "25 fps" in capsys.readouterr().out
@@ -75,8 +92,16 @@ def test_render_mp4_with_caption_and_fps(motions, tmp_path, capsys):
 
 def test_render_denormalises_with_mean_and_std(motions, tmp_path):
     out = tmp_path / "clip.gif"
-    argv = ["render", str(motions["normalised"]), "-o", str(out), "--mean", str(motions["mean"]),
-            "--std", str(motions["std"])]  # fmt: skip
+    argv = [
+        "render",
+        str(motions["normalised"]),
+        "-o",
+        str(out),
+        "--mean",
+        str(motions["mean"]),
+        "--std",
+        str(motions["std"]),
+    ]
     assert main(argv) == 0 and gif_frames(out) == FRAMES
 
 
@@ -133,9 +158,23 @@ def _bad_inputs(folder) -> dict:
     return cases
 
 
-BAD = ["wrong shape", "wrong joints", "nan", "inf", "too short", "empty", "truncated",
-       "unreadable", "not numeric", "missing", "mismatch", "unknown skeleton", "mean on joints",
-       "mean alone", "bad mean"]  # fmt: skip
+BAD = [
+    "wrong shape",
+    "wrong joints",
+    "nan",
+    "inf",
+    "too short",
+    "empty",
+    "truncated",
+    "unreadable",
+    "not numeric",
+    "missing",
+    "mismatch",
+    "unknown skeleton",
+    "mean on joints",
+    "mean alone",
+    "bad mean",
+]
 
 
 @pytest.mark.parametrize("case", BAD)
@@ -143,8 +182,9 @@ def test_bad_input_is_one_clear_line_and_no_output(tmp_path, capsys, case):
     source, extra, expected, named = _bad_inputs(tmp_path)[case]
     out = tmp_path / "out" / "clip.gif"
     # a file that cannot be used is a runtime error (1); --mean without --std a usage error (2)
-    assert main(["render", str(source), "-o", str(out), *extra]) == (2 if case == "mean alone"
-                                                                     else 1)
+    assert main(["render", str(source), "-o", str(out), *extra]) == (
+        2 if case == "mean alone" else 1
+    )
     err = capsys.readouterr().err
     assert err.startswith("dcmotion: error: ") and err.count("\n") == 1, err
     assert expected in err, err
@@ -162,9 +202,12 @@ def test_mismatch_names_both_skeletons(motions, capsys):
 
 @pytest.mark.parametrize(
     "output, expected, code",
-    [("blocker/clip.gif", "output folder is a file", 1),
-     ("clip.png", "expected one of .gif, .mp4", 2), ("clip", "(no suffix)", 2)],
-)  # fmt: skip
+    [
+        ("blocker/clip.gif", "output folder is a file", 1),
+        ("clip.png", "expected one of .gif, .mp4", 2),
+        ("clip", "(no suffix)", 2),
+    ],
+)
 def test_bad_output_paths(motions, tmp_path, capsys, output, expected, code):
     (tmp_path / "blocker").write_text("a file where a folder should be")
     before = sorted(p.name for p in tmp_path.iterdir())
@@ -190,12 +233,20 @@ def test_keyboard_interrupt_exits_130_and_leaves_nothing(motions, tmp_path, monk
 def test_exit_codes_in_a_real_process(motions, tmp_path):
     ok = run_cli("render", str(motions["t2m_features"]), "-o", str(tmp_path / "a.gif"))
     assert ok.returncode == 0, ok.stderr
-    bad = run_cli("render", str(motions["t2m_features"]), "-o", str(tmp_path / "b.gif"),
-                  "--skeleton", "kit")  # fmt: skip
+    bad = run_cli(
+        "render", str(motions["t2m_features"]), "-o", str(tmp_path / "b.gif"), "--skeleton", "kit"
+    )
     assert bad.returncode == 1  # a runtime error: the file is not a kit motion
     assert bad.stderr.startswith("dcmotion: error: ") and "Traceback" not in bad.stderr
-    debug = run_cli("--debug", "render", str(motions["t2m_features"]), "-o",
-                    str(tmp_path / "c.gif"), "--skeleton", "kit")  # fmt: skip
+    debug = run_cli(
+        "--debug",
+        "render",
+        str(motions["t2m_features"]),
+        "-o",
+        str(tmp_path / "c.gif"),
+        "--skeleton",
+        "kit",
+    )
     assert debug.returncode != 0
     assert "Traceback" in debug.stderr and "MotionFileError" in debug.stderr
     usage = run_cli("render")

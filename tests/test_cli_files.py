@@ -36,12 +36,32 @@ def test_several_prompts_write_every_file(bundled, tmp_path, fmt):
     from dcmotion.cpu import native_bfloat16
 
     out = tmp_path / fmt
-    assert main(["generate", "a person walks", "a person waves", "-o", str(out), "--format", fmt,
-                 "--precision", "auto", *FAST]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "generate",
+                "a person walks",
+                "a person waves",
+                "-o",
+                str(out),
+                "--format",
+                fmt,
+                "--precision",
+                "auto",
+                *FAST,
+            ]
+        )
+        == 0
+    )
     for stem in ("000_a_person_walks", "001_a_person_waves"):
         record = json.loads((out / f"{stem}.json").read_text())
-        expected = {"features": f"{stem}.npy", "joints": f"{stem}_joints.npy",
-                    "record": f"{stem}.json", "bvh": f"{stem}.bvh", "glb": f"{stem}.glb"}  # fmt: skip
+        expected = {
+            "features": f"{stem}.npy",
+            "joints": f"{stem}_joints.npy",
+            "record": f"{stem}.json",
+            "bvh": f"{stem}.bvh",
+            "glb": f"{stem}.glb",
+        }
         if fmt != "none":
             expected["animation"] = f"{stem}.{fmt}"
         assert record["files"] == expected

@@ -14,8 +14,9 @@ from tests.conftest import HUMANML3D_REF, require
 
 
 def _run(*args):
-    return subprocess.run([sys.executable, "-m", "dcmotion", *args], capture_output=True,
-                          text=True, timeout=300)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "dcmotion", *args], capture_output=True, text=True, timeout=300
+    )
 
 
 def test_export_then_prepare_bvh_round_trip(tmp_path):
@@ -28,11 +29,23 @@ def test_export_then_prepare_bvh_round_trip(tmp_path):
     bvh = read_bvh(src / "kick.bvh")
     assert bvh.num_frames == 116 and abs(bvh.fps - 20) < 1e-6
     caps = tmp_path / "captions.csv"
-    caps.write_text("file,caption\nkick.bvh,a person kicks with the left leg\n"
-                    "kick.bvh,someone kicks forward\n")  # fmt: skip
+    caps.write_text(
+        "file,caption\nkick.bvh,a person kicks with the left leg\nkick.bvh,someone kicks forward\n"
+    )
     out = tmp_path / "dataset"
-    result = _run("prepare", "bvh", str(src), "--captions", str(caps), "--map", "t2m",
-                  "--out", str(out), "--workers", "1")  # fmt: skip
+    result = _run(
+        "prepare",
+        "bvh",
+        str(src),
+        "--captions",
+        str(caps),
+        "--map",
+        "t2m",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+    )
     assert result.returncode == 0, result.stderr
     assert "converted 1" in result.stdout
     folder = HumanML3DFolder(out)
@@ -45,10 +58,23 @@ def test_export_then_prepare_bvh_round_trip(tmp_path):
     # prepare puts the first frame at the origin facing +Z again (HumanML3D's canonical frame)
     assert np.abs(joints - canonicalize_joints(fitted)[:-1]).max() < 1e-3
     assert [c.caption for c in folder.read_captions("kick")] == [
-        "a person kicks with the left leg", "someone kicks forward"]  # fmt: skip
+        "a person kicks with the left leg",
+        "someone kicks forward",
+    ]
     # a second run skips the finished clip
-    again = _run("prepare", "bvh", str(src), "--captions", str(caps), "--map", "t2m",
-                 "--out", str(out), "--workers", "1")  # fmt: skip
+    again = _run(
+        "prepare",
+        "bvh",
+        str(src),
+        "--captions",
+        str(caps),
+        "--map",
+        "t2m",
+        "--out",
+        str(out),
+        "--workers",
+        "1",
+    )
     assert again.returncode == 0 and "skipped (already complete) 1" in again.stdout
 
 
@@ -58,8 +84,19 @@ def test_prepare_bvh_bad_inputs_exit_nonzero(tmp_path):
     (src / "broken.bvh").write_text("HIERARCHY\nROOT hips\n{\n OFFSET 0 0 0\n")
     caps = tmp_path / "captions.csv"
     caps.write_text("file,caption\nbroken.bvh,a person waves\nghost.bvh,a person jumps\n")
-    result = _run("prepare", "bvh", str(src), "--captions", str(caps), "--map", "t2m",
-                  "--out", str(tmp_path / "out"), "--workers", "1")  # fmt: skip
+    result = _run(
+        "prepare",
+        "bvh",
+        str(src),
+        "--captions",
+        str(caps),
+        "--map",
+        "t2m",
+        "--out",
+        str(tmp_path / "out"),
+        "--workers",
+        "1",
+    )
     assert result.returncode == 1
     assert "failed 2" in result.stdout
     assert "broken.bvh" in result.stdout and "ghost.bvh" in result.stdout
@@ -67,8 +104,17 @@ def test_prepare_bvh_bad_inputs_exit_nonzero(tmp_path):
     # an unknown joint in a map is named before any work
     bad_map = tmp_path / "map.yaml"
     bad_map.write_text("skeleton: t2m\nscale: m\njoints:\n  pelvis: Hipz\n")
-    result = _run("prepare", "bvh", str(src), "--captions", str(caps), "--map", str(bad_map),
-                  "--out", str(tmp_path / "out2"))  # fmt: skip
+    result = _run(
+        "prepare",
+        "bvh",
+        str(src),
+        "--captions",
+        str(caps),
+        "--map",
+        str(bad_map),
+        "--out",
+        str(tmp_path / "out2"),
+    )
     assert result.returncode != 0 and "map.yaml" in result.stderr
 
 

@@ -11,10 +11,20 @@ from dcmotion import cpu as threads  # the module under test
 from dcmotion.cpu import LoadSample, choose_threads, free_cores, set_threads
 
 
-@pytest.mark.parametrize("free, cores, expected", [
-    (2.0, 2, 2), (1.8, 2, 2), (1.0, 2, 1), (1.6, 2, 1), (0.0, 2, 1), (0.4, 2, 1),
-    (7.9, 8, 8), (12.0, 8, 8), (3.2, 8, 3),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "free, cores, expected",
+    [
+        (2.0, 2, 2),
+        (1.8, 2, 2),
+        (1.0, 2, 1),
+        (1.6, 2, 1),
+        (0.0, 2, 1),
+        (0.4, 2, 1),
+        (7.9, 8, 8),
+        (12.0, 8, 8),
+        (3.2, 8, 3),
+    ],
+)
 def test_one_thread_per_free_core_at_least_one(free, cores, expected):
     assert choose_threads(free, cores) == expected
 
@@ -34,13 +44,16 @@ def _fake_machine(monkeypatch, cores, busy_s, own_s, wall_s):
     return start
 
 
-@pytest.mark.parametrize("cores, busy, own, expected", [
-    (2, 0.0, 0.0, 2.0),  # idle
-    (2, 1.0, 1.0, 2.0),  # only we were busy (importing torch): still two free cores
-    (2, 2.0, 1.0, 1.0),  # a one-thread job beside us
-    (2, 3.0, 1.0, 0.0),  # a two-thread job beside us
-    (4, 2.5, 0.5, 2.0),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "cores, busy, own, expected",
+    [
+        (2, 0.0, 0.0, 2.0),  # idle
+        (2, 1.0, 1.0, 2.0),  # only we were busy (importing torch): still two free cores
+        (2, 2.0, 1.0, 1.0),  # a one-thread job beside us
+        (2, 3.0, 1.0, 0.0),  # a two-thread job beside us
+        (4, 2.5, 0.5, 2.0),
+    ],
+)
 def test_free_cores_count_only_other_processes(monkeypatch, cores, busy, own, expected):
     start = _fake_machine(monkeypatch, cores, busy, own, wall_s=1.0)
     assert free_cores(start, min_window=0.0) == pytest.approx(expected)
@@ -54,10 +67,12 @@ def test_without_proc_stat_every_usable_core_is_free(monkeypatch):
 
 def test_proc_stat_is_read_for_the_usable_cores(tmp_path, monkeypatch):
     stat = tmp_path / "stat"
-    stat.write_text("cpu  30 0 10 160 0 0 0 0 0 0\n"
-                    "cpu0 10 0 5 80 0 0 0 0 0 0\n"
-                    "cpu1 20 0 5 80 0 0 0 0 0 0\n"
-                    "intr 12345\n")  # fmt: skip
+    stat.write_text(
+        "cpu  30 0 10 160 0 0 0 0 0 0\n"
+        "cpu0 10 0 5 80 0 0 0 0 0 0\n"
+        "cpu1 20 0 5 80 0 0 0 0 0 0\n"
+        "intr 12345\n"
+    )
     monkeypatch.setattr(threads, "_cpu_ids", lambda: {1})
     monkeypatch.setattr(threads.os, "sysconf", lambda name: 100)
     busy, total = threads._busy_and_total(str(stat))
@@ -88,11 +103,14 @@ def test_the_default_uses_the_measured_free_cores(monkeypatch):
         torch.set_num_threads(before)
 
 
-@pytest.mark.parametrize("flags, expected", [
-    ("fpu sse avx2 avx512f avx512bw", False),
-    ("fpu avx512f avx512_bf16 avx512_vnni", True),
-    ("fpu amx_tile amx_bf16 amx_int8", True),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "flags, expected",
+    [
+        ("fpu sse avx2 avx512f avx512bw", False),
+        ("fpu avx512f avx512_bf16 avx512_vnni", True),
+        ("fpu amx_tile amx_bf16 amx_int8", True),
+    ],
+)
 def test_native_bfloat16_reads_the_cpu_flags(tmp_path, flags, expected):
     info = tmp_path / "cpuinfo"
     info.write_text(f"processor\t: 0\nmodel name\t: Some CPU\nflags\t\t: {flags}\n\n")

@@ -10,9 +10,15 @@ from pathlib import Path
 import pytest
 
 from dcmotion.data import (
-    Caption, CaptionFormatError, format_caption_line, format_captions, parse_caption_line,
-    parse_captions, read_captions, write_captions,
-)  # fmt: skip
+    Caption,
+    CaptionFormatError,
+    format_caption_line,
+    format_captions,
+    parse_caption_line,
+    parse_captions,
+    read_captions,
+    write_captions,
+)
 from dcmotion.io.files import MotionFileError
 
 REFERENCE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "humanml3d-reference"

@@ -12,11 +12,18 @@ import torch
 from torch.utils.data import DataLoader
 
 from dcmotion.data import (
-    Caption, DataFolderError, HumanML3DFolder, MotionWindowDataset, Text2MotionDataset, collate, write_clip,
-    write_split, write_statistics,
-)  # fmt: skip
-from dcmotion.motion import Normalizer, feature_layout
+    Caption,
+    DataFolderError,
+    HumanML3DFolder,
+    MotionWindowDataset,
+    Text2MotionDataset,
+    collate,
+    write_clip,
+    write_split,
+    write_statistics,
+)
 from dcmotion.data.dataset import repeat_factors
+from dcmotion.motion import Normalizer, feature_layout
 
 REFERENCE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "humanml3d-reference"
 T2M_DIM = feature_layout("t2m").dim
@@ -32,8 +39,9 @@ def cap(text: str, start: float = 0.0, end: float = 0.0) -> Caption:
     return Caption(text, tuple(f"{w}/VERB" for w in text.split()), start, end)
 
 
-def make_folder(root: Path, clips: dict[str, tuple[int, list[Caption] | None]],
-                dim: int = T2M_DIM) -> Path:  # fmt: skip
+def make_folder(
+    root: Path, clips: dict[str, tuple[int, list[Caption] | None]], dim: int = T2M_DIM
+) -> Path:
     for name, (frames, captions) in clips.items():
         write_clip(root, name, ramp(frames, dim), captions)
     write_split(root, "train", list(clips))
@@ -43,16 +51,22 @@ def make_folder(root: Path, clips: dict[str, tuple[int, list[Caption] | None]],
 
 # The known-answer folder: frame counts and captions -> the entries the protocol gives.
 KNOWN = {
-    "a": (100, [cap("a whole"), cap("a sub", 1.0, 3.0),     # frames 20..59: 40, kept
-                cap("a short", 0.5, 2.45),                  # 10..48: 39 < 40, dropped
-                cap("a late", 4.0, 9.0)]),                  # 80..99 (clamped): 20, dropped
-    "b": (150, [cap("b sub", 0.99, 3.0)]),                  # int(19.8) = 19 .. 59: 41; no 0/0
-    "c": (250, [cap("c whole"), cap("c sub", 0.0, 3.0)]),   # clip >= 200: dropped with its sub
-    "d": (39, [cap("d whole")]),                            # < 40: dropped
-    "e": (199, [cap("e whole"), cap("e again")]),           # < 200: kept
-    "f": (200, [cap("f whole")]),                           # not < 200: dropped
-    "g": (40, [cap("g whole")]),                            # = 40: kept
-}  # fmt: skip
+    "a": (
+        100,
+        [
+            cap("a whole"),
+            cap("a sub", 1.0, 3.0),  # frames 20..59: 40, kept
+            cap("a short", 0.5, 2.45),  # 10..48: 39 < 40, dropped
+            cap("a late", 4.0, 9.0),
+        ],
+    ),  # 80..99 (clamped): 20, dropped
+    "b": (150, [cap("b sub", 0.99, 3.0)]),  # int(19.8) = 19 .. 59: 41; no 0/0
+    "c": (250, [cap("c whole"), cap("c sub", 0.0, 3.0)]),  # clip >= 200: dropped with its sub
+    "d": (39, [cap("d whole")]),  # < 40: dropped
+    "e": (199, [cap("e whole"), cap("e again")]),  # < 200: kept
+    "f": (200, [cap("f whole")]),  # not < 200: dropped
+    "g": (40, [cap("g whole")]),  # = 40: kept
+}
 
 
 @pytest.fixture
@@ -174,8 +188,10 @@ def test_one_random_caption_per_item(known):
 
 def test_seeded_runs_are_reproducible(known):
     def draw(ds):
-        return [(it.name, it.length, it.caption, it.motion[:, 0].tolist())
-                for it in (ds[i % len(ds)] for i in range(25))]  # fmt: skip
+        return [
+            (it.name, it.length, it.caption, it.motion[:, 0].tolist())
+            for it in (ds[i % len(ds)] for i in range(25))
+        ]
 
     first = draw(Text2MotionDataset(known, "train", seed=11))
     assert first == draw(Text2MotionDataset(known, "train", seed=11))
@@ -188,8 +204,14 @@ def test_seeded_runs_are_reproducible(known):
 def test_seeded_dataloader_with_workers_is_reproducible(known):
     def run():
         ds = Text2MotionDataset(known, "train", seed=3)
-        loader = DataLoader(ds, batch_size=2, shuffle=True, num_workers=2, collate_fn=collate,
-                            generator=torch.Generator().manual_seed(0))  # fmt: skip
+        loader = DataLoader(
+            ds,
+            batch_size=2,
+            shuffle=True,
+            num_workers=2,
+            collate_fn=collate,
+            generator=torch.Generator().manual_seed(0),
+        )
         return [(b.names, b.lengths.tolist(), b.motion[:, :, 0].tolist()) for b in loader]
 
     assert run() == run()
@@ -272,12 +294,16 @@ def test_set_epoch_makes_items_a_function_of_seed_epoch_index(known):
     a = [(ds[i].caption, ds[i].length, ds[i].motion[:, 0].tolist()) for i in range(len(ds))]
     other = Text2MotionDataset(known, "train", seed=5)
     other.set_epoch(3)
-    b = [(other[i].caption, other[i].length, other[i].motion[:, 0].tolist())
-         for i in reversed(range(len(other)))][::-1]  # fmt: skip
+    b = [
+        (other[i].caption, other[i].length, other[i].motion[:, 0].tolist())
+        for i in reversed(range(len(other)))
+    ][::-1]
     assert a == b  # order of access does not matter
     other.set_epoch(4)
-    c = [(other[i].caption, other[i].length, other[i].motion[:, 0].tolist())
-         for i in range(len(other))]  # fmt: skip
+    c = [
+        (other[i].caption, other[i].length, other[i].motion[:, 0].tolist())
+        for i in range(len(other))
+    ]
     assert c != a
     windows = MotionWindowDataset(known, "train", window_size=8, seed=1)
     windows.set_epoch(0)
@@ -306,8 +332,9 @@ def test_repeat_rare_lists_rare_clips_more_often_and_keeps_length_order(tmp_path
     clips["bow0"] = (80, [cap("bow")])
     clips["kick0"] = (45, [cap("kick")])
     root = make_folder(tmp_path / "lab", clips)
-    (root / "labels.txt").write_text("".join(
-        f"{n} {'walk' if n.startswith('walk') else n[:-1]}\n" for n in clips))
+    (root / "labels.txt").write_text(
+        "".join(f"{n} {'walk' if n.startswith('walk') else n[:-1]}\n" for n in clips)
+    )
     ds = Text2MotionDataset(root, "train", seed=0)
     assert len(ds) == 8
     repeats = ds.repeat_rare(0.5)
@@ -337,7 +364,11 @@ def test_the_stages_training_set_repeats_rare_labels_only_when_asked(tmp_path):
     root = make_folder(tmp_path / "lab", clips)
     (root / "labels.txt").write_text("".join(f"{n} {n[:-1]}\n" for n in clips))
     assert len(DataConfig().training_set(Text2MotionDataset(root, "train", seed=0))) == 4
-    assert len(DataConfig(repeat_threshold=1.0).training_set(
-        Text2MotionDataset(root, "train", seed=0))) == 5  # bow: sqrt(1 / 0.25) = 2
+    assert (
+        len(
+            DataConfig(repeat_threshold=1.0).training_set(Text2MotionDataset(root, "train", seed=0))
+        )
+        == 5
+    )  # bow: sqrt(1 / 0.25) = 2
     with pytest.raises(ValueError, match="repeat_threshold"):
         DataConfig(repeat_threshold=2.0).validate()

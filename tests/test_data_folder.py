@@ -10,9 +10,16 @@ import numpy as np
 import pytest
 
 from dcmotion.data import (
-    BadClip, Caption, DataFolderError, HumanML3DFolder, SplitNotFoundError, skeleton_for_dim,
-    write_clip, write_split, write_statistics,
-)  # fmt: skip
+    BadClip,
+    Caption,
+    DataFolderError,
+    HumanML3DFolder,
+    SplitNotFoundError,
+    skeleton_for_dim,
+    write_clip,
+    write_split,
+    write_statistics,
+)
 from dcmotion.io.files import MotionFileError
 from dcmotion.motion import compute_statistics, feature_layout, get_skeleton
 
@@ -36,8 +43,9 @@ def build_folder(root: Path, names=("a", "b", "c"), frames=(50, 60, 70)) -> Path
     for i, (name, n) in enumerate(zip(names, frames)):
         feats = features(n, seed=i)
         joints = np.random.default_rng(i).normal(size=(n, T2M_JOINTS, 3)).astype(np.float32)
-        write_clip(root, name, feats, [caption(f"clip {name} moves"), caption("sub", 0.5, 2.0)],
-                   joints)  # fmt: skip
+        write_clip(
+            root, name, feats, [caption(f"clip {name} moves"), caption("sub", 0.5, 2.0)], joints
+        )
         clips.append(feats)
     write_split(root, "train", names)
     write_statistics(root, *compute_statistics(clips, "t2m"))
@@ -70,9 +78,13 @@ def test_written_folder_reads_back_exactly(tmp_path):
 def test_layout_on_disk_is_the_humanml3d_one(tmp_path):
     root = build_folder(tmp_path / "ds", names=("000001",), frames=(45,))
     assert sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()) == [
-        "Mean.npy", "Std.npy", "new_joint_vecs/000001.npy", "new_joints/000001.npy",
-        "texts/000001.txt", "train.txt",
-    ]  # fmt: skip
+        "Mean.npy",
+        "Std.npy",
+        "new_joint_vecs/000001.npy",
+        "new_joints/000001.npy",
+        "texts/000001.txt",
+        "train.txt",
+    ]
     assert (root / "train.txt").read_text() == "000001\n"
     assert np.load(root / "new_joint_vecs" / "000001.npy").shape == (45, T2M_DIM)
 
@@ -87,8 +99,9 @@ def test_captions_and_joints_are_optional(tmp_path):
 
 def test_kit_is_inferred_from_251_features(tmp_path):
     n_kit = get_skeleton("kit").num_joints
-    write_clip(tmp_path, "k", features(30, KIT_DIM), [caption("kit clip")],
-               np.zeros((30, n_kit, 3)))  # fmt: skip
+    write_clip(
+        tmp_path, "k", features(30, KIT_DIM), [caption("kit clip")], np.zeros((30, n_kit, 3))
+    )
     write_split(tmp_path, "test", ["k"])
     folder = HumanML3DFolder(tmp_path)  # no Mean.npy: inferred from the motion file
     assert folder.skeleton == "kit"

@@ -5,15 +5,26 @@ import json
 import numpy as np
 import pytest
 
-from dcmotion.data import DataFolderError, HumanML3DFolder, Text2MotionDataset
-from dcmotion.data import Caption, write_clip, write_split, write_statistics
+from dcmotion.data import (
+    Caption,
+    DataFolderError,
+    HumanML3DFolder,
+    Text2MotionDataset,
+    write_clip,
+    write_split,
+    write_statistics,
+)
 
 
 def _folder(tmp_path, lengths):
     rng = np.random.default_rng(0)
     for i, n in enumerate(lengths):
-        write_clip(tmp_path, f"c{i}", rng.normal(size=(n, 263)).astype(np.float32),
-                   [Caption("a person waves.", ("a/DET", "person/NOUN", "wave/VERB"))])  # fmt: skip
+        write_clip(
+            tmp_path,
+            f"c{i}",
+            rng.normal(size=(n, 263)).astype(np.float32),
+            [Caption("a person waves.", ("a/DET", "person/NOUN", "wave/VERB"))],
+        )
     write_split(tmp_path, "train", [f"c{i}" for i in range(len(lengths))])
     write_statistics(tmp_path, np.zeros(263), np.ones(263))
     return tmp_path

@@ -7,8 +7,11 @@ import torch
 from dcmotion.diffusion import DenoiserConfig, NoiseScheduleConfig, ResidualDenoiser, ddim_sample
 from dcmotion.diffusion.denoiser import timestep_embedding
 from dcmotion.diffusion.schedule import (
-    add_noise, regression_target, sampling_scheduler, train_scheduler,
-)  # fmt: skip
+    add_noise,
+    regression_target,
+    sampling_scheduler,
+    train_scheduler,
+)
 
 
 def _betas(config: NoiseScheduleConfig) -> np.ndarray:
@@ -44,8 +47,13 @@ def test_ddim_loop_matches_independent_reference(schedule, steps):
         return 0.3 * x + 0.001 * t
 
     noise = torch.randn(3, 4, 5, generator=torch.Generator().manual_seed(0))
-    ours = ddim_sample(lambda x, t: dummy(x, t[:, None, None].float()), tuple(noise.shape), config,
-                       steps=steps, noise=noise)  # fmt: skip
+    ours = ddim_sample(
+        lambda x, t: dummy(x, t[:, None, None].float()),
+        tuple(noise.shape),
+        config,
+        steps=steps,
+        noise=noise,
+    )
     ref = _reference_ddim(dummy, noise.double().numpy(), config, steps)
     np.testing.assert_allclose(ours.numpy(), ref, rtol=1e-4, atol=1e-4)
 
@@ -69,8 +77,9 @@ def test_add_noise_is_the_closed_form_forward_process():
     t = torch.tensor([0, 10, 500, 999])
     got = add_noise(scheduler, x0, noise, t).numpy()
     a = abar[t.numpy()][:, None, None]
-    np.testing.assert_allclose(got, np.sqrt(a) * x0.numpy() + np.sqrt(1 - a) * noise.numpy(),
-                               rtol=1e-5, atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        got, np.sqrt(a) * x0.numpy() + np.sqrt(1 - a) * noise.numpy(), rtol=1e-5, atol=1e-6
+    )
 
 
 def test_same_seed_same_sample_and_start_noise_from_the_generator():
@@ -102,9 +111,11 @@ def test_regression_targets_are_the_closed_forms():
     x0, noise = torch.randn(4, 3, 2), torch.randn(4, 3, 2)
     t = torch.tensor([0, 10, 500, 999])
     abar = np.cumprod(1.0 - _betas(NoiseScheduleConfig()))[t.numpy()][:, None, None]
-    for kind, want in (("epsilon", noise.numpy()), ("sample", x0.numpy()),
-                       ("v_prediction", np.sqrt(abar) * noise.numpy()
-                        - np.sqrt(1 - abar) * x0.numpy())):  # fmt: skip
+    for kind, want in (
+        ("epsilon", noise.numpy()),
+        ("sample", x0.numpy()),
+        ("v_prediction", np.sqrt(abar) * noise.numpy() - np.sqrt(1 - abar) * x0.numpy()),
+    ):
         scheduler = train_scheduler(NoiseScheduleConfig(prediction=kind))
         got = regression_target(scheduler, x0, noise, t).numpy()
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
@@ -120,23 +131,39 @@ def test_an_oracle_in_every_parameterisation_samples_the_same_point():
     abar = torch.from_numpy(np.cumprod(1.0 - _betas(NoiseScheduleConfig()))).float()
     samples = {}
     for kind in ("epsilon", "sample", "v_prediction"):
+
         def oracle(x_t, t, kind=kind):
             a = abar[t][:, None, None]
             eps = (x_t - a.sqrt() * x0) / (1 - a).sqrt()
-            return {"epsilon": eps, "sample": x0,
-                    "v_prediction": a.sqrt() * eps - (1 - a).sqrt() * x0}[kind]
+            return {
+                "epsilon": eps,
+                "sample": x0,
+                "v_prediction": a.sqrt() * eps - (1 - a).sqrt() * x0,
+            }[kind]
 
-        samples[kind] = ddim_sample(oracle, tuple(x0.shape), NoiseScheduleConfig(prediction=kind),
-                                    steps=10, noise=start)
+        samples[kind] = ddim_sample(
+            oracle, tuple(x0.shape), NoiseScheduleConfig(prediction=kind), steps=10, noise=start
+        )
     for kind in ("sample", "v_prediction"):
         np.testing.assert_allclose(samples[kind].numpy(), samples["epsilon"].numpy(), atol=1e-4)
     assert (samples["sample"] - x0).abs().max() < 0.15
 
 
-# --- the denoiser ----------------------------------------------------------------------------------
+# --- the denoiser ---------------------------------------------------------------------------------
 def _config(**kw) -> DenoiserConfig:
-    base = dict(latent_dim=8, num_tokens=4, feature_dim=263, max_frames=40, cond_dim=6,
-                d_model=16, num_layers=3, num_heads=2, ff_size=32, dropout=0.0, time_dim=16)
+    base = dict(
+        latent_dim=8,
+        num_tokens=4,
+        feature_dim=263,
+        max_frames=40,
+        cond_dim=6,
+        d_model=16,
+        num_layers=3,
+        num_heads=2,
+        ff_size=32,
+        dropout=0.0,
+        time_dim=16,
+    )
     base.update(kw)
     return DenoiserConfig(**base)
 
@@ -198,11 +225,15 @@ def test_guidance_one_is_the_conditional_model_and_s_is_the_cfg_formula():
     with torch.no_grad():
         conditional = model(x, t, cond, structure, units)
         unconditional = model(x, t, torch.zeros_like(cond), structure, units)
-        torch.testing.assert_close(model.guided_eps(x, t, cond, structure, units, None, 1.0),
-                                   conditional)  # fmt: skip
-        torch.testing.assert_close(model.guided_eps(x, t, cond, structure, units, None, 3.0),
-                                   unconditional + 3.0 * (conditional - unconditional),
-                                   rtol=1e-5, atol=1e-5)  # fmt: skip
+        torch.testing.assert_close(
+            model.guided_eps(x, t, cond, structure, units, None, 1.0), conditional
+        )
+        torch.testing.assert_close(
+            model.guided_eps(x, t, cond, structure, units, None, 3.0),
+            unconditional + 3.0 * (conditional - unconditional),
+            rtol=1e-5,
+            atol=1e-5,
+        )
 
 
 def test_bad_inputs_are_named():
@@ -218,7 +249,7 @@ def test_bad_inputs_are_named():
         _config(target="noise").validate()
 
 
-# --- does the denoiser use its text? ----------------------------------------------------------------
+# --- does the denoiser use its text? --------------------------------------------------------------
 def test_text_sensitivity_is_zero_for_a_denoiser_blind_to_text_and_positive_otherwise():
     from dcmotion.diffusion.diagnostics import text_sensitivity
 
@@ -232,8 +263,10 @@ def test_text_sensitivity_is_zero_for_a_denoiser_blind_to_text_and_positive_othe
         with torch.no_grad():  # the text token's projection zeroed: the text cannot reach eps
             model.text_proj[1].weight.zero_()
             model.text_proj[1].bias.zero_()
-        assert all(null == 0 and other == 0 for _, null, other in
-                   text_sensitivity(model, cond, [900, 100], frames=24))  # fmt: skip
+        assert all(
+            null == 0 and other == 0
+            for _, null, other in text_sensitivity(model, cond, [900, 100], frames=24)
+        )
     # one sentence repeated: "another sentence" is the same one
     same = ResidualDenoiser(_config()).eval()
     assert all(other == 0 for _, _, other in text_sensitivity(same, cond[:1].repeat(3, 1), [500]))

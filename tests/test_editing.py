@@ -10,9 +10,15 @@ import pytest
 
 from dcmotion.app.assets import default_model
 from dcmotion.app.cli import main
-from dcmotion.pipelines.editing import (UPPER_BODY_JOINTS, EditError, compose, edit, inbetween,
-                              load_source)  # fmt: skip
 from dcmotion.motion.skeleton import get_skeleton
+from dcmotion.pipelines.editing import (
+    UPPER_BODY_JOINTS,
+    EditError,
+    compose,
+    edit,
+    inbetween,
+    load_source,
+)
 from tests.conftest import HUMANML3D_REF, require
 
 FAST = dict(candidates=4, steps=6, diffusion_steps=5)
@@ -56,14 +62,18 @@ def test_regenerate_keeps_the_source_outside_and_joins_smoothly(pipe, source):
     for seam in (a, b):
         jump = np.linalg.norm(res.joints[seam] - res.joints[seam - 1], axis=-1).max()
         assert jump <= steps.max(), (seam, jump, steps.max())
-        local = _window_jerk(res.joints[seam - 4: seam + 4])
+        local = _window_jerk(res.joints[seam - 4 : seam + 4])
         assert local.max() <= _window_jerk(source).max(), (seam, local.max())
     seg = res.segments[0]
     assert (seg["start"], seg["end"]) == (a, b) and seg["text"] == "a person raises both hands."
     # the same seed gives the same edit; another seed another one
-    again = edit(pipe, source, "a person raises both hands.", regenerate=[(1.5, 3.5)], seed=3, **FAST)
+    again = edit(
+        pipe, source, "a person raises both hands.", regenerate=[(1.5, 3.5)], seed=3, **FAST
+    )
     np.testing.assert_array_equal(again.joints, res.joints)
-    other = edit(pipe, source, "a person raises both hands.", regenerate=[(1.5, 3.5)], seed=4, **FAST)
+    other = edit(
+        pipe, source, "a person raises both hands.", regenerate=[(1.5, 3.5)], seed=4, **FAST
+    )
     assert not np.allclose(other.joints[a:b], res.joints[a:b])
 
 
@@ -92,11 +102,11 @@ def test_inbetween_starts_at_a_and_ends_at_b(pipe, source):
     res = inbetween(pipe, a, b, "a person walks to the right.", 3.0, seed=2, **FAST)
     n = 60
     assert res.joints.shape[0] == len(a) - 1 + n + len(b) - 1
-    mid = res.joints[len(a) - 1: len(a) - 1 + n]
+    mid = res.joints[len(a) - 1 : len(a) - 1 + n]
     assert np.linalg.norm(mid[0] - a[-1], axis=-1).max() < 2 * CM
     assert np.linalg.norm(mid[-1] - b[0], axis=-1).max() < 2 * CM
     np.testing.assert_allclose(res.joints[: len(a)], a, atol=1e-5)
-    np.testing.assert_allclose(res.joints[-len(b):], b, atol=1e-5)
+    np.testing.assert_allclose(res.joints[-len(b) :], b, atol=1e-5)
 
 
 def test_upper_body_keeps_legs_and_trajectory(pipe, source):
@@ -151,9 +161,11 @@ def test_geometry_is_exact_on_a_rigidly_moved_copy(source):
     skel = get_skeleton("t2m")
     for j in UPPER_BODY_JOINTS:  # bones of the re-attached upper body keep the source's lengths
         p = skel.parents[j]
-        np.testing.assert_allclose(np.linalg.norm(up.joints[:, j] - up.joints[:, p], axis=-1),
-                                   np.linalg.norm(source[:, j] - source[:, p], axis=-1),
-                                   atol=1e-5)  # fmt: skip
+        np.testing.assert_allclose(
+            np.linalg.norm(up.joints[:, j] - up.joints[:, p], axis=-1),
+            np.linalg.norm(source[:, j] - source[:, p], axis=-1),
+            atol=1e-5,
+        )
 
 
 def test_compose_makes_one_continuous_motion(pipe):
@@ -173,15 +185,18 @@ def test_compose_makes_one_continuous_motion(pipe):
         compose(pipe, texts[:2], [3.0, 9.8])
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(regenerate=[(5.0, 9.0)]), "outside the source"),
-    (dict(regenerate=[(2.0, 2.0)]), "is empty"),
-    (dict(regenerate=[(1.0, 3.0), (2.5, 4.0)]), "overlap"),
-    (dict(regenerate=["1-2-3"]), "expected START-END"),
-    (dict(regenerate=[(0.0, 5.8)]), "whole source"),
-    (dict(prefix=9.0), "at most the source"),
-    (dict(regenerate=[(1.0, 2.0)], prefix=1.0), "choose one edit"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(regenerate=[(5.0, 9.0)]), "outside the source"),
+        (dict(regenerate=[(2.0, 2.0)]), "is empty"),
+        (dict(regenerate=[(1.0, 3.0), (2.5, 4.0)]), "overlap"),
+        (dict(regenerate=["1-2-3"]), "expected START-END"),
+        (dict(regenerate=[(0.0, 5.8)]), "whole source"),
+        (dict(prefix=9.0), "at most the source"),
+        (dict(regenerate=[(1.0, 2.0)], prefix=1.0), "choose one edit"),
+    ],
+)
 def test_bad_edits_are_refused(pipe, source, kwargs, message):
     with pytest.raises(EditError, match=message):
         edit(pipe, source, "a person waves.", **kwargs)
@@ -225,8 +240,12 @@ def test_cli_edit_and_sequence_write_files(source, tmp_path, capsys):
     np.save(src, source.astype(np.float32))
     out = tmp_path / "edited"
     fast = ["--candidates", "3", "--steps", "5", "--diffusion-steps", "4", "--threads", "1"]
-    assert main(["edit", str(src), "a person waves.", "--regenerate", "1.0-2.5", "-o", str(out),
-                 *fast]) == 0  # fmt: skip
+    assert (
+        main(
+            ["edit", str(src), "a person waves.", "--regenerate", "1.0-2.5", "-o", str(out), *fast]
+        )
+        == 0
+    )
     rec = json.loads((out / "000_a_person_waves_edit.json").read_text())
     assert rec["frames"] == len(source) and rec["kept_frames"] == len(source) - 30
     assert rec["segments"][0]["start"] == 20 and rec["sources"] == [str(src)]
@@ -237,16 +256,48 @@ def test_cli_edit_and_sequence_write_files(source, tmp_path, capsys):
     assert (out / "000_a_person_waves_edit.glb").is_file()
     # bad input: exit 2, a message, nothing written
     bad_out = tmp_path / "bad"
-    assert main(["edit", str(src), "a person waves.", "--regenerate", "4.0-9.0", "-o",
-                 str(bad_out), *fast]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "edit",
+                str(src),
+                "a person waves.",
+                "--regenerate",
+                "4.0-9.0",
+                "-o",
+                str(bad_out),
+                *fast,
+            ]
+        )
+        == 2
+    )
     assert "outside the source" in capsys.readouterr().err
     assert not bad_out.exists() or not any(bad_out.iterdir())
     assert main(["edit", "a person waves.", "--regenerate", "1-2", "-o", str(bad_out)]) == 2
     assert "expected 2 positional argument(s)" in capsys.readouterr().err
     seq = tmp_path / "seq"
-    assert main(["generate", "--sequence", "a person walks forward.", "a person bows.",
-                 "--seconds", "2", "2", "-o", str(seq), "--steps", "5", "--diffusion-steps", "4",
-                 "--threads", "1"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "generate",
+                "--sequence",
+                "a person walks forward.",
+                "a person bows.",
+                "--seconds",
+                "2",
+                "2",
+                "-o",
+                str(seq),
+                "--steps",
+                "5",
+                "--diffusion-steps",
+                "4",
+                "--threads",
+                "1",
+            ]
+        )
+        == 0
+    )
     rec = json.loads((seq / "000_a_person_walks_forward_sequence.json").read_text())
     assert rec["frames"] == 80 and rec["sequence"] == ["a person walks forward.", "a person bows."]
     assert (seq / "000_a_person_walks_forward_sequence.bvh").is_file()

@@ -10,10 +10,24 @@ from hypothesis import strategies as st
 from scipy.stats import special_ortho_group
 
 from dcmotion.evaluation import (
-    DEFAULT_FOOT_JOINTS, activation_statistics, diversity, fid, fid_from_embeddings, floating,
-    foot_skating, format_mean_ci, ground_penetration, jerk, mean_confidence_interval, mm_dist,
-    mpjpe, multimodality, per_joint_error, r_precision, text_motion_matching,
-)  # fmt: skip
+    DEFAULT_FOOT_JOINTS,
+    activation_statistics,
+    diversity,
+    fid,
+    fid_from_embeddings,
+    floating,
+    foot_skating,
+    format_mean_ci,
+    ground_penetration,
+    jerk,
+    mean_confidence_interval,
+    mm_dist,
+    mpjpe,
+    multimodality,
+    per_joint_error,
+    r_precision,
+    text_motion_matching,
+)
 from dcmotion.motion import T2M
 from tests.conftest import HUMANML3D_REF, require
 
@@ -306,8 +320,14 @@ def test_mpjpe_sums_over_batches_give_the_mpjpe_of_all_of_them():
     pred[1, :, 1:, 1] = 0.020 * J / (J - 1)
     mask = np.zeros((2, 40), dtype=bool)
     mask[0, :10], mask[1, :30] = True, True
-    parts = [mpjpe_sum(torch.from_numpy(pred[i : i + 1]), torch.from_numpy(true[i : i + 1]),
-                       torch.from_numpy(mask[i : i + 1])) for i in range(2)]  # fmt: skip
+    parts = [
+        mpjpe_sum(
+            torch.from_numpy(pred[i : i + 1]),
+            torch.from_numpy(true[i : i + 1]),
+            torch.from_numpy(mask[i : i + 1]),
+        )
+        for i in range(2)
+    ]
     assert parts[0] == (pytest.approx(10 * 0.010), 10) and parts[1][1] == 30
     total = sum(p[0] for p in parts) / sum(p[1] for p in parts) * 1000
     assert total == pytest.approx(mpjpe(pred, true, mask=mask))

@@ -48,8 +48,13 @@ def evaluator() -> Evaluator:
 
 #: Small sizes for the tests of refusals: a checkpoint of official sizes is ~90 MB to write,
 #: and the checks do not depend on the sizes.
-SMALL = dict(dim_text_hidden=16, dim_coemb_hidden=8, dim_motion_hidden=16,
-             dim_movement_enc_hidden=16, dim_movement_latent=16)  # fmt: skip
+SMALL = dict(
+    dim_text_hidden=16,
+    dim_coemb_hidden=8,
+    dim_motion_hidden=16,
+    dim_movement_enc_hidden=16,
+    dim_movement_latent=16,
+)
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +78,12 @@ def official_checkpoint(ev: Evaluator, epoch: int = 7) -> dict:
     }
 
 
-def write_layout(root: pathlib.Path, checkpoint: dict, dataset: str = "t2m",
-                 stats: tuple[np.ndarray, np.ndarray] | None = None) -> pathlib.Path:  # fmt: skip
+def write_layout(
+    root: pathlib.Path,
+    checkpoint: dict,
+    dataset: str = "t2m",
+    stats: tuple[np.ndarray, np.ndarray] | None = None,
+) -> pathlib.Path:
     folder = root / "checkpoints" / dataset
     (folder / CHECKPOINT_FILE).parent.mkdir(parents=True)
     torch.save(checkpoint, folder / CHECKPOINT_FILE)
@@ -108,8 +117,12 @@ def test_official_sizes_give_the_official_parameter_counts():
 
 
 def test_parameter_names_are_t2ms(evaluator):
-    gru = {f"gru.{w}_{kind}_l0{rev}" for w in ("weight", "bias") for kind in ("ih", "hh")
-           for rev in ("", "_reverse")}  # fmt: skip
+    gru = {
+        f"gru.{w}_{kind}_l0{rev}"
+        for w in ("weight", "bias")
+        for kind in ("ih", "hh")
+        for rev in ("", "_reverse")
+    }
     head = {f"output_net.{i}.{p}" for i in (0, 1, 3) for p in ("weight", "bias")}
     common = gru | head | {"hidden", "input_emb.weight", "input_emb.bias"}
     assert set(evaluator.text_encoder.state_dict()) == common | {"pos_emb.weight", "pos_emb.bias"}
@@ -197,8 +210,10 @@ def test_words_past_the_caption_length_are_not_read(evaluator):
     other_words, other_pos = words.clone(), pos.clone()
     other_words[0, 6:], other_pos[1, 11:] = 5.0, 0.0
     with torch.no_grad():
-        assert torch.equal(evaluator.embed_text(other_words, other_pos, cap_lens),
-                           evaluator.embed_text(words, pos, cap_lens))  # fmt: skip
+        assert torch.equal(
+            evaluator.embed_text(other_words, other_pos, cap_lens),
+            evaluator.embed_text(words, pos, cap_lens),
+        )
 
 
 def test_bad_inputs_are_refused(evaluator):
@@ -323,9 +338,22 @@ def category(one_hot: np.ndarray) -> str:
 
 def test_pos_enumerator_is_t2ms():
     assert list(POS_ENUMERATOR) == [
-        "VERB", "NOUN", "DET", "ADP", "NUM", "AUX", "PRON", "ADJ", "ADV",
-        "Loc_VIP", "Body_VIP", "Obj_VIP", "Act_VIP", "Desc_VIP", "OTHER",
-    ]  # fmt: skip
+        "VERB",
+        "NOUN",
+        "DET",
+        "ADP",
+        "NUM",
+        "AUX",
+        "PRON",
+        "ADJ",
+        "ADV",
+        "Loc_VIP",
+        "Body_VIP",
+        "Obj_VIP",
+        "Act_VIP",
+        "Desc_VIP",
+        "OTHER",
+    ]
     assert list(POS_ENUMERATOR.values()) == list(range(15))
 
 
@@ -360,8 +388,16 @@ def test_caption_tokens_are_framed_and_padded_like_text2motiondatasetv2(glove):
     assert item.word_embs.shape == (22, 4) and item.pos_onehot.shape == (22, 15)
     assert item.length == 9
     assert [category(p) for p in item.pos_onehot[:9]] == [
-        "OTHER", "DET", "NOUN", "Act_VIP", "ADP", "PRON", "Loc_VIP", "Body_VIP", "OTHER"
-    ]  # fmt: skip
+        "OTHER",
+        "DET",
+        "NOUN",
+        "Act_VIP",
+        "ADP",
+        "PRON",
+        "Loc_VIP",
+        "Body_VIP",
+        "OTHER",
+    ]
     np.testing.assert_array_equal(item.word_embs[0], glove.vector("sos"))
     np.testing.assert_array_equal(item.word_embs[21], glove.vector("unk"))
     long_padded, long_length = pad_caption_tokens(tokens * 4)  # 28 tokens: first 20 kept

@@ -11,9 +11,16 @@ from torch.utils.data import DataLoader
 
 from dcmotion.data import Caption, write_clip, write_split, write_statistics
 from dcmotion.evaluation.stage import (
-    EvaluatorStage, EvaluatorStageConfig, embed_pairs, load_evaluator, load_evaluator_vectorizer,
-    margin_loss, matching_metrics, train_evaluator, vectorizer_identity,
-)  # fmt: skip
+    EvaluatorStage,
+    EvaluatorStageConfig,
+    embed_pairs,
+    load_evaluator,
+    load_evaluator_vectorizer,
+    margin_loss,
+    matching_metrics,
+    train_evaluator,
+    vectorizer_identity,
+)
 from dcmotion.evaluation.words import GloveVectorizer
 from dcmotion.motion import compute_statistics, joints_to_features
 from dcmotion.training import CheckpointError, ConfigError, fit, from_dict, load_checkpoint
@@ -22,14 +29,37 @@ from tests.conftest import synthetic_motion
 
 # 8 classes, each a walking speed and a turn; the caption names both
 SPEEDS = {"slowly": 0.4, "quickly": 2.4}
-TURNS = {("left", "sharply"): 270.0, ("left", "gently"): 60.0,
-         ("right", "gently"): -60.0, ("right", "sharply"): -270.0}  # fmt: skip
+TURNS = {
+    ("left", "sharply"): 270.0,
+    ("left", "gently"): 60.0,
+    ("right", "gently"): -60.0,
+    ("right", "sharply"): -270.0,
+}
 CLASSES = [(s, side, amount) for s in SPEEDS for side, amount in TURNS]
-WORDS = ["sos", "eos", "unk", "a", "person", "walk", "and", "turn", "slowly", "quickly", "left",
-         "right", "sharply", "gently"]  # fmt: skip
-TINY = dict(dim_text_hidden=32, dim_coemb_hidden=32, dim_motion_hidden=32,
-            dim_movement_enc_hidden=32, dim_movement_dec_hidden=32,
-            dim_movement_latent=32)  # fmt: skip
+WORDS = [
+    "sos",
+    "eos",
+    "unk",
+    "a",
+    "person",
+    "walk",
+    "and",
+    "turn",
+    "slowly",
+    "quickly",
+    "left",
+    "right",
+    "sharply",
+    "gently",
+]
+TINY = dict(
+    dim_text_hidden=32,
+    dim_coemb_hidden=32,
+    dim_motion_hidden=32,
+    dim_movement_enc_hidden=32,
+    dim_movement_dec_hidden=32,
+    dim_movement_latent=32,
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -42,8 +72,16 @@ def one_thread():
 
 
 def caption(speed: str, side: str, amount: str) -> Caption:
-    tokens = ("a/DET", "person/NOUN", "walk/VERB", f"{speed}/ADV", "and/CCONJ", "turn/VERB",
-              f"{side}/ADV", f"{amount}/ADV")  # fmt: skip
+    tokens = (
+        "a/DET",
+        "person/NOUN",
+        "walk/VERB",
+        f"{speed}/ADV",
+        "and/CCONJ",
+        "turn/VERB",
+        f"{side}/ADV",
+        f"{amount}/ADV",
+    )
     return Caption(f"a person walks {speed} and turns {side} {amount}.", tokens)
 
 
@@ -65,9 +103,14 @@ def toy_folder(tmp_path_factory):
     clips, splits = [], {"train": [], "val": []}
     for c, (speed, side, amount) in enumerate(CLASSES):
         for k in range(13):
-            joints = synthetic_motion("t2m", frames=40 + 2 * k, seed=100 * c + k,
-                                      turn_degrees=TURNS[side, amount], speed=SPEEDS[speed],
-                                      amplitude=0.3)  # fmt: skip
+            joints = synthetic_motion(
+                "t2m",
+                frames=40 + 2 * k,
+                seed=100 * c + k,
+                turn_degrees=TURNS[side, amount],
+                speed=SPEEDS[speed],
+                amplitude=0.3,
+            )
             feats = joints_to_features(joints, fix_heading_wrap=True).astype(np.float32)
             name = f"c{c}_{k:02d}"
             write_clip(root, name, feats, [caption(speed, side, amount)])
@@ -80,17 +123,29 @@ def toy_folder(tmp_path_factory):
 
 
 def two_phase_config(folder, glove, **matching_train) -> EvaluatorStageConfig:
-    train = dict(batch_size=16, lr=2e-3, log_every=10, progress=False, device="cpu",
-                 bucket_by_length=False)  # fmt: skip
-    return from_dict(EvaluatorStageConfig, {
-        "model": TINY,
-        "data": {"dir": str(folder), "min_motion_len": 24, "max_motion_length": 64},
-        "words": {"vectorizer": "glove", "path": str(glove)},
-        "autoencoder": {"window_size": 24,
-                        "train": {**train, "max_steps": 30, "val_every": 15, "save_every": 15}},
-        "matching": {"margin": 10.0, "val_replications": 3},
-        "train": {**train, "max_steps": 150, "val_every": 50, "save_every": 50, **matching_train},
-    })  # fmt: skip
+    train = dict(
+        batch_size=16, lr=2e-3, log_every=10, progress=False, device="cpu", bucket_by_length=False
+    )
+    return from_dict(
+        EvaluatorStageConfig,
+        {
+            "model": TINY,
+            "data": {"dir": str(folder), "min_motion_len": 24, "max_motion_length": 64},
+            "words": {"vectorizer": "glove", "path": str(glove)},
+            "autoencoder": {
+                "window_size": 24,
+                "train": {**train, "max_steps": 30, "val_every": 15, "save_every": 15},
+            },
+            "matching": {"margin": 10.0, "val_replications": 3},
+            "train": {
+                **train,
+                "max_steps": 150,
+                "val_every": 50,
+                "save_every": 50,
+                **matching_train,
+            },
+        },
+    )
 
 
 @pytest.fixture(scope="module")
@@ -105,8 +160,9 @@ def trained(toy_folder, glove, tmp_path_factory):
 def val_loader(config, run):
     """The loader `fit` validates the matching phase on."""
     stage = EvaluatorStage(config.for_phase("matching", movement=run / "movement"))
-    return stage, DataLoader(stage.val_dataset(), batch_size=16, shuffle=False,
-                             collate_fn=stage.collate)  # fmt: skip
+    return stage, DataLoader(
+        stage.val_dataset(), batch_size=16, shuffle=False, collate_fn=stage.collate
+    )
 
 
 # -- the margin loss and the retrieval metrics, on known inputs --------------------------------
@@ -142,15 +198,23 @@ def test_both_phases_train_into_one_run_folder(trained):
     assert (movement.meta["kind"], matching.meta["kind"]) == ("movement", "matching")
     for key in ("val/rec_l1", "val/sparsity", "val/smooth", "val/loss"):
         assert np.isfinite(movement.meta["metrics"][key]), key
-    for key in ("val/r_precision_top1", "val/r_precision_top2", "val/r_precision_top3",
-                "val/mm_dist", "val/loss", "val/loss_pos", "val/loss_neg"):
+    for key in (
+        "val/r_precision_top1",
+        "val/r_precision_top2",
+        "val/r_precision_top3",
+        "val/mm_dist",
+        "val/loss",
+        "val/loss_pos",
+        "val/loss_neg",
+    ):
         assert np.isfinite(matching.meta["metrics"][key]), key
     # each phase's config.yaml has its own schedule under train:, as every stage
     assert movement.config["phase"] == "movement" and movement.config["train"]["max_steps"] == 30
     assert matching.config["train"]["max_steps"] == 150
     assert movement.config["autoencoder"]["train"] is None
     assert matching.meta["parents"]["movement"]["sha256"] in {
-        load_checkpoint(run / "movement" / sub).sha256 for sub in ("best", "last")}
+        load_checkpoint(run / "movement" / sub).sha256 for sub in ("best", "last")
+    }
 
 
 def test_the_matching_phase_keeps_the_movement_encoder_frozen(trained):
@@ -321,7 +385,9 @@ def test_the_run_config_names_every_evaluator_size_once_with_the_released_defaul
     from dcmotion.evaluation.stage import DERIVED_EVALUATOR_FIELDS, EvaluatorModelConfig
 
     free = [f.name for f in fields(EvaluatorModelConfig)]
-    assert sorted(free + list(DERIVED_EVALUATOR_FIELDS)) == sorted(f.name for f in fields(EvaluatorConfig))
+    assert sorted(free + list(DERIVED_EVALUATOR_FIELDS)) == sorted(
+        f.name for f in fields(EvaluatorConfig)
+    )
     released = EvaluatorConfig()
     assert asdict(EvaluatorModelConfig()) == {name: getattr(released, name) for name in free}
     assert pickle.loads(pickle.dumps(EvaluatorModelConfig(dim_text_hidden=8))).dim_text_hidden == 8

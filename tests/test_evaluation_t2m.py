@@ -13,8 +13,27 @@ from dcmotion.motion import compute_statistics, joints_to_features
 from dcmotion.motion.normalizer import Normalizer
 from tests.conftest import synthetic_motion
 
-WORDS = ["a", "person", "walk", "turn", "wave", "run", "jump", "sit", "kick", "left", "right",
-         "hand", "forward", "back", "fast", "slow", "sos", "eos", "unk"]  # fmt: skip
+WORDS = [
+    "a",
+    "person",
+    "walk",
+    "turn",
+    "wave",
+    "run",
+    "jump",
+    "sit",
+    "kick",
+    "left",
+    "right",
+    "hand",
+    "forward",
+    "back",
+    "fast",
+    "slow",
+    "sos",
+    "eos",
+    "unk",
+]
 
 
 class HashVectorizer(WordVectorizer):
@@ -51,9 +70,15 @@ def folder(tmp_path_factory):
 @pytest.fixture(scope="module")
 def evaluator(folder):
     torch.manual_seed(0)
-    config = EvaluatorConfig(dim_word=8, dim_text_hidden=16, dim_coemb_hidden=16,
-                             dim_motion_hidden=16, dim_movement_enc_hidden=16,
-                             dim_movement_dec_hidden=16, dim_movement_latent=16)  # fmt: skip
+    config = EvaluatorConfig(
+        dim_word=8,
+        dim_text_hidden=16,
+        dim_coemb_hidden=16,
+        dim_motion_hidden=16,
+        dim_movement_enc_hidden=16,
+        dim_movement_dec_hidden=16,
+        dim_movement_latent=16,
+    )
     norm = HumanML3DFolder(folder).normalizer()
     return Evaluator(config, Normalizer(mean=norm.mean, std=norm.std, skeleton="t2m")).eval()
 
@@ -79,16 +104,19 @@ def _clip_generator(folder, noise=0.0):
     return generate
 
 
-SMALL = dict(replications=2, batch_size=8, diversity_pairs=20, mm_prompts=3, mm_repeats=4,
-             mm_pairs=2)  # fmt: skip
+SMALL = dict(
+    replications=2, batch_size=8, diversity_pairs=20, mm_prompts=3, mm_repeats=4, mm_pairs=2
+)
 
 
 def test_real_clips_score_like_real_and_noise_scores_worse(folder, evaluator):
     vec = HashVectorizer()
-    good = evaluate_model(_clip_generator(folder), evaluator, vec, folder, "test",
-                          ProtocolConfig(**SMALL))  # fmt: skip
-    bad = evaluate_model(_clip_generator(folder, noise=2.0), evaluator, vec, folder, "test",
-                         ProtocolConfig(**SMALL))  # fmt: skip
+    good = evaluate_model(
+        _clip_generator(folder), evaluator, vec, folder, "test", ProtocolConfig(**SMALL)
+    )
+    bad = evaluate_model(
+        _clip_generator(folder, noise=2.0), evaluator, vec, folder, "test", ProtocolConfig(**SMALL)
+    )
     g, b = good["summary"], bad["summary"]
     assert set(g) == {"Real", "Model"}
     assert b["Model"]["fid"]["mean"] > 5 * g["Model"]["fid"]["mean"]
@@ -112,23 +140,38 @@ def test_nan_motion_is_refused(folder, evaluator):
         return feats, joints
 
     with pytest.raises(ValueError, match="NaN"):
-        evaluate_model(nan_generate, evaluator, HashVectorizer(), folder, "test",
-                       ProtocolConfig(**SMALL))  # fmt: skip
+        evaluate_model(
+            nan_generate, evaluator, HashVectorizer(), folder, "test", ProtocolConfig(**SMALL)
+        )
 
 
 def test_too_few_samples_and_missing_split_are_refused(folder, evaluator):
     with pytest.raises(ValueError, match="diversity pairs"):
-        evaluate_model(None, evaluator, HashVectorizer(), folder, "test",
-                       ProtocolConfig(**{**SMALL, "diversity_pairs": 300}))  # fmt: skip
+        evaluate_model(
+            None,
+            evaluator,
+            HashVectorizer(),
+            folder,
+            "test",
+            ProtocolConfig(**{**SMALL, "diversity_pairs": 300}),
+        )
     with pytest.raises(ValueError, match="no split 'val'"):
         evaluate_model(None, evaluator, HashVectorizer(), folder, "val", ProtocolConfig(**SMALL))
 
 
 def test_evaluator_of_another_feature_size_is_refused(folder):
-    kit = Evaluator(EvaluatorConfig(dataset="kit", dim_word=8, dim_text_hidden=8,
-                                    dim_coemb_hidden=8, dim_motion_hidden=8,
-                                    dim_movement_enc_hidden=8, dim_movement_dec_hidden=8,
-                                    dim_movement_latent=8))  # fmt: skip
+    kit = Evaluator(
+        EvaluatorConfig(
+            dataset="kit",
+            dim_word=8,
+            dim_text_hidden=8,
+            dim_coemb_hidden=8,
+            dim_motion_hidden=8,
+            dim_movement_enc_hidden=8,
+            dim_movement_dec_hidden=8,
+            dim_movement_latent=8,
+        )
+    )
     with pytest.raises(ValueError, match="251-d"):
         evaluate_model(None, kit, HashVectorizer(), folder, "test", ProtocolConfig(**SMALL))
 
@@ -140,8 +183,9 @@ def test_table_six_subsets_pick_long_entries_and_complex_captions():
 
     feats = np.zeros((200, 263), np.float32)
     simple = Caption("a person walks.", ("a/DET", "person/NOUN", "walk/VERB"))
-    two = Caption("a person walks and waves.", ("a/DET", "person/NOUN", "walk/VERB", "and/CCONJ",
-                                                "wave/VERB"))  # fmt: skip
+    two = Caption(
+        "a person walks and waves.", ("a/DET", "person/NOUN", "walk/VERB", "and/CCONJ", "wave/VERB")
+    )
     short = Entry("s", "s", (0, 100), feats[:100], (simple, two))
     long = Entry("l", "l", (0, 120), feats[:120], (simple,))
     assert [e.name for e in subset_entries([short, long], "long", 20.0)] == ["l"]
@@ -162,8 +206,9 @@ def test_source_conditioned_rows_receive_the_crops_the_real_row_scores(folder, e
         return sources, [features_to_joints(s, "t2m") for s in sources]
 
     config = ProtocolConfig(**{**SMALL, "mm_prompts": 0})
-    out = evaluate_model(copy_source, evaluator, HashVectorizer(), folder, "test", config,
-                         source_conditioned=True)
+    out = evaluate_model(
+        copy_source, evaluator, HashVectorizer(), folder, "test", config, source_conditioned=True
+    )
     # handing back the very crops gives the reference embeddings: FID 0
     assert out["summary"]["Model"]["fid"]["mean"] == pytest.approx(0.0, abs=1e-6)
     assert len(seen) == 2 * (72 // 8) * 8
@@ -174,13 +219,27 @@ def test_source_conditioned_rows_receive_the_crops_the_real_row_scores(folder, e
         feats = [s + 2.0 * rng.standard_normal(s.shape).astype(np.float32) for s in sources]
         return feats, [features_to_joints(f, "t2m") for f in feats]
 
-    worse = evaluate_model(noisy, evaluator, HashVectorizer(), folder, "test", config,
-                           source_conditioned=True)
+    worse = evaluate_model(
+        noisy, evaluator, HashVectorizer(), folder, "test", config, source_conditioned=True
+    )
     assert worse["summary"]["Model"]["fid"]["mean"] > 1e-3
     with pytest.raises(ValueError, match="ground-truth lengths"):
-        evaluate_model(copy_source, evaluator, HashVectorizer(), folder, "test",
-                       ProtocolConfig(**{**SMALL, "mm_prompts": 0, "lengths": "predicted"}),
-                       source_conditioned=True)
+        evaluate_model(
+            copy_source,
+            evaluator,
+            HashVectorizer(),
+            folder,
+            "test",
+            ProtocolConfig(**{**SMALL, "mm_prompts": 0, "lengths": "predicted"}),
+            source_conditioned=True,
+        )
     with pytest.raises(ValueError, match="MultiModality"):
-        evaluate_model(copy_source, evaluator, HashVectorizer(), folder, "test",
-                       ProtocolConfig(**SMALL), source_conditioned=True)
+        evaluate_model(
+            copy_source,
+            evaluator,
+            HashVectorizer(),
+            folder,
+            "test",
+            ProtocolConfig(**SMALL),
+            source_conditioned=True,
+        )

@@ -85,8 +85,9 @@ def test_a_failing_blender_leaves_nothing(clip, tmp_path, capsys, monkeypatch):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.npy"]
 
 
-@pytest.mark.skipif(find_blender() is None,
-                    reason="Blender is not installed (apt-get install blender)")
+@pytest.mark.skipif(
+    find_blender() is None, reason="Blender is not installed (apt-get install blender)"
+)
 @pytest.mark.slow
 def test_export_fbx_with_blender(clip, tmp_path):
     path, _ = clip

@@ -43,9 +43,17 @@ def test_camera_fit_fills_the_box_and_centres_the_content():
 
 def _scene(joints, size=(200, 200), **kwargs):
     skel = get_skeleton("t2m")
-    return render._scene(joints * skel.unit_scale, skel, fps=20.0, caption=None, size=size,
-                         elev=kwargs.pop("elev", 20.0), azim=kwargs.pop("azim", -60.0),
-                         show_clock=False, show_legend=False)  # fmt: skip
+    return render._scene(
+        joints * skel.unit_scale,
+        skel,
+        fps=20.0,
+        caption=None,
+        size=size,
+        elev=kwargs.pop("elev", 20.0),
+        azim=kwargs.pop("azim", -60.0),
+        show_clock=False,
+        show_legend=False,
+    )
 
 
 def test_bones_are_drawn_where_the_projection_puts_them():

@@ -10,20 +10,27 @@ from tests.conftest import HUMANML3D_REF, require
 from tests.test_bvh import synthetic_t2m_joints
 
 MM, CM = 1e-3, 1e-2
-END_EFFECTORS = [T2M.index(n) for n in ("left_wrist", "right_wrist", "left_ankle",
-                                          "right_ankle", "left_foot", "right_foot")]  # fmt: skip
+END_EFFECTORS = [
+    T2M.index(n)
+    for n in ("left_wrist", "right_wrist", "left_ankle", "right_ankle", "left_foot", "right_foot")
+]
 FEET = list(T2M.foot_joints)
 
 #: 12 varied sentences nobody tuned the fit to.
 SENTENCES = [
-    "a person walks forward and then turns around.", "a man waves with his right hand.",
-    "someone jumps up and down twice.", "a person kicks with the left leg.",
-    "a person runs in a circle.", "a person sits down on a chair.",
-    "the person raises both arms above the head.", "a person walks backwards slowly.",
-    "a man dances happily.", "a person crawls on the floor.",
+    "a person walks forward and then turns around.",
+    "a man waves with his right hand.",
+    "someone jumps up and down twice.",
+    "a person kicks with the left leg.",
+    "a person runs in a circle.",
+    "a person sits down on a chair.",
+    "the person raises both arms above the head.",
+    "a person walks backwards slowly.",
+    "a man dances happily.",
+    "a person crawls on the floor.",
     "someone throws a ball with the right hand.",
     "a person stretches the arms to the sides and bends forward.",
-]  # fmt: skip
+]
 
 
 def _bone_lengths(joints: np.ndarray) -> np.ndarray:
@@ -73,9 +80,11 @@ def test_noisy_real_clip_keeps_the_skeleton_and_removes_noise():
     clean = np.load(require(HUMANML3D_REF / "new_joints" / "000000.npy")).astype(np.float64)
     noisy = clean + np.random.default_rng(0).normal(0.0, 1 * CM, clean.shape)
     rigid = fit_skeleton(noisy)
-    np.testing.assert_allclose(_bone_lengths(rigid.joints),
-                               np.broadcast_to(T2M.target_bone_lengths[1:], (len(clean), 21)),
-                               atol=1 * MM)  # fmt: skip
+    np.testing.assert_allclose(
+        _bone_lengths(rigid.joints),
+        np.broadcast_to(T2M.target_bone_lengths[1:], (len(clean), 21)),
+        atol=1 * MM,
+    )
     err_noisy = np.linalg.norm(noisy - clean, axis=-1).mean()
     err_fit = np.linalg.norm(rigid.joints - clean, axis=-1).mean()
     assert err_fit < 0.8 * err_noisy, (err_fit, err_noisy)
@@ -95,8 +104,9 @@ def test_generated_motions_bone_lengths_end_effectors_and_planted_feet(generated
         ends = np.linalg.norm(rigid.joints - joints, axis=-1)[:, END_EFFECTORS]
         errors.append(ends)
         # feet the fit pins (contact channel on, consistent with the joints) stand still
-        _, pinned = foot_targets(joints, features[:, contact], FEET,
-                                 step_limit=T2M.contact_threshold)  # fmt: skip
+        _, pinned = foot_targets(
+            joints, features[:, contact], FEET, step_limit=T2M.contact_threshold
+        )
         both = (pinned[1:] > 0) & (pinned[:-1] > 0)
         moves = np.linalg.norm(np.diff(rigid.joints[:, FEET], axis=0), axis=-1)
         if both.any():

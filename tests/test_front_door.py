@@ -18,15 +18,21 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _python(code: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "src"), str(REPO)]),
-           "OMP_NUM_THREADS": "1"}  # fmt: skip
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=cwd,
-                          env=env, timeout=300)  # fmt: skip
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(REPO / "src"), str(REPO)]),
+        "OMP_NUM_THREADS": "1",
+    }
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=cwd, env=env, timeout=300
+    )
 
 
 def test_importing_dcmotion_loads_no_torch_and_the_names_come_on_first_use():
-    proc = _python("import sys, dcmotion; print('torch' in sys.modules, 'gradio' in sys.modules); "
-                   "from dcmotion import TextToMotion; print('torch' in sys.modules)")  # fmt: skip
+    proc = _python(
+        "import sys, dcmotion; print('torch' in sys.modules, 'gradio' in sys.modules); "
+        "from dcmotion import TextToMotion; print('torch' in sys.modules)"
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["False", "False", "True"]
 

@@ -15,15 +15,35 @@ import pytest
 import torch
 
 from dcmotion.generators import (
-    FREE, AutoregressiveGenerator, AutoregressiveGeneratorConfig, LengthEstimator,
-    LengthEstimatorConfig, MaskedGeneratorConfig, MaskedStructuralGenerator, class_to_frames,
-    drop_condition, frames_to_class, length_accuracy, masked_counts, masking_ratio,
-    momask_remask_counts, sample_logits, top_k_filter,
-)  # fmt: skip
+    FREE,
+    AutoregressiveGenerator,
+    AutoregressiveGeneratorConfig,
+    LengthEstimator,
+    LengthEstimatorConfig,
+    MaskedGeneratorConfig,
+    MaskedStructuralGenerator,
+    class_to_frames,
+    drop_condition,
+    frames_to_class,
+    length_accuracy,
+    masked_counts,
+    masking_ratio,
+    momask_remask_counts,
+    sample_logits,
+    top_k_filter,
+)
 
 K, N, C = 16, 16, 8  # codes, tokens, text vector size of the tiny models
-SIZES = dict(num_codes=K, num_tokens=N, cond_dim=C, d_model=32, num_layers=2, num_heads=2,
-             ff_size=64, dropout=0.0)  # fmt: skip
+SIZES = dict(
+    num_codes=K,
+    num_tokens=N,
+    cond_dim=C,
+    d_model=32,
+    num_layers=2,
+    num_heads=2,
+    ff_size=64,
+    dropout=0.0,
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -70,12 +90,15 @@ def count_passes(model) -> list[int]:
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(("n", "schedule", "expected"), [
-    (16, "cos2", [16, 14, 13, 10, 8, 6, 3, 2, 0, 0]),
-    (49, "cos2", [48, 44, 39, 32, 25, 17, 10, 5, 1, 0]),
-    (16, "cos", [16, 15, 14, 13, 11, 9, 7, 5, 3, 0]),
-    (49, "cos", [48, 47, 44, 40, 35, 29, 22, 15, 8, 0]),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("n", "schedule", "expected"),
+    [
+        (16, "cos2", [16, 14, 13, 10, 8, 6, 3, 2, 0, 0]),
+        (49, "cos2", [48, 44, 39, 32, 25, 17, 10, 5, 1, 0]),
+        (16, "cos", [16, 15, 14, 13, 11, 9, 7, 5, 3, 0]),
+        (49, "cos", [48, 47, 44, 40, 35, 29, 22, 15, 8, 0]),
+    ],
+)
 def test_masked_counts_after_each_of_ten_steps(n, schedule, expected):
     # round(n * gamma((t + 1) / 10)) for t = 0..9: e.g. cos2 at t = 4 is n / 2 (gamma(1/2) = 1/2)
     assert masked_counts(n, 10, schedule) == expected
@@ -126,8 +149,9 @@ def test_sampling_top_k_temperature_zero_and_confidence():
 def test_generation_follows_the_schedule_and_fixed_tokens_stay_fixed():
     model = masked_model()
     _, cond, lengths = batch()
-    tokens, history = model.generate(cond, lengths, steps=10, schedule="cos2",
-                                     generator=seeded(0), return_history=True)  # fmt: skip
+    tokens, history = model.generate(
+        cond, lengths, steps=10, schedule="cos2", generator=seeded(0), return_history=True
+    )
     assert tokens.shape == (4, N) and history.shape == (4, 10, N)
     assert bool(((tokens >= 0) & (tokens < K)).all())  # nothing masked after S steps
     still_masked = (history == FREE).sum(dim=2)  # (B, S)
@@ -170,8 +194,9 @@ def test_fixed_tokens_are_kept_and_the_schedule_runs_over_the_free_positions():
     fixed = torch.full((2, N), FREE)
     fixed[0, :4] = torch.tensor([1, 2, 3, 4])  # edit: keep the first 4 tokens of sample 0
     fixed[1] = 7  # sample 1 is fully given
-    tokens, history = model.generate(cond, lengths, steps=10, fixed_tokens=fixed,
-                                     generator=seeded(0), return_history=True)  # fmt: skip
+    tokens, history = model.generate(
+        cond, lengths, steps=10, fixed_tokens=fixed, generator=seeded(0), return_history=True
+    )
     assert tokens[0, :4].tolist() == [1, 2, 3, 4] and tokens[1].tolist() == [7] * N
     assert (history[0] == FREE).sum(-1).tolist() == masked_counts(N - 4, 10, "cos2")
     assert (history[1] == FREE).sum().item() == 0
@@ -251,8 +276,9 @@ def test_cross_attention_reads_words_and_no_words_is_the_null_memory():
     inputs = torch.full((2, N), model.mask_id)
     with_words = model.logits(inputs, cond, lengths, words=words)
     without = model.logits(inputs, cond, lengths)
-    all_masked = model.logits(inputs, cond, lengths, words=words,
-                              word_mask=torch.zeros(2, 3, dtype=torch.bool))  # fmt: skip
+    all_masked = model.logits(
+        inputs, cond, lengths, words=words, word_mask=torch.zeros(2, 3, dtype=torch.bool)
+    )
     assert not torch.allclose(with_words, without)
     assert torch.allclose(all_masked, without, atol=1e-6)
 

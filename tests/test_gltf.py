@@ -25,8 +25,11 @@ except ImportError:
     from dcmotion.cli import main
 
 _TOOLS = Path.home() / ".cache" / "dcmotion" / "tools"
-VALIDATOR = Path(os.environ.get("DCMOTION_GLTF_VALIDATOR",
-                                _TOOLS / "gltf-validator" / "node_modules" / "gltf-validator"))
+VALIDATOR = Path(
+    os.environ.get(
+        "DCMOTION_GLTF_VALIDATOR", _TOOLS / "gltf-validator" / "node_modules" / "gltf-validator"
+    )
+)
 _VALIDATE_JS = """
 const fs = require("fs");
 const validator = require(process.argv[1]);
@@ -47,8 +50,10 @@ def glb_joint_positions(path) -> tuple[list[str], np.ndarray, np.ndarray]:
     anim = doc["animations"][0]
     times = accessor_array(doc, blob, anim["samplers"][0]["input"])[:, 0]
     frames = len(times)
-    trans = {i: np.broadcast_to(np.array(nodes[i].get("translation", [0, 0, 0])), (frames, 3))
-             for i in joints}  # fmt: skip
+    trans = {
+        i: np.broadcast_to(np.array(nodes[i].get("translation", [0, 0, 0])), (frames, 3))
+        for i in joints
+    }
     rots = {i: np.broadcast_to(np.eye(3), (frames, 3, 3)) for i in joints}
     for ch in anim["channels"]:
         out = accessor_array(doc, blob, anim["samplers"][ch["sampler"]]["output"]).astype(float)
@@ -119,12 +124,12 @@ def test_features_with_contacts_give_the_same_file_as_joints_and_contacts():
     features = joints_to_features(joints)
     from dcmotion.motion import features_to_joints
 
-    assert glb_bytes(features) == glb_bytes(features_to_joints(features),
-                                            contacts=features[:, -4:])  # fmt: skip
+    assert glb_bytes(features) == glb_bytes(features_to_joints(features), contacts=features[:, -4:])
 
 
-@pytest.mark.parametrize("bad, match", [("nan", "finite"), ("shape", r"\(T, 22, 3\)"),
-                                        ("empty", "at least 1 frame")])  # fmt: skip
+@pytest.mark.parametrize(
+    "bad, match", [("nan", "finite"), ("shape", r"\(T, 22, 3\)"), ("empty", "at least 1 frame")]
+)
 def test_bad_motions_write_nothing(tmp_path, bad, match):
     joints = synthetic_t2m_joints(frames=6)
     if bad == "nan":
@@ -161,8 +166,10 @@ def generated(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("generated")
     prompts = out / "prompts.txt"
     prompts.write_text("\n".join(SENTENCES) + "\n")
-    assert main(["generate", "--prompts", str(prompts), "-o", str(out / "motions"),
-                 "--threads", "1"]) == 0  # fmt: skip
+    assert (
+        main(["generate", "--prompts", str(prompts), "-o", str(out / "motions"), "--threads", "1"])
+        == 0
+    )
     return out / "motions"
 
 
@@ -194,13 +201,19 @@ def test_gltf_validator_finds_no_error_in_generated_files(generated):
     if node is None:
         pytest.skip("node (Node.js) is not installed; the glTF-Validator runs on it")
     if not (VALIDATOR / "package.json").is_file():
-        pytest.skip(f"glTF-Validator not found at {VALIDATOR} (npm install gltf-validator there, "
-                    "as .ci/run does, or set DCMOTION_GLTF_VALIDATOR)")  # fmt: skip
+        pytest.skip(
+            f"glTF-Validator not found at {VALIDATOR} (npm install gltf-validator there, "
+            "as .ci/run does, or set DCMOTION_GLTF_VALIDATOR)"
+        )
     import json
 
     for glb in sorted(generated.glob("*.glb")):
-        done = subprocess.run([node, "-e", _VALIDATE_JS, str(VALIDATOR), str(glb)],
-                              capture_output=True, text=True, timeout=120)  # fmt: skip
+        done = subprocess.run(
+            [node, "-e", _VALIDATE_JS, str(VALIDATOR), str(glb)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert done.returncode == 0, done.stderr
         issues = json.loads(done.stdout)
         assert issues["numErrors"] == 0, issues["messages"]

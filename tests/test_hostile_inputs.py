@@ -21,7 +21,8 @@ def _npy_claiming(path, shape, real_frames=10):
     """A .npy whose header claims `shape` (float32) but which holds `real_frames` x 263 values."""
     with open(path, "wb") as fh:
         np.lib.format.write_array_header_1_0(
-            fh, {"descr": "<f4", "fortran_order": False, "shape": tuple(shape)})
+            fh, {"descr": "<f4", "fortran_order": False, "shape": tuple(shape)}
+        )
         fh.write(np.zeros((real_frames, 263), np.float32).tobytes())
     return path
 
@@ -30,28 +31,40 @@ def _npy_claiming(path, shape, real_frames=10):
 def test_npy_header_claiming_a_billion_frames_is_refused_before_allocating(tmp_path):
     bad = _npy_claiming(tmp_path / "huge.npy", (1_000_000_000, 263))
     # no frame limit asked: the file holds far fewer bytes than the header claims
-    with pytest.raises(MotionFileError, match=r"huge\.npy: not a readable \.npy array: the "
-                                              r"header claims shape \(1000000000, 263\).*truncated"):
+    with pytest.raises(
+        MotionFileError,
+        match=r"huge\.npy: not a readable \.npy array: the "
+        r"header claims shape \(1000000000, 263\).*truncated",
+    ):
         load_npy(bad)
     # as a motion: the frame limit, in frames and seconds
-    with pytest.raises(MotionFileError, match=r"huge\.npy.*1000000000 frames.*limited to 6000 "
-                                              r"frames \(300 s\)"):
+    with pytest.raises(
+        MotionFileError,
+        match=r"huge\.npy.*1000000000 frames.*limited to 6000 "
+        r"frames \(300 s\)",
+    ):
         load_joints(bad)
 
 
 def test_complex_npy_is_refused_naming_the_dtype(tmp_path):
     path = tmp_path / "complex.npy"
     np.save(path, np.zeros((40, 22, 3), np.complex64))
-    with pytest.raises(MotionFileError, match=r"complex\.npy: complex dtype complex64; expected "
-                                              "real numbers"):
+    with pytest.raises(
+        MotionFileError,
+        match=r"complex\.npy: complex dtype complex64; expected "
+        "real numbers",
+    ):
         load_npy(path)
 
 
 def test_motion_longer_than_five_minutes_is_refused(tmp_path):
     path = tmp_path / "long.npy"
     np.save(path, np.zeros((max_frames() + 1, 22, 3), np.float32))
-    with pytest.raises(MotionFileError, match=r"long\.npy.*6001 frames \(300 s at 20 fps\); "
-                                              r"motions are limited to 6000 frames"):
+    with pytest.raises(
+        MotionFileError,
+        match=r"long\.npy.*6001 frames \(300 s at 20 fps\); "
+        r"motions are limited to 6000 frames",
+    ):
         load_joints(path)
     np.save(path, np.zeros((max_frames(), 22, 3), np.float32))  # the limit itself is fine
     assert load_joints(path)[0].shape == (6000, 22, 3)
@@ -62,8 +75,11 @@ def test_motion_file_over_the_size_limit_is_refused_from_its_size(tmp_path):
     np.save(path, np.zeros((60, 22, 3), np.float32))
     with open(path, "r+b") as fh:  # sparse: the size is there, the disk space is not used
         fh.truncate((MAX_MOTION_FILE_MB + 1) * 2**20)
-    with pytest.raises(MotionFileError, match=rf"big\.npy: {MAX_MOTION_FILE_MB + 1}\.0 MiB; "
-                                              rf"motion files are limited to {MAX_MOTION_FILE_MB} MiB"):
+    with pytest.raises(
+        MotionFileError,
+        match=rf"big\.npy: {MAX_MOTION_FILE_MB + 1}\.0 MiB; "
+        rf"motion files are limited to {MAX_MOTION_FILE_MB} MiB",
+    ):
         load_joints(path)
 
 
@@ -74,8 +90,11 @@ def test_absurd_magnitudes_are_refused_on_load_and_on_bvh_export(tmp_path):
     feats = joints_to_features(synthetic_motion(frames=30), "t2m")
     path = tmp_path / "huge.npy"
     np.save(path, (feats * 1e30).astype(np.float32))
-    with pytest.raises(MotionFileError, match=r"huge\.npy: joint \d+ at frame \d+ is .*e\+29 m "
-                                              r"along [xyz]; positions are limited to \+-10000 m"):
+    with pytest.raises(
+        MotionFileError,
+        match=r"huge\.npy: joint \d+ at frame \d+ is .*e\+29 m "
+        r"along [xyz]; positions are limited to \+-10000 m",
+    ):
         load_joints(path)
     out = tmp_path / "out.bvh"
     with pytest.raises(ValueError, match="positions are limited to"):
@@ -91,20 +110,26 @@ def _bvh_text(tmp_path, frame_time: str) -> str:
     from dcmotion.io.bvh import write_bvh
 
     write_bvh(tmp_path / "valid.bvh", synthetic_motion(frames=10))
-    lines = [f"Frame Time: {frame_time}" if ln.startswith("Frame Time") else ln
-             for ln in (tmp_path / "valid.bvh").read_text().splitlines()]  # fmt: skip
+    lines = [
+        f"Frame Time: {frame_time}" if ln.startswith("Frame Time") else ln
+        for ln in (tmp_path / "valid.bvh").read_text().splitlines()
+    ]
     return "\n".join(lines) + "\n"
 
 
-@pytest.mark.parametrize("frame_time, shown", [("100", "100"), ("100000", "100000"),
-                                               ("0.00000001", "1e-08")])  # fmt: skip
+@pytest.mark.parametrize(
+    "frame_time, shown", [("100", "100"), ("100000", "100000"), ("0.00000001", "1e-08")]
+)
 def test_bvh_frame_time_outside_1_to_1000_fps_is_refused(tmp_path, frame_time, shown):
     from dcmotion.io.bvh import read_bvh
 
     path = tmp_path / "odd.bvh"
     path.write_text(_bvh_text(tmp_path, frame_time))
-    with pytest.raises(MotionFileError, match=rf"odd\.bvh: line \d+: Frame Time {shown} s"
-                                              r".*expected 0\.001 to 1 s per frame \(1 to 1000 fps\)"):
+    with pytest.raises(
+        MotionFileError,
+        match=rf"odd\.bvh: line \d+: Frame Time {shown} s"
+        r".*expected 0\.001 to 1 s per frame \(1 to 1000 fps\)",
+    ):
         read_bvh(path)
     path.write_text(_bvh_text(tmp_path, "0.05"))
     assert read_bvh(path).fps == 20
@@ -117,16 +142,26 @@ def test_csv_captions_with_line_breaks_are_parsed_not_merged(tmp_path):
     path = tmp_path / "captions.csv"
     path.write_text('file,caption\nwalk.bvh,"a person walks, then\nstops"\nrun.bvh,a person runs\n')
     rows = read_captions_table(path)
-    assert [(r.file, r.caption) for r in rows] == [("walk.bvh", "a person walks, then stops"),
-                                                   ("run.bvh", "a person runs")]  # fmt: skip
+    assert [(r.file, r.caption) for r in rows] == [
+        ("walk.bvh", "a person walks, then stops"),
+        ("run.bvh", "a person runs"),
+    ]
 
 
-@pytest.mark.parametrize("column, value, message", [
-    ("split", "../evil", r"split '\.\./evil' is not a split name"),
-    ("file", "../../etc/clip.bvh", r"file '\.\./\.\./etc/clip\.bvh' points outside the BVH folder"),
-])  # fmt: skip
-def test_captions_rows_that_point_outside_are_refused_naming_the_row(tmp_path, column, value,
-                                                                      message):  # fmt: skip
+@pytest.mark.parametrize(
+    "column, value, message",
+    [
+        ("split", "../evil", r"split '\.\./evil' is not a split name"),
+        (
+            "file",
+            "../../etc/clip.bvh",
+            r"file '\.\./\.\./etc/clip\.bvh' points outside the BVH folder",
+        ),
+    ],
+)
+def test_captions_rows_that_point_outside_are_refused_naming_the_row(
+    tmp_path, column, value, message
+):
     from dcmotion.prepare.bvh_folder import read_captions_table
 
     row = {"file": "walk.bvh", "caption": "a person walks", "split": "train", column: value}
@@ -143,8 +178,9 @@ def test_split_name_with_dots_is_refused_before_any_clip_is_converted(tmp_path):
     calls = []
     jobs = [ClipJob("a", tmp_path / "a.bvh", (("a person walks", ("a/DET",), 0.0, 0.0),))]
     with pytest.raises(DataFolderError, match=r"split name '\.\./x' is not usable"):
-        build_dataset(jobs, tmp_path / "out", calls.append, splits={"../x": ["a"]}, workers=1,
-                      progress=False)  # fmt: skip
+        build_dataset(
+            jobs, tmp_path / "out", calls.append, splits={"../x": ["a"]}, workers=1, progress=False
+        )
     assert calls == [] and not (tmp_path / "x.txt").exists()
 
 
@@ -171,10 +207,13 @@ def test_prepare_bandai_namco_names_unseen_when_too_few_combinations(tmp_path, m
 
 
 # -- configs and training -------------------------------------------------------------------------
-@pytest.mark.parametrize("override, message", [
-    ("train.lr=abc", r"^override 'train\.lr=abc': train\.lr: expected a number, got 'abc'$"),
-    ("train.lrr=1", r"^override 'train\.lrr=1': train: unknown key \['lrr'\]"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("train.lr=abc", r"^override 'train\.lr=abc': train\.lr: expected a number, got 'abc'$"),
+        ("train.lrr=1", r"^override 'train\.lrr=1': train: unknown key \['lrr'\]"),
+    ],
+)
 def test_an_override_error_names_the_override(tmp_path, override, message):
     from dcmotion.training import ConfigError, load_config
     from tests.toy_stage import ToyConfig
@@ -218,12 +257,18 @@ def _bundled_copy(tmp_path):
     return copy
 
 
-@pytest.mark.parametrize("entry, message", [
-    ("tokenizer", r"stage 'tokenizer' is 'tokenizer'; expected an object"),
-    ({"path": "../../../tokenizer"}, r"stage 'tokenizer': path '\.\./\.\./\.\./tokenizer' points "
-                                     r"outside the model folder"),
-    ({"path": "/etc"}, r"stage 'tokenizer': path '/etc' points outside the model folder"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "entry, message",
+    [
+        ("tokenizer", r"stage 'tokenizer' is 'tokenizer'; expected an object"),
+        (
+            {"path": "../../../tokenizer"},
+            r"stage 'tokenizer': path '\.\./\.\./\.\./tokenizer' points "
+            r"outside the model folder",
+        ),
+        ({"path": "/etc"}, r"stage 'tokenizer': path '/etc' points outside the model folder"),
+    ],
+)
 def test_pipeline_file_entries_are_checked_and_stay_inside_the_folder(tmp_path, entry, message):
     from dcmotion.pipelines import PIPELINE_FILE, PipelineError, resolve_stages
 
@@ -244,8 +289,11 @@ def test_text_encoder_path_outside_the_model_folder_is_refused(tmp_path):
         meta = json.loads(meta_path.read_text())
         meta["config"]["text"]["path"] = str(tmp_path / "elsewhere")
         meta_path.write_text(json.dumps(meta))
-    with pytest.raises(PipelineError, match=r"text encoder: path '.*elsewhere' points outside "
-                                            r"the model folder"):
+    with pytest.raises(
+        PipelineError,
+        match=r"text encoder: path '.*elsewhere' points outside "
+        r"the model folder",
+    ):
         TextToMotion.from_pretrained(model)
 
 
@@ -264,8 +312,11 @@ def test_pickled_text_encoder_weights_are_refused_without_running_them(tmp_path)
             return (open, (str(marker), "w"))
 
     (folder / "pytorch_model.bin").write_bytes(pickle.dumps(Payload()))
-    with pytest.raises(ValueError, match=r"encoder: the minilm text encoder's weights "
-                                         r"\(pytorch_model\.bin\) are a pickle"):
+    with pytest.raises(
+        ValueError,
+        match=r"encoder: the minilm text encoder's weights "
+        r"\(pytorch_model\.bin\) are a pickle",
+    ):
         load_text_encoder("minilm", folder)
     assert not marker.exists()
 
@@ -280,7 +331,12 @@ def test_output_path_through_a_missing_folder_leaves_no_stray_folder(tmp_path):
         out.path("x.txt").write_text("x")
     atomic_write_text(tmp_path / "a" / "gone" / ".." / "c" / "y.txt", "y")
     assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == [
-        "a", "a/b", "a/b/x.txt", "a/c", "a/c/y.txt"]  # fmt: skip
+        "a",
+        "a/b",
+        "a/b/x.txt",
+        "a/c",
+        "a/c/y.txt",
+    ]
 
 
 def test_a_failed_write_removes_the_folders_it_made(tmp_path):
@@ -317,14 +373,19 @@ def test_demo_refuses_an_oversized_upload_before_the_model_runs(tmp_path):
     long = tmp_path / "long.npy"
     np.save(long, np.zeros((max_frames() + 1, 22, 3), np.float32))
     huge = _npy_claiming(tmp_path / "huge.npy", (1_000_000_000, 22, 3))
-    for path, message in [(long, r"long\.npy.*6001 frames.*limited to 6000 frames \(300 s\)"),
-                          (huge, r"huge\.npy.*1000000000 frames.*limited to 6000 frames")]:  # fmt: skip
+    for path, message in [
+        (long, r"long\.npy.*6001 frames.*limited to 6000 frames \(300 s\)"),
+        (huge, r"huge\.npy.*1000000000 frames.*limited to 6000 frames"),
+    ]:
         with pytest.raises(ValueError, match=message):
             handlers.check_edit(str(path), None, 0.5, 1.0, "a person bows", 0)
         with pytest.raises(ValueError, match=message):
             handlers.edit(str(path), None, 0.5, 1.0, "a person bows", 0)
-    with pytest.raises(ValueError, match=r"guidance 1e\+30: expected a finite number >= 0 and "
-                                         r"<= 100"):
+    with pytest.raises(
+        ValueError,
+        match=r"guidance 1e\+30: expected a finite number >= 0 and "
+        r"<= 100",
+    ):
         handlers.check_generate("a person walks", 2.0, 0, 1e30, 10)
     assert not any((tmp_path / "work").iterdir())
 
@@ -338,29 +399,30 @@ def test_demo_answers_other_users_while_an_oversized_upload_is_refused(tmp_path)
     from gradio_client import handle_file
     from gradio_client.exceptions import AppError
 
-    from tests.conftest import free_port
-    from tests.test_serve import FAST, client
-
     from dcmotion.app.assets import default_model
     from dcmotion.app.serve import build_app, launch
     from dcmotion.pipelines import TextToMotion
+    from tests.conftest import free_port
+    from tests.test_serve import FAST, client
 
     model = default_model()
     if model is None:
         pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
-    demo = build_app(TextToMotion.from_pretrained(model), model="bundled",
-                     workdir=tmp_path / "work")  # fmt: skip
+    demo = build_app(
+        TextToMotion.from_pretrained(model), model="bundled", workdir=tmp_path / "work"
+    )
     assert demo._queue.max_size == 32  # at most 32 requests wait; more are told "queue full"
     url = launch(demo, "127.0.0.1", free_port(), block=False)
     try:
         long = tmp_path / "long.npy"
         np.save(long, np.zeros((max_frames() + 1, 22, 3), np.float32))
         server = (url, demo)
-        other = client(server, tmp_path).submit("a person walks forward", 2.0, 0,
-                                                FAST["guidance"], FAST["steps"],
-                                                api_name="/generate")  # fmt: skip
-        refused = client(server, tmp_path).submit(handle_file(str(long)), 0.5, 1.0,
-                                                  "a person bows", 0, api_name="/edit")  # fmt: skip
+        other = client(server, tmp_path).submit(
+            "a person walks forward", 2.0, 0, FAST["guidance"], FAST["steps"], api_name="/generate"
+        )
+        refused = client(server, tmp_path).submit(
+            handle_file(str(long)), 0.5, 1.0, "a person bows", 0, api_name="/edit"
+        )
         with pytest.raises(AppError, match=r"long\.npy.*limited to 6000 frames \(300 s\)"):
             refused.result(timeout=120)
         _, files, _, _ = other.result(timeout=300)
@@ -381,15 +443,25 @@ def _cli(argv, capsys):
     return code, capsys.readouterr().err
 
 
-@pytest.mark.parametrize("option, value", [
-    ("--guidance", "nan"), ("--temperature", "nan"), ("--guidance", "-1e30"),
-    ("--diffusion-guidance", "inf"), ("--seed", str(2**70)), ("--seed", "-1"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "option, value",
+    [
+        ("--guidance", "nan"),
+        ("--temperature", "nan"),
+        ("--guidance", "-1e30"),
+        ("--diffusion-guidance", "inf"),
+        ("--seed", str(2**70)),
+        ("--seed", "-1"),
+    ],
+)
 def test_generate_refuses_non_finite_and_unbounded_settings_as_usage_errors(
-        tmp_path, capsys, option, value):  # fmt: skip
+    tmp_path, capsys, option, value
+):
     out = tmp_path / "out"
-    code, err = _cli(["generate", "a person walks.", "--frames", "40", "-o", str(out),
-                      f"{option}={value}"], capsys)  # fmt: skip
+    code, err = _cli(
+        ["generate", "a person walks.", "--frames", "40", "-o", str(out), f"{option}={value}"],
+        capsys,
+    )
     assert code == 2, err
     assert f"argument {option}: expected" in err and value in err
     assert not out.exists()
@@ -397,8 +469,9 @@ def test_generate_refuses_non_finite_and_unbounded_settings_as_usage_errors(
 
 def test_generate_bounds_the_number_of_samples_before_any_work(tmp_path, capsys):
     out = tmp_path / "out"
-    code, err = _cli(["generate", "a person walks.", "--num-samples", "100000", "-o", str(out)],
-                     capsys)  # fmt: skip
+    code, err = _cli(
+        ["generate", "a person walks.", "--num-samples", "100000", "-o", str(out)], capsys
+    )
     assert code == 2 and "--num-samples must be at least 1 and at most 1000, got 100000" in err
     code, err = _cli(["generate", "a", "b", "--num-samples", "600", "-o", str(out)], capsys)
     assert code == 2 and "2 prompts x 600 samples = 1200 motions" in err
@@ -413,18 +486,35 @@ def test_generate_batch_gives_the_motions_of_one_prompt_at_a_time(tmp_path, caps
     if default_model() is None:
         pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
     common = ["--frames", "40", "--num-samples", "2", "--steps", "4", "--threads", "1"]
-    assert _cli(["generate", "a person walks.", "a person jumps.", "-o", str(tmp_path / "both"),
-                 *common], capsys)[0] == 0  # fmt: skip
-    assert _cli(["generate", "a person jumps.", "-o", str(tmp_path / "alone"), *common],
-                capsys)[0] == 0  # fmt: skip
+    assert (
+        _cli(
+            [
+                "generate",
+                "a person walks.",
+                "a person jumps.",
+                "-o",
+                str(tmp_path / "both"),
+                *common,
+            ],
+            capsys,
+        )[0]
+        == 0
+    )
+    assert (
+        _cli(["generate", "a person jumps.", "-o", str(tmp_path / "alone"), *common], capsys)[0]
+        == 0
+    )
     for k in (0, 1):
         both = json.loads((tmp_path / "both" / f"001_a_person_jumps_s{k}.json").read_text())
         alone = json.loads((tmp_path / "alone" / f"000_a_person_jumps_s{k}.json").read_text())
         assert both["tokens"] == alone["tokens"] and both["settings"]["sample"] == k
         assert both["batch_size"] == 4 and alone["batch_size"] == 2
-        np.testing.assert_allclose(np.load(tmp_path / "both" / f"001_a_person_jumps_s{k}.npy"),
-                                   np.load(tmp_path / "alone" / f"000_a_person_jumps_s{k}.npy"),
-                                   rtol=0, atol=1e-4)  # fmt: skip
+        np.testing.assert_allclose(
+            np.load(tmp_path / "both" / f"001_a_person_jumps_s{k}.npy"),
+            np.load(tmp_path / "alone" / f"000_a_person_jumps_s{k}.npy"),
+            rtol=0,
+            atol=1e-4,
+        )
     s0 = json.loads((tmp_path / "alone" / "000_a_person_jumps_s0.json").read_text())
     s1 = json.loads((tmp_path / "alone" / "000_a_person_jumps_s1.json").read_text())
     assert s0["tokens"] != s1["tokens"]  # two samples of a prompt differ
@@ -432,7 +522,8 @@ def test_generate_batch_gives_the_motions_of_one_prompt_at_a_time(tmp_path, caps
 
 @pytest.mark.parametrize("command", ["render", "export", "edit"])
 def test_oversized_and_damaged_motions_are_runtime_errors_naming_the_limit(
-        tmp_path, capsys, command):  # fmt: skip
+    tmp_path, capsys, command
+):
     huge = _npy_claiming(tmp_path / "huge.npy", (1_000_000_000, 263))
     far = tmp_path / "far.npy"
     from dcmotion.motion import joints_to_features
@@ -441,13 +532,24 @@ def test_oversized_and_damaged_motions_are_runtime_errors_naming_the_limit(
     cplx = tmp_path / "cplx.npy"
     np.save(cplx, np.zeros((40, 22, 3), np.complex64))
     out = tmp_path / "out"
-    argv = {"render": lambda f: ["render", str(f), "-o", str(out / "clip.gif")],
-            "export": lambda f: ["export", str(f), "-o", str(out / "clip.bvh")],
-            "edit": lambda f: ["edit", str(f), "a person bows", "--regenerate", "0.5-1",
-                               "-o", str(out)]}[command]  # fmt: skip
-    for path, message in [(huge, "limited to 6000 frames (300 s)"),
-                          (far, "positions are limited to +-10000 m"),
-                          (cplx, "complex dtype complex64")]:  # fmt: skip
+    argv = {
+        "render": lambda f: ["render", str(f), "-o", str(out / "clip.gif")],
+        "export": lambda f: ["export", str(f), "-o", str(out / "clip.bvh")],
+        "edit": lambda f: [
+            "edit",
+            str(f),
+            "a person bows",
+            "--regenerate",
+            "0.5-1",
+            "-o",
+            str(out),
+        ],
+    }[command]
+    for path, message in [
+        (huge, "limited to 6000 frames (300 s)"),
+        (far, "positions are limited to +-10000 m"),
+        (cplx, "complex dtype complex64"),
+    ]:
         code, err = _cli(argv(path), capsys)
         assert code == 1, err
         assert err.startswith(f"dcmotion: error: {path}") and message in err, err
@@ -458,8 +560,10 @@ def test_oversized_and_damaged_motions_are_runtime_errors_naming_the_limit(
 def test_edit_refuses_a_bvh_with_an_absurd_frame_time(tmp_path, capsys):
     path = tmp_path / "slow.bvh"
     path.write_text(_bvh_text(tmp_path, "100000"))
-    code, err = _cli(["edit", str(path), "a person bows", "--regenerate", "0.5-1", "-o",
-                      str(tmp_path / "out")], capsys)  # fmt: skip
+    code, err = _cli(
+        ["edit", str(path), "a person bows", "--regenerate", "0.5-1", "-o", str(tmp_path / "out")],
+        capsys,
+    )
     assert code == 1 and "Frame Time 100000 s" in err and "1 to 1000 fps" in err, err
     assert not (tmp_path / "out").exists()
 
@@ -471,8 +575,9 @@ def test_a_broken_model_folder_is_a_runtime_error_in_one_line(tmp_path, capsys):
     spec = json.loads((model / PIPELINE_FILE).read_text())
     spec["stages"]["generator"] = "generator"
     (model / PIPELINE_FILE).write_text(json.dumps(spec))
-    code, err = _cli(["generate", "a person walks.", "--model", str(model), "-o",
-                      str(tmp_path / "out")], capsys)  # fmt: skip
+    code, err = _cli(
+        ["generate", "a person walks.", "--model", str(model), "-o", str(tmp_path / "out")], capsys
+    )
     assert code == 1 and "stage 'generator' is 'generator'; expected an object" in err, err
     assert "Traceback" not in err and not (tmp_path / "out").exists()
 
@@ -481,8 +586,9 @@ def test_output_folder_through_a_missing_folder_leaves_no_stray_folder(tmp_path,
     motion = tmp_path / "walk.npy"
     np.save(motion, synthetic_motion(frames=20).astype(np.float32))
     (tmp_path / "a").mkdir()
-    code, err = _cli(["export", str(motion), "-o", str(tmp_path / "a" / "missing" / ".." /
-                                                       "b.bvh")], capsys)  # fmt: skip
+    code, err = _cli(
+        ["export", str(motion), "-o", str(tmp_path / "a" / "missing" / ".." / "b.bvh")], capsys
+    )
     assert code == 0, err
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["b.bvh"]
 
@@ -508,8 +614,9 @@ def test_a_pickled_text_encoder_inside_a_model_folder_is_one_line_exit_1(tmp_pat
         meta = json.loads(meta_path.read_text())
         meta["config"]["text"]["path"] = "text_encoder"
         meta_path.write_text(json.dumps(meta))
-    code, err = _cli(["generate", "a person walks.", "--model", str(model), "-o",
-                      str(tmp_path / "out")], capsys)  # fmt: skip
+    code, err = _cli(
+        ["generate", "a person walks.", "--model", str(model), "-o", str(tmp_path / "out")], capsys
+    )
     assert code == 1, err
     assert "text_encoder: the minilm text encoder's weights (pytorch_model.bin) are a pickle" in err
     assert err.count("\n") == 1 and "Traceback" not in err

@@ -166,26 +166,41 @@ def test_module_level_imports_have_no_cycles(imports):
 def test_nothing_below_the_app_imports_it(imports):
     """The entry points above it: `python -m dcmotion` (dcmotion.__main__) and the front door
     (`from dcmotion import default_model`, imported on first use)."""
-    bad = [f"{i.source}:{i.line} imports {i.target}" for i in imports
-           if _inside(i.target, "dcmotion.app") and not _inside(i.source, "dcmotion.app")
-           and i.source not in ("dcmotion", "dcmotion.__main__")]  # fmt: skip
+    bad = [
+        f"{i.source}:{i.line} imports {i.target}"
+        for i in imports
+        if _inside(i.target, "dcmotion.app")
+        and not _inside(i.source, "dcmotion.app")
+        and i.source not in ("dcmotion", "dcmotion.__main__")
+    ]
     assert bad == []
 
 
 def test_no_library_package_imports_the_recipes(imports):
-    bad = [f"{i.source}:{i.line} imports {i.target}" for i in imports
-           if _inside(i.target, "dcmotion.recipes")
-           and not _inside(i.source, "dcmotion.recipes") and not _inside(i.source, "dcmotion.app")]  # fmt: skip
+    bad = [
+        f"{i.source}:{i.line} imports {i.target}"
+        for i in imports
+        if _inside(i.target, "dcmotion.recipes")
+        and not _inside(i.source, "dcmotion.recipes")
+        and not _inside(i.source, "dcmotion.app")
+    ]
     assert bad == []
 
 
 def test_motion_imports_nothing_else_from_the_package(imports):
-    bad = [f"{i.source}:{i.line} imports {i.target}" for i in imports
-           if _inside(i.source, "dcmotion.motion") and not _inside(i.target, "dcmotion.motion")]  # fmt: skip
+    bad = [
+        f"{i.source}:{i.line} imports {i.target}"
+        for i in imports
+        if _inside(i.source, "dcmotion.motion") and not _inside(i.target, "dcmotion.motion")
+    ]
     assert bad == []
 
 
 def test_no_private_name_is_imported_across_packages(imports):
-    bad = [f"{i.source}:{i.line} imports {n} from {i.target}" for i in imports for n in i.names
-           if n.startswith("_") and not n.startswith("__") and _top(i.source) != _top(i.target)]  # fmt: skip
+    bad = [
+        f"{i.source}:{i.line} imports {n} from {i.target}"
+        for i in imports
+        for n in i.names
+        if n.startswith("_") and not n.startswith("__") and _top(i.source) != _top(i.target)
+    ]
     assert bad == []

@@ -55,8 +55,9 @@ def test_only_the_root_trajectory_and_its_velocities_change():
     fixed = remove_foot_sliding(feats)
     for group in KEPT:
         assert np.array_equal(fixed[:, LAYOUT[group]], feats[:, LAYOUT[group]]), group
-    assert not np.allclose(fixed[:, LAYOUT["root_linear_velocity"]],
-                           feats[:, LAYOUT["root_linear_velocity"]])  # fmt: skip
+    assert not np.allclose(
+        fixed[:, LAYOUT["root_linear_velocity"]], feats[:, LAYOUT["root_linear_velocity"]]
+    )
     # every joint moved by the same horizontal offset per frame: the pose is the same
     a, b = features_to_joints(feats), features_to_joints(fixed)
     offset = b - a
@@ -104,8 +105,9 @@ def test_real_walk_keeps_its_trajectory(bandai_namco_clips):  # noqa: F811
     the skate ratio does not rise."""
     from dcmotion.io.retarget import bvh_to_t2m_joints
 
-    feats = joints_to_features(bvh_to_t2m_joints(bandai_namco_clips["walk"], "bandai_namco"),
-                               fix_heading_wrap=True)  # fmt: skip
+    feats = joints_to_features(
+        bvh_to_t2m_joints(bandai_namco_clips["walk"], "bandai_namco"), fix_heading_wrap=True
+    )
     before, after = features_to_joints(feats), features_to_joints(remove_foot_sliding(feats))
     walked = np.linalg.norm(before[-1, 0, [0, 2]] - before[0, 0, [0, 2]])
     assert walked > 3.0

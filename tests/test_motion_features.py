@@ -9,9 +9,15 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dcmotion.motion import (
-    HeadingWrapWarning, MotionShapeError, canonicalize_joints, feature_layout, features_to_joints,
-    features_to_root, get_skeleton, joints_to_features,
-)  # fmt: skip
+    HeadingWrapWarning,
+    MotionShapeError,
+    canonicalize_joints,
+    feature_layout,
+    features_to_joints,
+    features_to_root,
+    get_skeleton,
+    joints_to_features,
+)
 from tests.conftest import synthetic_motion
 
 
@@ -39,8 +45,9 @@ def test_round_trip_equals_canonical_input(seed, frames, turn, skeleton):
     joints = synthetic_motion(skeleton, frames=frames, seed=seed, turn_degrees=turn)
     canonical = canonicalize_joints(joints, skeleton)
     metres = get_skeleton(skeleton).unit_scale
-    fixed = features_to_joints(joints_to_features(joints, skeleton, fix_heading_wrap=True),
-                               skeleton)  # fmt: skip
+    fixed = features_to_joints(
+        joints_to_features(joints, skeleton, fix_heading_wrap=True), skeleton
+    )
     assert np.abs(fixed - canonical[:-1]).max() * metres < 1e-3
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -124,7 +131,9 @@ def test_numpy_in_numpy_out_torch_in_torch_out():
 
 
 def test_torch_path_is_differentiable():
-    feats = torch.from_numpy(joints_to_features(synthetic_motion("t2m", frames=20))).requires_grad_()
+    feats = torch.from_numpy(
+        joints_to_features(synthetic_motion("t2m", frames=20))
+    ).requires_grad_()
     features_to_joints(feats).square().sum().backward()
     assert feats.grad is not None and torch.isfinite(feats.grad).all()
 
@@ -191,8 +200,9 @@ def test_heading_wrap_quirk_and_fix():
     [((10, 21, 3), "22, 3"), ((10, 22), "(..., T, 22, 3)"), ((1, 22, 3), "at least 2")],
 )
 def test_bad_joint_shapes(shape, message):
-    with pytest.raises(MotionShapeError, match=message.replace("(", r"\(").replace(")", r"\)")
-                       .replace(".", r"\.")):  # fmt: skip
+    with pytest.raises(
+        MotionShapeError, match=message.replace("(", r"\(").replace(")", r"\)").replace(".", r"\.")
+    ):
         joints_to_features(np.zeros(shape))
 
 

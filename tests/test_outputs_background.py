@@ -16,8 +16,9 @@ from tests.test_render import walking_pose
 def _write(outputs, stem, video="gif"):
     joints = walking_pose(frames=6).astype(np.float32)
     feats = np.zeros((6, 263), dtype=np.float32)
-    return write_motion(outputs, stem, feats, joints, "t2m", 20.0, "a person slides", {"x": 1},
-                        video=video)  # fmt: skip
+    return write_motion(
+        outputs, stem, feats, joints, "t2m", 20.0, "a person slides", {"x": 1}, video=video
+    )
 
 
 def test_motion_files_without_animation():

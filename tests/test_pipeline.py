@@ -15,11 +15,22 @@ from dcmotion.training import CheckpointError, load_checkpoint
 from tests.test_generator_stage import SMALL, _tokenizer
 from tests.test_tokenizer import tiny_folder  # noqa: F401  (module-scoped fixture)
 
-DIFFUSION = ["model.d_model=16", "model.num_layers=3", "model.num_heads=2", "model.ff_size=32",
-             "model.dropout=0.0", "model.time_dim=16", "data.max_motion_length=64",
-             "data.min_motion_len=24", "train.batch_size=4", "train.max_steps=3",
-             "train.val_every=3", "train.save_every=3", "train.progress=false",
-             "val_sampling_steps=2"]  # fmt: skip
+DIFFUSION = [
+    "model.d_model=16",
+    "model.num_layers=3",
+    "model.num_heads=2",
+    "model.ff_size=32",
+    "model.dropout=0.0",
+    "model.time_dim=16",
+    "data.max_motion_length=64",
+    "data.min_motion_len=24",
+    "train.batch_size=4",
+    "train.max_steps=3",
+    "train.val_every=3",
+    "train.save_every=3",
+    "train.progress=false",
+    "val_sampling_steps=2",
+]
 
 
 @pytest.fixture(scope="module")
@@ -31,10 +42,30 @@ def runs(tiny_folder, tmp_path_factory):  # noqa: F811
     assert main(["train", "generator", "--out", str(root / "gen"), *common, *SMALL]) == 0
     length_overrides = [o for o in SMALL if not o.startswith("model.")]
     assert main(["train", "length", "--out", str(root / "len"), *common, *length_overrides]) == 0
-    assert main(["train", "diffusion", "--out", str(root / "diff"), "--generator",
-                 str(root / "gen"), "--length", str(root / "len"), *common, *DIFFUSION]) == 0  # fmt: skip
-    return {"tokenizer": tok, "generator": root / "gen", "length": root / "len",
-            "diffusion": root / "diff", "root": root}  # fmt: skip
+    assert (
+        main(
+            [
+                "train",
+                "diffusion",
+                "--out",
+                str(root / "diff"),
+                "--generator",
+                str(root / "gen"),
+                "--length",
+                str(root / "len"),
+                *common,
+                *DIFFUSION,
+            ]
+        )
+        == 0
+    )
+    return {
+        "tokenizer": tok,
+        "generator": root / "gen",
+        "length": root / "len",
+        "diffusion": root / "diff",
+        "root": root,
+    }
 
 
 def test_diffusion_run_records_the_whole_pipeline(runs):
@@ -46,7 +77,12 @@ def test_diffusion_run_records_the_whole_pipeline(runs):
     assert ckpt.config["model"]["noise"]["beta_schedule"] == "linear"
     metrics = ckpt.meta["metrics"]
     assert {"val/loss", "val/mpjpe_mm_sampled", "val/mpjpe_mm_prototype"} <= set(metrics)
-    assert set(resolve_stages(runs["diffusion"])) == {"tokenizer", "generator", "diffusion", "length"}
+    assert set(resolve_stages(runs["diffusion"])) == {
+        "tokenizer",
+        "generator",
+        "diffusion",
+        "length",
+    }
 
 
 def test_decoding_the_true_residual_reproduces_the_reconstruction(runs, tiny_folder):  # noqa: F811
@@ -54,8 +90,9 @@ def test_decoding_the_true_residual_reproduces_the_reconstruction(runs, tiny_fol
     from dcmotion.data import Text2MotionDataset, collate
 
     tok = load_tokenizer(runs["tokenizer"]).eval()
-    ds = Text2MotionDataset(tiny_folder, "val", tok.normalizer, min_motion_len=24,
-                            max_motion_length=64)  # fmt: skip
+    ds = Text2MotionDataset(
+        tiny_folder, "val", tok.normalizer, min_motion_len=24, max_motion_length=64
+    )
     ds.set_epoch(0)
     batch = collate([ds[i] for i in range(len(ds))], trim=True)
     with torch.no_grad():
@@ -68,10 +105,29 @@ def test_decoding_the_true_residual_reproduces_the_reconstruction(runs, tiny_fol
 @pytest.mark.parametrize("prediction", ["sample", "v_prediction"])
 def test_a_denoiser_predicting_x0_or_v_trains_and_samples(runs, tiny_folder, prediction):  # noqa: F811
     out = runs["root"] / f"diff_{prediction}"
-    common = ["--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder),
-              f"text.cache_dir={runs['root'] / 'cache'}"]  # fmt: skip
-    assert main(["train", "diffusion", "--out", str(out), "--generator", str(runs["generator"]),
-                 *common, *DIFFUSION, f"model.noise.prediction={prediction}"]) == 0  # fmt: skip
+    common = [
+        "--tokenizer",
+        str(runs["tokenizer"]),
+        "--data",
+        str(tiny_folder),
+        f"text.cache_dir={runs['root'] / 'cache'}",
+    ]
+    assert (
+        main(
+            [
+                "train",
+                "diffusion",
+                "--out",
+                str(out),
+                "--generator",
+                str(runs["generator"]),
+                *common,
+                *DIFFUSION,
+                f"model.noise.prediction={prediction}",
+            ]
+        )
+        == 0
+    )
     model = load_diffusion(out)
     assert model.config.noise.prediction == prediction
     pipe = TextToMotion.from_checkpoints(runs["tokenizer"], runs["generator"], out)
@@ -97,7 +153,8 @@ def test_pipeline_same_seed_same_motion_and_shapes(runs):
     assert {"text", "tokens", "residual", "decode"} <= set(a.timings)
     # the residual changes the motion relative to the prototype alone
     proto = TextToMotion(pipe.tokenizer, pipe.text_encoder, pipe.generator)(
-        ["a person walks", "a person jumps"], [40, 24], seed=3, steps=3)
+        ["a person walks", "a person jumps"], [40, 24], seed=3, steps=3
+    )
     np.testing.assert_array_equal(proto.tokens, a.tokens)  # same draws for the tokens
     assert not np.allclose(proto.features[0], a.features[0])
 
@@ -166,21 +223,50 @@ def test_mismatched_stages_are_refused(runs, tiny_folder, tmp_path):  # noqa: F8
         load_diffusion(runs["generator"])
 
 
-# --- dcmotion generate -----------------------------------------------------------------------------
+# --- dcmotion generate ----------------------------------------------------------------------------
 def _generate(runs, out, *extra):
-    return main(["generate", "--model", str(runs["diffusion"]), "-o", str(out), "--steps", "2",
-                 "--diffusion-steps", "2", *extra])  # fmt: skip
+    return main(
+        [
+            "generate",
+            "--model",
+            str(runs["diffusion"]),
+            "-o",
+            str(out),
+            "--steps",
+            "2",
+            "--diffusion-steps",
+            "2",
+            *extra,
+        ]
+    )
 
 
 def test_generate_writes_every_file_and_a_record(runs, tmp_path):
     out = tmp_path / "out"
-    assert _generate(runs, out, "a person walks forward", "--seconds", "2", "--num-samples",
-                     "2", "--seed", "5") == 0  # fmt: skip
+    assert (
+        _generate(
+            runs,
+            out,
+            "a person walks forward",
+            "--seconds",
+            "2",
+            "--num-samples",
+            "2",
+            "--seed",
+            "5",
+        )
+        == 0
+    )
     names = sorted(p.name for p in out.iterdir())
     for k in (0, 1):
         stem = f"000_a_person_walks_forward_s{k}"
-        assert {f"{stem}.npy", f"{stem}_joints.npy", f"{stem}.gif", f"{stem}.bvh",
-                f"{stem}.json"} <= set(names)  # fmt: skip
+        assert {
+            f"{stem}.npy",
+            f"{stem}_joints.npy",
+            f"{stem}.gif",
+            f"{stem}.bvh",
+            f"{stem}.json",
+        } <= set(names)
     assert not [n for n in names if n.startswith(".")]  # no staging left behind
     record = json.loads((out / "000_a_person_walks_forward_s1.json").read_text())
     assert record["frames"] == 40 and record["settings"]["seed"] == 5
@@ -196,25 +282,42 @@ def test_generate_writes_every_file_and_a_record(runs, tmp_path):
     # the same prompt, length, seed and sample number give the same motion in a later run,
     # with another prompt in the batch too (tokens equal; features to float32 rounding)
     again = tmp_path / "again"
-    assert _generate(runs, again, "a person jumps", "a person walks forward", "--frames", "40",
-                     "--seed", "5", "--num-samples", "2") == 0  # fmt: skip
-    np.testing.assert_allclose(np.load(again / "001_a_person_walks_forward_s1.npy"),
-                               np.load(out / "000_a_person_walks_forward_s1.npy"), atol=1e-4)
-    assert (json.loads((again / "001_a_person_walks_forward_s1.json").read_text())["tokens"]
-            == record["tokens"])  # fmt: skip
+    assert (
+        _generate(
+            runs,
+            again,
+            "a person jumps",
+            "a person walks forward",
+            "--frames",
+            "40",
+            "--seed",
+            "5",
+            "--num-samples",
+            "2",
+        )
+        == 0
+    )
+    np.testing.assert_allclose(
+        np.load(again / "001_a_person_walks_forward_s1.npy"),
+        np.load(out / "000_a_person_walks_forward_s1.npy"),
+        atol=1e-4,
+    )
+    assert (
+        json.loads((again / "001_a_person_walks_forward_s1.json").read_text())["tokens"]
+        == record["tokens"]
+    )
 
 
 def test_generate_foot_cleanup_flag_is_applied_and_recorded(runs, tmp_path):
     out = tmp_path / "out"
-    assert _generate(runs, out, "a person walks forward", "--seconds", "2",
-                     "--foot-cleanup") == 0  # fmt: skip
+    assert _generate(runs, out, "a person walks forward", "--seconds", "2", "--foot-cleanup") == 0
     record = json.loads((out / "000_a_person_walks_forward.json").read_text())
     assert record["settings"]["foot_cleanup"] is True and "feet" in record["timings_s"]
     pipe = TextToMotion.from_pretrained(runs["diffusion"])
-    want = pipe("a person walks forward", 40, seed=0, steps=2, diffusion_steps=2,
-                foot_cleanup=True)  # fmt: skip
-    np.testing.assert_allclose(np.load(out / "000_a_person_walks_forward.npy"),
-                               want.features[0], atol=1e-5)  # fmt: skip
+    want = pipe("a person walks forward", 40, seed=0, steps=2, diffusion_steps=2, foot_cleanup=True)
+    np.testing.assert_allclose(
+        np.load(out / "000_a_person_walks_forward.npy"), want.features[0], atol=1e-5
+    )
 
 
 def test_generate_never_overwrites_without_force(runs, tmp_path, capsys):
@@ -233,7 +336,9 @@ def test_generate_prompts_file(runs, tmp_path):
     prompts.write_text("# a comment\na person walks\n\na person turns left\n")
     out = tmp_path / "out"
     assert _generate(runs, out, "--prompts", str(prompts), "--frames", "24") == 0
-    assert (out / "000_a_person_walks.bvh").is_file() and (out / "001_a_person_turns_left.bvh").is_file()
+    assert (out / "000_a_person_walks.bvh").is_file() and (
+        out / "001_a_person_turns_left.bvh"
+    ).is_file()
 
 
 @pytest.mark.parametrize(
@@ -299,8 +404,9 @@ def test_interrupt_mid_batch_leaves_the_folder_as_it_was(runs, tmp_path, monkeyp
         return real(*a, **k)
 
     monkeypatch.setattr(outputs_module, "write_motion", interrupted)
-    code = _generate(runs, out, "a person walks", "a person runs", "a person sits", "--frames",
-                     "24", "--force")  # fmt: skip
+    code = _generate(
+        runs, out, "a person walks", "a person runs", "a person sits", "--frames", "24", "--force"
+    )
     assert code == 130
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # nothing new, nothing lost
 
@@ -330,13 +436,15 @@ def test_pipeline_folder_checks_hashes(runs, tmp_path):
         src = load_checkpoint(runs[name], verify=False).path
         shutil.copytree(src, folder / name)
         stages[name] = {"path": name, "sha256": load_checkpoint(src).sha256}
-    (folder / PIPELINE_FILE).write_text(json.dumps({"format": "dcmotion-pipeline",
-                                                    "stages": stages}))  # fmt: skip
+    (folder / PIPELINE_FILE).write_text(
+        json.dumps({"format": "dcmotion-pipeline", "stages": stages})
+    )
     pipe = TextToMotion.from_pretrained(folder)
     assert pipe(["walk"], [24], steps=2, diffusion_steps=2).features[0].shape == (24, 263)
     stages["generator"]["sha256"] = "0" * 64
-    (folder / PIPELINE_FILE).write_text(json.dumps({"format": "dcmotion-pipeline",
-                                                    "stages": stages}))  # fmt: skip
+    (folder / PIPELINE_FILE).write_text(
+        json.dumps({"format": "dcmotion-pipeline", "stages": stages})
+    )
     with pytest.raises(PipelineError, match="recorded in"):
         TextToMotion.from_pretrained(folder)
 
@@ -344,8 +452,19 @@ def test_pipeline_folder_checks_hashes(runs, tmp_path):
 @pytest.mark.parametrize("half", [False, True])
 def test_bundle_command_makes_a_loadable_pipeline(runs, tmp_path, half):
     out = tmp_path / "bundle"
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
-                 *(["--half"] if half else [])]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "bundle",
+                "--model",
+                str(runs["diffusion"]),
+                "--out",
+                str(out),
+                *(["--half"] if half else []),
+            ]
+        )
+        == 0
+    )
     spec = json.loads((out / PIPELINE_FILE).read_text())
     assert set(spec["stages"]) == {"tokenizer", "generator", "diffusion", "length"}
     assert not list(out.rglob("train_state*"))
@@ -362,8 +481,10 @@ def test_bundle_command_makes_a_loadable_pipeline(runs, tmp_path, half):
 
 def test_bundle_sets_the_tokenizer_output_smoothing(runs, tmp_path):
     out = tmp_path / "smoothed"
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
-                 "--smoothing", "1.5"]) == 0  # fmt: skip
+    assert (
+        main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--smoothing", "1.5"])
+        == 0
+    )
     assert json.loads((out / PIPELINE_FILE).read_text())["output_smoothing"] == 1.5
     smoothed = TextToMotion.from_pretrained(out)
     assert smoothed.tokenizer.decoder.smoothing == 1.5
@@ -373,23 +494,49 @@ def test_bundle_sets_the_tokenizer_output_smoothing(runs, tmp_path):
     # the same motion, low-passed: jerk (third differences) shrinks
     jerk = [np.abs(np.diff(m.joints[0], 3, axis=0)).mean() for m in (a, b)]
     assert jerk[1] < jerk[0]
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(tmp_path / "bad"),
-                 "--smoothing", "-1"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "bundle",
+                "--model",
+                str(runs["diffusion"]),
+                "--out",
+                str(tmp_path / "bad"),
+                "--smoothing",
+                "-1",
+            ]
+        )
+        == 2
+    )
     assert not (tmp_path / "bad").exists()
 
 
 EVALUATION = {  # a `dcmotion evaluate --json` file, as that command writes it (rows shortened)
-    "command": ["evaluate", "--model", "/home/me/runs/bundle", "--data",
-                "/home/me/.cache/dcmotion/datasets/tiny", "--split", "test", "--replications",
-                "3"],
+    "command": [
+        "evaluate",
+        "--model",
+        "/home/me/runs/bundle",
+        "--data",
+        "/home/me/.cache/dcmotion/datasets/tiny",
+        "--split",
+        "test",
+        "--replications",
+        "3",
+    ],
     "evaluator": "dcmotion evaluator /home/me/runs/evaluator",
     "protocol": {"split": "test", "replications": 3, "data": "/home/me/.cache/tiny"},
-    "rows": {"Real": {"r_precision_top1": {"mean": 0.7931, "ci95": 0.009},
-                      "fid": {"mean": 0.0094, "ci95": 0.0004}},
-             "DC-Motion (GT lengths)": {"r_precision_top1": {"mean": 0.6172, "ci95": 0.011},
-                                        "fid": {"mean": 2.0741, "ci95": 0.06},
-                                        "skate_ratio": {"mean": 0.2441, "ci95": 0.001}}},
-}  # fmt: skip
+    "rows": {
+        "Real": {
+            "r_precision_top1": {"mean": 0.7931, "ci95": 0.009},
+            "fid": {"mean": 0.0094, "ci95": 0.0004},
+        },
+        "DC-Motion (GT lengths)": {
+            "r_precision_top1": {"mean": 0.6172, "ci95": 0.011},
+            "fid": {"mean": 2.0741, "ci95": 0.06},
+            "skate_ratio": {"mean": 0.2441, "ci95": 0.001},
+        },
+    },
+}
 
 
 def test_bundle_writes_a_model_card_and_names_no_absolute_path(runs, tmp_path):
@@ -398,8 +545,20 @@ def test_bundle_writes_a_model_card_and_names_no_absolute_path(runs, tmp_path):
     evaluation = tmp_path / "eval.json"
     evaluation.write_text(json.dumps(EVALUATION))
     out = tmp_path / "bundle"
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
-                 "--metrics", str(evaluation)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "bundle",
+                "--model",
+                str(runs["diffusion"]),
+                "--out",
+                str(out),
+                "--metrics",
+                str(evaluation),
+            ]
+        )
+        == 0
+    )
     assert absolute_paths(out) == []  # every file, the weights' headers included
     card = (out / "README.md").read_text(encoding="utf-8")
     # metrics: the evaluation's rows, with the command that produced them (paths shortened)
@@ -430,9 +589,18 @@ def test_bundle_carries_the_dataset_card_licence_and_a_rebundle_keeps_it(runs, t
     data = tmp_path / "data"
     data.mkdir()
     (data / "README.md").write_text("# Tiny motions\n\n**License: CC BY-NC 4.0.**\n")
-    (data / "dataset.json").write_text(json.dumps({
-        "name": "tiny (HumanML3D format)", "license": "CC BY-NC 4.0", "fps": 20, "clips": 12,
-        "per_content": {"walk": 8, "wave": 4}, "missing": [["/srv/raw/x.json", "no BVH"]]}))  # fmt: skip
+    (data / "dataset.json").write_text(
+        json.dumps(
+            {
+                "name": "tiny (HumanML3D format)",
+                "license": "CC BY-NC 4.0",
+                "fps": 20,
+                "clips": 12,
+                "per_content": {"walk": 8, "wave": 4},
+                "missing": [["/srv/raw/x.json", "no BVH"]],
+            }
+        )
+    )
     out = bundle_pipeline(tmp_path / "first", resolve_stages(runs["diffusion"]), dataset_card=data)
     card = (out / "README.md").read_text(encoding="utf-8")
     assert "**CC BY-NC 4.0**, the licence of the training data" in card
@@ -451,8 +619,12 @@ def test_bundle_refuses_an_evaluation_file_that_is_not_one(runs, tmp_path, capsy
     bad = tmp_path / "table.json"
     bad.write_text("[1, 2]")
     out = tmp_path / "bundle"
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
-                 "--metrics", str(bad)]) == 1  # fmt: skip
+    assert (
+        main(
+            ["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--metrics", str(bad)]
+        )
+        == 1
+    )
     assert "table.json: not a `dcmotion evaluate --json` file" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".bundle*"))
 
@@ -461,31 +633,68 @@ def test_bundle_sets_the_diffusion_guidance_default(runs, tmp_path):
     """`--diffusion-guidance G` becomes the bundle's default: generating without the argument
     equals generating with G, and the record names G; an explicit value still wins."""
     out = tmp_path / "guided"
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out),
-                 "--diffusion-guidance", "1"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "bundle",
+                "--model",
+                str(runs["diffusion"]),
+                "--out",
+                str(out),
+                "--diffusion-guidance",
+                "1",
+            ]
+        )
+        == 0
+    )
     assert json.loads((out / PIPELINE_FILE).read_text())["sampling_guidance"] == 1.0
-    bundled, plain = TextToMotion.from_pretrained(out), TextToMotion.from_pretrained(runs["diffusion"])
+    bundled, plain = (
+        TextToMotion.from_pretrained(out),
+        TextToMotion.from_pretrained(runs["diffusion"]),
+    )
     assert bundled.diffusion.config.noise.sampling_guidance == 1.0
     assert plain.diffusion.config.noise.sampling_guidance == 2.5  # as trained
     kw = dict(seed=1, steps=2, diffusion_steps=3)
     default = bundled(["a person walks"], [40], **kw)
     assert default.settings["diffusion_guidance"] == 1.0
     np.testing.assert_array_equal(
-        default.joints[0], plain(["a person walks"], [40], diffusion_guidance=1.0, **kw).joints[0])
+        default.joints[0], plain(["a person walks"], [40], diffusion_guidance=1.0, **kw).joints[0]
+    )
     other = bundled(["a person walks"], [40], diffusion_guidance=2.5, **kw)
     assert other.settings["diffusion_guidance"] == 2.5
-    np.testing.assert_array_equal(
-        other.joints[0], plain(["a person walks"], [40], **kw).joints[0])
+    np.testing.assert_array_equal(other.joints[0], plain(["a person walks"], [40], **kw).joints[0])
     assert not np.array_equal(other.joints[0], default.joints[0])
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(tmp_path / "bad"),
-                 "--diffusion-guidance", "-1"]) == 2  # fmt: skip
+    assert (
+        main(
+            [
+                "bundle",
+                "--model",
+                str(runs["diffusion"]),
+                "--out",
+                str(tmp_path / "bad"),
+                "--diffusion-guidance",
+                "-1",
+            ]
+        )
+        == 2
+    )
     assert not (tmp_path / "bad").exists()
 
 
 def test_diffusion_resumes_where_it_stopped(runs, tiny_folder, tmp_path):  # noqa: F811
     out = tmp_path / "diff"
-    args = ["train", "diffusion", "--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder),
-            "--out", str(out), f"text.cache_dir={runs['root'] / 'cache'}", *DIFFUSION]  # fmt: skip
+    args = [
+        "train",
+        "diffusion",
+        "--tokenizer",
+        str(runs["tokenizer"]),
+        "--data",
+        str(tiny_folder),
+        "--out",
+        str(out),
+        f"text.cache_dir={runs['root'] / 'cache'}",
+        *DIFFUSION,
+    ]
     assert main(args) == 0
     assert main([*args, "--resume", "train.max_steps=5"]) == 0
     assert load_checkpoint(out / "last").step == 5
@@ -500,17 +709,37 @@ def test_torchrun_trains_the_diffusion_stage(runs, tiny_folder, tmp_path):  # no
     torchrun = Path(sys.executable).with_name("torchrun")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     result = subprocess.run(
-        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "dcmotion", "train",
-         "diffusion", "--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder), "--out",
-         str(tmp_path / "run"), f"text.cache_dir={runs['root'] / 'cache'}", *DIFFUSION,
-         "train.batch_size=2", "train.device=cpu"],
-        capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "dcmotion",
+            "train",
+            "diffusion",
+            "--tokenizer",
+            str(runs["tokenizer"]),
+            "--data",
+            str(tiny_folder),
+            "--out",
+            str(tmp_path / "run"),
+            f"text.cache_dir={runs['root'] / 'cache'}",
+            *DIFFUSION,
+            "train.batch_size=2",
+            "train.device=cpu",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert load_checkpoint(tmp_path / "run" / "last").step == 3
     assert result.stdout.count("trained diffusion") == 2
 
 
-# --- the bundled model ------------------------------------------------------------------------------
+# --- the bundled model ----------------------------------------------------------------------------
 def test_bundled_model_generates_without_model_argument(tmp_path, capsys):
     from dcmotion.app.assets import default_model
 
@@ -518,8 +747,21 @@ def test_bundled_model_generates_without_model_argument(tmp_path, capsys):
     if bundled is None:
         pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
     out = tmp_path / "out"
-    assert main(["generate", "a person walks forward and turns left.", "--frames", "80",
-                 "--diffusion-steps", "10", "-o", str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "generate",
+                "a person walks forward and turns left.",
+                "--frames",
+                "80",
+                "--diffusion-steps",
+                "10",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     joints = np.load(out / "000_a_person_walks_forward_and_turns_left_joints.npy")
     assert joints.shape == (80, 22, 3) and np.isfinite(joints).all()
     record = json.loads((out / "000_a_person_walks_forward_and_turns_left.json").read_text())
@@ -550,10 +792,27 @@ def test_damaged_bundled_model_says_how_to_restore_it(tmp_path, monkeypatch, cap
 def test_full_latent_and_raw_motion_variants_generate(runs, tiny_folder, tmp_path, target):  # noqa: F811
     """Table IV's other targets run through the same pipeline; they need no tokens."""
     out = tmp_path / target
-    assert main(["train", "diffusion", "--tokenizer", str(runs["tokenizer"]), "--generator",
-                 str(runs["generator"]), "--data", str(tiny_folder), "--out", str(out),
-                 f"text.cache_dir={runs['root'] / 'cache'}", *DIFFUSION, f"model.target={target}",
-                 "model.condition=text"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "train",
+                "diffusion",
+                "--tokenizer",
+                str(runs["tokenizer"]),
+                "--generator",
+                str(runs["generator"]),
+                "--data",
+                str(tiny_folder),
+                "--out",
+                str(out),
+                f"text.cache_dir={runs['root'] / 'cache'}",
+                *DIFFUSION,
+                f"model.target={target}",
+                "model.condition=text",
+            ]
+        )
+        == 0
+    )
     pipe = TextToMotion.from_pretrained(out)
     res = pipe(["a person walks", "a person sits"], [40, 24], seed=0, diffusion_steps=3)
     assert res.tokens is None and "tokens" not in res.timings
@@ -569,13 +828,41 @@ def test_rvq_residual_levels_complete_the_base_level(tiny_folder, tmp_path):  # 
 
     cache = f"text.cache_dir={tmp_path / 'cache'}"
     tok = tmp_path / "tok"
-    assert main(["train", "tokenizer", "--data", str(tiny_folder), "--out", str(tok),
-                 *TINY_TOKENIZER, "model.kind=rvq", "model.num_levels=3",
-                 "train.max_steps=2"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "train",
+                "tokenizer",
+                "--data",
+                str(tiny_folder),
+                "--out",
+                str(tok),
+                *TINY_TOKENIZER,
+                "model.kind=rvq",
+                "model.num_levels=3",
+                "train.max_steps=2",
+            ]
+        )
+        == 0
+    )
     common = ["--tokenizer", str(tok), "--data", str(tiny_folder), cache]
     assert main(["train", "generator", "--out", str(tmp_path / "gen"), *common, *SMALL]) == 0
-    assert main(["train", "diffusion", "--out", str(tmp_path / "diff"), "--generator",
-                 str(tmp_path / "gen"), *common, *DIFFUSION, "model.target=residual"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "train",
+                "diffusion",
+                "--out",
+                str(tmp_path / "diff"),
+                "--generator",
+                str(tmp_path / "gen"),
+                *common,
+                *DIFFUSION,
+                "model.target=residual",
+            ]
+        )
+        == 0
+    )
     tokenizer = load_tokenizer(tok)
     x = torch.randn(2, 40, 263)
     lengths = torch.tensor([40, 32])
@@ -585,12 +872,15 @@ def test_rvq_residual_levels_complete_the_base_level(tiny_folder, tmp_path):  # 
     torch.testing.assert_close(tokenizer.structure(enc), base)
     torch.testing.assert_close(tokenizer.prototype(enc.tokens[..., 0]), base)
     upper = tokenizer.quantizer.level(1).lookup(enc.tokens[..., 1]) + tokenizer.quantizer.level(
-        2).lookup(enc.tokens[..., 2])  # fmt: skip
+        2
+    ).lookup(enc.tokens[..., 2])
     torch.testing.assert_close(tokenizer.residual(enc), upper)  # levels 1 and 2, s = 1
     assert upper.abs().sum() > 0
     # base tokens + that residual decode exactly as all levels do
-    torch.testing.assert_close(tokenizer.decode_tokens(enc.tokens[..., 0], lengths, upper),
-                               tokenizer.decode_tokens(enc.tokens, lengths))  # fmt: skip
+    torch.testing.assert_close(
+        tokenizer.decode_tokens(enc.tokens[..., 0], lengths, upper),
+        tokenizer.decode_tokens(enc.tokens, lengths),
+    )
     with pytest.raises(ValueError, match="completes the base level"):
         tokenizer.decode_tokens(enc.tokens, lengths, upper)  # the levels counted twice
     pipe = TextToMotion.from_pretrained(tmp_path / "diff")

@@ -47,8 +47,9 @@ def test_every_clip_converted_or_reported(built):
     # the clips of 10 s or more are written as pieces the T2M loaders keep (every kick, slash
     # and dance clip is that long)
     assert card["files"] > card["clips"]
-    assert all(np.load(out / "new_joint_vecs" / f"{n}.npy", mmap_mode="r").shape[0] < 200
-               for n in labels)
+    assert all(
+        np.load(out / "new_joint_vecs" / f"{n}.npy", mmap_mode="r").shape[0] < 200 for n in labels
+    )
     for label in ("kick", "slash", "dance-short"):
         assert label in {labels[e.clip] for e in Text2MotionDataset(out, "all", seed=0).entries}
 
@@ -108,8 +109,12 @@ def test_splits_and_loader(built):
     combo = {n: tuple(n.split("_")[1:3]) for n in folder.read_split("all")}
     assert not {combo[n] for n in unseen} & {combo[n] for n in train}
     # the pieces of a long clip stay in the split of their clip
-    stem = {n: n.rsplit("_", 1)[0] if n.rsplit("_", 1)[-1].isdigit() and len(n.rsplit("_", 1)[-1]) == 2 else n
-            for n in folder.read_split("all")}  # fmt: skip
+    stem = {
+        n: n.rsplit("_", 1)[0]
+        if n.rsplit("_", 1)[-1].isdigit() and len(n.rsplit("_", 1)[-1]) == 2
+        else n
+        for n in folder.read_split("all")
+    }
     assert not {stem[n] for n in train} & {stem[n] for n in test | unseen}
     dataset = Text2MotionDataset(out, "test", seed=0)
     assert len(dataset) > 100
@@ -118,16 +123,28 @@ def test_splits_and_loader(built):
 
 
 #: Labels a rule must tell apart: the rule of the first rejects most clips of the second.
-CONFUSABLE = [("walk", "run"), ("run", "walk"), ("walk-back", "walk"), ("walk", "walk-back"),
-              ("walk-turn-left", "walk-turn-right"), ("walk-turn-right", "walk-turn-left"),
-              ("walk-left", "walk-right"), ("walk-right", "walk-left"),
-              ("raise-up-left-hand", "raise-up-right-hand"),
-              ("raise-up-right-hand", "raise-up-left-hand"),
-              ("raise-up-both-hands", "raise-up-left-hand"),
-              ("wave-right-hand", "raise-up-right-hand"), ("wave-left-hand", "raise-up-left-hand"),
-              ("wave-both-hands", "raise-up-both-hands"), ("bow", "raise-up-both-hands"),
-              ("bow", "walk"), ("kick", "run"), ("kick", "walk"), ("punch", "walk"),
-              ("bye", "raise-up-right-hand")]  # fmt: skip
+CONFUSABLE = [
+    ("walk", "run"),
+    ("run", "walk"),
+    ("walk-back", "walk"),
+    ("walk", "walk-back"),
+    ("walk-turn-left", "walk-turn-right"),
+    ("walk-turn-right", "walk-turn-left"),
+    ("walk-left", "walk-right"),
+    ("walk-right", "walk-left"),
+    ("raise-up-left-hand", "raise-up-right-hand"),
+    ("raise-up-right-hand", "raise-up-left-hand"),
+    ("raise-up-both-hands", "raise-up-left-hand"),
+    ("wave-right-hand", "raise-up-right-hand"),
+    ("wave-left-hand", "raise-up-left-hand"),
+    ("wave-both-hands", "raise-up-both-hands"),
+    ("bow", "raise-up-both-hands"),
+    ("bow", "walk"),
+    ("kick", "run"),
+    ("kick", "walk"),
+    ("punch", "walk"),
+    ("bye", "raise-up-right-hand"),
+]
 
 
 def test_every_action_check_accepts_its_own_real_clips_and_rejects_look_alikes(built):

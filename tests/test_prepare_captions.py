@@ -3,21 +3,63 @@
 import pytest
 
 from dcmotion.prepare.captions import (
-    CONTENT_PHRASES, STYLE_PHRASES, UnknownLabelError, make_captions, tag_caption, tag_captions,
-)  # fmt: skip
+    CONTENT_PHRASES,
+    STYLE_PHRASES,
+    UnknownLabelError,
+    make_captions,
+    tag_caption,
+    tag_captions,
+)
 from tests.conftest import HUMANML3D_REF, require
 
 BANDAI_CONTENTS = [
-    "walk", "run", "dash", "walk-back", "walk-left", "walk-right", "bow", "bye", "byebye",
-    "guide", "respond", "call", "punch", "kick", "slash", "dance-long", "dance-short",
-    "walk-turn-left", "walk-turn-right", "wave-both-hands", "wave-left-hand", "wave-right-hand",
-    "raise-up-both-hands", "raise-up-left-hand", "raise-up-right-hand",
-]  # fmt: skip
+    "walk",
+    "run",
+    "dash",
+    "walk-back",
+    "walk-left",
+    "walk-right",
+    "bow",
+    "bye",
+    "byebye",
+    "guide",
+    "respond",
+    "call",
+    "punch",
+    "kick",
+    "slash",
+    "dance-long",
+    "dance-short",
+    "walk-turn-left",
+    "walk-turn-right",
+    "wave-both-hands",
+    "wave-left-hand",
+    "wave-right-hand",
+    "raise-up-both-hands",
+    "raise-up-left-hand",
+    "raise-up-right-hand",
+]
 BANDAI_STYLES = [
-    "normal", "happy", "sad", "angry", "proud", "not-confident", "masculinity", "feminine",
-    "childish", "old", "tired", "active", "musical", "giant", "chimpira", "elderly", "exhausted",
-    "masculine", "youthful",
-]  # fmt: skip
+    "normal",
+    "happy",
+    "sad",
+    "angry",
+    "proud",
+    "not-confident",
+    "masculinity",
+    "feminine",
+    "childish",
+    "old",
+    "tired",
+    "active",
+    "musical",
+    "giant",
+    "chimpira",
+    "elderly",
+    "exhausted",
+    "masculine",
+    "youthful",
+]
 
 
 def test_every_bandai_namco_label_has_several_phrasings():

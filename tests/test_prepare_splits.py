@@ -51,8 +51,10 @@ def test_every_seen_combination_is_in_training():
     held = {(n.split("_")[0], n.split("_")[1]) for n in sp["test_unseen"]}
     for clip in clips:
         if (clip.content, clip.style) not in held:
-            assert any(c.content == clip.content and c.style == clip.style and c.name in train
-                       for c in clips)  # fmt: skip
+            assert any(
+                c.content == clip.content and c.style == clip.style and c.name in train
+                for c in clips
+            )
 
 
 def test_unseen_combinations_are_held_out_whole():

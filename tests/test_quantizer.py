@@ -10,8 +10,12 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from dcmotion.tokenizer.quantizer import (
-    CodeUsage, ResidualVectorQuantizer, VectorQuantizer, perplexity, squared_distances,
-)  # fmt: skip
+    CodeUsage,
+    ResidualVectorQuantizer,
+    VectorQuantizer,
+    perplexity,
+    squared_distances,
+)
 
 
 def _with_codebook(codes: torch.Tensor, **kwargs) -> VectorQuantizer:
@@ -509,8 +513,9 @@ def test_bad_inputs_and_rvq_arguments_are_rejected():
 
 def _ddp_worker(rank: int, world_size: int, init_file: str, out_dir: str) -> None:
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank,
-                            world_size=world_size)  # fmt: skip
+    dist.init_process_group(
+        "gloo", init_method=f"file://{init_file}", rank=rank, world_size=world_size
+    )
     try:
         torch.manual_seed(100 + rank)  # different data and different local RNG on every rank
         vq = VectorQuantizer(16, 4, decay=0.9).train()  # data init; 15-24 tokens: many resets
@@ -536,11 +541,17 @@ def _ddp_worker(rank: int, world_size: int, init_file: str, out_dir: str) -> Non
         step_counts.all_reduce()
         fixed.train()(z)
         expected = 0.9 + 0.1 * step_counts.counts.float()
-        torch.save({"vq": vq.state_dict(), "gradient_vq": gradient_vq.state_dict(),
-                    "rvq": rvq.state_dict(), "local_counts": local_counts,
-                    "usage": usage.counts,
-                    "fixed_ok": torch.allclose(fixed.cluster_size, expected)},
-                   f"{out_dir}/rank{rank}.pt")  # fmt: skip
+        torch.save(
+            {
+                "vq": vq.state_dict(),
+                "gradient_vq": gradient_vq.state_dict(),
+                "rvq": rvq.state_dict(),
+                "local_counts": local_counts,
+                "usage": usage.counts,
+                "fixed_ok": torch.allclose(fixed.cluster_size, expected),
+            },
+            f"{out_dir}/rank{rank}.pt",
+        )
     finally:
         dist.destroy_process_group()
 

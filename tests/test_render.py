@@ -9,9 +9,15 @@ from PIL import Image
 
 from dcmotion.io import render
 from dcmotion.io.render import (
-    CENTER_COLOR, LEFT_COLOR, RIGHT_COLOR, chain_sides, load_joints, render_frames, render_motion,
+    CENTER_COLOR,
+    LEFT_COLOR,
+    RIGHT_COLOR,
+    chain_sides,
+    load_joints,
+    render_frames,
+    render_motion,
     save_contact_sheet,
-)  # fmt: skip
+)
 from dcmotion.motion import MotionShapeError, get_skeleton
 from tests.conftest import HUMANML3D_REF, require, synthetic_motion
 
@@ -81,10 +87,12 @@ def test_not_mirrored_from_any_camera(azim):
     for axis in (0, 2):
         joints = np.repeat(rest_pose()[None], 11, axis=0)
         joints[:, :, axis] += np.linspace(0.0, 1.0, 11)[:, None]  # walk 1 m along the axis
-        first, last = render_frames(joints, size=(200, 200), elev=30.0, azim=azim,
-                                    frames=[0, 10], show_clock=False)  # fmt: skip
-        screen[axis] = (_figure_centroid(last, LEFT_COLOR, RIGHT_COLOR)
-                        - _figure_centroid(first, LEFT_COLOR, RIGHT_COLOR))  # fmt: skip
+        first, last = render_frames(
+            joints, size=(200, 200), elev=30.0, azim=azim, frames=[0, 10], show_clock=False
+        )
+        screen[axis] = _figure_centroid(last, LEFT_COLOR, RIGHT_COLOR) - _figure_centroid(
+            first, LEFT_COLOR, RIGHT_COLOR
+        )
     cross = screen[0][0] * screen[2][1] - screen[0][1] * screen[2][0]
     assert cross < 0, "drawing is mirrored"
     frame = render_frames(rest_pose()[None], size=(200, 200), elev=30.0, azim=azim)[0]
@@ -105,8 +113,15 @@ def test_front_and_back_views(azim, left_on_viewers_right):
 @pytest.mark.parametrize("skeleton", ["t2m", "kit"])
 def test_upright_head_on_top(skeleton):
     """Y up in the data is up in the picture: the head marker is the highest limb pixel."""
-    frame = render_frames(rest_pose(skeleton)[None], skeleton, size=(200, 200), elev=5.0,
-                          azim=-90.0, show_clock=False, show_legend=False)[0]  # fmt: skip
+    frame = render_frames(
+        rest_pose(skeleton)[None],
+        skeleton,
+        size=(200, 200),
+        elev=5.0,
+        azim=-90.0,
+        show_clock=False,
+        show_legend=False,
+    )[0]
     centre_rows = np.nonzero(color_mask(frame, CENTER_COLOR))[0]
     limb_rows = np.nonzero(color_mask(frame, LEFT_COLOR) | color_mask(frame, RIGHT_COLOR))[0]
     assert centre_rows.min() < limb_rows.min()  # head above the shoulders
@@ -116,8 +131,7 @@ def test_upright_head_on_top(skeleton):
 def test_whole_motion_stays_in_view():
     """A motion that travels 2 m: the figure never touches the image border."""
     joints = walking_pose(frames=41)
-    frames = render_frames(joints, size=SMALL, frames=[0, 40], show_clock=False,
-                           show_legend=False)  # fmt: skip
+    frames = render_frames(joints, size=SMALL, frames=[0, 40], show_clock=False, show_legend=False)
     for frame in frames:
         drawn = color_mask(frame, LEFT_COLOR) | color_mask(frame, RIGHT_COLOR)
         rows, cols = np.nonzero(drawn)
@@ -148,13 +162,15 @@ def test_caption_title_is_drawn_and_wrapped():
 
 
 # --- files ---------------------------------------------------------------------------------------
-@pytest.mark.parametrize("skeleton, fps, delay_ms", [("t2m", None, 50), ("kit", None, 80),
-                                                     ("t2m", 10.0, 100)])  # fmt: skip
+@pytest.mark.parametrize(
+    "skeleton, fps, delay_ms", [("t2m", None, 50), ("kit", None, 80), ("t2m", 10.0, 100)]
+)
 def test_gif_frame_count_and_rate(tmp_path, skeleton, fps, delay_ms):
     import imageio.v3 as iio
 
-    out = render_motion(tmp_path / "clip.gif", walking_pose(skeleton, frames=7), skeleton,
-                        fps=fps, size=SMALL)  # fmt: skip
+    out = render_motion(
+        tmp_path / "clip.gif", walking_pose(skeleton, frames=7), skeleton, fps=fps, size=SMALL
+    )
     assert iio.imread(out, index=None).shape == (7, SMALL[1], SMALL[0], 3)
     assert gif_durations(out) == [delay_ms] * 7
 
@@ -179,12 +195,20 @@ def test_mp4(tmp_path):
 def test_contact_sheet(tmp_path):
     import imageio.v3 as iio
 
-    out = save_contact_sheet(tmp_path / "sheet.png", walking_pose(frames=20), frames=4,
-                             tile_size=(100, 120), caption="a person slides left")  # fmt: skip
+    out = save_contact_sheet(
+        tmp_path / "sheet.png",
+        walking_pose(frames=20),
+        frames=4,
+        tile_size=(100, 120),
+        caption="a person slides left",
+    )
     sheet = iio.imread(out)
     assert sheet.shape[1] == 400 and sheet.shape[0] > 120
-    one = iio.imread(save_contact_sheet(tmp_path / "one.png", walking_pose(frames=20),
-                                        frames=[19], tile_size=(100, 120)))  # fmt: skip
+    one = iio.imread(
+        save_contact_sheet(
+            tmp_path / "one.png", walking_pose(frames=20), frames=[19], tile_size=(100, 120)
+        )
+    )
     assert one.shape[1] == 100
 
 
@@ -213,7 +237,7 @@ def test_failed_write_leaves_no_file_and_keeps_the_old_one(tmp_path, monkeypatch
         (np.zeros((1, 22, 3)), "at least 2"),
         (np.full((5, 22, 3), np.nan), "NaN"),
     ],
-)  # fmt: skip
+)
 def test_bad_joints_are_refused_before_any_file(tmp_path, joints, match):
     with pytest.raises(MotionShapeError, match=match):
         render_motion(tmp_path / "x.gif", joints, size=SMALL)
@@ -243,8 +267,9 @@ def test_load_joints_reads_features_joints_and_normalised_features(tmp_path):
     np.save(tmp_path / "mean.npy", mean)
     np.save(tmp_path / "std.npy", std)
     np.save(tmp_path / "norm.npy", Normalizer(mean, std, skeleton="kit").normalize(feats))
-    denorm, _ = load_joints(tmp_path / "norm.npy", mean=tmp_path / "mean.npy",
-                            std=tmp_path / "std.npy")  # fmt: skip
+    denorm, _ = load_joints(
+        tmp_path / "norm.npy", mean=tmp_path / "mean.npy", std=tmp_path / "std.npy"
+    )
     np.testing.assert_allclose(denorm, loaded, atol=1e-2)
 
 

@@ -10,13 +10,22 @@ import yaml
 from dcmotion.io.bvh import BvhMotion, read_bvh, tree_forward_kinematics, write_bvh
 from dcmotion.io.files import MotionFileError
 from dcmotion.io.retarget import (
-    JointMap, JointMapError, apply_joint_map, bvh_to_t2m_joints, load_joint_map,
-    resample_positions, resample_times, shipped_joint_maps,
-)  # fmt: skip
+    JointMap,
+    JointMapError,
+    apply_joint_map,
+    bvh_to_t2m_joints,
+    load_joint_map,
+    resample_positions,
+    resample_times,
+    shipped_joint_maps,
+)
 from dcmotion.motion import T2M, canonicalize_joints, features_to_joints, joints_to_features
 from dcmotion.motion.rotation import (
-    axis_angle_to_quat, euler_to_matrix, matrix_to_euler, quat_to_matrix,
-)  # fmt: skip
+    axis_angle_to_quat,
+    euler_to_matrix,
+    matrix_to_euler,
+    quat_to_matrix,
+)
 
 BANDAI_NAMCO = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "bandai-namco"
 
@@ -113,8 +122,9 @@ def test_blends_scale_axes_and_mirror():
     np.testing.assert_allclose(plain[:, 6], 0.25 * src[:, 3] + 0.75 * src[:, 9])
     # centimetres, Z up: (x, y, z) -> (x, z, -y) / 100
     zup = apply_joint_map(JointMap.from_dict(_map_dict(scale="cm", axes="z_up")), src, names)
-    np.testing.assert_allclose(zup, np.stack((plain[..., 0], plain[..., 2], -plain[..., 1]), -1)
-                               / 100)  # fmt: skip
+    np.testing.assert_allclose(
+        zup, np.stack((plain[..., 0], plain[..., 2], -plain[..., 1]), -1) / 100
+    )
     mirrored = apply_joint_map(JointMap.from_dict(_map_dict(mirror=True)), src, names)
     left_wrist, right_wrist = T2M.index("left_wrist"), T2M.index("right_wrist")
     np.testing.assert_allclose(mirrored[:, left_wrist], plain[:, right_wrist] * [-1, 1, 1])
@@ -145,11 +155,13 @@ def _constant_velocity_clip(fps: float, seconds: float = 1.0, seed: int = 0) -> 
     values = np.concatenate((root, euler.reshape(len(times), -1)), axis=-1)
     rotations = ("Zrotation", "Xrotation", "Yrotation")
     return BvhMotion(
-        joint_names=("root", "a", "b", "c"), parents=(-1, 0, 1, 2),
+        joint_names=("root", "a", "b", "c"),
+        parents=(-1, 0, 1, 2),
         offsets=np.array([[0, 0, 0], [0, 0.5, 0], [0.4, 0, 0], [0, 0, 0.3]]),
         channels=(("Xposition", "Yposition", "Zposition", *rotations),) + (rotations,) * 3,
-        values=values, frame_time=1.0 / fps,
-    )  # fmt: skip
+        values=values,
+        frame_time=1.0 / fps,
+    )
 
 
 @pytest.mark.parametrize("source_fps", [30.0, 10.0, 24.0])
@@ -192,9 +204,11 @@ def test_dcmotion_bvh_comes_back_through_the_identity_map(tmp_path):
 # --- real Bandai-Namco clips ---------------------------------------------------------------------
 CLIPS = {
     "walk": ("Bandai-Namco-Research-Motiondataset-1.tar.xz", "dataset-1_walk_normal_001.bvh"),
-    "raise_left": ("Bandai-Namco-Research-Motiondataset-2.tar.xz",
-                   "dataset-2_raise-up-left-hand_active_001.bvh"),
-}  # fmt: skip
+    "raise_left": (
+        "Bandai-Namco-Research-Motiondataset-2.tar.xz",
+        "dataset-2_raise-up-left-hand_active_001.bvh",
+    ),
+}
 
 
 @pytest.fixture(scope="module")
@@ -222,12 +236,18 @@ def test_real_clip_converts_upright_on_the_floor_and_facing_forwards(bandai_namc
     joints = bvh_to_t2m_joints(path, "bandai_namco")
     assert joints.shape == (int((source.num_frames - 1) * 20 / 30) + 1, 22, 3)
     # the source's proportions, in metres
-    bones = {n: np.linalg.norm(joints[:, T2M.index(n)] - joints[:, T2M.parents[T2M.index(n)]],
-                               axis=-1) for n in T2M.joint_names[1:]}  # fmt: skip
+    bones = {
+        n: np.linalg.norm(joints[:, T2M.index(n)] - joints[:, T2M.parents[T2M.index(n)]], axis=-1)
+        for n in T2M.joint_names[1:]
+    }
     assert all(b.std() < 1e-6 for b in bones.values())  # rigid bones
-    for name, (low, high) in {"left_knee": (0.35, 0.45), "left_ankle": (0.35, 0.48),
-                              "right_elbow": (0.2, 0.32), "left_wrist": (0.18, 0.3)}.items():
-        assert low < bones[name][0] < high, name  # fmt: skip
+    for name, (low, high) in {
+        "left_knee": (0.35, 0.45),
+        "left_ankle": (0.35, 0.48),
+        "right_elbow": (0.2, 0.32),
+        "left_wrist": (0.18, 0.3),
+    }.items():
+        assert low < bones[name][0] < high, name
     g = canonicalize_joints(joints)
     head, pelvis = g[:, T2M.index("head"), 1], g[:, 0, 1]
     ankles = g[:, [T2M.index("left_ankle"), T2M.index("right_ankle")], 1].max(axis=1)

@@ -7,10 +7,21 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from dcmotion.motion.rotation import (
-    axis_angle_to_quat, cont6d_to_matrix, cont6d_to_quat, matrix_to_cont6d, matrix_to_quat,
-    qbetween, qfix, qinv, qmul, qrot, quat_to_axis_angle, quat_to_cont6d, quat_to_matrix,
+    axis_angle_to_quat,
+    cont6d_to_matrix,
+    cont6d_to_quat,
+    matrix_to_cont6d,
+    matrix_to_quat,
+    qbetween,
+    qfix,
+    qinv,
+    qmul,
+    qrot,
+    quat_to_axis_angle,
+    quat_to_cont6d,
+    quat_to_matrix,
     yaw_quat,
-)  # fmt: skip
+)
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, width=64)
 quats = arrays(np.float64, (16, 4), elements=finite).filter(
@@ -72,8 +83,7 @@ def test_any_6d_vector_gives_a_rotation(seed):
 def test_qmul_composes_rotations(q, r, v):
     q, r = unit(q), unit(r)
     assert np.allclose(qrot(qmul(q, r), v), qrot(q, qrot(r, v)), atol=1e-9)
-    assert np.allclose(quat_to_matrix(qmul(q, r)), quat_to_matrix(q) @ quat_to_matrix(r),
-                       atol=1e-9)  # fmt: skip
+    assert np.allclose(quat_to_matrix(qmul(q, r)), quat_to_matrix(q) @ quat_to_matrix(r), atol=1e-9)
     assert np.allclose(qrot(qinv(q), qrot(q, v)), v, atol=1e-9)
     assert np.allclose(qrot(q, v), (quat_to_matrix(q) @ v[..., None])[..., 0], atol=1e-9)
 

@@ -10,9 +10,17 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from dcmotion.motion.rotation import (
-    axis_angle_to_quat, best_fit_rotation, euler_to_matrix, matrix_to_euler, matrix_to_quat,
-    qmul, qslerp, quat_to_axis_angle, quat_to_matrix, unwrap_euler,
-)  # fmt: skip
+    axis_angle_to_quat,
+    best_fit_rotation,
+    euler_to_matrix,
+    matrix_to_euler,
+    matrix_to_quat,
+    qmul,
+    qslerp,
+    quat_to_axis_angle,
+    quat_to_matrix,
+    unwrap_euler,
+)
 
 TAIT_BRYAN = ("XYZ", "XZY", "YXZ", "YZX", "ZXY", "ZYX")
 
@@ -55,8 +63,9 @@ def test_matrix_to_euler_inverts_in_the_principal_range(order):
     a = _random_angles(500, seed=1)
     out = matrix_to_euler(euler_to_matrix(a, order), order)
     np.testing.assert_allclose(out, a, atol=1e-10)
-    np.testing.assert_allclose(out, Rotation.from_matrix(euler_to_matrix(a, order)).as_euler(order),
-                               atol=1e-9)  # fmt: skip
+    np.testing.assert_allclose(
+        out, Rotation.from_matrix(euler_to_matrix(a, order)).as_euler(order), atol=1e-9
+    )
 
 
 @pytest.mark.parametrize("order", TAIT_BRYAN)

@@ -7,8 +7,14 @@ import pytest
 import torch
 
 from dcmotion.seeding import (
-    check_seed, multinomial, occurrence_indices, rand, randn, sample_generators, sample_seed,
-)  # fmt: skip
+    check_seed,
+    multinomial,
+    occurrence_indices,
+    rand,
+    randn,
+    sample_generators,
+    sample_seed,
+)
 
 #: Largest feature difference (HumanML3D feature units, metres for positions) allowed between
 #: a batched sample and the same sample drawn alone. Tokens and lengths must be identical; the
@@ -44,7 +50,7 @@ def test_multinomial_per_sample_matches_alone():
     probs = torch.softmax(torch.randn(3, 40, generator=torch.Generator().manual_seed(0)), -1)
     batch = multinomial(probs, sample_generators(2, ["x", "y", "z"]))
     for i, text in enumerate(["x", "y", "z"]):
-        assert int(batch[i]) == int(multinomial(probs[i:i + 1], sample_generators(2, [text]))[0])
+        assert int(batch[i]) == int(multinomial(probs[i : i + 1], sample_generators(2, [text]))[0])
 
 
 @pytest.mark.parametrize("seed", [-1, 2**64, 2**70, 1.5, "3", float("nan")])
@@ -60,8 +66,16 @@ def test_masked_generator_batch_equals_one_at_a_time_with_editing_masks():
     from dcmotion.generators.masked import FREE, MaskedGeneratorConfig, MaskedStructuralGenerator
 
     torch.manual_seed(0)
-    cfg = MaskedGeneratorConfig(num_codes=16, num_tokens=8, d_model=16, num_layers=1,
-                                num_heads=2, ff_size=32, cond_dim=8, dropout=0.0)  # fmt: skip
+    cfg = MaskedGeneratorConfig(
+        num_codes=16,
+        num_tokens=8,
+        d_model=16,
+        num_layers=1,
+        num_heads=2,
+        ff_size=32,
+        cond_dim=8,
+        dropout=0.0,
+    )
     gen = MaskedStructuralGenerator(cfg).eval()
     cond = torch.randn(3, 8)
     lengths = [40, 24, 32]
@@ -69,11 +83,17 @@ def test_masked_generator_batch_equals_one_at_a_time_with_editing_masks():
     fixed[1, :6] = 3  # sample 1 has two free positions, the others eight
     texts = ["a", "b", "c"]
     kw = dict(steps=5, guidance=2.0, temperature=1.0)
-    batch = gen.generate(cond, lengths, generator=sample_generators(5, texts), fixed_tokens=fixed,
-                         **kw)  # fmt: skip
+    batch = gen.generate(
+        cond, lengths, generator=sample_generators(5, texts), fixed_tokens=fixed, **kw
+    )
     for i in range(3):
-        alone = gen.generate(cond[i:i + 1], lengths[i:i + 1], generator=sample_generators(5, [texts[i]]),
-                             fixed_tokens=fixed[i:i + 1], **kw)  # fmt: skip
+        alone = gen.generate(
+            cond[i : i + 1],
+            lengths[i : i + 1],
+            generator=sample_generators(5, [texts[i]]),
+            fixed_tokens=fixed[i : i + 1],
+            **kw,
+        )
         assert torch.equal(batch[i], alone[0]), i
 
 
@@ -91,8 +111,12 @@ def test_bundled_model_batch_gives_the_motions_of_one_at_a_time_generation():
     """Lengths drawn by the estimator, tokens and diffusion noise: each sample's from its own
     stream, so a batch of four (a repeated prompt among them) equals four single calls."""
     pipe = _bundled_pipeline()
-    texts = ["a person walks forward.", "a person jumps up and down twice then stops.",
-             "a person walks forward.", "someone waves with the left hand"]  # fmt: skip
+    texts = [
+        "a person walks forward.",
+        "a person jumps up and down twice then stops.",
+        "a person walks forward.",
+        "someone waves with the left hand",
+    ]
     kw = dict(seed=3, steps=4, diffusion_steps=4)
     batch = pipe(texts, **kw)
     assert batch.settings["samples"] == [0, 0, 1, 0]
@@ -101,8 +125,9 @@ def test_bundled_model_batch_gives_the_motions_of_one_at_a_time_generation():
         alone = pipe(text, samples=k, **kw)
         assert alone.lengths[0] == batch.lengths[i]
         np.testing.assert_array_equal(alone.tokens[0], batch.tokens[i])
-        np.testing.assert_allclose(alone.features[0], batch.features[i], rtol=0,
-                                   atol=BATCH_ROUNDING)  # fmt: skip
+        np.testing.assert_allclose(
+            alone.features[0], batch.features[i], rtol=0, atol=BATCH_ROUNDING
+        )
         np.testing.assert_allclose(alone.joints[0], batch.joints[i], rtol=0, atol=BATCH_ROUNDING)
     # and the same call twice is bit-identical
     again = pipe(texts, **kw)
@@ -110,11 +135,20 @@ def test_bundled_model_batch_gives_the_motions_of_one_at_a_time_generation():
         np.testing.assert_array_equal(x, y)
 
 
-@pytest.mark.parametrize("setting, value", [
-    ("guidance", float("nan")), ("guidance", -1e30), ("guidance", float("inf")),
-    ("temperature", float("nan")), ("temperature", -1.0), ("temperature", 1e30),
-    ("diffusion_guidance", float("nan")), ("steps", 0), ("seed", 2**70),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "setting, value",
+    [
+        ("guidance", float("nan")),
+        ("guidance", -1e30),
+        ("guidance", float("inf")),
+        ("temperature", float("nan")),
+        ("temperature", -1.0),
+        ("temperature", 1e30),
+        ("diffusion_guidance", float("nan")),
+        ("steps", 0),
+        ("seed", 2**70),
+    ],
+)
 def test_bad_sampling_settings_are_refused_naming_the_setting(setting, value):
     from dcmotion.pipelines import PipelineError
 

@@ -21,8 +21,8 @@ from gradio_client.exceptions import AppError  # noqa: E402
 
 from dcmotion.io.bvh import read_bvh  # noqa: E402
 from dcmotion.io.outputs import motion_files, motion_stem  # noqa: E402
-from tests.test_bvh import synthetic_t2m_joints  # noqa: E402
 from tests.conftest import free_port, synthetic_motion  # noqa: E402
+from tests.test_bvh import synthetic_t2m_joints  # noqa: E402
 
 # gradio's queue statistics use pandas options that pandas 3 deprecates (not ours to fix)
 pytestmark = pytest.mark.filterwarnings("ignore::Warning:gradio.queueing")
@@ -105,8 +105,10 @@ def test_durations_are_rounded_to_multiples_of_4_frames(server, tmp_path):
 def test_two_sessions_at_once_each_get_their_own_motion(server, pipe, tmp_path):
     requests = [("a person runs forward", 1), ("a person raises both hands", 7)]
     clients = [client(server, tmp_path) for _ in requests]
-    jobs = [c.submit(p, 2.0, s, FAST["guidance"], FAST["steps"], api_name="/generate")
-            for c, (p, s) in zip(clients, requests)]  # fmt: skip
+    jobs = [
+        c.submit(p, 2.0, s, FAST["guidance"], FAST["steps"], api_name="/generate")
+        for c, (p, s) in zip(clients, requests)
+    ]
     results = [job.result(timeout=120) for job in jobs]
     features = [np.load(by_suffix(r[1])["npy"]) for r in results]
     assert not np.array_equal(features[0], features[1])
@@ -126,8 +128,11 @@ def test_bad_requests_show_a_message_and_the_server_carries_on(server, tmp_path)
     c = client(server, tmp_path)
     with pytest.raises(AppError, match="the prompt is empty"):
         generate(c, "   ")
-    with pytest.raises(AppError, match=r"duration 100 s .* outside the model's range; expected "
-                                       r"1\.0 to 9\.8 s \(20\.\.196 frames at 20 fps\)"):
+    with pytest.raises(
+        AppError,
+        match=r"duration 100 s .* outside the model's range; expected "
+        r"1\.0 to 9\.8 s \(20\.\.196 frames at 20 fps\)",
+    ):
         generate(c, "a person walks forward", seconds=100)
     with pytest.raises(AppError, match="seed -1: expected a whole number"):
         generate(c, "a person walks forward", seed=-1)
@@ -144,7 +149,8 @@ def test_edit_regenerates_a_range_of_an_uploaded_motion(server, tmp_path):
     np.save(path, source)
     c = client(server, tmp_path)
     animation, files, status, info = c.predict(
-        handle_file(str(path)), 1.0, 2.0, "a person raises both hands", 5, api_name="/edit")
+        handle_file(str(path)), 1.0, 2.0, "a person raises both hands", 5, api_name="/edit"
+    )
     joints = np.load(by_suffix(files)["joints"])
     assert joints.shape == (60, 22, 3)
     # frames outside the edited range are the source's own, up to the rigid skeleton fitted to
@@ -179,8 +185,9 @@ def test_edit_refuses_files_that_are_not_motions_and_ranges_outside_the_source(s
         c.predict(handle_file(str(source)), 1.5, 1.0, "a person bows", 0, api_name="/edit")
     with pytest.raises(AppError, match="the prompt is empty"):
         c.predict(handle_file(str(source)), 0.5, 1.0, "", 0, api_name="/edit")
-    _, files, _, _ = c.predict(handle_file(str(source)), 0.5, 1.0, "a person bows", 0,
-                               api_name="/edit")  # fmt: skip
+    _, files, _, _ = c.predict(
+        handle_file(str(source)), 0.5, 1.0, "a person bows", 0, api_name="/edit"
+    )
     assert np.load(by_suffix(files)["joints"]).shape == (40, 22, 3)
 
 
@@ -190,8 +197,11 @@ def test_the_handlers_validate_before_any_work(pipe, tmp_path):
     h = DemoHandlers(pipe, workdir=tmp_path)
     assert h.seconds_range == (1.0, 9.8)
     assert h.frames_for(2.0) == 40 and h.frames_for(1.0) == 20 and h.frames_for(9.8) == 196
-    for bad, message in [(None, "duration is empty"), (0.5, r"duration 0\.5 s \(8 frames\)"),
-                         (float("nan"), "duration nan s is not a number")]:  # fmt: skip
+    for bad, message in [
+        (None, "duration is empty"),
+        (0.5, r"duration 0\.5 s \(8 frames\)"),
+        (float("nan"), "duration nan s is not a number"),
+    ]:
         with pytest.raises(ValueError, match=message):
             h.frames_for(bad)
     with pytest.raises(ValueError, match=r"steps 2\.5: expected a whole number >= 1"):
@@ -234,12 +244,17 @@ def test_the_viewer_page_its_scripts_and_the_glb_are_served_by_the_demo(server, 
     _, files, _, _ = generate(client(server, tmp_path), "a person walks forward")
     glb = next(p for p in files if p.endswith(".glb"))
     # the demo's own request folder, as the viewer is told it (the client downloaded a copy)
-    served_glb = next(server[1].dcmotion_handlers.workdir.glob(f"request-*/{os.path.basename(glb)}"))
+    served_glb = next(
+        server[1].dcmotion_handlers.workdir.glob(f"request-*/{os.path.basename(glb)}")
+    )
     src = re.search(r'src="([^"]+)"', viewer_html(served_glb)).group(1).replace("&amp;", "&")
     page, query = src.split("?glb=")
     assert page == "gradio_api/file=" + str(viewer_dir() / "viewer.html")
-    for name, kind in (("viewer.html", "text/html"), ("viewer.js", "javascript"),
-                       ("three.min.js", "javascript")):  # fmt: skip
+    for name, kind in (
+        ("viewer.html", "text/html"),
+        ("viewer.js", "javascript"),
+        ("three.min.js", "javascript"),
+    ):
         with urllib.request.urlopen(url + "gradio_api/file=" + str(viewer_dir() / name)) as r:
             assert r.status == 200 and kind in r.headers["Content-Type"], name
     with urllib.request.urlopen(url + "gradio_api/file=" + unquote(query)) as r:

@@ -20,8 +20,13 @@ def test_plan_puts_parents_first_and_shares_jobs():
         assert all(order.index(p) < i for p in JOBS[name].parents)
     # DC-Motion's residual diffusion is a row of three tables but one job
     assert sum(r.model == "diff_residual" for t in TABLES.values() for r in t.rows) == 4
-    assert plan(["conditioning"]) == ["tok_dc", "gen_dc", "diff_text", "diff_structure",
-                                      "diff_residual"]  # fmt: skip
+    assert plan(["conditioning"]) == [
+        "tok_dc",
+        "gen_dc",
+        "diff_text",
+        "diff_structure",
+        "diff_residual",
+    ]
     # the rows of a table differ only in what the table is about
     cond = {JOBS[r.model].overrides for r in TABLES["conditioning"].rows}
     assert cond == {("model.condition=text",), ("model.condition=structure",), ()}
@@ -35,8 +40,14 @@ def test_every_row_of_a_written_table_has_the_header_s_cells(name, tmp_path):
 
     from dcmotion.recipes.markdown import write_table
 
-    dest = write_table(name, tmp_path / "runs", tmp_path / f"{name}.md", command="x",
-                       steps=dict(DEFAULT_STEPS), held_out="test_unseen")  # fmt: skip
+    dest = write_table(
+        name,
+        tmp_path / "runs",
+        tmp_path / f"{name}.md",
+        command="x",
+        steps=dict(DEFAULT_STEPS),
+        held_out="test_unseen",
+    )
     width = None
     for line in dest.read_text().splitlines():
         if not line.startswith("|"):
@@ -48,15 +59,32 @@ def test_every_row_of_a_written_table_has_the_header_s_cells(name, tmp_path):
 
 
 def test_generator_table_scores_the_subsets_too(toy_folder, tmp_path, capsys):  # noqa: F811
-    assert main(["tables", "generator", "--data", str(toy_folder), "--runs", str(tmp_path),
-                 "--dry-run"]) == 0  # fmt: skip
+    assert (
+        main(
+            ["tables", "generator", "--data", str(toy_folder), "--runs", str(tmp_path), "--dry-run"]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     for row in TABLES["generator"].rows:
         for subset in ("long", "complex"):
             assert f"eval:{row.model}#{subset}" in out
     assert "--subset long" in out
-    assert main(["tables", "generator", "--data", str(toy_folder), "--runs", str(tmp_path),
-                 "--dry-run", "--no-subsets"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "tables",
+                "generator",
+                "--data",
+                str(toy_folder),
+                "--runs",
+                str(tmp_path),
+                "--dry-run",
+                "--no-subsets",
+            ]
+        )
+        == 0
+    )
     assert "#long" not in capsys.readouterr().out
 
 
@@ -69,19 +97,29 @@ def test_tokenizer_table_adds_each_row_s_reconstruction(toy_folder, tmp_path, ca
 
     assert CLASSIC_VQ == next(r.overrides for r in ablation_rows(8, 8) if r.name == "VQ-VAE")
     assert JOBS["tok_vq_classic"].overrides == CLASSIC_VQ
-    assert main(["tables", "tokenizer", "--data", str(toy_folder), "--runs", str(tmp_path),
-                 "--dry-run"]) == 0  # fmt: skip
+    assert (
+        main(
+            ["tables", "tokenizer", "--data", str(toy_folder), "--runs", str(tmp_path), "--dry-run"]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     for tok in ("tok_vq_classic", "tok_rvq", "tok_cont", "tok_ae", "tok_vq", "tok_dc"):
         assert out.count(f"recon:{tok} ") == 1
         assert f"--reconstruction --model {tmp_path / tok} " in out
     evals = tmp_path / "evaluations"
     evals.mkdir()
-    (evals / "tok_dc.reconstruction.json").write_text(json.dumps(
-        {"protocol": {"kind": "reconstruction", "split": "test"},
-         "reconstruction": {"val/mpjpe_mm": 72.25, "recon_fid": 17.5931}}))  # fmt: skip
-    text = write_table("tokenizer", tmp_path, tmp_path / "t.md", command="x",
-                       steps=dict(DEFAULT_STEPS)).read_text()  # fmt: skip
+    (evals / "tok_dc.reconstruction.json").write_text(
+        json.dumps(
+            {
+                "protocol": {"kind": "reconstruction", "split": "test"},
+                "reconstruction": {"val/mpjpe_mm": 72.25, "recon_fid": 17.5931},
+            }
+        )
+    )
+    text = write_table(
+        "tokenizer", tmp_path, tmp_path / "t.md", command="x", steps=dict(DEFAULT_STEPS)
+    ).read_text()
     assert "| recon MPJPE mm | recon FID | note |" in text
     dc = next(line for line in text.splitlines() if line.startswith("| DC-VAE |"))
     assert dc.split(" | ")[-3:-1] == ["72.2", "17.593"]  # generation not run, recon in
@@ -99,7 +137,9 @@ def test_bad_arguments_are_refused(toy_folder, tmp_path, capsys):  # noqa: F811
         parse_steps(["vae=10"])
     assert parse_steps(["ar=7"]) == {**DEFAULT_STEPS, "ar": 7}
     assert parse_overrides(["tokenizer:model.dim=8", "train.lr=1"]) == {
-        "tokenizer": ["model.dim=8"], "*": ["train.lr=1"]}
+        "tokenizer": ["model.dim=8"],
+        "*": ["train.lr=1"],
+    }
     with pytest.raises(ValueError, match="STAGE"):
         parse_overrides(["vae:model.dim=8"])
     assert main(["tables", "comparison", "--data", str(tmp_path / "none")]) == 2
@@ -115,15 +155,44 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     a second run reuses everything (no job starts)."""
     runs, out = tmp_path / "runs", tmp_path / "docs"
     cache = f"text.cache_dir={tmp_path / 'cache'}"
-    tiny = ([f"tokenizer:{o}" for o in TINY_TOKENIZER]
-            + [f"{s}:{o}" for s in ("generator", "ar") for o in SMALL + [cache]]
-            + [f"diffusion:{o}" for o in DIFFUSION + [cache]])  # fmt: skip
+    tiny = (
+        [f"tokenizer:{o}" for o in TINY_TOKENIZER]
+        + [f"{s}:{o}" for s in ("generator", "ar") for o in SMALL + [cache]]
+        + [f"diffusion:{o}" for o in DIFFUSION + [cache]]
+    )
     tiny = [o for o in tiny if "max_steps" not in o]
-    args = ["tables", "conditioning", "generator", "--data", str(toy_folder), "--runs", str(runs),
-            "--out-dir", str(out), "--split", "val", "--steps", "tokenizer=2", "generator=2",
-            "ar=2", "diffusion=2", "--replications", "2", "--mm-prompts", "2",
-            "--mm-repeats", "3", "--mm-pairs", "2", "--diversity-pairs", "8",
-            "--held-out", "train", "--no-subsets", *tiny]  # fmt: skip
+    args = [
+        "tables",
+        "conditioning",
+        "generator",
+        "--data",
+        str(toy_folder),
+        "--runs",
+        str(runs),
+        "--out-dir",
+        str(out),
+        "--split",
+        "val",
+        "--steps",
+        "tokenizer=2",
+        "generator=2",
+        "ar=2",
+        "diffusion=2",
+        "--replications",
+        "2",
+        "--mm-prompts",
+        "2",
+        "--mm-repeats",
+        "3",
+        "--mm-pairs",
+        "2",
+        "--diversity-pairs",
+        "8",
+        "--held-out",
+        "train",
+        "--no-subsets",
+        *tiny,
+    ]
     assert main(args) == 0, capsys.readouterr()
     first = capsys.readouterr().out
     for table in ("conditioning", "generator"):
@@ -141,8 +210,10 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     assert res["protocol"]["diffusion_steps"] == 10  # the default, as the bundled model
     gen = json.loads((runs / "evaluations" / "gen_dc.json").read_text())
     assert gen["protocol"]["diffusion_steps"] is None  # no diffusion in that row
-    assert ("Diffusion rows sampled with 10 DDIM steps, text guidance 2.5."
-            in (out / "conditioning.md").read_text())
+    assert (
+        "Diffusion rows sampled with 10 DDIM steps, text guidance 2.5."
+        in (out / "conditioning.md").read_text()
+    )
     assert main(args) == 0
     again = capsys.readouterr().out
     assert "started" not in again and again.count("done") >= 6
@@ -156,8 +227,10 @@ def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, caps
     assert "started diff_" not in third and "started gen_" not in third
     res = json.loads((runs / "evaluations" / "diff_text.json").read_text())
     assert res["protocol"]["diffusion_steps"] == 3
-    assert ("Diffusion rows sampled with 3 DDIM steps, text guidance 2.5."
-            in (out / "conditioning.md").read_text())
+    assert (
+        "Diffusion rows sampled with 3 DDIM steps, text guidance 2.5."
+        in (out / "conditioning.md").read_text()
+    )
     # a finished run must match today's configuration: a changed preset or override is refused
     changed = [a.replace("tokenizer:model.dim=16", "tokenizer:model.dim=8") for a in args]
     assert changed != args
@@ -172,11 +245,14 @@ def test_include_tables_puts_the_written_tables_in_one_document(tmp_path):
     (tmp_path / "results").mkdir()
     (tmp_path / "results" / "a.md").write_text("# Table A\n\n| x |\n| --- |\n| 1 |\n")
     doc = tmp_path / "results.md"
-    doc.write_text("# Results\n\n<!-- include: results/a.md -->\nold text\n<!-- end include -->\n"
-                   "after\n")  # fmt: skip
+    doc.write_text(
+        "# Results\n\n<!-- include: results/a.md -->\nold text\n<!-- end include -->\nafter\n"
+    )
     assert include_tables(doc) == ["results/a.md"]
-    assert doc.read_text() == ("# Results\n\n<!-- include: results/a.md -->\n### Table A\n\n"
-                               "| x |\n| --- |\n| 1 |\n<!-- end include -->\nafter\n")  # fmt: skip
+    assert doc.read_text() == (
+        "# Results\n\n<!-- include: results/a.md -->\n### Table A\n\n"
+        "| x |\n| --- |\n| 1 |\n<!-- end include -->\nafter\n"
+    )
     assert include_tables(doc) == ["results/a.md"]  # the same again: unchanged
     before = doc.read_text()
     doc.write_text(before + "<!-- include: results/b.md -->\n<!-- end include -->\n")

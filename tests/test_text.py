@@ -113,12 +113,19 @@ def save_tiny_clip(folder, seed: int = 0, full: bool = False):
     torch.manual_seed(seed)
     if full:
         vision = CLIPVisionConfig(
-            hidden_size=16, intermediate_size=20, num_hidden_layers=1, num_attention_heads=2,
-            image_size=32, patch_size=16,
-        )  # fmt: skip
+            hidden_size=16,
+            intermediate_size=20,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=16,
+        )
         model = CLIPModel(
-            CLIPConfig(text_config=text_config.to_dict(), vision_config=vision.to_dict(),
-                       projection_dim=text_config.projection_dim)  # fmt: skip
+            CLIPConfig(
+                text_config=text_config.to_dict(),
+                vision_config=vision.to_dict(),
+                projection_dim=text_config.projection_dim,
+            )
         )
     else:
         model = CLIPTextModelWithProjection(text_config)
@@ -252,9 +259,13 @@ def test_empty_or_whitespace_text_is_a_value_error_naming_the_item(clip, bad):
 
 @pytest.mark.parametrize(
     ("bad", "match"),
-    [(["a man walks", None], r"texts\[1\] is NoneType"), (["ok", 3.5], r"texts\[1\] is float"),
-     ("a man walks", "single str"), ({"a": 1}, "got dict")],
-)  # fmt: skip
+    [
+        (["a man walks", None], r"texts\[1\] is NoneType"),
+        (["ok", 3.5], r"texts\[1\] is float"),
+        ("a man walks", "single str"),
+        ({"a": 1}, "got dict"),
+    ],
+)
 def test_non_string_input_is_a_type_error(clip, bad, match):
     with pytest.raises(TypeError, match=match):
         clip.encode(bad)

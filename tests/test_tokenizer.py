@@ -14,8 +14,17 @@ from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage, load_token
 from dcmotion.training import CheckpointError, ConfigError, fit, from_dict, load_checkpoint
 from tests.conftest import free_port, synthetic_motion
 
-TINY = dict(num_tokens=4, dim=16, num_codes=8, num_levels=2, num_layers=3, num_heads=2,
-            ff_size=32, dropout=0.0, max_len=64)  # fmt: skip
+TINY = dict(
+    num_tokens=4,
+    dim=16,
+    num_codes=8,
+    num_levels=2,
+    num_layers=3,
+    num_heads=2,
+    ff_size=32,
+    dropout=0.0,
+    max_len=64,
+)
 
 
 def _normalizer():
@@ -75,8 +84,9 @@ def test_decoding_from_indices_equals_decoding_the_prototype(kind):
     x, lengths = _batch(seed=2)
     enc = model.encode(x, lengths)
     assert torch.equal(model.prototype(enc.tokens), enc.prototype)
-    assert torch.equal(model.decode_tokens(enc.tokens, lengths),
-                       model.decode(enc.prototype, lengths))  # fmt: skip
+    assert torch.equal(
+        model.decode_tokens(enc.tokens, lengths), model.decode(enc.prototype, lengths)
+    )
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -128,7 +138,7 @@ def test_residual_scale_gives_unit_variance():
     batches = [_batch(seed=s) for s in range(3)]
     s = model.estimate_residual_scale(batches)
     with torch.no_grad():
-        r = torch.cat([model.encode(x, l).residual.reshape(-1) for x, l in batches])
+        r = torch.cat([model.encode(x, lengths).residual.reshape(-1) for x, lengths in batches])
     assert s > 0 and abs(float(r.pow(2).mean().sqrt()) - 1.0) < 1e-4
 
 
@@ -161,8 +171,12 @@ def tiny_folder(tmp_path_factory):
         joints = synthetic_motion("t2m", frames=30 + 3 * i, seed=i, turn_degrees=40 * i)
         feats = joints_to_features(joints, fix_heading_wrap=True).astype(np.float32)
         clips.append(feats)
-        write_clip(root, f"c{i:02d}", feats, [Caption("a person moves.", ("a/DET", "person/NOUN",
-                                                                         "move/VERB"))])  # fmt: skip
+        write_clip(
+            root,
+            f"c{i:02d}",
+            feats,
+            [Caption("a person moves.", ("a/DET", "person/NOUN", "move/VERB"))],
+        )
     write_statistics(root, *compute_statistics(clips))
     write_split(root, "train", [f"c{i:02d}" for i in range(9)])
     write_split(root, "val", [f"c{i:02d}" for i in range(9, 12)])
@@ -170,13 +184,25 @@ def tiny_folder(tmp_path_factory):
 
 
 def _stage_config(folder, **train):
-    base = dict(max_steps=6, batch_size=4, lr=1e-3, log_every=2, val_every=3, save_every=2,
-                progress=False, device="cpu")  # fmt: skip
+    base = dict(
+        max_steps=6,
+        batch_size=4,
+        lr=1e-3,
+        log_every=2,
+        val_every=3,
+        save_every=2,
+        progress=False,
+        device="cpu",
+    )
     base.update(train)
-    return from_dict(TokenizerConfig, {"model": {**TINY, "kind": "dc"},
-                                       "data": {"dir": str(folder), "min_motion_len": 24,
-                                                "max_motion_length": 64},
-                                       "train": base})  # fmt: skip
+    return from_dict(
+        TokenizerConfig,
+        {
+            "model": {**TINY, "kind": "dc"},
+            "data": {"dir": str(folder), "min_motion_len": 24, "max_motion_length": 64},
+            "train": base,
+        },
+    )
 
 
 def test_stage_trains_saves_and_loads_identically(tiny_folder, tmp_path):
@@ -184,14 +210,23 @@ def test_stage_trains_saves_and_loads_identically(tiny_folder, tmp_path):
     result = fit(TokenizerStage(cfg), cfg, tmp_path / "run")
     assert result.step == 6
     metrics = load_checkpoint(tmp_path / "run" / "best").meta["metrics"]
-    for key in ("val/mpjpe_mm", "val/mpjpe_mm_prototype", "val/mpjpe_mm_noisy_residual",
-                "val/feature_l1", "val/perplexity", "val/codebook_usage", "val/residual_rms"):
+    for key in (
+        "val/mpjpe_mm",
+        "val/mpjpe_mm_prototype",
+        "val/mpjpe_mm_noisy_residual",
+        "val/feature_l1",
+        "val/perplexity",
+        "val/codebook_usage",
+        "val/residual_rms",
+    ):
         assert key in metrics and np.isfinite(metrics[key]), key
     model = load_tokenizer(tmp_path / "run" / "last")
     again = load_tokenizer(tmp_path / "run" / "last")
     x, lengths = _batch()
-    assert torch.equal(model.decode(model.encode(x, lengths).latent, lengths),
-                       again.decode(again.encode(x, lengths).latent, lengths))  # fmt: skip
+    assert torch.equal(
+        model.decode(model.encode(x, lengths).latent, lengths),
+        again.decode(again.encode(x, lengths).latent, lengths),
+    )
     ckpt = load_checkpoint(tmp_path / "run" / "last")
     assert ckpt.extra["residual_scale"] == pytest.approx(float(model.residual_scale))
     assert ckpt.extra["normalizer"]["skeleton"] == "t2m"
@@ -226,10 +261,14 @@ def test_stage_rejects_mismatched_data_and_foreign_checkpoints(tiny_folder, tmp_
         TokenizerStage(bad)
 
 
-
 def _ddp_worker(rank, world, port, folder, run_dir, out):
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))  # fmt: skip
+    os.environ.update(
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+    )
     torch.set_num_threads(1)
     from dcmotion.training.distributed import shutdown_distributed
 
@@ -246,8 +285,12 @@ def _ddp_worker(rank, world, port, folder, run_dir, out):
 
 
 def test_ddp_two_processes_keep_identical_tokenizers(tiny_folder, tmp_path):
-    mp.spawn(_ddp_worker, args=(2, free_port(), str(tiny_folder), str(tmp_path / "run"),
-                                str(tmp_path)), nprocs=2, join=True)  # fmt: skip
+    mp.spawn(
+        _ddp_worker,
+        args=(2, free_port(), str(tiny_folder), str(tmp_path / "run"), str(tmp_path)),
+        nprocs=2,
+        join=True,
+    )
     w0, w1 = torch.load(tmp_path / "rank0.pt"), torch.load(tmp_path / "rank1.pt")
     # s is estimated by rank 0 alone when it writes the checkpoint; everything trained is equal
     assert all(torch.equal(w0[k], w1[k]) for k in w0 if k != "residual_scale")
@@ -262,14 +305,37 @@ def test_torchrun_runs_the_same_command_with_two_processes(tiny_folder, tmp_path
 
     torchrun = Path(sys.executable).with_name("torchrun")
     overrides = [f"model.{k}={v}" for k, v in TINY.items()] + [
-        "data.max_motion_length=64", "data.min_motion_len=24", "train.max_steps=2",
-        "train.batch_size=2", "train.val_every=2", "train.save_every=2", "train.progress=false",
-        "train.device=cpu"]  # fmt: skip
+        "data.max_motion_length=64",
+        "data.min_motion_len=24",
+        "train.max_steps=2",
+        "train.batch_size=2",
+        "train.val_every=2",
+        "train.save_every=2",
+        "train.progress=false",
+        "train.device=cpu",
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     result = subprocess.run(
-        [str(torchrun), "--standalone", "--nproc_per_node", "2", "-m", "dcmotion", "train",
-         "tokenizer", "--data", str(tiny_folder), "--out", str(tmp_path / "run"), *overrides],
-        capture_output=True, text=True, timeout=300, env=env)  # fmt: skip
+        [
+            str(torchrun),
+            "--standalone",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "dcmotion",
+            "train",
+            "tokenizer",
+            "--data",
+            str(tiny_folder),
+            "--out",
+            str(tmp_path / "run"),
+            *overrides,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert result.returncode == 0, result.stderr[-2000:]
     assert load_checkpoint(tmp_path / "run" / "last").step == 2
     assert result.stdout.count("trained tokenizer") == 2  # both ranks finish; rank 0 wrote
@@ -299,7 +365,8 @@ def test_joint_loss_in_root_space_ignores_the_integrated_root_path():
             out = model(x, lengths)
         mask = model.mask_from_lengths(lengths, x.shape[1])
         assert float(out.terms["joints"]) == pytest.approx(
-            term(model, out.reconstruction, x, mask, space), rel=1e-5)
+            term(model, out.reconstruction, x, mask, space), rel=1e-5
+        )
         shifted = out.reconstruction.detach().clone()
         shifted[..., root_vel] += 0.3  # the root drifts; every frame's pose is unchanged
         drift = term(model, shifted, out.reconstruction.detach(), mask, space)
@@ -335,8 +402,9 @@ def test_foot_contact_loss_known_answer():
     x, lengths = _batch((30, 24))
     out = model.eval()(x * 0.1, lengths)
     assert "foot" in out.terms
-    assert out.loss.item() == pytest.approx((out.terms["features"] + out.terms["joints"]
-                                             + 2.0 * out.terms["foot"]).item(), rel=1e-5)  # fmt: skip
+    assert out.loss.item() == pytest.approx(
+        (out.terms["features"] + out.terms["joints"] + 2.0 * out.terms["foot"]).item(), rel=1e-5
+    )
     assert "foot" not in _model("ae")(x * 0.1, lengths).terms
 
 
@@ -354,7 +422,8 @@ def test_foot_term_in_pose_space_leaves_the_root_trajectory_alone():
         model = _model("ae", foot_weight=1.0, joints_weight=0.0, foot_space=space).eval()
         recon = {}
         model.decode = lambda z, n, m=model, r=recon: r.setdefault(
-            "x", type(m).decode(m, z, n).detach().requires_grad_())  # fmt: skip
+            "x", type(m).decode(m, z, n).detach().requires_grad_()
+        )
         out = model(x, lengths)
         (out.terms["foot"]).backward()
         grads[space] = recon["x"].grad

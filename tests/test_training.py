@@ -10,9 +10,16 @@ import torch
 import torch.multiprocessing as mp
 
 from dcmotion.training import (
-    CheckpointError, ConfigError, TrainConfig, fit, from_dict, load_checkpoint, load_config,
-    save_checkpoint, to_dict,
-)  # fmt: skip
+    CheckpointError,
+    ConfigError,
+    TrainConfig,
+    fit,
+    from_dict,
+    load_checkpoint,
+    load_config,
+    save_checkpoint,
+    to_dict,
+)
 from dcmotion.training.config import apply_overrides
 from tests.conftest import free_port
 from tests.toy_stage import ToyConfig, ToyStage
@@ -59,8 +66,10 @@ def test_config_rejects_unknown_keys_and_wrong_types(data, message):
 
 
 def test_overrides():
-    data = apply_overrides({"inner": {"size": 4}}, ["inner.size=16", "inner.scale=2e-4",
-                                                    "flag=true", "inner.note=hello"])  # fmt: skip
+    data = apply_overrides(
+        {"inner": {"size": 4}},
+        ["inner.size=16", "inner.scale=2e-4", "flag=true", "inner.note=hello"],
+    )
     cfg = from_dict(Outer, data)
     assert (cfg.inner.size, cfg.inner.scale, cfg.flag, cfg.inner.note) == (16, 2e-4, True, "hello")
     with pytest.raises(ConfigError, match="key=value"):
@@ -88,8 +97,9 @@ def test_load_config_from_file_and_missing_preset(tmp_path):
 # --- checkpoints ---------------------------------------------------------------------------------
 def _ckpt(tmp_path):
     state = {"w": torch.arange(6.0).reshape(2, 3), "b": torch.zeros(2)}
-    return save_checkpoint(tmp_path / "ck", state, stage="toy", config={"a": 1},
-                           extra={"scale": 2.5})  # fmt: skip
+    return save_checkpoint(
+        tmp_path / "ck", state, stage="toy", config={"a": 1}, extra={"scale": 2.5}
+    )
 
 
 def test_checkpoint_round_trip(tmp_path):
@@ -126,8 +136,16 @@ def test_checkpoint_wrong_stage_and_missing(tmp_path):
 
 # --- the loop ------------------------------------------------------------------------------------
 def _config(**train):
-    base = dict(max_steps=12, batch_size=8, lr=1e-2, log_every=2, val_every=4, save_every=4,
-                progress=False, device="cpu")  # fmt: skip
+    base = dict(
+        max_steps=12,
+        batch_size=8,
+        lr=1e-2,
+        log_every=2,
+        val_every=4,
+        save_every=4,
+        progress=False,
+        device="cpu",
+    )
     base.update(train)
     return from_dict(ToyConfig, {"train": base})
 
@@ -206,9 +224,15 @@ def test_non_finite_loss_stops_with_a_clear_error(tmp_path):
 
 # --- DDP: two CPU processes on gloo --------------------------------------------------------------
 
+
 def _ddp_worker(rank: int, world: int, port: int, run_dir: str, out: str) -> None:
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
-                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))  # fmt: skip
+    os.environ.update(
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+    )
     torch.set_num_threads(1)
     cfg = _config(max_steps=6, batch_size=4)
     try:
@@ -234,8 +258,7 @@ def _ddp_worker(rank: int, world: int, port: int, run_dir: str, out: str) -> Non
 
 def test_ddp_two_processes_same_weights_rank0_writes(tmp_path):
     run_dir = tmp_path / "run"
-    mp.spawn(_ddp_worker, args=(2, free_port(), str(run_dir), str(tmp_path)), nprocs=2,
-             join=True)  # fmt: skip
+    mp.spawn(_ddp_worker, args=(2, free_port(), str(run_dir), str(tmp_path)), nprocs=2, join=True)
     w0 = torch.load(tmp_path / "rank0.pt")
     w1 = torch.load(tmp_path / "rank1.pt")
     assert all(torch.equal(w0[k], w1[k]) for k in w0)

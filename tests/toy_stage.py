@@ -51,8 +51,9 @@ class ToyStage:
 
     def build_model(self):
         c = self.config.model
-        return torch.nn.Sequential(torch.nn.Linear(4, c.width), torch.nn.Dropout(c.dropout),
-                                   torch.nn.Linear(c.width, 1))  # fmt: skip
+        return torch.nn.Sequential(
+            torch.nn.Linear(4, c.width), torch.nn.Dropout(c.dropout), torch.nn.Linear(c.width, 1)
+        )
 
     def train_dataset(self):
         return ToyData(64, seed=1)

@@ -49,10 +49,18 @@ def main() -> None:
             described.append(asdict(d))
         ok = sum(done) >= args.need
         passed += ok
-        rows[label] = {"prompt": action.prompt, "done": done, "seconds": seconds, "pass": ok,
-                       "descriptors": described}
-        print(f"| {label} | {action.prompt} | {sum(done)} {'pass' if ok else 'FAIL'} | "
-              f"{', '.join(map(str, seconds))} | {action.rule} |", flush=True)
+        rows[label] = {
+            "prompt": action.prompt,
+            "done": done,
+            "seconds": seconds,
+            "pass": ok,
+            "descriptors": described,
+        }
+        print(
+            f"| {label} | {action.prompt} | {sum(done)} {'pass' if ok else 'FAIL'} | "
+            f"{', '.join(map(str, seconds))} | {action.rule} |",
+            flush=True,
+        )
     print(f"\n{passed} of {len(labels)} actions done in at least {args.need} of {args.seeds} seeds")
     if args.json:
         record = {"model": str(model), "seeds": args.seeds, "need": args.need, "actions": rows}

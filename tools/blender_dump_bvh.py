@@ -7,17 +7,27 @@ Blender 3.4's importer opens files with mode "rU", which Python 3.11 rejects, so
 wrapped. Compare out.json["frames"] (Blender world space: Z up) with the joints you wrote
 (Y up): Blender maps (x, y, z) -> (x, -z, y). Not used by the test suite.
 """
-import builtins, json, sys
+
+import builtins
+import json
+import sys
+
 import bpy
 
 _open = builtins.open
-def _open_compat(file, mode="r", *args, **kwargs):  # the importer uses mode 'rU' (Python 3.11 rejects it)
+
+
+def _open_compat(
+    file, mode="r", *args, **kwargs
+):  # the importer uses mode 'rU' (Python 3.11 rejects it)
     if isinstance(mode, str) and "U" in mode:
         mode = mode.replace("U", "")
     return _open(file, mode, *args, **kwargs)
+
+
 builtins.open = _open_compat
 
-path, out_path = sys.argv[sys.argv.index("--") + 1:][:2]
+path, out_path = sys.argv[sys.argv.index("--") + 1 :][:2]
 bpy.ops.wm.read_factory_settings(use_empty=True)
 bpy.ops.import_anim.bvh(filepath=path)
 arm = [o for o in bpy.context.scene.objects if o.type == "ARMATURE"][0]

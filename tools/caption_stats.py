@@ -29,10 +29,13 @@ def caption_stats(folder: HumanML3DFolder, split: str) -> dict:
                 if pos == "VERB":
                     verbs[word] += 1
     return {
-        "captions": len(lengths), "sentences": len(sentences), "words": len(words),
-        "verbs": len(verbs), "words_per_caption": statistics.mean(lengths) if lengths else 0.0,
+        "captions": len(lengths),
+        "sentences": len(sentences),
+        "words": len(words),
+        "verbs": len(verbs),
+        "words_per_caption": statistics.mean(lengths) if lengths else 0.0,
         "top_verbs": verbs.most_common(10),
-    }  # fmt: skip
+    }
 
 
 def main() -> None:
@@ -41,9 +44,11 @@ def main() -> None:
     parser.add_argument("--split", default="all", help="split file to count (default all)")
     args = parser.parse_args()
     stats = caption_stats(HumanML3DFolder(args.data), args.split)
-    print(f"{args.data} ({args.split}): {stats['captions']} captions, {stats['sentences']} "
-          f"distinct sentences, {stats['words']} distinct words, {stats['verbs']} distinct "
-          f"verbs, {stats['words_per_caption']:.1f} words per caption")  # fmt: skip
+    print(
+        f"{args.data} ({args.split}): {stats['captions']} captions, {stats['sentences']} "
+        f"distinct sentences, {stats['words']} distinct words, {stats['verbs']} distinct "
+        f"verbs, {stats['words_per_caption']:.1f} words per caption"
+    )
     print("most frequent verbs:", ", ".join(f"{v} {n}" for v, n in stats["top_verbs"]))
 
 

@@ -23,12 +23,20 @@ from dcmotion.motion import features_to_joints, get_skeleton
 from dcmotion.motion.contact import remove_foot_sliding
 from dcmotion.pipelines import TextToMotion
 
-PROMPTS = ["a person walks forward.", "someone walks slowly in a straight line.",
-           "a person walks forward and turns left."]  # fmt: skip
-SETTINGS = {"default": {}, "guidance 2": {"guidance": 2.0}, "guidance 7": {"guidance": 7.0},
-            "temperature 0.7": {"temperature": 0.7}, "diffusion guidance 1": {
-                "diffusion_guidance": 1.0}, "diffusion guidance 5": {"diffusion_guidance": 5.0},
-            "20 masked steps": {"steps": 20}}  # fmt: skip
+PROMPTS = [
+    "a person walks forward.",
+    "someone walks slowly in a straight line.",
+    "a person walks forward and turns left.",
+]
+SETTINGS = {
+    "default": {},
+    "guidance 2": {"guidance": 2.0},
+    "guidance 7": {"guidance": 7.0},
+    "temperature 0.7": {"temperature": 0.7},
+    "diffusion guidance 1": {"diffusion_guidance": 1.0},
+    "diffusion guidance 5": {"diffusion_guidance": 5.0},
+    "20 masked steps": {"steps": 20},
+}
 FRAMES = 120
 
 
@@ -83,8 +91,13 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=4)
     parser.add_argument("--plots", type=Path, default=None, help="folder for the toe plots")
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--tokenizers", type=Path, nargs="*", default=[],
-                        help="more tokenizer runs whose reconstructions to measure")
+    parser.add_argument(
+        "--tokenizers",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="more tokenizer runs whose reconstructions to measure",
+    )
     parser.add_argument("--no-generate", action="store_true", help="reconstructions only")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -92,19 +105,27 @@ def main() -> None:
     tokenizer = pipe.tokenizer.float()
 
     walks = [i for i in (args.data / "test.txt").read_text().split() if "_walk" in i]
-    clips = [np.load(args.data / "new_joint_vecs" / f"{c}.npy")[: tokenizer.config.max_len - 4]
-             for c in walks]  # fmt: skip
+    clips = [
+        np.load(args.data / "new_joint_vecs" / f"{c}.npy")[: tokenizer.config.max_len - 4]
+        for c in walks
+    ]
     skate = [foot_skating(features_to_joints(f), fps=pipe.fps)["skate_ratio"] for f in clips]
-    print(f"| real test walks ({len(walks)}) | {np.mean([stride_ratio(f) for f in clips]):.2f} "
-          f"| {np.mean(skate):.2f} | |")  # fmt: skip
+    print(
+        f"| real test walks ({len(walks)}) | {np.mean([stride_ratio(f) for f in clips]):.2f} "
+        f"| {np.mean(skate):.2f} | |"
+    )
     from dcmotion.tokenizer.stage import load_tokenizer
 
     for name, tok in [("the model's tokenizer", tokenizer)] + [
-            (str(run), load_tokenizer(run).eval()) for run in args.tokenizers]:  # fmt: skip
+        (str(run), load_tokenizer(run).eval()) for run in args.tokenizers
+    ]:
         recon = [reconstruct(tok, f) for f in clips]
         skate = [foot_skating(features_to_joints(r), fps=pipe.fps)["skate_ratio"] for r in recon]
-        print(f"| reconstruction by {name} | {np.mean([stride_ratio(r) for r in recon]):.2f} | "
-              f"{np.mean(skate):.2f} | |", flush=True)  # fmt: skip
+        print(
+            f"| reconstruction by {name} | {np.mean([stride_ratio(r) for r in recon]):.2f} | "
+            f"{np.mean(skate):.2f} | |",
+            flush=True,
+        )
     if args.no_generate:
         return
 
@@ -117,21 +138,34 @@ def main() -> None:
                 ratios.append(stride_ratio(f))
                 skates.append(foot_skating(j, fps=pipe.fps)["skate_ratio"])
                 lifts.append(np.ptp(j[:, [10, 11], 1], axis=0).min() * 100)
-        print(f"| {label} | {np.mean(ratios):.2f} | {np.mean(skates):.2f} | {np.mean(lifts):.1f} |",
-              flush=True)  # fmt: skip
+        print(
+            f"| {label} | {np.mean(ratios):.2f} | {np.mean(skates):.2f} | {np.mean(lifts):.1f} |",
+            flush=True,
+        )
 
     if args.plots is not None:
         args.plots.mkdir(parents=True, exist_ok=True)
-        clip = next(c for c in walks if "walk_normal" in c) if any(
-            "walk_normal" in c for c in walks) else walks[0]  # fmt: skip
+        clip = (
+            next(c for c in walks if "walk_normal" in c)
+            if any("walk_normal" in c for c in walks)
+            else walks[0]
+        )
         f = np.load(args.data / "new_joint_vecs" / f"{clip}.npy")[:FRAMES]
-        plot_toes([(f"real {clip}", features_to_joints(f)),
-                   ("tokenizer reconstruction", features_to_joints(reconstruct(tokenizer, f)))],
-                  args.plots / "feet_real_and_reconstructed_walk.png", pipe.fps)  # fmt: skip
+        plot_toes(
+            [
+                (f"real {clip}", features_to_joints(f)),
+                ("tokenizer reconstruction", features_to_joints(reconstruct(tokenizer, f))),
+            ],
+            args.plots / "feet_real_and_reconstructed_walk.png",
+            pipe.fps,
+        )
         raw = pipe(PROMPTS[0], FRAMES, seed=0)
         clean = pipe(PROMPTS[0], FRAMES, seed=0, foot_cleanup=True)
-        plot_toes([("generated", raw.joints[0]), ("--foot-cleanup", clean.joints[0])],
-                  args.plots / "feet_generated_walk.png", pipe.fps)  # fmt: skip
+        plot_toes(
+            [("generated", raw.joints[0]), ("--foot-cleanup", clean.joints[0])],
+            args.plots / "feet_generated_walk.png",
+            pipe.fps,
+        )
 
 
 if __name__ == "__main__":

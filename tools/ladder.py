@@ -4,12 +4,12 @@ Each rung decodes a motion a different way and is scored with the same T2M proto
 R-precision, MM-Dist against the real test clips; ground-truth lengths), plus the physical
 numbers a user sees: foot-skate ratio, stride / root of walks and the bone-length error.
 
-    rung                 decoder input                                 what it isolates
-    recon z              z = E(x) of the real clip                      the tokenizer's ceiling
-    true z_q             C[y], y the real clip's tokens                 the codebook
-    true z_q + r~        C[y] + r~/s, r~ sampled given y and the text    the diffusion on true structure
-    gen z_q              C[y~], y~ from the generator                    the generator
-    gen z_q + r~         C[y~] + r~/s (the pipeline, Algorithm 1)        train/sample mismatch
+    rung            decoder input                                  what it isolates
+    recon z         z = E(x) of the real clip                      the tokenizer's ceiling
+    true z_q        C[y], y the real clip's tokens                 the codebook
+    true z_q + r~   C[y] + r~/s, r~ sampled given y and the text   the diffusion on true structure
+    gen z_q         C[y~], y~ from the generator                   the generator
+    gen z_q + r~    C[y~] + r~/s (the pipeline, Algorithm 1)       train/sample mismatch
 
 Stride / root is the root's path after `remove_foot_sliding` over its path before, averaged
 over the clips whose caption says "walk" (about 1 for real walks, lower when the body glides
@@ -59,24 +59,28 @@ class Recorder:
         self.strides: list[float] = []
 
     def __call__(self, captions, lengths, seed, sources):
-        from dcmotion.motion.contact import remove_foot_sliding
         from dcmotion.motion import features_to_joints
+        from dcmotion.motion.contact import remove_foot_sliding
 
         feats, joints = self.fn(captions, lengths, seed, sources)
         for caption, f, j in zip(captions, feats, joints):
             self.bones.append(bone_errors_mm(j, self.skeleton).astype(np.float32))
             if "walk" in caption.lower():
-                planted = features_to_joints(remove_foot_sliding(f, self.skeleton_name),
-                                             self.skeleton_name)
+                planted = features_to_joints(
+                    remove_foot_sliding(f, self.skeleton_name), self.skeleton_name
+                )
                 self.strides.append(path_length(np.asarray(planted)) / max(path_length(j), 1e-6))
         return feats, joints
 
     def summary(self) -> dict[str, float]:
         bones = np.concatenate(self.bones)
-        return {"stride_root": float(np.mean(self.strides)) if self.strides else float("nan"),
-                "walk_clips": len(self.strides), "bone_mean_mm": float(bones.mean()),
-                "bone_p95_mm": float(np.percentile(bones, 95)),
-                "bone_max_mm": float(bones.max())}
+        return {
+            "stride_root": float(np.mean(self.strides)) if self.strides else float("nan"),
+            "walk_clips": len(self.strides),
+            "bone_mean_mm": float(bones.mean()),
+            "bone_p95_mm": float(np.percentile(bones, 95)),
+            "bone_max_mm": float(bones.max()),
+        }
 
 
 def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | None):
@@ -87,8 +91,9 @@ def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | No
 
     tok = pipe.tokenizer
     norm = tok.normalizer
-    tokens_only = TextToMotion(tok, pipe.text_encoder, pipe.generator, None,
-                               pipe.length_estimator, device=pipe.device)
+    tokens_only = TextToMotion(
+        tok, pipe.text_encoder, pipe.generator, None, pipe.length_estimator, device=pipe.device
+    )
     guidance = diffusion_guidance
     if pipe.diffusion is not None and guidance is None:
         guidance = pipe.diffusion.config.noise.sampling_guidance
@@ -132,15 +137,29 @@ def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | No
             return d.guided_eps(x_t, t, cond, structure, units, None, guidance)
 
         shape = (len(captions), d.config.num_tokens, d.config.in_dim)
-        r = ddim_sample(eps_fn, shape, d.config.noise, steps=diffusion_steps,
-                        generator=torch.Generator().manual_seed(int(seed))) * d.target_std
+        r = (
+            ddim_sample(
+                eps_fn,
+                shape,
+                d.config.noise,
+                steps=diffusion_steps,
+                generator=torch.Generator().manual_seed(int(seed)),
+            )
+            * d.target_std
+        )
         return finish(tok.decode_tokens(enc.tokens, frames, r), lengths)
 
     def generated(model):
         def fn(captions, lengths, seed, sources):
-            out = model(list(captions), list(lengths), seed=seed, diffusion_steps=diffusion_steps,
-                        diffusion_guidance=guidance if model.diffusion is not None else None)
+            out = model(
+                list(captions),
+                list(lengths),
+                seed=seed,
+                diffusion_steps=diffusion_steps,
+                diffusion_guidance=guidance if model.diffusion is not None else None,
+            )
             return out.features, out.joints
+
         return fn
 
     rungs = {"real": real, "recon z": recon, "true z_q": true_zq, "gen z_q": generated(tokens_only)}
@@ -151,8 +170,10 @@ def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | No
 
 
 def format_ladder(rows: dict[str, dict]) -> str:
-    head = ("| rung | FID ↓ | R@1 ↑ | MM-Dist ↓ | skate ratio ↓ | stride / root → 0.98 | "
-            "bone error p95 mm |")
+    head = (
+        "| rung | FID ↓ | R@1 ↑ | MM-Dist ↓ | skate ratio ↓ | stride / root → 0.98 | "
+        "bone error p95 mm |"
+    )
     lines = [head, "| --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
         m = r["summary"]["Model"]
@@ -161,9 +182,11 @@ def format_ladder(rows: dict[str, dict]) -> str:
         def ci(key, fmt):
             return f"{m[key]['mean']:{fmt}}±{m[key]['ci95']:{fmt}}"
 
-        lines.append(f"| {name} | {ci('fid', '.3f')} | {ci('r_precision_top1', '.3f')} | "
-                     f"{ci('mm_dist', '.3f')} | {m['skate_ratio']['mean']:.3f} | "
-                     f"{p['stride_root']:.2f} | {p['bone_p95_mm']:.1f} |")
+        lines.append(
+            f"| {name} | {ci('fid', '.3f')} | {ci('r_precision_top1', '.3f')} | "
+            f"{ci('mm_dist', '.3f')} | {m['skate_ratio']['mean']:.3f} | "
+            f"{p['stride_root']:.2f} | {p['bone_p95_mm']:.1f} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -205,17 +228,29 @@ def main() -> None:
     for name, fn in rungs.items():
         t0 = time.perf_counter()
         rec = Recorder(fn, pipe.skeleton)
-        result = evaluate_model(rec, evaluator, vectorizer, args.data, args.split, config,
-                                source_conditioned=True)
-        rows[name] = {"summary": result["summary"], "physical": rec.summary(),
-                      "seconds": time.perf_counter() - t0}
+        result = evaluate_model(
+            rec, evaluator, vectorizer, args.data, args.split, config, source_conditioned=True
+        )
+        rows[name] = {
+            "summary": result["summary"],
+            "physical": rec.summary(),
+            "seconds": time.perf_counter() - t0,
+        }
         m = result["summary"]["Model"]
-        print(f"{name}: FID {m['fid']['mean']:.3f} R@1 {m['r_precision_top1']['mean']:.3f} "
-              f"{rec.summary()} ({time.perf_counter() - t0:.0f} s)", flush=True)
+        print(
+            f"{name}: FID {m['fid']['mean']:.3f} R@1 {m['r_precision_top1']['mean']:.3f} "
+            f"{rec.summary()} ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
     table = format_ladder(rows)
     print(table)
-    record = {"model": str(model), "split": args.split, "replications": args.replications,
-              "diffusion_steps": args.diffusion_steps, "rows": rows}
+    record = {
+        "model": str(model),
+        "split": args.split,
+        "replications": args.replications,
+        "diffusion_steps": args.diffusion_steps,
+        "rows": rows,
+    }
     if args.json:
         atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
     if args.table:

@@ -40,7 +40,9 @@ def closure(requirements: list[str]) -> dict[str, str]:
         try:
             dist = metadata.distribution(req.name)
         except metadata.PackageNotFoundError:
-            raise SystemExit(f"{req.name} is required but not installed in this environment")
+            raise SystemExit(
+                f"{req.name} is required but not installed in this environment"
+            ) from None
         if name in found and not req.extras:
             continue
         found[name] = dist.version
@@ -65,8 +67,10 @@ def main() -> int:
     for extra in project.get("optional-dependencies", {}).values():
         requirements += extra
     pins = closure(requirements)
-    lines = ["# The exact set dcmotion's tests pass with (tools/make_constraints.py writes this file).",
-             "# pip install -c constraints.txt -e '.[demo,prepare,test]'"]  # fmt: skip
+    lines = [
+        "# The exact set dcmotion's tests pass with (tools/make_constraints.py writes this file).",
+        "# pip install -c constraints.txt -e '.[demo,prepare,test]'",
+    ]
     for name in sorted(pins):
         version = pins[name].split("+")[0] if name in STRIP_LOCAL else pins[name]
         lines.append(f"{name}=={version}")

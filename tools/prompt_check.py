@@ -60,7 +60,8 @@ def measure(joints: np.ndarray, fps: float) -> dict[str, float]:
     head_y = joints[:, idx["head"], 1]
     out = {
         "travel_m": float(np.linalg.norm(np.diff(root[:, [0, 2]], axis=0), axis=1).sum()),
-        "forward_m": float(disp @ fwd), "lateral_m": float(disp @ left),
+        "forward_m": float(disp @ fwd),
+        "lateral_m": float(disp @ left),
         "turn_deg": float(turn),
         "left_wrist_over_head_m": float((joints[:, idx["left_wrist"], 1] - head_y).max()),
         "right_wrist_over_head_m": float((joints[:, idx["right_wrist"], 1] - head_y).max()),

@@ -23,8 +23,12 @@ from pathlib import Path
 
 import torch
 
-SENTENCES = ["a person walks forward.", "a person dances happily.",
-             "a person kicks with the right leg.", "a person raises both hands."]  # fmt: skip
+SENTENCES = [
+    "a person walks forward.",
+    "a person dances happily.",
+    "a person kicks with the right leg.",
+    "a person raises both hands.",
+]
 
 
 def sensitivity(run: str | Path, timesteps: list[int]) -> list[tuple[int, float, float]] | None:

@@ -28,10 +28,13 @@ def _metrics(joints: np.ndarray, fps: float) -> dict[str, float]:
     from dcmotion.evaluation.physical import floating, foot_skating, ground_penetration, jerk
 
     root = joints[:, 0, [0, 2]]
-    return {"skate_ratio": foot_skating(joints, fps=fps)["skate_ratio"],
-            "penetration_m": ground_penetration(joints), "floating_m": floating(joints),
-            "jerk": jerk(joints, fps=fps),
-            "travel_m": float(np.linalg.norm(np.diff(root, axis=0), axis=-1).sum())}  # fmt: skip
+    return {
+        "skate_ratio": foot_skating(joints, fps=fps)["skate_ratio"],
+        "penetration_m": ground_penetration(joints),
+        "floating_m": floating(joints),
+        "jerk": jerk(joints, fps=fps),
+        "travel_m": float(np.linalg.norm(np.diff(root, axis=0), axis=-1).sum()),
+    }
 
 
 def main() -> None:
@@ -46,12 +49,15 @@ def main() -> None:
     torch.set_num_threads(1)
     from dcmotion.app.assets import default_model
     from dcmotion.io.files import atomic_write_text
-    from dcmotion.io.render import save_contact_sheet
     from dcmotion.io.outputs import motion_stem
+    from dcmotion.io.render import save_contact_sheet
     from dcmotion.pipelines import TextToMotion
 
-    prompts = [ln.strip() for ln in args.prompts.read_text().splitlines()
-               if ln.strip() and not ln.startswith("#")]  # fmt: skip
+    prompts = [
+        ln.strip()
+        for ln in args.prompts.read_text().splitlines()
+        if ln.strip() and not ln.startswith("#")
+    ]
     model = args.model or default_model()
     pipe = TextToMotion.from_pretrained(model)
     keys = ["skate_ratio", "penetration_m", "floating_m", "jerk", "travel_m"]
@@ -66,9 +72,13 @@ def main() -> None:
         if args.sheets is not None:
             args.sheets.mkdir(parents=True, exist_ok=True)
             j = out.joints[0]
-            save_contact_sheet(args.sheets / f"{motion_stem(i, prompt)}.png", j, "t2m",
-                               frames=np.linspace(0, len(j) - 1, 6).round().astype(int).tolist(),
-                               caption=prompt)  # fmt: skip
+            save_contact_sheet(
+                args.sheets / f"{motion_stem(i, prompt)}.png",
+                j,
+                "t2m",
+                frames=np.linspace(0, len(j) - 1, 6).round().astype(int).tolist(),
+                caption=prompt,
+            )
         print(prompt, rows[-1][1], {k: round(v, 3) for k, v in mean.items()}, flush=True)
     real = None
     if args.data is not None:
@@ -76,25 +86,34 @@ def main() -> None:
 
         folder = HumanML3DFolder(args.data)
         names = folder.split_path("test").read_text().split()
-        real_m = [_metrics(np.load(args.data / "new_joints" / f"{n}.npy").astype(np.float64), 20.0)
-                  for n in names]  # fmt: skip
+        real_m = [
+            _metrics(np.load(args.data / "new_joints" / f"{n}.npy").astype(np.float64), 20.0)
+            for n in names
+        ]
         real = {k: float(np.mean([m[k] for m in real_m])) for k in keys}
     overall = {k: float(np.mean([m[k] for m in allm])) for k in keys}
     home = lambda p: str(p).replace(str(Path.home()), "~", 1)  # noqa: E731
     fmt = lambda m: " | ".join(f"{m[k]:.3f}" if k != "jerk" else f"{m[k]:.1f}" for k in keys)  # noqa: E731
-    lines = ["# Prompts outside the training labels", "",
-             f"Command: `.venv/bin/python tools/unseen_prompts.py --data {home(args.data)} --out "
-             f"{args.out}" + (f" --sheets {args.sheets}" if args.sheets else "")
-             + (f" --model {home(args.model)}" if args.model else "") + "`", "",
-             ("The bundled model" if args.model is None else f"Model `{home(args.model)}`")
-             + f"; {args.samples} samples per prompt (seeds fixed), lengths from the "
-             f"length estimator; one torch thread, {platform.machine()} CPU, "
-             f"written {time.strftime('%Y-%m-%d', time.gmtime())}. Every prompt ran "
-             "without an error and gave finite motion. Metrics (dcmotion.evaluation.physical): "
-             "foot-skate ratio (GMD), ground penetration and floating (m), jerk (m/s³), root "
-             "distance travelled (m); means over the samples.", "",
-             "| prompt | frames | skate ratio | penetration m | floating m | jerk | travel m |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+    lines = [
+        "# Prompts outside the training labels",
+        "",
+        f"Command: `.venv/bin/python tools/unseen_prompts.py --data {home(args.data)} --out "
+        f"{args.out}"
+        + (f" --sheets {args.sheets}" if args.sheets else "")
+        + (f" --model {home(args.model)}" if args.model else "")
+        + "`",
+        "",
+        ("The bundled model" if args.model is None else f"Model `{home(args.model)}`")
+        + f"; {args.samples} samples per prompt (seeds fixed), lengths from the "
+        f"length estimator; one torch thread, {platform.machine()} CPU, "
+        f"written {time.strftime('%Y-%m-%d', time.gmtime())}. Every prompt ran "
+        "without an error and gave finite motion. Metrics (dcmotion.evaluation.physical): "
+        "foot-skate ratio (GMD), ground penetration and floating (m), jerk (m/s³), root "
+        "distance travelled (m); means over the samples.",
+        "",
+        "| prompt | frames | skate ratio | penetration m | floating m | jerk | travel m |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     if real is not None:
         lines.append(f"| **real test clips** ({len(names)}) | - | {fmt(real)} |")
     lines.append(f"| **all prompts** ({len(allm)} motions) | - | {fmt(overall)} |")

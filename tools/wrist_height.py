@@ -38,7 +38,9 @@ def main() -> None:
     names = folder.read_split(args.split)[: args.clips]
     captions = [folder.read_captions(n)[0].caption for n in names]
     for model in args.models:
-        motion = TextToMotion.from_pretrained(model)(captions, [args.frames] * len(captions), seed=0)
+        motion = TextToMotion.from_pretrained(model)(
+            captions, [args.frames] * len(captions), seed=0
+        )
         value = np.mean([wrist_height(j, folder.skeleton) for j in motion.joints])
         print(f"{model}: mean wrist height above the pelvis {value:.3f} m", flush=True)
     real = np.mean([wrist_height(folder.read_joints(n), folder.skeleton) for n in names])

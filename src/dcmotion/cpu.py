@@ -1,7 +1,7 @@
 """The CPU as torch should use it: threads for the cores that are free now, and whether the
 CPU computes bfloat16 natively.
 
-Threads. 
+Threads.
 torch starts one intra-op thread per core. On a machine where another program keeps a core
 busy, every parallel operation then waits for the thread that shares the busy core (it runs
 only when the scheduler gives it a slice), and the small networks here run 5-14x slower than
@@ -29,8 +29,16 @@ import os
 import time
 from dataclasses import dataclass
 
-__all__ = ["LoadSample", "usable_cores", "free_cores", "choose_threads", "set_threads",
-           "native_bfloat16", "MIN_WINDOW_S", "BFLOAT16_FLAGS"]  # fmt: skip
+__all__ = [
+    "LoadSample",
+    "usable_cores",
+    "free_cores",
+    "choose_threads",
+    "set_threads",
+    "native_bfloat16",
+    "MIN_WINDOW_S",
+    "BFLOAT16_FLAGS",
+]
 
 #: /proc/cpuinfo flags of CPUs with bfloat16 arithmetic (AVX512-BF16: AMD Zen 4, Intel Cooper
 #: Lake and later; AMX: Intel Sapphire Rapids and later).

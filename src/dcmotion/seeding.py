@@ -26,8 +26,17 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["Generators", "sample_seed", "sample_generators", "occurrence_indices", "rand",
-           "randn", "multinomial", "check_seed", "SEED_MAX"]  # fmt: skip
+__all__ = [
+    "Generators",
+    "sample_seed",
+    "sample_generators",
+    "occurrence_indices",
+    "rand",
+    "randn",
+    "multinomial",
+    "check_seed",
+    "SEED_MAX",
+]
 
 #: One generator for the whole batch, one per sample (a sequence of B), or None (global RNG).
 Generators = torch.Generator | Sequence[torch.Generator] | None
@@ -72,8 +81,9 @@ def occurrence_indices(texts: Sequence[str]) -> list[int]:
     return out
 
 
-def sample_generators(seed: int, texts: Sequence[str],
-                      samples: Sequence[int] | None = None) -> list[torch.Generator]:  # fmt: skip
+def sample_generators(
+    seed: int, texts: Sequence[str], samples: Sequence[int] | None = None
+) -> list[torch.Generator]:
     """One CPU generator per text, seeded by `sample_seed(seed, text, sample)`; `samples`
     defaults to `occurrence_indices(texts)`."""
     samples = occurrence_indices(texts) if samples is None else list(samples)
@@ -91,8 +101,13 @@ def _per_row(generator: Generators, shape: Sequence[int]) -> list[torch.Generato
     return rows
 
 
-def rand(shape: Sequence[int], generator: Generators = None, *, device=None,
-         dtype: torch.dtype | None = None) -> Tensor:  # fmt: skip
+def rand(
+    shape: Sequence[int],
+    generator: Generators = None,
+    *,
+    device=None,
+    dtype: torch.dtype | None = None,
+) -> Tensor:
     """U[0, 1) of `shape` (B, ...): row b from generator b when given one per sample."""
     rows = _per_row(generator, shape)
     if rows is None:
@@ -101,8 +116,13 @@ def rand(shape: Sequence[int], generator: Generators = None, *, device=None,
     return out.to(device) if device is not None else out
 
 
-def randn(shape: Sequence[int], generator: Generators = None, *, device=None,
-          dtype: torch.dtype | None = None) -> Tensor:  # fmt: skip
+def randn(
+    shape: Sequence[int],
+    generator: Generators = None,
+    *,
+    device=None,
+    dtype: torch.dtype | None = None,
+) -> Tensor:
     """N(0, 1) of `shape` (B, ...): row b from generator b when given one per sample."""
     rows = _per_row(generator, shape)
     if rows is None:

@@ -10,12 +10,20 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
-__all__ = ["bundled", "default_model", "default_evaluator", "model_or_default", "load_model",
-           "NO_MODEL"]  # fmt: skip
+__all__ = [
+    "bundled",
+    "default_model",
+    "default_evaluator",
+    "model_or_default",
+    "load_model",
+    "NO_MODEL",
+]
 
 #: What a command without --model says when the installation has no bundled model.
-NO_MODEL = ("this installation has no bundled model; pass --model RUN (a pipeline folder or a "
-            "trained diffusion run)")  # fmt: skip
+NO_MODEL = (
+    "this installation has no bundled model; pass --model RUN (a pipeline folder or a "
+    "trained diffusion run)"
+)
 
 
 def bundled(name: str) -> Path | None:
@@ -55,7 +63,9 @@ def load_model(model: str | Path | None):
     except ValueError as exc:
         if model is None:  # the bundled model is damaged
             reason = " ".join(str(exc).split())
-            raise ValueError(f"{reason}; this is the model bundled with dcmotion: restore it with "
-                             "`git checkout -- src/dcmotion/assets/model` in a clone, or "
-                             "reinstall dcmotion") from None  # fmt: skip
+            raise ValueError(
+                f"{reason}; this is the model bundled with dcmotion: restore it with "
+                "`git checkout -- src/dcmotion/assets/model` in a clone, or "
+                "reinstall dcmotion"
+            ) from None
         raise

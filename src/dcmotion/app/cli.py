@@ -82,8 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
         for flags, kwargs in arguments:
             sub.add_argument(*flags, **kwargs)
         # also accepted after the subcommand; SUPPRESS keeps the top-level value otherwise
-        sub.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                         help="show tracebacks on errors")  # fmt: skip
+        sub.add_argument(
+            "--debug",
+            action="store_true",
+            default=argparse.SUPPRESS,
+            help="show tracebacks on errors",
+        )
         sub.set_defaults(handler=fn)
     return parser
 
@@ -158,8 +162,9 @@ def _number_in(lo: float, hi: float) -> Callable[[str], float]:
         except ValueError:
             value = float("nan")
         if not (math.isfinite(value) and lo <= value <= hi):
-            raise argparse.ArgumentTypeError(f"expected a finite number in [{lo:g}, {hi:g}], "
-                                             f"got {text!r}")  # fmt: skip
+            raise argparse.ArgumentTypeError(
+                f"expected a finite number in [{lo:g}, {hi:g}], got {text!r}"
+            )
         return value
 
     return parse
@@ -172,12 +177,12 @@ def _int_in(lo: int, hi: int) -> Callable[[str], int]:
         try:
             value = int(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer in [{lo}, {hi}], got "
-                                             f"{text!r}") from None  # fmt: skip
+            raise argparse.ArgumentTypeError(
+                f"expected an integer in [{lo}, {hi}], got {text!r}"
+            ) from None
         if not lo <= value <= hi:
             shown = "2**64 - 1" if hi == SEED_MAX else str(hi)
-            raise argparse.ArgumentTypeError(f"expected an integer in [{lo}, {shown}], got "
-                                             f"{text}")  # fmt: skip
+            raise argparse.ArgumentTypeError(f"expected an integer in [{lo}, {shown}], got {text}")
         return value
 
     return parse
@@ -202,10 +207,20 @@ MAX_SAMPLES = 1000
     "render",
     "draw a motion .npy (features or joints) as a GIF or MP4",
     [
-        arg("file", type=Path, metavar="FILE.npy",
-            help="features (T, 263 | 251) or joints (T, 22 | 21, 3)"),
-        arg("-o", "--output", type=Path, required=True, metavar="OUT",
-            help="clip.gif or clip.mp4 (the suffix picks the format)"),
+        arg(
+            "file",
+            type=Path,
+            metavar="FILE.npy",
+            help="features (T, 263 | 251) or joints (T, 22 | 21, 3)",
+        ),
+        arg(
+            "-o",
+            "--output",
+            type=Path,
+            required=True,
+            metavar="OUT",
+            help="clip.gif or clip.mp4 (the suffix picks the format)",
+        ),
         # checked by dcmotion.motion.get_skeleton, so the list of skeletons lives in one place
         arg("--skeleton", help="t2m or kit (default: inferred from the shape)"),
         arg("--mean", type=Path, metavar="Mean.npy", help="de-normalise features with this mean"),
@@ -214,7 +229,7 @@ MAX_SAMPLES = 1000
         arg("--fps", type=_positive_float, help="playback rate (default: the skeleton's)"),
         arg("--force", action="store_true", help="overwrite OUT if it exists"),
     ],
-)  # fmt: skip
+)
 def render(args: argparse.Namespace) -> int:
     """Draw a motion as a stick figure: left limbs blue, right limbs orange, ground at y = 0."""
     from dcmotion.io.render import VIDEO_SUFFIXES, load_joints, render_motion
@@ -239,8 +254,9 @@ def _reference_motion() -> Path:
     import dcmotion
 
     repo = Path(dcmotion.__file__).resolve().parents[2]
-    return (repo / ".." / "shared" / "data" / "humanml3d-reference" / "new_joint_vecs"
-            / "000000.npy").resolve()  # fmt: skip
+    return (
+        repo / ".." / "shared" / "data" / "humanml3d-reference" / "new_joint_vecs" / "000000.npy"
+    ).resolve()
 
 
 def _first_caption(source: Path) -> str | None:
@@ -258,11 +274,15 @@ def _first_caption(source: Path) -> str | None:
     "render the reference HumanML3D motion (or any --source) as GIF, joints and a contact sheet",
     [
         arg("-o", "--output", type=Path, required=True, metavar="DIR", help="output folder"),
-        arg("--source", type=Path, metavar="FILE.npy",
-            help="a motion to render instead of the reference clip (features or joints)"),
+        arg(
+            "--source",
+            type=Path,
+            metavar="FILE.npy",
+            help="a motion to render instead of the reference clip (features or joints)",
+        ),
         arg("--caption", help="title (default: the first caption in texts/<id>.txt)"),
     ],
-)  # fmt: skip
+)
 def demo(args: argparse.Namespace) -> int:
     """Write DIR/<id>.gif, DIR/<id>_joints.npy and DIR/<id>_sheet.png (replacing old ones)."""
     source = args.source if args.source is not None else _reference_motion()
@@ -281,16 +301,24 @@ def demo(args: argparse.Namespace) -> int:
     caption = args.caption if args.caption is not None else _first_caption(source)
     total = time.perf_counter()
     joints, skel = load_joints(source)
-    print(f"{'motion':<14} {source}: {len(joints)} frames, skeleton {skel.name}, "
-          f"caption {caption!r}  ({time.perf_counter() - total:.1f} s)")  # fmt: skip
+    print(
+        f"{'motion':<14} {source}: {len(joints)} frames, skeleton {skel.name}, "
+        f"caption {caption!r}  ({time.perf_counter() - total:.1f} s)"
+    )
     stem, out = source.stem, args.output
     steps = [
         ("joints", out / f"{stem}_joints.npy", lambda p: save_npy(p, joints)),
-        ("animation", out / f"{stem}.gif",
-         lambda p: render_motion(p, joints, skel, caption=caption)),
-        ("contact sheet", out / f"{stem}_sheet.png",
-         lambda p: save_contact_sheet(p, joints, skel, caption=caption)),
-    ]  # fmt: skip
+        (
+            "animation",
+            out / f"{stem}.gif",
+            lambda p: render_motion(p, joints, skel, caption=caption),
+        ),
+        (
+            "contact sheet",
+            out / f"{stem}_sheet.png",
+            lambda p: save_contact_sheet(p, joints, skel, caption=caption),
+        ),
+    ]
     for label, path, write in steps:
         start = time.perf_counter()
         write(path)
@@ -299,32 +327,52 @@ def demo(args: argparse.Namespace) -> int:
     return 0
 
 
-
-
 # --- prepare -------------------------------------------------------------------------------------
 @command(
     "prepare",
     "convert mocap into a HumanML3D-format dataset folder",
     [
-        arg("source", choices=["bandai-namco", "bvh"],
+        arg(
+            "source",
+            choices=["bandai-namco", "bvh"],
             help="bandai-namco: the Bandai-Namco Research Motion dataset; bvh: any BVH folder "
-                 "with a captions file"),
-        arg("src", type=Path, metavar="SRC",
+            "with a captions file",
+        ),
+        arg(
+            "src",
+            type=Path,
+            metavar="SRC",
             help="bandai-namco: folder with the .tar.xz archives or the unpacked parts; "
-                 "bvh: folder of .bvh files"),
+            "bvh: folder of .bvh files",
+        ),
         arg("--out", type=Path, required=True, metavar="DIR", help="dataset folder to write"),
-        arg("--captions", type=Path, metavar="FILE",
-            help="bvh: CSV or JSON with file, caption[, start, end, split]"),
-        arg("--map", metavar="MAP.yaml",
+        arg(
+            "--captions",
+            type=Path,
+            metavar="FILE",
+            help="bvh: CSV or JSON with file, caption[, start, end, split]",
+        ),
+        arg(
+            "--map",
+            metavar="MAP.yaml",
             help="joint map to t2m: a YAML file or a shipped map's name (bandai_namco, t2m); "
-                 "bvh: required; bandai-namco: the shipped map by default"),
+            "bvh: required; bandai-namco: the shipped map by default",
+        ),
         arg("--workers", type=int, default=None, help="processes (default: all cores)"),
         arg("--force", action="store_true", help="convert clips that are already complete"),
-        arg("--cache", type=Path, default=None,
-            help="where archives are unpacked (default ~/.cache/dcmotion/bandai-namco)"),
+        arg(
+            "--cache",
+            type=Path,
+            default=None,
+            help="where archives are unpacked (default ~/.cache/dcmotion/bandai-namco)",
+        ),
         arg("--seed", type=int, default=0, help="split seed"),
-        arg("--unseen", type=int, default=4,
-            help="bandai-namco: content-style combinations held out as test_unseen"),
+        arg(
+            "--unseen",
+            type=int,
+            default=4,
+            help="bandai-namco: content-style combinations held out as test_unseen",
+        ),
     ],
 )
 def prepare(args: argparse.Namespace) -> int:
@@ -340,17 +388,30 @@ def prepare(args: argparse.Namespace) -> int:
     if args.source == "bandai-namco":
         from dcmotion.prepare.bandai_namco import prepare_bandai_namco
 
-        report = prepare_bandai_namco(args.src, args.out, map_path=args.map, cache=args.cache,
-                                      workers=args.workers, force=args.force,
-                                      unseen=args.unseen, seed=args.seed)  # fmt: skip
+        report = prepare_bandai_namco(
+            args.src,
+            args.out,
+            map_path=args.map,
+            cache=args.cache,
+            workers=args.workers,
+            force=args.force,
+            unseen=args.unseen,
+            seed=args.seed,
+        )
     else:
         if args.captions is None or args.map is None:
             raise CommandError("prepare bvh needs --captions FILE and --map MAP.yaml")
         from dcmotion.prepare.bvh_folder import prepare_bvh_folder
 
-        report = prepare_bvh_folder(args.src, args.captions, args.map, args.out,
-                                    workers=args.workers, force=args.force,
-                                    seed=args.seed)  # fmt: skip
+        report = prepare_bvh_folder(
+            args.src,
+            args.captions,
+            args.map,
+            args.out,
+            workers=args.workers,
+            force=args.force,
+            seed=args.seed,
+        )
     print(report.summary())
     print(f"took {time.perf_counter() - start:.1f} s")
     return 0 if report.ok else 1
@@ -363,15 +424,21 @@ def prepare(args: argparse.Namespace) -> int:
     "game engines and other tools",
     [
         arg("file", type=Path, metavar="FILE.npy", help="features (T, 263) or joints (T, 22, 3)"),
-        arg("-o", "--output", type=Path, required=True, metavar="OUT.bvh|OUT.glb|OUT.fbx",
+        arg(
+            "-o",
+            "--output",
+            type=Path,
+            required=True,
+            metavar="OUT.bvh|OUT.glb|OUT.fbx",
             help="the format follows the suffix; .fbx converts the .glb with Blender (headless), "
-                 "which must be installed"),
+            "which must be installed",
+        ),
         arg("--mean", type=Path, help="Mean.npy, if the features are normalised"),
         arg("--std", type=Path, help="Std.npy, if the features are normalised"),
         arg("--fps", type=_positive_float, default=None, help="frame rate (default 20)"),
         arg("--force", action="store_true", help="overwrite an existing output"),
     ],
-)  # fmt: skip
+)
 def export(args: argparse.Namespace) -> int:
     """Metres, Y up, facing +Z: the rigid t2m skeleton fitted to the motion (bone lengths of the
     t2m target skeleton, planted feet from the features' contact channels), the same motion
@@ -383,8 +450,11 @@ def export(args: argparse.Namespace) -> int:
 
     if suffix == ".fbx" and find_blender() is None:
         # a missing program, not a bad argument: exit 1
-        print(f"dcmotion: error: {args.output}: FBX output converts through Blender, which was "
-              f"not found: {INSTALL_HINT}", file=sys.stderr)  # fmt: skip
+        print(
+            f"dcmotion: error: {args.output}: FBX output converts through Blender, which was "
+            f"not found: {INSTALL_HINT}",
+            file=sys.stderr,
+        )
         return 1
     try:
         return _export(args, suffix)
@@ -411,8 +481,10 @@ def _export(args: argparse.Namespace, suffix: str) -> int:
         channels = feature_layout("t2m")["foot_contact"]
         contacts = raw[:, channels].astype(np.float64)
         if args.mean is not None:
-            contacts = (contacts * np.load(args.std)[channels].astype(np.float64)
-                        + np.load(args.mean)[channels])  # fmt: skip
+            contacts = (
+                contacts * np.load(args.std)[channels].astype(np.float64)
+                + np.load(args.mean)[channels]
+            )
     rigid = fit_skeleton(joints, contacts, fps=args.fps)
     if suffix == ".bvh":
         write_bvh(args.output, rigid)
@@ -428,9 +500,11 @@ def _export(args: argparse.Namespace, suffix: str) -> int:
             write_glb(glb, rigid)
             glb_to_fbx(glb, args.output, rigid.fps)
     moved = np.linalg.norm(rigid.joints - joints, axis=-1)
-    print(f"{suffix[1:]}  {args.output}  ({joints.shape[0]} frames, {skel.name}; rigid skeleton: "
-          f"joints within {moved.max() * 100:.1f} cm of the file's, {moved.mean() * 100:.1f} cm "
-          "on average)")  # fmt: skip
+    print(
+        f"{suffix[1:]}  {args.output}  ({joints.shape[0]} frames, {skel.name}; rigid skeleton: "
+        f"joints within {moved.max() * 100:.1f} cm of the file's, {moved.mean() * 100:.1f} cm "
+        "on average)"
+    )
     return 0
 
 
@@ -439,24 +513,44 @@ def _export(args: argparse.Namespace, suffix: str) -> int:
     "train",
     "train a stage (tokenizer, ...) with a preset or config file; torchrun-ready",
     [
-        arg("stage", choices=TRAIN_STAGES,
+        arg(
+            "stage",
+            choices=TRAIN_STAGES,
             help="tokenizer (DC-VAE family), generator (masked structural tokens), ar "
-                 "(autoregressive baseline), length (length estimator), diffusion (residual "
-                 "diffusion), evaluator (T2M text-motion evaluator: movement autoencoder, then "
-                 "matching, into RUN/movement and RUN/matching)"),
-        arg("--tokenizer", metavar="RUN",
-            help="generator/ar/length/diffusion: the trained tokenizer run"),
-        arg("--generator", metavar="RUN",
-            help="diffusion: the structural generator run it will be used with (recorded)"),
-        arg("--length", metavar="RUN",
-            help="diffusion: the length estimator run it will be used with (recorded)"),
-        arg("--config", default="cpu", metavar="PRESET|FILE.yaml",
-            help="a preset (paper, cpu) or a YAML file (default: cpu)"),
+            "(autoregressive baseline), length (length estimator), diffusion (residual "
+            "diffusion), evaluator (T2M text-motion evaluator: movement autoencoder, then "
+            "matching, into RUN/movement and RUN/matching)",
+        ),
+        arg(
+            "--tokenizer",
+            metavar="RUN",
+            help="generator/ar/length/diffusion: the trained tokenizer run",
+        ),
+        arg(
+            "--generator",
+            metavar="RUN",
+            help="diffusion: the structural generator run it will be used with (recorded)",
+        ),
+        arg(
+            "--length",
+            metavar="RUN",
+            help="diffusion: the length estimator run it will be used with (recorded)",
+        ),
+        arg(
+            "--config",
+            default="cpu",
+            metavar="PRESET|FILE.yaml",
+            help="a preset (paper, cpu) or a YAML file (default: cpu)",
+        ),
         arg("--data", metavar="DIR", help="HumanML3D-format dataset folder"),
         arg("--out", type=Path, required=True, metavar="RUN", help="run folder"),
         arg("--resume", action="store_true", help="continue the run in RUN where it stopped"),
-        arg("overrides", nargs="*", metavar="key=value",
-            help="config overrides, anywhere after the stage, e.g. train.lr=2e-4 model.dim=128"),
+        arg(
+            "overrides",
+            nargs="*",
+            metavar="key=value",
+            help="config overrides, anywhere after the stage, e.g. train.lr=2e-4 model.dim=128",
+        ),
     ],
 )
 def train(args: argparse.Namespace) -> int:
@@ -496,9 +590,12 @@ def train(args: argparse.Namespace) -> int:
         result = train_evaluator(config, args.out, resume=args.resume)["matching"]
     else:
         result = fit(stage_cls(config), config, args.out, resume=args.resume)
-    metrics = ", ".join(f"{k} {v:.4g}" for k, v in sorted(result.last_metrics.items())
-                        if k.startswith("val/"))  # fmt: skip
-    print(f"trained {args.stage}: {result.step} steps -> {args.out} (best {result.best}); {metrics}")
+    metrics = ", ".join(
+        f"{k} {v:.4g}" for k, v in sorted(result.last_metrics.items()) if k.startswith("val/")
+    )
+    print(
+        f"trained {args.stage}: {result.step} steps -> {args.out} (best {result.best}); {metrics}"
+    )
     return 0
 
 
@@ -509,26 +606,44 @@ def train(args: argparse.Namespace) -> int:
     [
         arg("what", choices=["tokenizer"], help="which table"),
         arg("--data", required=True, metavar="DIR", help="HumanML3D-format dataset folder"),
-        arg("--runs", type=Path, default=Path("runs/ablate_tokenizer"), metavar="DIR",
-            help="one run folder per row (finished rows are reused)"),
-        arg("--table", type=Path, default=Path("docs/results/tokenizer_ablation.md"),
-            metavar="FILE.md", help="where the Markdown table goes"),
+        arg(
+            "--runs",
+            type=Path,
+            default=Path("runs/ablate_tokenizer"),
+            metavar="DIR",
+            help="one run folder per row (finished rows are reused)",
+        ),
+        arg(
+            "--table",
+            type=Path,
+            default=Path("docs/results/tokenizer_ablation.md"),
+            metavar="FILE.md",
+            help="where the Markdown table goes",
+        ),
         arg("--preset", default="cpu", help="preset every row starts from (default cpu)"),
         arg("--steps", type=int, default=None, help="training steps per row (default: preset)"),
         arg("--split", default="test", help="split to evaluate on (default test)"),
-        arg("--only", nargs="+", metavar="ROW", help="train only these rows (names as in the table)"),
-        arg("--evaluator", default=None, metavar="RUN",
-            help="evaluator for the reconstruction FID (default: the bundled one; 'none' skips)"),
+        arg(
+            "--only", nargs="+", metavar="ROW", help="train only these rows (names as in the table)"
+        ),
+        arg(
+            "--evaluator",
+            default=None,
+            metavar="RUN",
+            help="evaluator for the reconstruction FID (default: the bundled one; 'none' skips)",
+        ),
         arg("overrides", nargs="*", metavar="key=value", help="overrides applied to every row"),
     ],
 )
 def ablate(args: argparse.Namespace) -> int:
-    """Every row is trained with the same preset and budget (dcmotion.recipes.tokenizer_ablation)."""
+    """Every row is trained with the same preset and budget
+    (dcmotion.recipes.tokenizer_ablation)."""
     from dcmotion.io.files import atomic_write_text
     from dcmotion.recipes.tokenizer_ablation import format_table, run_tokenizer_ablation
 
     if args.steps is not None and args.steps < 1:
         raise CommandError(f"--steps {args.steps}: expected at least 1")
+
     # `--only` is greedy: overrides (section.key=value) written after it belong to the overrides
     def is_override(item: str) -> bool:
         return "=" in item and "." in item.split("=", 1)[0]
@@ -544,9 +659,16 @@ def ablate(args: argparse.Namespace) -> int:
         from dcmotion.evaluation.stage import load_evaluator
 
         evaluator = load_evaluator(source)
-    results = run_tokenizer_ablation(args.data, args.runs, preset=args.preset, steps=args.steps,
-                                     split=args.split, only=args.only,
-                                     extra=tuple(args.overrides), evaluator=evaluator)  # fmt: skip
+    results = run_tokenizer_ablation(
+        args.data,
+        args.runs,
+        preset=args.preset,
+        steps=args.steps,
+        split=args.split,
+        only=args.only,
+        extra=tuple(args.overrides),
+        evaluator=evaluator,
+    )
     parts = ["dcmotion ablate tokenizer", f"--data {args.data}", f"--preset {args.preset}"]
     if args.steps:
         parts.append(f"--steps {args.steps}")
@@ -567,36 +689,70 @@ def ablate(args: argparse.Namespace) -> int:
     "tables",
     "train and evaluate every row of the paper's comparison and ablation tables (I, III-VI)",
     [
-        arg("names", nargs="+", metavar="TABLE",
+        arg(
+            "names",
+            nargs="+",
+            metavar="TABLE",
             help="comparison (Table I stand-ins), tokenizer (III: reconstruction and generation), "
-                 "target (IV), conditioning (V), generator (VI)"),
+            "target (IV), conditioning (V), generator (VI)",
+        ),
         arg("--data", required=True, metavar="DIR", help="HumanML3D-format dataset folder"),
-        arg("--runs", type=Path, default=Path("runs/tables"), metavar="DIR",
-            help="one run folder per job (finished jobs are reused, stopped ones resumed)"),
-        arg("--out-dir", type=Path, default=Path("docs/results"), metavar="DIR",
-            help="where TABLE.md goes (default docs/results)"),
+        arg(
+            "--runs",
+            type=Path,
+            default=Path("runs/tables"),
+            metavar="DIR",
+            help="one run folder per job (finished jobs are reused, stopped ones resumed)",
+        ),
+        arg(
+            "--out-dir",
+            type=Path,
+            default=Path("docs/results"),
+            metavar="DIR",
+            help="where TABLE.md goes (default docs/results)",
+        ),
         arg("--workers", type=int, default=2, help="jobs at once, one torch thread each"),
-        arg("--steps", nargs="+", default=[], metavar="STAGE=N",
-            help="steps per stage (default tokenizer=1000 generator=1000 ar=1000 diffusion=600)"),
+        arg(
+            "--steps",
+            nargs="+",
+            default=[],
+            metavar="STAGE=N",
+            help="steps per stage (default tokenizer=1000 generator=1000 ar=1000 diffusion=600)",
+        ),
         arg("--preset", default="cpu", help="preset every job starts from (default cpu)"),
         arg("--replications", type=int, default=5, help="protocol replications per row"),
         arg("--mm-prompts", type=int, default=32, help="MultiModality prompts (T2M: 100)"),
         arg("--mm-repeats", type=int, default=10, help="MultiModality samples each (T2M: 30)"),
         arg("--mm-pairs", type=int, default=10, help="MultiModality pairs per prompt (T2M: 10)"),
         arg("--diversity-pairs", type=int, default=None, help="Diversity pairs (T2M: 300)"),
-        arg("--diffusion-steps", type=int, default=10,
+        arg(
+            "--diffusion-steps",
+            type=int,
+            default=10,
             help="DDIM steps of every diffusion row (default 10, as the bundled model; the "
-                 "paper samples 50)"),
+            "paper samples 50)",
+        ),
         arg("--evaluator", default=None, metavar="RUN", help="evaluator run (default: bundled)"),
         arg("--split", default="test", help="split every row is evaluated on (default test)"),
-        arg("--held-out", default="test_unseen", metavar="SPLIT",
+        arg(
+            "--held-out",
+            default="test_unseen",
+            metavar="SPLIT",
             help="also evaluate every row on this split when the dataset has it (default "
-                 "test_unseen, the held-out content-style combinations; 'none' skips)"),
-        arg("--no-subsets", action="store_true",
-            help="skip Table VI's long / complex subset evaluations"),
+            "test_unseen, the held-out content-style combinations; 'none' skips)",
+        ),
+        arg(
+            "--no-subsets",
+            action="store_true",
+            help="skip Table VI's long / complex subset evaluations",
+        ),
         arg("--dry-run", action="store_true", help="print the jobs and their state, run nothing"),
-        arg("overrides", nargs="*", metavar="[STAGE:]key=value",
-            help="overrides for every job, or for one stage's jobs"),
+        arg(
+            "overrides",
+            nargs="*",
+            metavar="[STAGE:]key=value",
+            help="overrides for every job, or for one stage's jobs",
+        ),
     ],
 )
 def tables(args: argparse.Namespace) -> int:
@@ -613,9 +769,13 @@ def tables(args: argparse.Namespace) -> int:
     for flag in ("replications", "mm_prompts", "mm_repeats", "mm_pairs", "diffusion_steps"):
         if getattr(args, flag) < 1:
             raise CommandError(f"--{flag.replace('_', '-')} {getattr(args, flag)}: expected >= 1")
-    protocol = {"replications": args.replications, "mm_prompts": args.mm_prompts,
-                "mm_repeats": args.mm_repeats, "mm_pairs": args.mm_pairs,
-                "diffusion_steps": args.diffusion_steps}  # fmt: skip
+    protocol = {
+        "replications": args.replications,
+        "mm_prompts": args.mm_prompts,
+        "mm_repeats": args.mm_repeats,
+        "mm_pairs": args.mm_pairs,
+        "diffusion_steps": args.diffusion_steps,
+    }
     if args.diversity_pairs is not None:
         protocol["diversity_pairs"] = args.diversity_pairs
     held_out = None
@@ -626,15 +786,32 @@ def tables(args: argparse.Namespace) -> int:
         parts.append(f"--split {args.split}")
     if args.steps:
         parts.append("--steps " + " ".join(args.steps))
-    parts += [f"--replications {args.replications}", f"--mm-prompts {args.mm_prompts}",
-              f"--mm-repeats {args.mm_repeats}", f"--mm-pairs {args.mm_pairs}",
-              f"--diffusion-steps {args.diffusion_steps}", *args.overrides]  # fmt: skip
+    parts += [
+        f"--replications {args.replications}",
+        f"--mm-prompts {args.mm_prompts}",
+        f"--mm-repeats {args.mm_repeats}",
+        f"--mm-pairs {args.mm_pairs}",
+        f"--diffusion-steps {args.diffusion_steps}",
+        *args.overrides,
+    ]
     try:
-        written = run_tables(args.names, data=args.data, runs=args.runs, out_dir=args.out_dir,
-                             command=" ".join(parts), workers=args.workers, steps=steps,
-                             preset=args.preset, overrides=overrides, protocol=protocol,
-                             evaluator=args.evaluator, split=args.split, held_out=held_out,
-                             subsets=not args.no_subsets, dry_run=args.dry_run)  # fmt: skip
+        written = run_tables(
+            args.names,
+            data=args.data,
+            runs=args.runs,
+            out_dir=args.out_dir,
+            command=" ".join(parts),
+            workers=args.workers,
+            steps=steps,
+            preset=args.preset,
+            overrides=overrides,
+            protocol=protocol,
+            evaluator=args.evaluator,
+            split=args.split,
+            held_out=held_out,
+            subsets=not args.no_subsets,
+            dry_run=args.dry_run,
+        )
     except (ValueError, RuntimeError) as exc:
         raise CommandError(str(exc)) from None
     for name, path in written.items():
@@ -647,15 +824,22 @@ def tables(args: argparse.Namespace) -> int:
     "serve",
     "the web demo: generate and edit motions in a browser (Gradio, offline)",
     [
-        arg("--host", default="127.0.0.1",
+        arg(
+            "--host",
+            default="127.0.0.1",
             help="address to listen on (default 127.0.0.1, this machine only; 0.0.0.0 for the "
-                 "local network)"),
+            "local network)",
+        ),
         arg("--port", type=int, default=7860, help="port (default 7860)"),
-        arg("--model", type=Path, metavar="RUN",
-            help="a pipeline folder, diffusion run or generator run (default: the bundled model)"),
+        arg(
+            "--model",
+            type=Path,
+            metavar="RUN",
+            help="a pipeline folder, diffusion run or generator run (default: the bundled model)",
+        ),
         arg("--threads", type=int, metavar="N", help="CPU threads for torch (default: torch's)"),
     ],
-)  # fmt: skip
+)
 def serve(args: argparse.Namespace) -> int:
     """Loads the model once, prints the URL and serves until Ctrl-C; nothing is fetched from
     the internet. See dcmotion.app.serve."""
@@ -684,19 +868,32 @@ def _read_prompts(path: Path) -> list[str]:
 
 
 #: --precision of generate and evaluate (TextToMotion.__call__)
-PRECISION_ARG = arg("--precision", type=resolve_precision, choices=["float32", "bfloat16"],
-                    default="float32", metavar="{float32,bfloat16,auto}",
-                    help="network arithmetic; auto: bfloat16 where the CPU computes it natively "
-                         "(AVX512-BF16 or AMX), else float32. bfloat16 changes the samples a "
-                         "little and is about 2x faster on such CPUs (docs/performance.md)")  # fmt: skip
+PRECISION_ARG = arg(
+    "--precision",
+    type=resolve_precision,
+    choices=["float32", "bfloat16"],
+    default="float32",
+    metavar="{float32,bfloat16,auto}",
+    help="network arithmetic; auto: bfloat16 where the CPU computes it natively "
+    "(AVX512-BF16 or AMX), else float32. bfloat16 changes the samples a "
+    "little and is about 2x faster on such CPUs (docs/performance.md)",
+)
 
 #: --format of generate and edit (dcmotion.io.outputs.VIDEO_FORMATS, not imported here: numpy)
-FORMAT_ARG = arg("--format", choices=["gif", "mp4", "none"], default="gif",
-                 help="animation format; none writes no animation (the fastest)")
+FORMAT_ARG = arg(
+    "--format",
+    choices=["gif", "mp4", "none"],
+    default="gif",
+    help="animation format; none writes no animation (the fastest)",
+)
 #: --threads of generate and edit
-THREADS_ARG = arg("--threads", type=int, metavar="N",
-                  help="CPU threads for torch (default: the cores other programs leave free, "
-                       "measured at start; docs/performance.md)")  # fmt: skip
+THREADS_ARG = arg(
+    "--threads",
+    type=int,
+    metavar="N",
+    help="CPU threads for torch (default: the cores other programs leave free, "
+    "measured at start; docs/performance.md)",
+)
 
 
 @command(
@@ -705,38 +902,76 @@ THREADS_ARG = arg("--threads", type=int, metavar="N",
     [
         arg("text", nargs="*", help="one or more prompts (or --prompts FILE)"),
         arg("--prompts", type=Path, metavar="FILE", help="a text file with one prompt per line"),
-        arg("--seconds", type=_positive_float, nargs="+", metavar="S",
+        arg(
+            "--seconds",
+            type=_positive_float,
+            nargs="+",
+            metavar="S",
             help="duration (default: drawn from the length estimator); with --sequence one "
-                 "duration per action"),
+            "duration per action",
+        ),
         arg("--frames", type=int, metavar="T", help="duration in frames (instead of --seconds)"),
-        arg("--sequence", nargs="+", metavar="TEXT",
+        arg(
+            "--sequence",
+            nargs="+",
+            metavar="TEXT",
             help="one continuous motion of several actions in this order (with --seconds "
-                 "S1 S2 ...); see dcmotion.pipelines.editing.compose"),
+            "S1 S2 ...); see dcmotion.pipelines.editing.compose",
+        ),
         arg("--num-samples", type=int, default=1, metavar="K", help="samples per prompt"),
-        arg("--seed", type=_seed, default=0,
+        arg(
+            "--seed",
+            type=_seed,
+            default=0,
             help="0 to 2**64 - 1; sample k of a prompt draws from its own stream of (seed, "
-                 "prompt, k), so it is the same motion whatever else is generated with it"),
-        arg("--guidance", type=_guidance, default=4.0,
-            help="token generator guidance scale (0 to 100)"),
+            "prompt, k), so it is the same motion whatever else is generated with it",
+        ),
+        arg(
+            "--guidance",
+            type=_guidance,
+            default=4.0,
+            help="token generator guidance scale (0 to 100)",
+        ),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
-        arg("--temperature", type=_temperature, default=1.0,
-            help="token sampling temperature (0 to 100)"),
+        arg(
+            "--temperature",
+            type=_temperature,
+            default=1.0,
+            help="token sampling temperature (0 to 100)",
+        ),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
-        arg("--diffusion-guidance", type=_guidance, default=None,
-            help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
-        arg("--foot-cleanup", action="store_true",
+        arg(
+            "--diffusion-guidance",
+            type=_guidance,
+            default=None,
+            help="the diffusion's guidance on the text (default: the model's; 1 bundled)",
+        ),
+        arg(
+            "--foot-cleanup",
+            action="store_true",
             help="move the root so that planted feet do not slide (the pose is kept; the "
-                 "distance travelled can shrink; docs/diffusion.md, 'Sliding feet')"),
+            "distance travelled can shrink; docs/diffusion.md, 'Sliding feet')",
+        ),
         PRECISION_ARG,
-        arg("--model", type=Path, metavar="RUN",
-            help="a pipeline folder, diffusion run or generator run (default: the bundled model)"),
-        arg("-o", "--out", type=Path, default=Path("generated"), metavar="OUTDIR",
-            help="output folder (default ./generated)"),
+        arg(
+            "--model",
+            type=Path,
+            metavar="RUN",
+            help="a pipeline folder, diffusion run or generator run (default: the bundled model)",
+        ),
+        arg(
+            "-o",
+            "--out",
+            type=Path,
+            default=Path("generated"),
+            metavar="OUTDIR",
+            help="output folder (default ./generated)",
+        ),
         FORMAT_ARG,
         THREADS_ARG,
         arg("--force", action="store_true", help="overwrite existing outputs"),
     ],
-)  # fmt: skip
+)
 def generate(args: argparse.Namespace) -> int:
     """Each sample depends only on its prompt, length, settings, seed and sample number (it
     draws from its own random stream, so the samples are generated in batches without changing
@@ -746,28 +981,33 @@ def generate(args: argparse.Namespace) -> int:
         return _generate_sequence(args)
     if args.seconds is not None:
         if len(args.seconds) != 1:
-            raise CommandError(f"--seconds takes one duration without --sequence, got "
-                               f"{len(args.seconds)}")  # fmt: skip
+            raise CommandError(
+                f"--seconds takes one duration without --sequence, got {len(args.seconds)}"
+            )
         args.seconds = args.seconds[0]
     prompts = list(args.text)
     if args.prompts is not None:
         prompts += _read_prompts(args.prompts)
     if not prompts:
-        raise CommandError("give a prompt, e.g. dcmotion generate \"a person walks forward\", "
-                           "or --prompts FILE")  # fmt: skip
+        raise CommandError(
+            'give a prompt, e.g. dcmotion generate "a person walks forward", or --prompts FILE'
+        )
     for i, p in enumerate(prompts):
         if not p.strip():
             raise CommandError(f"prompt {i + 1} is empty; every prompt needs some text")
     if args.seconds is not None and args.frames is not None:
         raise CommandError("give --seconds or --frames, not both")
     if not 1 <= args.num_samples <= MAX_SAMPLES:
-        raise CommandError(f"--num-samples must be at least 1 and at most {MAX_SAMPLES}, got "
-                           f"{args.num_samples}")  # fmt: skip
+        raise CommandError(
+            f"--num-samples must be at least 1 and at most {MAX_SAMPLES}, got {args.num_samples}"
+        )
     if len(prompts) * args.num_samples > MAX_SAMPLES:
-        raise CommandError(f"{len(prompts)} prompts x {args.num_samples} samples = "
-                           f"{len(prompts) * args.num_samples} motions; one run makes at most "
-                           f"{MAX_SAMPLES} (every file is kept until all are done): split the "
-                           "prompts over several runs")  # fmt: skip
+        raise CommandError(
+            f"{len(prompts)} prompts x {args.num_samples} samples = "
+            f"{len(prompts) * args.num_samples} motions; one run makes at most "
+            f"{MAX_SAMPLES} (every file is kept until all are done): split the "
+            "prompts over several runs"
+        )
     if args.steps < 1:
         raise CommandError(f"--steps must be at least 1, got {args.steps}")
     model = model_or_default(args.model)
@@ -795,8 +1035,10 @@ def generate(args: argparse.Namespace) -> int:
         frames = pipe.round_frames(raw)
         if not lo <= frames <= hi:
             what = f"{args.frames} frames" if args.frames is not None else f"{args.seconds} s"
-            raise CommandError(f"duration {what} is outside the model's range {lo}..{hi} frames "
-                               f"({lo / pipe_fps:.1f}..{hi / pipe_fps:.1f} s at {pipe_fps:g} fps)")  # fmt: skip
+            raise CommandError(
+                f"duration {what} is outside the model's range {lo}..{hi} frames "
+                f"({lo / pipe_fps:.1f}..{hi / pipe_fps:.1f} s at {pipe_fps:g} fps)"
+            )
 
     from tqdm import tqdm
 
@@ -804,52 +1046,84 @@ def generate(args: argparse.Namespace) -> int:
     written = 0
     todo = list(zip(jobs, stems))
     with outputs:
-        bar = tqdm(total=len(todo), desc="generate", unit="motion",
-                   disable=len(jobs) < 2 or not sys.stderr.isatty())  # fmt: skip
+        bar = tqdm(
+            total=len(todo),
+            desc="generate",
+            unit="motion",
+            disable=len(jobs) < 2 or not sys.stderr.isatty(),
+        )
         # batches of GENERATE_BATCH samples: sample k of a prompt draws from its own stream of
         # (seed, prompt, k), so a batch gives the motions one-at-a-time calls give
         for first in range(0, len(todo), GENERATE_BATCH):
-            chunk = todo[first:first + GENERATE_BATCH]
+            chunk = todo[first : first + GENERATE_BATCH]
             t0 = time.perf_counter()
-            result = pipe([p for (_, _, p), _ in chunk], frames, seed=args.seed,
-                          samples=[k for (_, k, _), _ in chunk], guidance=args.guidance,
-                          steps=args.steps, temperature=args.temperature,
-                          diffusion_steps=args.diffusion_steps,
-                          diffusion_guidance=args.diffusion_guidance,
-                          foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
+            result = pipe(
+                [p for (_, _, p), _ in chunk],
+                frames,
+                seed=args.seed,
+                samples=[k for (_, k, _), _ in chunk],
+                guidance=args.guidance,
+                steps=args.steps,
+                temperature=args.temperature,
+                diffusion_steps=args.diffusion_steps,
+                diffusion_guidance=args.diffusion_guidance,
+                foot_cleanup=args.foot_cleanup,
+                precision=args.precision,
+            )
             gen_s = time.perf_counter() - t0
-            for b, ((i, k, prompt), stem) in enumerate(chunk):
+            for b, ((_i, _k, prompt), stem) in enumerate(chunk):
                 record = generation_record(prompt, result, model, hashes, gen_s, index=b)
                 t1 = time.perf_counter()
-                write_motion(outputs, stem, result.features[b], result.joints[b],
-                             result.skeleton, result.fps, prompt, record, video=args.format)  # fmt: skip
+                write_motion(
+                    outputs,
+                    stem,
+                    result.features[b],
+                    result.joints[b],
+                    result.skeleton,
+                    result.fps,
+                    prompt,
+                    record,
+                    video=args.format,
+                )
                 written += 1
                 bar.update()
                 if len(jobs) < 2 or not sys.stderr.isatty():
                     n = result.lengths[b]
                     stages = ", ".join(f"{s} {v:.3f}" for s, v in result.timings.items())
                     batch = f" (a batch of {len(chunk)})" if len(chunk) > 1 else ""
-                    files_s = ("in the background" if background else
-                               f"in {time.perf_counter() - t1:.1f} s")  # fmt: skip
-                    print(f"{prompt!r}: {n} frames ({n / result.fps:.1f} s); generated in "
-                          f"{gen_s:.2f} s{batch} ({stages} s); files written {files_s}")  # fmt: skip
+                    files_s = (
+                        "in the background"
+                        if background
+                        else f"in {time.perf_counter() - t1:.1f} s"
+                    )
+                    print(
+                        f"{prompt!r}: {n} frames ({n / result.fps:.1f} s); generated in "
+                        f"{gen_s:.2f} s{batch} ({stages} s); files written {files_s}"
+                    )
                     for kind, name in motion_files(stem, args.format).items():
                         print(f"  {kind:<10} {args.out / name}")
         bar.close()
-    print(f"wrote {written} motion(s) to {args.out}/ (model {model}, loaded in {load_s:.1f} s; "
-          f"total {time.perf_counter() - start:.1f} s)")
+    print(
+        f"wrote {written} motion(s) to {args.out}/ (model {model}, loaded in {load_s:.1f} s; "
+        f"total {time.perf_counter() - start:.1f} s)"
+    )
     return 0
 
 
 def _sampling(args: argparse.Namespace) -> dict:
-    return {"guidance": args.guidance, "steps": args.steps,
-            "diffusion_steps": args.diffusion_steps, "diffusion_guidance": args.diffusion_guidance,
-            "foot_cleanup": getattr(args, "foot_cleanup", False),
-            "precision": getattr(args, "precision", "float32")}
+    return {
+        "guidance": args.guidance,
+        "steps": args.steps,
+        "diffusion_steps": args.diffusion_steps,
+        "diffusion_guidance": args.diffusion_guidance,
+        "foot_cleanup": getattr(args, "foot_cleanup", False),
+        "precision": getattr(args, "precision", "float32"),
+    }
 
 
-def _write_edit(args: argparse.Namespace, pipe, model: Path, result, stem: str, start: float,
-                record: dict) -> int:  # fmt: skip
+def _write_edit(
+    args: argparse.Namespace, pipe, model: Path, result, stem: str, start: float, record: dict
+) -> int:
     """Write one edited/composed motion like a generated one (staged, all or nothing)."""
     from dcmotion.app.records import edit_record
     from dcmotion.io.outputs import StagedOutputs, motion_files, write_motion
@@ -858,29 +1132,44 @@ def _write_edit(args: argparse.Namespace, pipe, model: Path, result, stem: str, 
     outputs.check(list(motion_files(stem, args.format).values()))
     record = edit_record(result.text, result, pipe.skeleton, model, pipe.hashes(), **record)
     with outputs:
-        write_motion(outputs, stem, result.features, result.joints, pipe.skeleton, result.fps,
-                     result.text, record, video=args.format)  # fmt: skip
+        write_motion(
+            outputs,
+            stem,
+            result.features,
+            result.joints,
+            pipe.skeleton,
+            result.fps,
+            result.text,
+            record,
+            video=args.format,
+        )
     for seg in result.segments:
-        print(f"  {seg['start'] / result.fps:5.2f}-{seg['end'] / result.fps:5.2f} s  "
-              f"{seg['text']!r}")  # fmt: skip
+        print(
+            f"  {seg['start'] / result.fps:5.2f}-{seg['end'] / result.fps:5.2f} s  {seg['text']!r}"
+        )
     for kind, name in motion_files(stem, args.format).items():
         print(f"  {kind:<10} {args.out / name}")
-    print(f"wrote {result.joints.shape[0]} frames ({result.joints.shape[0] / result.fps:.1f} s) to "
-          f"{args.out}/ in {time.perf_counter() - start:.1f} s")  # fmt: skip
+    print(
+        f"wrote {result.joints.shape[0]} frames ({result.joints.shape[0] / result.fps:.1f} s) to "
+        f"{args.out}/ in {time.perf_counter() - start:.1f} s"
+    )
     return 0
 
 
 def _generate_sequence(args: argparse.Namespace) -> int:
-    from dcmotion.pipelines.editing import EditError, compose
     from dcmotion.io.outputs import motion_stem
+    from dcmotion.pipelines.editing import EditError, compose
 
     if args.text or args.prompts is not None or args.frames is not None:
-        raise CommandError("--sequence takes the actions itself; give no other prompt, --prompts "
-                           "or --frames")  # fmt: skip
+        raise CommandError(
+            "--sequence takes the actions itself; give no other prompt, --prompts or --frames"
+        )
     if args.seconds is None or len(args.seconds) != len(args.sequence):
         got = 0 if args.seconds is None else len(args.seconds)
-        raise CommandError(f"--sequence has {len(args.sequence)} actions but --seconds has {got} "
-                           "durations; give one duration per action")  # fmt: skip
+        raise CommandError(
+            f"--sequence has {len(args.sequence)} actions but --seconds has {got} "
+            "durations; give one duration per action"
+        )
     for i, text in enumerate(args.sequence):
         if not text.strip():
             raise CommandError(f"action {i + 1} of --sequence is empty")
@@ -893,8 +1182,9 @@ def _generate_sequence(args: argparse.Namespace) -> int:
     set_threads(args.threads)
     pipe = load_model(args.model)
     try:
-        result = compose(pipe, list(args.sequence), list(args.seconds), seed=args.seed,
-                         **_sampling(args))  # fmt: skip
+        result = compose(
+            pipe, list(args.sequence), list(args.seconds), seed=args.seed, **_sampling(args)
+        )
     except EditError as exc:
         raise CommandError(str(exc)) from None
     return _write_edit(args, pipe, model, result, stem, start, {"sequence": list(args.sequence)})
@@ -906,54 +1196,113 @@ def _generate_sequence(args: argparse.Namespace) -> int:
     "edit a motion with text: regenerate time ranges, continue it, lead into it, fill the gap "
     "between two motions, or change the upper body",
     [
-        arg("inputs", nargs="+", metavar="SOURCE TEXT",
+        arg(
+            "inputs",
+            nargs="+",
+            metavar="SOURCE TEXT",
             help="the source motion (features or joints .npy, or a t2m .bvh) and the text; with "
-                 "--between only the text"),
-        arg("--regenerate", nargs="+", metavar="A-B", default=[],
-            help="time ranges in seconds to regenerate, e.g. 1.5-3.0 (several allowed)"),
-        arg("--prefix", type=float, metavar="S", help="keep the first S seconds, generate the rest"),
+            "--between only the text",
+        ),
+        arg(
+            "--regenerate",
+            nargs="+",
+            metavar="A-B",
+            default=[],
+            help="time ranges in seconds to regenerate, e.g. 1.5-3.0 (several allowed)",
+        ),
+        arg(
+            "--prefix", type=float, metavar="S", help="keep the first S seconds, generate the rest"
+        ),
         arg("--suffix", type=float, metavar="S", help="keep the last S seconds, generate before"),
-        arg("--upper-body", action="store_true",
-            help="regenerate spine, arms and head; legs and root trajectory follow the source"),
-        arg("--between", nargs=2, type=Path, metavar=("A", "B"),
-            help="in-betweening from the end of motion A to the start of motion B"),
-        arg("--seconds", type=_positive_float, metavar="S",
-            help="--between: the in-between's duration; --prefix/--suffix: the result's"),
+        arg(
+            "--upper-body",
+            action="store_true",
+            help="regenerate spine, arms and head; legs and root trajectory follow the source",
+        ),
+        arg(
+            "--between",
+            nargs=2,
+            type=Path,
+            metavar=("A", "B"),
+            help="in-betweening from the end of motion A to the start of motion B",
+        ),
+        arg(
+            "--seconds",
+            type=_positive_float,
+            metavar="S",
+            help="--between: the in-between's duration; --prefix/--suffix: the result's",
+        ),
         arg("--seed", type=_seed, default=0, help="0 to 2**64 - 1"),
-        arg("--candidates", type=_int_in(1, 64), default=8,
-            help="generated candidates per edited span (1 to 64)"),
-        arg("--blend", type=_number_in(0.0, 60.0), default=0.5, metavar="S",
-            help="seconds of blending inside each edited span at each seam"),
-        arg("--guidance", type=_guidance, default=4.0,
-            help="token generator guidance scale (0 to 100)"),
+        arg(
+            "--candidates",
+            type=_int_in(1, 64),
+            default=8,
+            help="generated candidates per edited span (1 to 64)",
+        ),
+        arg(
+            "--blend",
+            type=_number_in(0.0, 60.0),
+            default=0.5,
+            metavar="S",
+            help="seconds of blending inside each edited span at each seam",
+        ),
+        arg(
+            "--guidance",
+            type=_guidance,
+            default=4.0,
+            help="token generator guidance scale (0 to 100)",
+        ),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
-        arg("--diffusion-guidance", type=_guidance, default=None,
-            help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
+        arg(
+            "--diffusion-guidance",
+            type=_guidance,
+            default=None,
+            help="the diffusion's guidance on the text (default: the model's; 1 bundled)",
+        ),
         arg("--model", type=Path, metavar="RUN", help="pipeline folder (default: the bundled one)"),
-        arg("-o", "--out", type=Path, default=Path("edited"), metavar="OUTDIR",
-            help="output folder (default ./edited)"),
+        arg(
+            "-o",
+            "--out",
+            type=Path,
+            default=Path("edited"),
+            metavar="OUTDIR",
+            help="output folder (default ./edited)",
+        ),
         FORMAT_ARG,
         THREADS_ARG,
         arg("--force", action="store_true", help="overwrite existing outputs"),
     ],
-)  # fmt: skip
+)
 def edit(args: argparse.Namespace) -> int:
     """How edits work with DC-Motion's global tokens: see dcmotion.pipelines.editing."""
-    from dcmotion.pipelines.editing import EditError, edit as edit_motion, inbetween, load_source
     from dcmotion.io.outputs import StagedOutputs, motion_files, motion_stem
+    from dcmotion.pipelines.editing import EditError, inbetween, load_source
+    from dcmotion.pipelines.editing import edit as edit_motion
 
-    modes = [bool(args.regenerate), args.prefix is not None, args.suffix is not None,
-             args.upper_body, args.between is not None]  # fmt: skip
+    modes = [
+        bool(args.regenerate),
+        args.prefix is not None,
+        args.suffix is not None,
+        args.upper_body,
+        args.between is not None,
+    ]
     if sum(modes) != 1:
-        raise CommandError("choose one edit: --regenerate A-B, --prefix S, --suffix S, "
-                           "--upper-body or --between A B")  # fmt: skip
+        raise CommandError(
+            "choose one edit: --regenerate A-B, --prefix S, --suffix S, "
+            "--upper-body or --between A B"
+        )
     want = 1 if args.between is not None else 2
     if len(args.inputs) != want:
-        usage = ('dcmotion edit --between A.npy B.npy "TEXT" --seconds S' if want == 1 else
-                 'dcmotion edit SOURCE "TEXT" ...')  # fmt: skip
-        raise CommandError(f"expected {want} positional argument(s) ({usage}), got "
-                           f"{len(args.inputs)}: {args.inputs}")  # fmt: skip
+        usage = (
+            'dcmotion edit --between A.npy B.npy "TEXT" --seconds S'
+            if want == 1
+            else 'dcmotion edit SOURCE "TEXT" ...'
+        )
+        raise CommandError(
+            f"expected {want} positional argument(s) ({usage}), got "
+            f"{len(args.inputs)}: {args.inputs}"
+        )
     text = args.inputs[-1]
     if args.between is not None and args.seconds is None:
         raise CommandError("--between needs --seconds (the in-between's duration)")
@@ -967,18 +1316,28 @@ def edit(args: argparse.Namespace) -> int:
     try:
         set_threads(args.threads)
         pipe = load_model(args.model)
-        common = dict(seed=args.seed, candidates=args.candidates, blend=args.blend,
-                      **_sampling(args))  # fmt: skip
+        common = dict(
+            seed=args.seed, candidates=args.candidates, blend=args.blend, **_sampling(args)
+        )
         if args.between is not None:
             result = inbetween(pipe, loaded[0], loaded[1], text, args.seconds, **common)
         else:
-            result = edit_motion(pipe, loaded[0], text, regenerate=args.regenerate,
-                                 prefix=args.prefix, suffix=args.suffix,
-                                 upper_body=args.upper_body, seconds=args.seconds, **common)  # fmt: skip
+            result = edit_motion(
+                pipe,
+                loaded[0],
+                text,
+                regenerate=args.regenerate,
+                prefix=args.prefix,
+                suffix=args.suffix,
+                upper_body=args.upper_body,
+                seconds=args.seconds,
+                **common,
+            )
     except EditError as exc:
         raise CommandError(str(exc)) from None
-    return _write_edit(args, pipe, model, result, stem, start,
-                       {"sources": [str(p) for p in sources]})
+    return _write_edit(
+        args, pipe, model, result, stem, start, {"sources": [str(p) for p in sources]}
+    )
 
 
 # --- bundle --------------------------------------------------------------------------------------
@@ -986,29 +1345,51 @@ def edit(args: argparse.Namespace) -> int:
     "bundle",
     "assemble trained stages into one self-contained pipeline folder (for --model, or shipping)",
     [
-        arg("--model", type=Path, metavar="RUN",
+        arg(
+            "--model",
+            type=Path,
+            metavar="RUN",
             help="a diffusion run (its tokenizer, generator and length runs come with it) or a "
-                 "generator run"),
+            "generator run",
+        ),
         arg("--tokenizer", type=Path, metavar="RUN", help="override or give the tokenizer run"),
         arg("--generator", type=Path, metavar="RUN", help="override or give the generator run"),
         arg("--diffusion", type=Path, metavar="RUN", help="override or give the diffusion run"),
         arg("--length", type=Path, metavar="RUN", help="override or give the length run"),
         arg("--out", type=Path, required=True, metavar="DIR", help="pipeline folder to write"),
         arg("--half", action="store_true", help="store weights in float16 (half the size)"),
-        arg("--sampling-steps", type=int, metavar="S",
-            help="the bundled diffusion's default DDIM steps (default: as trained)"),
-        arg("--diffusion-guidance", type=float, metavar="G",
+        arg(
+            "--sampling-steps",
+            type=int,
+            metavar="S",
+            help="the bundled diffusion's default DDIM steps (default: as trained)",
+        ),
+        arg(
+            "--diffusion-guidance",
+            type=float,
+            metavar="G",
             help="the bundled diffusion's default guidance on the text (default: as trained, "
-                 "2.5; the shipped model uses 1)"),
-        arg("--smoothing", type=float, metavar="SIGMA",
+            "2.5; the shipped model uses 1)",
+        ),
+        arg(
+            "--smoothing",
+            type=float,
+            metavar="SIGMA",
             help="the bundled tokenizer's Gaussian filter on decoded motion, in frames "
-                 "(default: as trained; the shipped model uses 1)"),
-        arg("--metrics", type=Path, action="append", default=[], metavar="EVAL.json",
+            "(default: as trained; the shipped model uses 1)",
+        ),
+        arg(
+            "--metrics",
+            type=Path,
+            action="append",
+            default=[],
+            metavar="EVAL.json",
             help="a `dcmotion evaluate --json` file of this model, reported with its command in "
-                 "the model card (repeatable; default: the card says \"not evaluated\")"),
+            'the model card (repeatable; default: the card says "not evaluated")',
+        ),
         arg("--force", action="store_true", help="replace DIR if it exists"),
     ],
-)  # fmt: skip
+)
 def bundle(args: argparse.Namespace) -> int:
     """Copies each stage's best checkpoint (no training state) and the dataset card, records
     every hash in DIR/pipeline.json and writes the model card DIR/README.md (training data and
@@ -1018,8 +1399,10 @@ def bundle(args: argparse.Namespace) -> int:
     from dcmotion.pipelines.card import load_evaluation
     from dcmotion.training.checkpoint import load_checkpoint
 
-    for flag, value in (("--smoothing", args.smoothing),
-                        ("--diffusion-guidance", args.diffusion_guidance)):  # fmt: skip
+    for flag, value in (
+        ("--smoothing", args.smoothing),
+        ("--diffusion-guidance", args.diffusion_guidance),
+    ):
         if value is not None and not (math.isfinite(value) and 0 <= value <= 100):
             raise CommandError(f"{flag} {value}: expected a finite number in [0, 100]")
     if args.sampling_steps is not None and not 1 <= args.sampling_steps <= 1000:
@@ -1037,13 +1420,22 @@ def bundle(args: argparse.Namespace) -> int:
     card = card if card and Path(card).is_dir() else None
     if card is None and (tokenizer.path.parent / "dataset" / "dataset.json").is_file():
         card = tokenizer.path.parent / "dataset"
-    out = bundle_pipeline(args.out, stages, half=args.half, dataset_card=card, force=args.force,
-                          sampling_steps=args.sampling_steps,
-                          sampling_guidance=args.diffusion_guidance,
-                          output_smoothing=args.smoothing, evaluations=evaluations)
+    out = bundle_pipeline(
+        args.out,
+        stages,
+        half=args.half,
+        dataset_card=card,
+        force=args.force,
+        sampling_steps=args.sampling_steps,
+        sampling_guidance=args.diffusion_guidance,
+        output_smoothing=args.smoothing,
+        evaluations=evaluations,
+    )
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
-    print(f"bundled {', '.join(stages)} -> {out} ({size / 2**20:.1f} MiB"
-          f"{', float16' if args.half else ''})")
+    print(
+        f"bundled {', '.join(stages)} -> {out} ({size / 2**20:.1f} MiB"
+        f"{', float16' if args.half else ''})"
+    )
     return 0
 
 
@@ -1052,51 +1444,95 @@ def bundle(args: argparse.Namespace) -> int:
     "evaluate",
     "score a model with the T2M protocol (FID, R-precision, MM-Dist, Diversity, MModality)",
     [
-        arg("--model", type=Path, metavar="RUN",
+        arg(
+            "--model",
+            type=Path,
+            metavar="RUN",
             help="pipeline folder or diffusion/generator run (default: the bundled model); "
-                 "without it and with --real-only only the Real row is computed"),
+            "without it and with --real-only only the Real row is computed",
+        ),
         arg("--data", type=Path, required=True, metavar="DIR", help="HumanML3D-format dataset"),
         arg("--split", default="test", help="split to evaluate on (default test)"),
         arg("--replications", type=int, default=20, help="protocol replications (default 20)"),
-        arg("--evaluator", type=Path, metavar="RUN",
-            help="our trained evaluator (a `train evaluator` run; default: the bundled one)"),
-        arg("--official-evaluator", type=Path, metavar="DIR",
-            help="the official T2M evaluator folder (checkpoints/t2m) instead of ours"),
+        arg(
+            "--evaluator",
+            type=Path,
+            metavar="RUN",
+            help="our trained evaluator (a `train evaluator` run; default: the bundled one)",
+        ),
+        arg(
+            "--official-evaluator",
+            type=Path,
+            metavar="DIR",
+            help="the official T2M evaluator folder (checkpoints/t2m) instead of ours",
+        ),
         arg("--glove", type=Path, metavar="DIR", help="GloVe folder for --official-evaluator"),
-        arg("--lengths", choices=["gt", "predicted", "both"], default="gt",
-            help="generate at the ground-truth lengths, the estimator's, or both"),
+        arg(
+            "--lengths",
+            choices=["gt", "predicted", "both"],
+            default="gt",
+            help="generate at the ground-truth lengths, the estimator's, or both",
+        ),
         arg("--mm-prompts", type=int, default=100, help="MultiModality prompts (T2M: 100)"),
         arg("--mm-repeats", type=int, default=30, help="MultiModality samples each (T2M: 30)"),
         arg("--mm-pairs", type=int, default=10, help="MultiModality pairs per prompt (T2M: 10)"),
         arg("--diversity-pairs", type=int, default=300, help="Diversity pairs (T2M: 300)"),
-        arg("--guidance", type=_guidance, default=4.0), arg("--steps", type=int, default=10),
+        arg("--guidance", type=_guidance, default=4.0),
+        arg("--steps", type=int, default=10),
         arg("--diffusion-steps", type=int, default=None),
-        arg("--diffusion-guidance", type=_guidance, default=None,
-            help="the diffusion's guidance on the text (default: the model's; 1 bundled)"),
-        arg("--foot-cleanup", action="store_true",
+        arg(
+            "--diffusion-guidance",
+            type=_guidance,
+            default=None,
+            help="the diffusion's guidance on the text (default: the model's; 1 bundled)",
+        ),
+        arg(
+            "--foot-cleanup",
+            action="store_true",
             help="score the motion after the planted-feet root correction (generate's "
-                 "--foot-cleanup)"),
+            "--foot-cleanup)",
+        ),
         PRECISION_ARG,
         arg("--name", default="DC-Motion", help="row name in the table"),
         arg("--real-only", action="store_true", help="score the real data alone (no model)"),
-        arg("--reconstruction", action="store_true",
+        arg(
+            "--reconstruction",
+            action="store_true",
             help="score a tokenizer run's reconstruction instead (MPJPE in mm, reconstruction "
-                 "FID, feature L1, codebook usage: Table III's columns); --model is the run"),
-        arg("--subset", choices=["long", "complex"], default=None,
+            "FID, feature L1, codebook usage: Table III's columns); --model is the run",
+        ),
+        arg(
+            "--subset",
+            choices=["long", "complex"],
+            default=None,
             help="score only long entries (>= 6 s) or complex ones (a caption with >= 2 verbs), "
-                 "Table VI's subsets"),
-        arg("--seed", type=_int_in(0, 2**31 - 1), default=0,
-            help="0 to 2**31 - 1 (the protocol derives one seed per replication and batch)"),
+            "Table VI's subsets",
+        ),
+        arg(
+            "--seed",
+            type=_int_in(0, 2**31 - 1),
+            default=0,
+            help="0 to 2**31 - 1 (the protocol derives one seed per replication and batch)",
+        ),
         arg("--json", type=Path, metavar="OUT.json", help="write the full result here"),
         arg("--table", type=Path, metavar="OUT.md", help="write the Markdown table here"),
-        arg("--threads", type=int, metavar="N",
-            help="CPU threads for torch (per worker; with --workers, default 1)"),
-        arg("--workers", type=int, default=1, metavar="W",
+        arg(
+            "--threads",
+            type=int,
+            metavar="N",
+            help="CPU threads for torch (per worker; with --workers, default 1)",
+        ),
+        arg(
+            "--workers",
+            type=int,
+            default=1,
+            metavar="W",
             help="processes the replications are shared among (each loads the model; the "
-                 "result is the same as one process's)"),
+            "result is the same as one process's)",
+        ),
         arg("--force", action="store_true", help="overwrite --json / --table"),
     ],
-)  # fmt: skip
+)
 def evaluate(args: argparse.Namespace) -> int:
     """Mean +- 95% confidence interval over the replications, a Real row, in the layout of the
     paper's Table I; the protocol's numbers are recorded in the JSON."""

@@ -40,9 +40,12 @@ def evaluate(args: argparse.Namespace) -> int:
             parts = pool.starmap(evaluate_part, jobs)
     seconds = time.perf_counter() - start
     model, evaluator_name = parts[0]["model"], parts[0]["evaluator"]
-    results = {mode: merge_results([p["results"][mode] for p in parts],
-                                   seconds=None if workers == 1 else seconds)
-               for mode in parts[0]["results"]}  # fmt: skip
+    results = {
+        mode: merge_results(
+            [p["results"][mode] for p in parts], seconds=None if workers == 1 else seconds
+        )
+        for mode in parts[0]["results"]
+    }
     rows = {}
     for mode, result in results.items():
         rows.setdefault("Real", result["summary"]["Real"])
@@ -51,19 +54,29 @@ def evaluate(args: argparse.Namespace) -> int:
             rows[f"{args.name} ({label})"] = result["summary"]["Model"]
     protocol = next(iter(results.values()))["protocol"]
     subset = f" ({args.subset} subset)" if args.subset else ""
-    title = (f"{args.split} split{subset} of {args.data.name}, {args.replications} replications, "
-             f"{evaluator_name}")  # fmt: skip
-    table = format_table(rows, title) + "\n" + format_table(rows, "Physical plausibility",
-                                                              physical=True)  # fmt: skip
+    title = (
+        f"{args.split} split{subset} of {args.data.name}, {args.replications} replications, "
+        f"{evaluator_name}"
+    )
+    table = (
+        format_table(rows, title)
+        + "\n"
+        + format_table(rows, "Physical plausibility", physical=True)
+    )
     print(table)
     if workers > 1:
         print(f"{args.replications} replications in {workers} processes: {seconds:.0f} s")
     if args.json is not None:
-        data = {"command": getattr(args, "argv", None),
-                "model": model, "evaluator": evaluator_name, "protocol": protocol, "rows": rows,
-                "runs": {m: r["replications"] for m, r in results.items()},
-                "seconds": sum(r["seconds"] for r in results.values()) if workers == 1
-                else seconds, "workers": workers}  # fmt: skip
+        data = {
+            "command": getattr(args, "argv", None),
+            "model": model,
+            "evaluator": evaluator_name,
+            "protocol": protocol,
+            "rows": rows,
+            "runs": {m: r["replications"] for m, r in results.items()},
+            "seconds": sum(r["seconds"] for r in results.values()) if workers == 1 else seconds,
+            "workers": workers,
+        }
         atomic_write_text(args.json, json.dumps(data, indent=2) + "\n")
     if args.table is not None:
         atomic_write_text(args.table, table)
@@ -92,9 +105,12 @@ def evaluate_reconstruction(args: argparse.Namespace) -> int:
     row = [args.model, *(format(metrics[k], f) for k, _, f in present)]
     print("\n".join(markdown_table(["tokenizer", *(c[1] for c in present)], [row])))
     if args.json is not None:
-        record = {"model": str(args.model), "evaluator": name,
-                  "protocol": {"kind": "reconstruction", "split": args.split},
-                  "reconstruction": metrics}  # fmt: skip
+        record = {
+            "model": str(args.model),
+            "evaluator": name,
+            "protocol": {"kind": "reconstruction", "split": args.split},
+            "reconstruction": metrics,
+        }
         atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
     return 0
 
@@ -121,8 +137,10 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
 
         source = args.evaluator if args.evaluator is not None else default_evaluator()
         if source is None:
-            raise UsageError("no evaluator: pass --evaluator RUN (dcmotion train evaluator) or "
-                               "--official-evaluator DIR --glove DIR")  # fmt: skip
+            raise UsageError(
+                "no evaluator: pass --evaluator RUN (dcmotion train evaluator) or "
+                "--official-evaluator DIR --glove DIR"
+            )
         evaluator = load_evaluator(source)
         vectorizer = load_evaluator_vectorizer(evaluator)
         evaluator_name = f"dcmotion evaluator {source}"
@@ -144,24 +162,50 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
                 diffusion_guidance = noise.sampling_guidance
 
         def generate(captions, lengths, seed):
-            out = pipe(captions, lengths, seed=seed, guidance=args.guidance, steps=args.steps,
-                       diffusion_steps=diffusion_steps, diffusion_guidance=diffusion_guidance,
-                       foot_cleanup=args.foot_cleanup, precision=args.precision)  # fmt: skip
+            out = pipe(
+                captions,
+                lengths,
+                seed=seed,
+                guidance=args.guidance,
+                steps=args.steps,
+                diffusion_steps=diffusion_steps,
+                diffusion_guidance=diffusion_guidance,
+                foot_cleanup=args.foot_cleanup,
+                precision=args.precision,
+            )
             return out.features, out.joints
 
     modes = ["gt", "predicted"] if args.lengths == "both" else [args.lengths]
     results = {}
     for mode in modes:
         config = ProtocolConfig(
-            replications=args.replications, diversity_pairs=args.diversity_pairs,
-            mm_prompts=args.mm_prompts, mm_repeats=args.mm_repeats, mm_pairs=args.mm_pairs,
+            replications=args.replications,
+            diversity_pairs=args.diversity_pairs,
+            mm_prompts=args.mm_prompts,
+            mm_repeats=args.mm_repeats,
+            mm_pairs=args.mm_pairs,
             lengths=mode,
-            seed=args.seed, guidance=args.guidance, steps=args.steps,
-            diffusion_steps=diffusion_steps, diffusion_guidance=diffusion_guidance,
-            subset=args.subset, foot_cleanup=args.foot_cleanup, precision=args.precision,
-        )  # fmt: skip
-        results[mode] = evaluate_model(generate, evaluator, vectorizer, args.data, args.split,
-                                       config, progress=lambda msg: print(msg, flush=True),
-                                       only=only)  # fmt: skip
-    return {"model": None if model is None else str(model), "evaluator": evaluator_name,
-            "results": results}
+            seed=args.seed,
+            guidance=args.guidance,
+            steps=args.steps,
+            diffusion_steps=diffusion_steps,
+            diffusion_guidance=diffusion_guidance,
+            subset=args.subset,
+            foot_cleanup=args.foot_cleanup,
+            precision=args.precision,
+        )
+        results[mode] = evaluate_model(
+            generate,
+            evaluator,
+            vectorizer,
+            args.data,
+            args.split,
+            config,
+            progress=lambda msg: print(msg, flush=True),
+            only=only,
+        )
+    return {
+        "model": None if model is None else str(model),
+        "evaluator": evaluator_name,
+        "results": results,
+    }

@@ -27,16 +27,33 @@ def plain(value):
     return value
 
 
-def motion_record(text: str, frames: int, fps: float, skeleton: str, settings: dict, model,
-                  hashes: dict[str, str], **fields: Any) -> dict[str, Any]:  # fmt: skip
+def motion_record(
+    text: str,
+    frames: int,
+    fps: float,
+    skeleton: str,
+    settings: dict,
+    model,
+    hashes: dict[str, str],
+    **fields: Any,
+) -> dict[str, Any]:
     """The fields every record has, then `fields` (timings, tokens, edit details)."""
-    return {"text": text, "frames": int(frames), "seconds": int(frames) / fps, "fps": fps,
-            "skeleton": skeleton, "settings": plain(settings), "model": str(model),
-            "hashes": hashes, **fields}  # fmt: skip
+    return {
+        "text": text,
+        "frames": int(frames),
+        "seconds": int(frames) / fps,
+        "fps": fps,
+        "skeleton": skeleton,
+        "settings": plain(settings),
+        "model": str(model),
+        "hashes": hashes,
+        **fields,
+    }
 
 
-def generation_record(text: str, result, model, hashes: dict[str, str],
-                      total_s: float, index: int = 0) -> dict[str, Any]:  # fmt: skip
+def generation_record(
+    text: str, result, model, hashes: dict[str, str], total_s: float, index: int = 0
+) -> dict[str, Any]:
     """The record of sample `index` of a `MotionBatch`: its sample number among the prompt's
     samples, the tokens, and timings per stage in seconds (of the whole batch, whose size is
     `batch_size`: each sample draws from its own random stream, so the batch changes no motion)."""
@@ -44,18 +61,35 @@ def generation_record(text: str, result, model, hashes: dict[str, str],
     if "samples" in settings:  # the batch's list -> this sample's index
         settings["sample"] = settings.pop("samples")[index]
     return motion_record(
-        text, result.lengths[index], result.fps, result.skeleton, settings, model, hashes,
-        timings_s={**{k: round(v, 4) for k, v in result.timings.items()},
-                   "total": round(total_s, 4)},
+        text,
+        result.lengths[index],
+        result.fps,
+        result.skeleton,
+        settings,
+        model,
+        hashes,
+        timings_s={
+            **{k: round(v, 4) for k, v in result.timings.items()},
+            "total": round(total_s, 4),
+        },
         batch_size=len(result.lengths),
         tokens=None if result.tokens is None else result.tokens[index].tolist(),
-    )  # fmt: skip
+    )
 
 
-def edit_record(text: str, result, skeleton: str, model, hashes: dict[str, str],
-                **fields: Any) -> dict[str, Any]:  # fmt: skip
+def edit_record(
+    text: str, result, skeleton: str, model, hashes: dict[str, str], **fields: Any
+) -> dict[str, Any]:
     """The record of an `EditResult`: its generated segments and how many frames were kept."""
-    return motion_record(text, result.joints.shape[0], result.fps, skeleton,
-                         getattr(result, "settings", {}), model, hashes,
-                         segments=plain(getattr(result, "segments", [])),
-                         kept_frames=int(np.asarray(result.kept).sum()), **fields)  # fmt: skip
+    return motion_record(
+        text,
+        result.joints.shape[0],
+        result.fps,
+        skeleton,
+        getattr(result, "settings", {}),
+        model,
+        hashes,
+        segments=plain(getattr(result, "segments", [])),
+        kept_frames=int(np.asarray(result.kept).sum()),
+        **fields,
+    )

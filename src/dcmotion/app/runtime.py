@@ -44,5 +44,7 @@ def check_port(host: str, port: int) -> None:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             sock.bind((host, int(port)))
     except OSError as exc:
-        raise ValueError(f"cannot listen on {host}:{port} ({exc.strerror or exc}); pick another "
-                         "port with --port, or stop the program using it") from None  # fmt: skip
+        raise ValueError(
+            f"cannot listen on {host}:{port} ({exc.strerror or exc}); pick another "
+            "port with --port, or stop the program using it"
+        ) from None

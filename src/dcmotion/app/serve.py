@@ -92,8 +92,10 @@ class SessionMotion:
 
     def describe(self) -> str:
         frames = self.joints.shape[0]
-        return (f"the last motion of this session: \u201c{_escape(self.text)}\u201d, "
-                f"{frames} frames ({frames / self.fps:.1f} s at {self.fps:g} fps)")  # fmt: skip
+        return (
+            f"the last motion of this session: \u201c{_escape(self.text)}\u201d, "
+            f"{frames} frames ({frames / self.fps:.1f} s at {self.fps:g} fps)"
+        )
 
 
 def _escape(text: str) -> str:
@@ -113,12 +115,13 @@ def _user_errors(fn):
         except gr.Error:
             raise
         except ValueError as exc:
-            raise gr.Error(_escape(" ".join(str(exc).split())),
-                           print_exception=False) from None
+            raise gr.Error(_escape(" ".join(str(exc).split())), print_exception=False) from None
         except Exception as exc:  # noqa: BLE001 - one failed request must not stop the server
             log.exception("dcmotion serve: request failed")
-            raise gr.Error(f"internal error ({_escape(type(exc).__name__)}: "
-                           f"{_escape(str(exc))}); the server log has the details") from None
+            raise gr.Error(
+                f"internal error ({_escape(type(exc).__name__)}: "
+                f"{_escape(str(exc))}); the server log has the details"
+            ) from None
 
     return wrapper
 
@@ -132,8 +135,9 @@ class DemoHandlers:
         workdir: where the per-request folders go (default: a new temporary folder).
     """
 
-    def __init__(self, pipe, model: str | os.PathLike = "",
-                 workdir: str | os.PathLike | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | None = None
+    ) -> None:
         self.pipe = pipe
         self.model = str(model)
         self.fps = pipe.fps
@@ -165,39 +169,56 @@ class DemoHandlers:
             raise ValueError(f"duration {seconds} s is not a number; {expected}")
         frames = self.pipe.round_frames(seconds * self.fps)
         if not lo <= frames <= hi:
-            raise ValueError(f"duration {seconds:g} s ({frames} frames) is outside the model's "
-                             f"range; {expected}")  # fmt: skip
+            raise ValueError(
+                f"duration {seconds:g} s ({frames} frames) is outside the model's range; {expected}"
+            )
         return frames
 
     # -- handlers -------------------------------------------------------------------------------
-    def check_generate(self, prompt: str, seconds: float, seed: float, guidance: float,
-                       steps: float) -> tuple[str, int, int, float, int]:  # fmt: skip
+    def check_generate(
+        self, prompt: str, seconds: float, seed: float, guidance: float, steps: float
+    ) -> tuple[str, int, int, float, int]:
         """The Generate tab's inputs as (text, frames, seed, guidance, steps); ValueError
         naming the first bad one. The page runs this first, without waiting for the model, so a
         bad input is answered at once and the last result stays on the page."""
-        return (_check_prompt(prompt), self.frames_for(seconds), _check_seed(seed),
-                _check_number("guidance", guidance, minimum=0.0, maximum=GUIDANCE_MAX),
-                _check_int("steps", steps, minimum=1))  # fmt: skip
+        return (
+            _check_prompt(prompt),
+            self.frames_for(seconds),
+            _check_seed(seed),
+            _check_number("guidance", guidance, minimum=0.0, maximum=GUIDANCE_MAX),
+            _check_int("steps", steps, minimum=1),
+        )
 
     def generate(self, prompt: str, seconds: float, seed: float, guidance: float, steps: float):
         """Generate tab: -> (GIF path, [download paths], status markdown, SessionMotion,
         edit-tab source markdown)."""
-        text, frames, seed, guidance, steps = self.check_generate(prompt, seconds, seed,
-                                                                  guidance, steps)  # fmt: skip
+        text, frames, seed, guidance, steps = self.check_generate(
+            prompt, seconds, seed, guidance, steps
+        )
         t0 = time.perf_counter()
         result = self.pipe(text, frames, seed=seed, guidance=guidance, steps=steps)
         gen_s = time.perf_counter() - t0
         record = generation_record(text, result, self.model, self.hashes, gen_s)
-        animation, downloads, glb = self._write(text, result.features[0], result.joints[0],
-                                                result.fps, record)  # fmt: skip
+        animation, downloads, glb = self._write(
+            text, result.features[0], result.joints[0], result.fps, record
+        )
         motion = SessionMotion(np.asarray(result.joints[0], np.float32), result.fps, text, glb)
-        status = (f"\u201c{_escape(text)}\u201d: {frames} frames ({frames / result.fps:.1f} s "
-                  f"at {result.fps:g} fps), seed {seed}, guidance {guidance:g}, {steps} steps; "
-                  f"generated in {gen_s:.1f} s")  # fmt: skip
+        status = (
+            f"\u201c{_escape(text)}\u201d: {frames} frames ({frames / result.fps:.1f} s "
+            f"at {result.fps:g} fps), seed {seed}, guidance {guidance:g}, {steps} steps; "
+            f"generated in {gen_s:.1f} s"
+        )
         return animation, downloads, status, motion, f"Editing {motion.describe()}."
 
-    def check_edit(self, upload, last: SessionMotion | None, start_s: float, end_s: float,
-                   prompt: str, seed: float):  # fmt: skip
+    def check_edit(
+        self,
+        upload,
+        last: SessionMotion | None,
+        start_s: float,
+        end_s: float,
+        prompt: str,
+        seed: float,
+    ):
         """The Edit tab's inputs as (text, seed, start s, end s, source joints (T, 22, 3)
         metres, source name); ValueError naming the first bad one (the range itself is checked
         against the source by `editing.edit`)."""
@@ -215,35 +236,53 @@ class DemoHandlers:
             source_joints = last.joints
             source_name = f"the session's last motion (\u201c{last.text}\u201d)"
         else:
-            raise ValueError("no motion to edit: upload a .npy (features (T, 263) or joints "
-                             "(T, 22, 3)) or a .bvh, or generate one in the Generate tab first")
+            raise ValueError(
+                "no motion to edit: upload a .npy (features (T, 263) or joints "
+                "(T, 22, 3)) or a .bvh, or generate one in the Generate tab first"
+            )
         return text, seed, start, end, source_joints, source_name
 
-    def edit(self, upload, last: SessionMotion | None, start_s: float, end_s: float,
-             prompt: str, seed: float):  # fmt: skip
+    def edit(
+        self,
+        upload,
+        last: SessionMotion | None,
+        start_s: float,
+        end_s: float,
+        prompt: str,
+        seed: float,
+    ):
         """Edit tab: regenerate [start_s, end_s) of the uploaded motion, or of the session's
         last one when nothing is uploaded -> the same outputs as `generate`."""
         from dcmotion.pipelines import editing
 
         text, seed, start, end, source_joints, source_name = self.check_edit(
-            upload, last, start_s, end_s, prompt, seed)  # fmt: skip
+            upload, last, start_s, end_s, prompt, seed
+        )
         t0 = time.perf_counter()
         result = editing.edit(self.pipe, source_joints, text, regenerate=[(start, end)], seed=seed)
         gen_s = time.perf_counter() - t0
         joints = np.asarray(result.joints, np.float32)
         frames = joints.shape[0]
         record = edit_record(
-            text, result, "t2m", self.model, self.hashes,
-            edit={"source": source_name, "source_frames": int(np.shape(source_joints)[0]),
-                  "regenerate_s": [[start, end]]},
+            text,
+            result,
+            "t2m",
+            self.model,
+            self.hashes,
+            edit={
+                "source": source_name,
+                "source_frames": int(np.shape(source_joints)[0]),
+                "regenerate_s": [[start, end]],
+            },
             timings_s={"total": round(gen_s, 4)},
-        )  # fmt: skip
-        animation, downloads, glb = self._write(text, result.features, joints, result.fps,
-                                                record)  # fmt: skip
+        )
+        animation, downloads, glb = self._write(text, result.features, joints, result.fps, record)
         motion = SessionMotion(joints, float(result.fps), text, glb)
-        status = (f"{_escape(source_name)}: {start:g}\u2013{end:g} s regenerated as "
-                  f"\u201c{_escape(text)}\u201d ({frames} frames, seed {seed}); "
-                  f"edited in {gen_s:.1f} s")  # fmt: skip
+        status = (
+            f"{_escape(source_name)}: {start:g}\u2013{end:g} s regenerated as "
+            f"\u201c{_escape(text)}\u201d ({frames} frames, seed {seed}); "
+            f"edited in {gen_s:.1f} s"
+        )
         return animation, downloads, status, motion, f"Editing {motion.describe()}."
 
     # -- files ----------------------------------------------------------------------------------
@@ -278,18 +317,24 @@ class DemoHandlers:
 def _check_prompt(prompt) -> str:
     text = "" if prompt is None else str(prompt).strip()
     if not text:
-        raise ValueError("the prompt is empty; describe a motion, e.g. \u201ca person walks "
-                         "forward and turns left.\u201d")  # fmt: skip
+        raise ValueError(
+            "the prompt is empty; describe a motion, e.g. \u201ca person walks "
+            "forward and turns left.\u201d"
+        )
     return text
 
 
-def _check_number(name: str, value, minimum: float | None = None,
-                  maximum: float | None = None) -> float:  # fmt: skip
+def _check_number(
+    name: str, value, minimum: float | None = None, maximum: float | None = None
+) -> float:
     if value is None:
         raise ValueError(f"{name} is empty; expected a number")
     value = float(value)
-    if (not math.isfinite(value) or (minimum is not None and value < minimum)
-            or (maximum is not None and value > maximum)):  # fmt: skip
+    if (
+        not math.isfinite(value)
+        or (minimum is not None and value < minimum)
+        or (maximum is not None and value > maximum)
+    ):
         bound = f" >= {minimum:g}" if minimum is not None else ""
         bound += f"{' and' if bound else ''} <= {maximum:g}" if maximum is not None else ""
         raise ValueError(f"{name} {value}: expected a finite number{bound}")
@@ -311,15 +356,19 @@ def _check_seed(seed) -> int:
 
 
 # -- the page ---------------------------------------------------------------------------------
-def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | None = None,
-              max_queue: int = 32) -> gr.Blocks:  # fmt: skip
+def build_app(
+    pipe,
+    model: str | os.PathLike = "",
+    workdir: str | os.PathLike | None = None,
+    max_queue: int = 32,
+) -> gr.Blocks:
     """The demo page around a loaded `TextToMotion` (`launch` serves it).
 
     API names (for `gradio_client`): "/generate" (prompt, seconds, seed, guidance, steps) and
     "/edit" (upload or None, start_s, end_s, prompt, seed); each returns (GIF, [BVH, GLB,
-    features .npy, joints .npy, GIF, JSON record], status, what the Edit tab will edit next). A client's
-    session keeps its last motion, as a browser's does. `max_queue`: requests waiting at most,
-    beyond which a new one is refused ("queue full").
+    features .npy, joints .npy, GIF, JSON record], status, what the Edit tab will edit next).
+    A client's session keeps its last motion, as a browser's does. `max_queue`: requests
+    waiting at most, beyond which a new one is refused ("queue full").
     """
     handlers = DemoHandlers(pipe, model=model, workdir=workdir)
     # served as they are through Gradio's file route: the viewer's page and scripts (package
@@ -329,8 +378,11 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
     lo_s, hi_s = handlers.seconds_range
     step_s = handlers.pipe.frame_unit / handlers.fps
 
-    with gr.Blocks(title="dcmotion: text to motion", analytics_enabled=False,
-                   delete_cache=(KEEP_FILES_S, KEEP_FILES_S)) as demo:  # fmt: skip
+    with gr.Blocks(
+        title="dcmotion: text to motion",
+        analytics_enabled=False,
+        delete_cache=(KEEP_FILES_S, KEEP_FILES_S),
+    ) as demo:
         demo.dcmotion_handlers = handlers  # for tests and embedding
         last = gr.State(None)
         gr.Markdown(
@@ -340,64 +392,98 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
             "walking, running, raising and waving hands, bowing and a few single actions, in "
             "styles such as *happy*, *tired* or *elderly*. Left limbs are blue; right limbs "
             "are red in the 3D view (drag to orbit) and orange in the GIF."
-        )  # fmt: skip
+        )
         with gr.Tab("Generate"):
             with gr.Row():
                 with gr.Column():
-                    prompt = gr.Textbox(label="Prompt", lines=1, max_lines=3, elem_id="prompt",
-                                        placeholder=EXAMPLE_PROMPTS[0])  # fmt: skip
+                    prompt = gr.Textbox(
+                        label="Prompt",
+                        lines=1,
+                        max_lines=3,
+                        elem_id="prompt",
+                        placeholder=EXAMPLE_PROMPTS[0],
+                    )
                     seconds = gr.Number(
-                        label="Duration (seconds)", value=min(max(4.0, lo_s), hi_s), step=step_s,
+                        label="Duration (seconds)",
+                        value=min(max(4.0, lo_s), hi_s),
+                        step=step_s,
                         info=f"{lo_s:.1f} to {hi_s:.1f} s, rounded to multiples of "
-                             f"{handlers.pipe.frame_unit} frames ({step_s:g} s)",
+                        f"{handlers.pipe.frame_unit} frames ({step_s:g} s)",
                         elem_id="seconds",
-                    )  # fmt: skip
-                    seed = gr.Number(label="Seed", value=0, precision=0,
-                                     info="the same seed gives the same motion")  # fmt: skip
+                    )
+                    seed = gr.Number(
+                        label="Seed",
+                        value=0,
+                        precision=0,
+                        info="the same seed gives the same motion",
+                    )
                     with gr.Accordion("Sampling", open=True):
-                        guidance = gr.Slider(0.0, 10.0, value=4.0, step=0.5,
-                                             label="Guidance (structural tokens)")  # fmt: skip
+                        guidance = gr.Slider(
+                            0.0, 10.0, value=4.0, step=0.5, label="Guidance (structural tokens)"
+                        )
                         steps = gr.Slider(1, 20, value=10, step=1, label="Masked generation steps")
                     button = gr.Button("Generate", variant="primary", elem_id="generate")
                     gr.Examples(EXAMPLE_PROMPTS, inputs=[prompt], label="Examples")
                 with gr.Column():
                     viewer = gr.HTML(viewer_html(None), elem_id="viewer")
                     status = gr.Markdown(elem_id="status")
-                    downloads = gr.File(label="Downloads: BVH, GLB, features .npy, joints .npy, "
-                                        "GIF, JSON record", file_count="multiple",
-                                        interactive=False, elem_id="downloads")  # fmt: skip
+                    downloads = gr.File(
+                        label="Downloads: BVH, GLB, features .npy, joints .npy, GIF, JSON record",
+                        file_count="multiple",
+                        interactive=False,
+                        elem_id="downloads",
+                    )
                     with gr.Accordion("Animation (GIF)", open=False):
-                        animation = gr.Image(label="Animation", type="filepath", format="gif",
-                                             interactive=False, elem_id="animation",
-                                             buttons=["download", "fullscreen"])  # fmt: skip
+                        animation = gr.Image(
+                            label="Animation",
+                            type="filepath",
+                            format="gif",
+                            interactive=False,
+                            elem_id="animation",
+                            buttons=["download", "fullscreen"],
+                        )
         with gr.Tab("Edit"):
             with gr.Row():
                 with gr.Column():
                     source_info = gr.Markdown(
                         "Upload a motion, or generate one in the Generate tab: the last motion "
                         "of this session is edited when nothing is uploaded."
-                    )  # fmt: skip
-                    upload = gr.File(label="Motion to edit: .npy (features (T, 263) or joints "
-                                     "(T, 22, 3)) or .bvh", file_types=[".npy", ".bvh"],
-                                     type="filepath", elem_id="upload")  # fmt: skip
+                    )
+                    upload = gr.File(
+                        label="Motion to edit: .npy (features (T, 263) or joints "
+                        "(T, 22, 3)) or .bvh",
+                        file_types=[".npy", ".bvh"],
+                        type="filepath",
+                        elem_id="upload",
+                    )
                     with gr.Row():
                         start_s = gr.Number(label="From (seconds)", value=1.0, step=step_s)
                         end_s = gr.Number(label="To (seconds)", value=2.0, step=step_s)
-                    edit_prompt = gr.Textbox(label="Prompt for the range", lines=1, max_lines=3,
-                                             placeholder="a person raises both hands.",
-                                             elem_id="edit-prompt")  # fmt: skip
+                    edit_prompt = gr.Textbox(
+                        label="Prompt for the range",
+                        lines=1,
+                        max_lines=3,
+                        placeholder="a person raises both hands.",
+                        elem_id="edit-prompt",
+                    )
                     edit_seed = gr.Number(label="Seed", value=0, precision=0)
-                    edit_button = gr.Button("Regenerate the range", variant="primary",
-                                            elem_id="edit")  # fmt: skip
+                    edit_button = gr.Button(
+                        "Regenerate the range", variant="primary", elem_id="edit"
+                    )
                 with gr.Column():
                     edit_viewer = gr.HTML(viewer_html(None), elem_id="edit-viewer")
                     edit_status = gr.Markdown()
-                    edit_downloads = gr.File(label="Downloads", file_count="multiple",
-                                             interactive=False)  # fmt: skip
+                    edit_downloads = gr.File(
+                        label="Downloads", file_count="multiple", interactive=False
+                    )
                     with gr.Accordion("Edited motion (GIF)", open=False):
-                        edit_animation = gr.Image(label="Edited motion", type="filepath",
-                                                  format="gif", interactive=False,
-                                                  buttons=["download", "fullscreen"])  # fmt: skip
+                        edit_animation = gr.Image(
+                            label="Edited motion",
+                            type="filepath",
+                            format="gif",
+                            interactive=False,
+                            buttons=["download", "fullscreen"],
+                        )
 
         # Each button first checks its inputs (no outputs, and no waiting for the model: a bad
         # input is answered at once and the last result stays on the page), then runs the model
@@ -420,22 +506,28 @@ def build_app(pipe, model: str | os.PathLike = "", workdir: str | os.PathLike | 
         generate = _user_errors(handlers.generate)
         viewer_step = dict(concurrency_limit=None, api_visibility="private")
         button.click(_user_errors(check_generate), gen_inputs, **quick).success(
-            generate, gen_inputs, outputs, api_name="generate", **model_step).success(
-            show, [last], [viewer], **viewer_step)  # fmt: skip
+            generate, gen_inputs, outputs, api_name="generate", **model_step
+        ).success(show, [last], [viewer], **viewer_step)
         prompt.submit(_user_errors(check_generate), gen_inputs, **quick).success(  # Enter
-            generate, gen_inputs, outputs, api_visibility="private", **model_step).success(
-            show, [last], [viewer], **viewer_step)  # fmt: skip
+            generate, gen_inputs, outputs, api_visibility="private", **model_step
+        ).success(show, [last], [viewer], **viewer_step)
         edit_inputs = [upload, last, start_s, end_s, edit_prompt, edit_seed]
         edit_outputs = [edit_animation, edit_downloads, edit_status, last, source_info]
         edit_button.click(_user_errors(check_edit), edit_inputs, **quick).success(
-            _user_errors(handlers.edit), edit_inputs, edit_outputs, api_name="edit",
-            **model_step).success(show, [last], [edit_viewer], **viewer_step)  # fmt: skip
+            _user_errors(handlers.edit), edit_inputs, edit_outputs, api_name="edit", **model_step
+        ).success(show, [last], [edit_viewer], **viewer_step)
     demo.queue(max_size=max_queue, default_concurrency_limit=1)
     return demo
 
 
-def launch(demo: gr.Blocks, host: str = "127.0.0.1", port: int | None = 7860, *,
-           block: bool = True, quiet: bool = True) -> str:  # fmt: skip
+def launch(
+    demo: gr.Blocks,
+    host: str = "127.0.0.1",
+    port: int | None = 7860,
+    *,
+    block: bool = True,
+    quiet: bool = True,
+) -> str:
     """Serve `demo` offline at host:port (None: a free port from 7860 on) -> its local URL.
 
     block: wait until Ctrl-C (then close the server and re-raise KeyboardInterrupt); False
@@ -444,11 +536,21 @@ def launch(demo: gr.Blocks, host: str = "127.0.0.1", port: int | None = 7860, *,
     if port is not None and not 1 <= int(port) <= 65535:
         raise ValueError(f"port {port}: expected 1 to 65535")
     _, url, _ = demo.launch(
-        server_name=host, server_port=port, share=False, prevent_thread_lock=True, quiet=quiet,
-        inbrowser=False, show_error=True, run_history=False, enable_monitoring=False,
-        mcp_server=False, ssr_mode=False, pwa=False, footer_links=["api", "settings"],
+        server_name=host,
+        server_port=port,
+        share=False,
+        prevent_thread_lock=True,
+        quiet=quiet,
+        inbrowser=False,
+        show_error=True,
+        run_history=False,
+        enable_monitoring=False,
+        mcp_server=False,
+        ssr_mode=False,
+        pwa=False,
+        footer_links=["api", "settings"],
         max_file_size="50mb",
-    )  # fmt: skip
+    )
     if block:
         wait(demo)
     return url
@@ -464,8 +566,12 @@ def wait(demo: gr.Blocks) -> None:
         raise
 
 
-def serve(host: str = "127.0.0.1", port: int = 7860, model: str | os.PathLike | None = None,
-          threads: int | None = None) -> None:  # fmt: skip
+def serve(
+    host: str = "127.0.0.1",
+    port: int = 7860,
+    model: str | os.PathLike | None = None,
+    threads: int | None = None,
+) -> None:
     """Load the pipeline once (`model`, default the bundled one), print the URL and serve the
     demo until Ctrl-C. `threads`: torch CPU threads (None: torch's choice)."""
     from dcmotion.app.assets import load_model, model_or_default
@@ -479,6 +585,9 @@ def serve(host: str = "127.0.0.1", port: int = 7860, model: str | os.PathLike | 
     model = path
     demo = build_app(pipe, model=model)
     url = launch(demo, host, port, block=False)
-    print(f"dcmotion serve: {url} (model {model}, loaded in {time.perf_counter() - start:.1f} s); "
-          "Ctrl-C stops the server", flush=True)  # fmt: skip
+    print(
+        f"dcmotion serve: {url} (model {model}, loaded in {time.perf_counter() - start:.1f} s); "
+        "Ctrl-C stops the server",
+        flush=True,
+    )
     wait(demo)

@@ -38,5 +38,7 @@ def viewer_html(glb: str | os.PathLike | None) -> str:
     src = "gradio_api/file=" + quote(str(folder / "viewer.html"))
     if glb is not None:
         src += "?glb=" + quote(str(Path(glb).resolve()), safe="")
-    return (f'<iframe src="{html.escape(src)}" title="3D viewer" '
-            f'style="width:100%;height:{VIEWER_HEIGHT_PX}px;border:0;display:block"></iframe>')  # fmt: skip
+    return (
+        f'<iframe src="{html.escape(src)}" title="3D viewer" '
+        f'style="width:100%;height:{VIEWER_HEIGHT_PX}px;border:0;display:block"></iframe>'
+    )

@@ -25,8 +25,16 @@ from pathlib import Path
 
 from dcmotion.io.files import MotionFileError, atomic_write_text
 
-__all__ = ["Caption", "CaptionFormatError", "parse_caption_line", "format_caption_line",
-           "parse_captions", "format_captions", "read_captions", "write_captions"]  # fmt: skip
+__all__ = [
+    "Caption",
+    "CaptionFormatError",
+    "parse_caption_line",
+    "format_caption_line",
+    "parse_captions",
+    "format_captions",
+    "read_captions",
+    "write_captions",
+]
 
 _FIELD_SEP = "#"
 _TOKEN_SEP = " "

@@ -55,9 +55,22 @@ from dcmotion.data.captions import Caption
 from dcmotion.data.folder import BadClip, Clip, HumanML3DFolder, OnError
 from dcmotion.motion.normalizer import Normalizer
 
-__all__ = ["Text2MotionDataset", "MotionWindowDataset", "MotionItem", "TrainingBatch", "Entry",
-           "collate", "build_entries", "MIN_MOTION_LEN", "MAX_MOTION_LEN", "MAX_MOTION_LENGTH",
-           "UNIT_LENGTH", "FPS_FACTOR", "WINDOW_SIZE", "repeat_factors"]  # fmt: skip
+__all__ = [
+    "Text2MotionDataset",
+    "MotionWindowDataset",
+    "MotionItem",
+    "TrainingBatch",
+    "Entry",
+    "collate",
+    "build_entries",
+    "MIN_MOTION_LEN",
+    "MAX_MOTION_LEN",
+    "MAX_MOTION_LENGTH",
+    "UNIT_LENGTH",
+    "FPS_FACTOR",
+    "WINDOW_SIZE",
+    "repeat_factors",
+]
 
 #: Shortest clip kept, in feature frames (T2M get_opt / MoMask: 40 for HumanML3D, 24 for KIT).
 MIN_MOTION_LEN = {"t2m": 40, "kit": 24}
@@ -121,15 +134,21 @@ class TrainingBatch:
             motion=self.motion.to(device, non_blocking=non_blocking),
             lengths=self.lengths.to(device, non_blocking=non_blocking),
             mask=self.mask.to(device, non_blocking=non_blocking),
-            captions=self.captions, tokens=self.tokens, names=self.names,
-        )  # fmt: skip
+            captions=self.captions,
+            tokens=self.tokens,
+            names=self.names,
+        )
 
     def pin_memory(self) -> TrainingBatch:
         """Called by DataLoader(pin_memory=True)."""
         return TrainingBatch(
-            self.motion.pin_memory(), self.lengths.pin_memory(), self.mask.pin_memory(),
-            self.captions, self.tokens, self.names,
-        )  # fmt: skip
+            self.motion.pin_memory(),
+            self.lengths.pin_memory(),
+            self.mask.pin_memory(),
+            self.captions,
+            self.tokens,
+            self.names,
+        )
 
 
 def collate(items: Sequence[MotionItem], trim: bool = False) -> TrainingBatch:
@@ -340,8 +359,9 @@ class _SeededDataset(Dataset):
         state["_gen"], state["_gen_owner"] = None, None
         return state
 
-    def _make_item(self, raw: np.ndarray, pad_to: int, caption: str, tokens: Sequence[str],
-                   name: str) -> MotionItem:  # fmt: skip
+    def _make_item(
+        self, raw: np.ndarray, pad_to: int, caption: str, tokens: Sequence[str], name: str
+    ) -> MotionItem:
         """Normalise (m, F) raw rows, then zero-pad to (pad_to, F)."""
         m = raw.shape[0]
         motion = torch.zeros(pad_to, raw.shape[1], dtype=torch.float32)
@@ -424,12 +444,16 @@ class Text2MotionDataset(_SeededDataset):
         length. Raises ValueError naming the folder when it has no labels or misses a clip."""
         labels = self.folder.labels()
         if labels is None:
-            raise ValueError(f"{self.folder.root}: no labels.txt ('clip label' lines), which "
-                             "repeat-factor sampling needs; set data.repeat_threshold=0")
+            raise ValueError(
+                f"{self.folder.root}: no labels.txt ('clip label' lines), which "
+                "repeat-factor sampling needs; set data.repeat_threshold=0"
+            )
         missing = sorted({e.clip for e in self.entries if e.clip not in labels})
         if missing:
-            raise ValueError(f"{self.folder.root / 'labels.txt'}: no label for {len(missing)} "
-                             f"clips of split {self.split!r}, e.g. {missing[0]!r}")
+            raise ValueError(
+                f"{self.folder.root / 'labels.txt'}: no label for {len(missing)} "
+                f"clips of split {self.split!r}, e.g. {missing[0]!r}"
+            )
         repeats = repeat_factors([labels[e.clip] for e in self.entries], threshold)
         # copies sit next to their original, so the list stays sorted by length
         self.entries = [e for e, r in zip(self.entries, repeats) for _ in range(int(r))]
@@ -458,8 +482,13 @@ class Text2MotionDataset(_SeededDataset):
         caption = entry.captions[self._randint(len(entry.captions))]
         m = self.crop_length(entry.length)
         start = self._randint(entry.length - m + 1)
-        return self._make_item(entry.features[start : start + m], self.max_motion_length,
-                               caption.caption, caption.tokens, entry.name)  # fmt: skip
+        return self._make_item(
+            entry.features[start : start + m],
+            self.max_motion_length,
+            caption.caption,
+            caption.tokens,
+            entry.name,
+        )
 
 
 class MotionWindowDataset(_SeededDataset):
@@ -506,5 +535,6 @@ class MotionWindowDataset(_SeededDataset):
         self._begin_item(index)
         clip = self.clips[index]
         start = self._randint(clip.num_frames - self.window_size + 1)
-        return self._make_item(clip.features[start : start + self.window_size], self.window_size,
-                               "", (), clip.name)  # fmt: skip
+        return self._make_item(
+            clip.features[start : start + self.window_size], self.window_size, "", (), clip.name
+        )

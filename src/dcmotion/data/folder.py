@@ -23,7 +23,6 @@ a bare `try/except: pass` and skip them silently.
 from __future__ import annotations
 
 import json
-
 import os
 import warnings
 from collections.abc import Iterable, Sequence
@@ -39,10 +38,24 @@ from dcmotion.motion.layout import FeatureLayout, feature_layout
 from dcmotion.motion.normalizer import Normalizer
 from dcmotion.motion.skeleton import SKELETONS, Skeleton, get_skeleton
 
-__all__ = ["HumanML3DFolder", "Clip", "LoadedSplit", "BadClip", "DataFolderError",
-           "SplitNotFoundError", "skeleton_for_dim", "write_clip", "write_split",
-           "write_statistics", "check_split_name", "MOTION_DIR", "JOINTS_DIR", "TEXT_DIR",
-           "MEAN_FILE", "STD_FILE"]  # fmt: skip
+__all__ = [
+    "HumanML3DFolder",
+    "Clip",
+    "LoadedSplit",
+    "BadClip",
+    "DataFolderError",
+    "SplitNotFoundError",
+    "skeleton_for_dim",
+    "write_clip",
+    "write_split",
+    "write_statistics",
+    "check_split_name",
+    "MOTION_DIR",
+    "JOINTS_DIR",
+    "TEXT_DIR",
+    "MEAN_FILE",
+    "STD_FILE",
+]
 
 MOTION_DIR = "new_joint_vecs"
 JOINTS_DIR = "new_joints"
@@ -468,9 +481,12 @@ def write_split(root: str | os.PathLike, split: str, names: Iterable[str]) -> No
 
 
 def write_statistics(
-    root: str | os.PathLike, mean: np.ndarray, std: np.ndarray,
-    *, skeleton: str | Skeleton | None = None,
-) -> None:  # fmt: skip
+    root: str | os.PathLike,
+    mean: np.ndarray,
+    std: np.ndarray,
+    *,
+    skeleton: str | Skeleton | None = None,
+) -> None:
     """Write `Mean.npy` and `Std.npy` ((F,) float32 each), atomically.
 
     Compute them with `dcmotion.motion.compute_statistics` (HumanML3D's group-averaged std).

@@ -2,7 +2,20 @@
 schedule and DDIM sampler (diffusers), and the training stage."""
 
 from dcmotion.diffusion.denoiser import CONDITIONS, TARGETS, DenoiserConfig, ResidualDenoiser
-from dcmotion.diffusion.schedule import NoiseScheduleConfig, ddim_sample, sampling_scheduler, train_scheduler
+from dcmotion.diffusion.schedule import (
+    NoiseScheduleConfig,
+    ddim_sample,
+    sampling_scheduler,
+    train_scheduler,
+)
 
-__all__ = ["CONDITIONS", "TARGETS", "DenoiserConfig", "ResidualDenoiser", "NoiseScheduleConfig",
-           "ddim_sample", "sampling_scheduler", "train_scheduler"]
+__all__ = [
+    "CONDITIONS",
+    "TARGETS",
+    "DenoiserConfig",
+    "ResidualDenoiser",
+    "NoiseScheduleConfig",
+    "ddim_sample",
+    "sampling_scheduler",
+    "train_scheduler",
+]

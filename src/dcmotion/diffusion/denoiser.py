@@ -82,8 +82,18 @@ class DenoiserConfig:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
         if self.condition not in CONDITIONS:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
-        for name in ("latent_dim", "num_tokens", "feature_dim", "max_frames", "cond_dim",
-                     "d_model", "num_layers", "num_heads", "ff_size", "time_dim"):  # fmt: skip
+        for name in (
+            "latent_dim",
+            "num_tokens",
+            "feature_dim",
+            "max_frames",
+            "cond_dim",
+            "d_model",
+            "num_layers",
+            "num_heads",
+            "ff_size",
+            "time_dim",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
@@ -136,13 +146,18 @@ class ResidualDenoiser(nn.Module):
         self.structure_proj = nn.Linear(c.latent_dim, d) if c.uses_structure else None
         if c.uses_structure and c.target == "motion":
             self.structure_position = nn.Parameter(torch.randn(c.num_tokens, d) * 0.02)
-        self.stack = SkipTransformerEncoder(d, c.num_layers, c.num_heads, c.ff_size, c.dropout,
-                                            activation="gelu", skip=c.skip)  # fmt: skip
+        self.stack = SkipTransformerEncoder(
+            d, c.num_layers, c.num_heads, c.ff_size, c.dropout, activation="gelu", skip=c.skip
+        )
         self.output_proj = nn.Linear(d, c.in_dim)
 
     @property
     def num_prefix(self) -> int:
-        extra = self.config.num_tokens if self.config.target == "motion" and self.config.uses_structure else 0
+        extra = (
+            self.config.num_tokens
+            if self.config.target == "motion" and self.config.uses_structure
+            else 0
+        )
         return 3 + extra
 
     def check_inputs(self, x_t: Tensor, cond: Tensor | None, structure: Tensor | None) -> None:
@@ -153,16 +168,27 @@ class ResidualDenoiser(nn.Module):
         if c.target != "motion" and x_t.shape[1] != c.num_tokens:
             raise ValueError(f"x_t must have N = {c.num_tokens} tokens, got {x_t.shape[1]}")
         if c.uses_text and (cond is None or cond.shape != (x_t.shape[0], c.cond_dim)):
-            raise ValueError(f"cond must be (B = {x_t.shape[0]}, C = {c.cond_dim}), got "
-                             f"{None if cond is None else tuple(cond.shape)}")  # fmt: skip
+            raise ValueError(
+                f"cond must be (B = {x_t.shape[0]}, C = {c.cond_dim}), got "
+                f"{None if cond is None else tuple(cond.shape)}"
+            )
         if c.uses_structure:
             want = (x_t.shape[0], c.num_tokens, c.latent_dim)
             if structure is None or tuple(structure.shape) != want:
-                raise ValueError(f"structure (z_q) must be {want}, got "
-                                 f"{None if structure is None else tuple(structure.shape)}")  # fmt: skip
+                raise ValueError(
+                    f"structure (z_q) must be {want}, got "
+                    f"{None if structure is None else tuple(structure.shape)}"
+                )
 
-    def forward(self, x_t: Tensor, t: Tensor, cond: Tensor | None, structure: Tensor | None,
-                units: Tensor, frame_mask: Tensor | None = None) -> Tensor:  # fmt: skip
+    def forward(
+        self,
+        x_t: Tensor,
+        t: Tensor,
+        cond: Tensor | None,
+        structure: Tensor | None,
+        units: Tensor,
+        frame_mask: Tensor | None = None,
+    ) -> Tensor:
         """Predicted noise (B, L, in_dim) for x_t (B, L, in_dim) (shapes: module docstring).
 
         `cond` is ignored (may be None) without text conditioning, `structure` without
@@ -183,21 +209,40 @@ class ResidualDenoiser(nn.Module):
         seq = torch.cat([*prefix, h], dim=1)
         padding = None
         if frame_mask is not None:
-            keep = torch.cat([torch.ones(batch, seq.shape[1] - length, dtype=torch.bool,
-                                         device=x_t.device), frame_mask], dim=1)  # fmt: skip
+            keep = torch.cat(
+                [
+                    torch.ones(batch, seq.shape[1] - length, dtype=torch.bool, device=x_t.device),
+                    frame_mask,
+                ],
+                dim=1,
+            )
             padding = ~keep
         out = self.stack(seq, src_key_padding_mask=padding)
         return self.output_proj(out[:, -length:])
 
-    def guided_eps(self, x_t: Tensor, t: Tensor, cond: Tensor | None, structure: Tensor | None,
-                   units: Tensor, frame_mask: Tensor | None, guidance: float) -> Tensor:  # fmt: skip
+    def guided_eps(
+        self,
+        x_t: Tensor,
+        t: Tensor,
+        cond: Tensor | None,
+        structure: Tensor | None,
+        units: Tensor,
+        frame_mask: Tensor | None,
+        guidance: float,
+    ) -> Tensor:
         """Classifier-free guidance on the text: eps_u + s (eps_c - eps_u), the unconditional
         pass with c = 0 (structure and length kept). s = 1, or a model without text, is the
         conditional model alone (one pass)."""
         if guidance == 1.0 or not self.config.uses_text:
             return self(x_t, t, cond, structure, units, frame_mask)
         two = lambda a: None if a is None else torch.cat([a, a])  # noqa: E731
-        both = self(two(x_t), two(t), torch.cat([cond, torch.zeros_like(cond)]), two(structure),
-                    two(units), two(frame_mask))  # fmt: skip
+        both = self(
+            two(x_t),
+            two(t),
+            torch.cat([cond, torch.zeros_like(cond)]),
+            two(structure),
+            two(units),
+            two(frame_mask),
+        )
         eps_c, eps_u = both.chunk(2)
         return eps_u + guidance * (eps_c - eps_u)

@@ -22,8 +22,9 @@ __all__ = ["text_sensitivity"]
 
 
 @torch.no_grad()
-def text_sensitivity(denoiser: ResidualDenoiser, cond: Tensor, timesteps: list[int],
-                     frames: int = 120, seed: int = 0) -> list[tuple[int, float, float]]:  # fmt: skip
+def text_sensitivity(
+    denoiser: ResidualDenoiser, cond: Tensor, timesteps: list[int], frames: int = 120, seed: int = 0
+) -> list[tuple[int, float, float]]:
     """[(t, null, other)] (module docstring) for sentence vectors `cond` (B >= 2, C).
 
     frames: the motion length the inputs stand for (the length token; the frame count of a
@@ -39,8 +40,9 @@ def text_sensitivity(denoiser: ResidualDenoiser, cond: Tensor, timesteps: list[i
     g = torch.Generator().manual_seed(seed)
     length = frames if c.target == "motion" else c.num_tokens
     x = torch.randn(batch, length, c.in_dim, generator=g)
-    structure = (torch.randn(batch, c.num_tokens, c.latent_dim, generator=g)
-                 if c.uses_structure else None)  # fmt: skip
+    structure = (
+        torch.randn(batch, c.num_tokens, c.latent_dim, generator=g) if c.uses_structure else None
+    )
     units = torch.full((batch,), frames // c.unit_length)
     mask = torch.ones(batch, length, dtype=torch.bool) if c.target == "motion" else None
     cond = cond.float()

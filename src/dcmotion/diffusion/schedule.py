@@ -24,8 +24,15 @@ from torch import Tensor
 
 from dcmotion.seeding import Generators, randn
 
-__all__ = ["NoiseScheduleConfig", "train_scheduler", "sampling_scheduler", "ddim_sample",
-           "add_noise", "regression_target", "PREDICTIONS"]  # fmt: skip
+__all__ = [
+    "NoiseScheduleConfig",
+    "train_scheduler",
+    "sampling_scheduler",
+    "ddim_sample",
+    "add_noise",
+    "regression_target",
+    "PREDICTIONS",
+]
 
 BetaSchedule = Literal["linear", "scaled_linear"]
 Prediction = Literal["epsilon", "sample", "v_prediction"]
@@ -54,14 +61,17 @@ class NoiseScheduleConfig:
 
     def validate(self) -> None:
         if self.num_train_timesteps < 2:
-            raise ValueError(f"num_train_timesteps must be at least 2, got "
-                             f"{self.num_train_timesteps}")  # fmt: skip
+            raise ValueError(
+                f"num_train_timesteps must be at least 2, got {self.num_train_timesteps}"
+            )
         if not 0.0 < self.beta_start < self.beta_end < 1.0:
-            raise ValueError(f"need 0 < beta_start ({self.beta_start}) < beta_end "
-                             f"({self.beta_end}) < 1")  # fmt: skip
+            raise ValueError(
+                f"need 0 < beta_start ({self.beta_start}) < beta_end ({self.beta_end}) < 1"
+            )
         if self.beta_schedule not in ("linear", "scaled_linear"):
-            raise ValueError(f"beta_schedule must be 'linear' or 'scaled_linear', got "
-                             f"{self.beta_schedule!r}")  # fmt: skip
+            raise ValueError(
+                f"beta_schedule must be 'linear' or 'scaled_linear', got {self.beta_schedule!r}"
+            )
         check_steps(self.sampling_steps, self.num_train_timesteps)
         if not 0.0 <= self.eta <= 1.0:
             raise ValueError(f"eta must be in [0, 1], got {self.eta}")
@@ -76,9 +86,14 @@ def check_guidance(scale: float) -> None:
 
 
 def check_steps(steps: int, num_train_timesteps: int) -> None:
-    if not isinstance(steps, int) or isinstance(steps, bool) or not 1 <= steps <= num_train_timesteps:
-        raise ValueError(f"diffusion steps must be an integer in [1, {num_train_timesteps}], "
-                         f"got {steps!r}")  # fmt: skip
+    if (
+        not isinstance(steps, int)
+        or isinstance(steps, bool)
+        or not 1 <= steps <= num_train_timesteps
+    ):
+        raise ValueError(
+            f"diffusion steps must be an integer in [1, {num_train_timesteps}], got {steps!r}"
+        )
 
 
 def train_scheduler(config: NoiseScheduleConfig):
@@ -87,10 +102,14 @@ def train_scheduler(config: NoiseScheduleConfig):
     from diffusers import DDPMScheduler
 
     return DDPMScheduler(
-        num_train_timesteps=config.num_train_timesteps, beta_start=config.beta_start,
-        beta_end=config.beta_end, beta_schedule=config.beta_schedule,
-        variance_type="fixed_small", clip_sample=False, prediction_type=config.prediction,
-    )  # fmt: skip
+        num_train_timesteps=config.num_train_timesteps,
+        beta_start=config.beta_start,
+        beta_end=config.beta_end,
+        beta_schedule=config.beta_schedule,
+        variance_type="fixed_small",
+        clip_sample=False,
+        prediction_type=config.prediction,
+    )
 
 
 def sampling_scheduler(config: NoiseScheduleConfig):
@@ -98,10 +117,15 @@ def sampling_scheduler(config: NoiseScheduleConfig):
     from diffusers import DDIMScheduler
 
     return DDIMScheduler(
-        num_train_timesteps=config.num_train_timesteps, beta_start=config.beta_start,
-        beta_end=config.beta_end, beta_schedule=config.beta_schedule, clip_sample=False,
-        set_alpha_to_one=False, steps_offset=1, prediction_type=config.prediction,
-    )  # fmt: skip
+        num_train_timesteps=config.num_train_timesteps,
+        beta_start=config.beta_start,
+        beta_end=config.beta_end,
+        beta_schedule=config.beta_schedule,
+        clip_sample=False,
+        set_alpha_to_one=False,
+        steps_offset=1,
+        prediction_type=config.prediction,
+    )
 
 
 def add_noise(scheduler, x0: Tensor, noise: Tensor, timesteps: Tensor) -> Tensor:
@@ -121,11 +145,16 @@ def regression_target(scheduler, x0: Tensor, noise: Tensor, timesteps: Tensor) -
 
 
 def ddim_sample(
-    eps_fn: Callable[[Tensor, Tensor], Tensor], shape: tuple[int, ...], config: NoiseScheduleConfig,
-    *, steps: int | None = None, generator: Generators = None,
-    device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32,
+    eps_fn: Callable[[Tensor, Tensor], Tensor],
+    shape: tuple[int, ...],
+    config: NoiseScheduleConfig,
+    *,
+    steps: int | None = None,
+    generator: Generators = None,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
     noise: Tensor | None = None,
-) -> Tensor:  # fmt: skip
+) -> Tensor:
     """The reverse process: x_T ~ N(0, I) of `shape`, then `steps` DDIM steps down to x_0.
 
     Args:
@@ -154,5 +183,7 @@ def ddim_sample(
         variance_noise = None
         if config.eta > 0:
             variance_noise = randn(shape, generator).to(device=device, dtype=dtype)
-        x = scheduler.step(eps, int(t), x, eta=config.eta, variance_noise=variance_noise).prev_sample
+        x = scheduler.step(
+            eps, int(t), x, eta=config.eta, variance_noise=variance_noise
+        ).prev_sample
     return x

@@ -61,8 +61,9 @@ class DiffusionStageConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
-def diffusion_target(config: DenoiserConfig, tokenizer, encoding, features: torch.Tensor
-                     ) -> torch.Tensor:  # fmt: skip
+def diffusion_target(
+    config: DenoiserConfig, tokenizer, encoding, features: torch.Tensor
+) -> torch.Tensor:
     """The un-scaled x_0 of a batch: r (B, N, D) (`Tokenizer.residual`: DC-VAE's, or RVQ's
     levels above the base), z (B, N, D) or features (B, T, F)."""
     if config.target == "residual":
@@ -84,12 +85,16 @@ class DiffusionStage(FrozenTokenizerStage):
         super().__init__(config, "diffusion")
         m, tk = config.model, self.tokenizer
         if m.target == "residual" and tk.kind not in RESIDUAL_KINDS:
-            raise ValueError(f"{config.tokenizer}: residual diffusion needs a tokenizer of kind "
-                             f"{' or '.join(RESIDUAL_KINDS)}, this one is {tk.kind!r} (use "
-                             "model.target=latent or motion)")  # fmt: skip
+            raise ValueError(
+                f"{config.tokenizer}: residual diffusion needs a tokenizer of kind "
+                f"{' or '.join(RESIDUAL_KINDS)}, this one is {tk.kind!r} (use "
+                "model.target=latent or motion)"
+            )
         if m.uses_structure and tk.quantizer is None:
-            raise ValueError(f"{config.tokenizer}: a {tk.kind!r} tokenizer has no structure z_q; "
-                             "use model.condition=text")  # fmt: skip
+            raise ValueError(
+                f"{config.tokenizer}: a {tk.kind!r} tokenizer has no structure z_q; "
+                "use model.condition=text"
+            )
         # sizes that follow from the frozen parents, not from the preset
         m.latent_dim, m.num_tokens = tk.config.dim, tk.config.num_tokens
         m.feature_dim = int(self.normalizer.mean.shape[0])
@@ -152,11 +157,13 @@ class DiffusionStage(FrozenTokenizerStage):
     def _loss(self, model, batch, timesteps=None, generator=None, drop=True):
         device = next(model.parameters()).device
         _, _, _, x0, cond, structure, units, frame_mask, mask = self._inputs(
-            model, batch, device, generator, drop)  # fmt: skip
+            model, batch, device, generator, drop
+        )
         batch_size = x0.shape[0]
         if timesteps is None:
-            timesteps = torch.randint(0, self.config.model.noise.num_train_timesteps, (batch_size,),
-                                      generator=generator)  # fmt: skip
+            timesteps = torch.randint(
+                0, self.config.model.noise.num_train_timesteps, (batch_size,), generator=generator
+            )
         timesteps = timesteps.to(device)
         noise = torch.randn(x0.shape, generator=generator).to(device)
         x_t = add_noise(self.scheduler, x0, noise, timesteps)
@@ -191,17 +198,29 @@ class DiffusionStage(FrozenTokenizerStage):
             count += n
             if c.target in ("residual", "latent") and c.uses_structure:
                 x, lengths, enc, x0, cond, structure, units, _, mask = self._inputs(
-                    model, batch, device, drop=False)  # fmt: skip
-                sample = ddim_sample(
-                    lambda x_t, t: model(x_t, t, cond, structure, units),
-                    tuple(x0.shape), c.noise, steps=self.config.val_sampling_steps,
-                    generator=generator, device=device,
-                ) * model.target_std  # fmt: skip
-                latent = (structure + sample / self.tokenizer.residual_scale
-                          if c.target == "residual" else sample)  # fmt: skip
+                    model, batch, device, drop=False
+                )
+                sample = (
+                    ddim_sample(
+                        lambda x_t, t: model(x_t, t, cond, structure, units),
+                        tuple(x0.shape),
+                        c.noise,
+                        steps=self.config.val_sampling_steps,
+                        generator=generator,
+                        device=device,
+                    )
+                    * model.target_std
+                )
+                latent = (
+                    structure + sample / self.tokenizer.residual_scale
+                    if c.target == "residual"
+                    else sample
+                )
                 truth = self.tokenizer.joints(x)
-                variants = {"sampled": self.tokenizer.decode(latent, lengths),
-                            "prototype": self.tokenizer.decode(structure, lengths)}
+                variants = {
+                    "sampled": self.tokenizer.decode(latent, lengths),
+                    "prototype": self.tokenizer.decode(structure, lengths),
+                }
                 for name, recon in variants.items():
                     s, k = mpjpe_sum(self.tokenizer.joints(recon), truth, mask)
                     sums[name] = sums.get(name, 0.0) + s
@@ -216,8 +235,13 @@ class DiffusionStage(FrozenTokenizerStage):
     # -- checkpoint -----------------------------------------------------------------------------
     def checkpoint_extra(self, model) -> dict:
         c = self.config.model
-        return {"kind": "diffusion", "target": c.target, "condition": c.condition,
-                "beta_schedule": c.noise.beta_schedule, "dataset": str(self.config.data.dir)}
+        return {
+            "kind": "diffusion",
+            "target": c.target,
+            "condition": c.condition,
+            "beta_schedule": c.noise.beta_schedule,
+            "dataset": str(self.config.data.dir),
+        }
 
     def parents(self) -> dict:
         out = super().parents()
@@ -229,16 +253,18 @@ class DiffusionStage(FrozenTokenizerStage):
         return out
 
 
-def load_diffusion(path: str | Path, tokenizer=None, text_encoder=None,
-                   map_location: str = "cpu") -> ResidualDenoiser:  # fmt: skip
+def load_diffusion(
+    path: str | Path, tokenizer=None, text_encoder=None, map_location: str = "cpu"
+) -> ResidualDenoiser:
     """A trained denoiser checkpoint, checked against the tokenizer and text encoder it was
     trained with (CheckpointError otherwise). The model gets `.checkpoint`."""
     from dcmotion.training.config import from_dict
 
     ckpt = load_checkpoint(path, map_location=map_location)
     if ckpt.stage != "diffusion":
-        raise CheckpointError(f"{ckpt.path}: a {ckpt.stage!r} checkpoint, expected a 'diffusion' "
-                              "one")  # fmt: skip
+        raise CheckpointError(
+            f"{ckpt.path}: a {ckpt.stage!r} checkpoint, expected a 'diffusion' one"
+        )
     check_parents(ckpt, tokenizer, text_encoder)
     config = from_dict(DenoiserConfig, ckpt.config["model"], where=f"{ckpt.path} model")
     model = ResidualDenoiser(config)
@@ -246,4 +272,3 @@ def load_diffusion(path: str | Path, tokenizer=None, text_encoder=None,
     model.load_state_dict(ckpt.state_dict)
     model.checkpoint = ckpt
     return model.eval()
-

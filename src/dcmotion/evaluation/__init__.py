@@ -4,19 +4,52 @@ evaluator models (`models`, loadable from the official checkpoints) and their wo
 (`words`: GloVe files when present, MiniLM's input embeddings otherwise)."""
 
 from dcmotion.evaluation.metrics import (
-    activation_statistics, diversity, fid, fid_from_embeddings, mm_dist, mpjpe, multimodality,
-    per_joint_error, r_precision, text_motion_matching,
-)  # fmt: skip
+    activation_statistics,
+    diversity,
+    fid,
+    fid_from_embeddings,
+    mm_dist,
+    mpjpe,
+    multimodality,
+    per_joint_error,
+    r_precision,
+    text_motion_matching,
+)
+from dcmotion.evaluation.models import (
+    Evaluator,
+    EvaluatorCheckpointError,
+    EvaluatorConfig,
+    load_official_evaluator,
+)
 from dcmotion.evaluation.physical import (
-    DEFAULT_FOOT_JOINTS, floating, foot_skating, ground_penetration, jerk,
-)  # fmt: skip
-from dcmotion.evaluation.models import Evaluator, EvaluatorCheckpointError, EvaluatorConfig, load_official_evaluator
+    DEFAULT_FOOT_JOINTS,
+    floating,
+    foot_skating,
+    ground_penetration,
+    jerk,
+)
 from dcmotion.evaluation.protocol import format_mean_ci, mean_confidence_interval
 
 __all__ = [
-    "DEFAULT_FOOT_JOINTS", "Evaluator", "EvaluatorCheckpointError", "EvaluatorConfig",
-    "load_official_evaluator", "activation_statistics", "diversity", "fid", "fid_from_embeddings",
-    "floating", "foot_skating", "format_mean_ci", "ground_penetration", "jerk",
-    "mean_confidence_interval", "mm_dist", "mpjpe", "multimodality", "per_joint_error",
-    "r_precision", "text_motion_matching",
-]  # fmt: skip
+    "DEFAULT_FOOT_JOINTS",
+    "Evaluator",
+    "EvaluatorCheckpointError",
+    "EvaluatorConfig",
+    "load_official_evaluator",
+    "activation_statistics",
+    "diversity",
+    "fid",
+    "fid_from_embeddings",
+    "floating",
+    "foot_skating",
+    "format_mean_ci",
+    "ground_penetration",
+    "jerk",
+    "mean_confidence_interval",
+    "mm_dist",
+    "mpjpe",
+    "multimodality",
+    "per_joint_error",
+    "r_precision",
+    "text_motion_matching",
+]

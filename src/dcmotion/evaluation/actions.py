@@ -137,12 +137,21 @@ def describe(joints, fps: float = 20.0, skeleton: str | Skeleton = "t2m") -> Des
     forward_reach = float(np.einsum("tkc,tc->tk", wrists - root[:, None], facing).max())
     wrist_speed = float(np.linalg.norm(np.diff(wrists, axis=0), axis=-1).max() * fps)
     return Descriptors(
-        seconds=seconds, forward=float(disp @ forward0), left=float(disp @ left0), path=path,
-        speed=path / seconds, turn=turn, pitch=float(lean.max() - lean[: max(1, int(fps // 4))].mean()),
-        wrist_over_shoulder=tuple(over_shoulder), wrist_over_head=tuple(over_head),
-        swings=tuple(swing), ankle_lift=ankle_lift, reach=reach, forward_reach=forward_reach,
+        seconds=seconds,
+        forward=float(disp @ forward0),
+        left=float(disp @ left0),
+        path=path,
+        speed=path / seconds,
+        turn=turn,
+        pitch=float(lean.max() - lean[: max(1, int(fps // 4))].mean()),
+        wrist_over_shoulder=tuple(over_shoulder),
+        wrist_over_head=tuple(over_head),
+        swings=tuple(swing),
+        ankle_lift=ankle_lift,
+        reach=reach,
+        forward_reach=forward_reach,
         wrist_speed=wrist_speed,
-    )  # fmt: skip
+    )
 
 
 @dataclass(frozen=True)
@@ -174,84 +183,127 @@ LEFT, RIGHT = 0, 1
 
 #: Every content label of the Bandai-Namco data, its plain sentence and its rule.
 ACTIONS: dict[str, Action] = {
-    "walk": Action("a person walks forward.",
-                   "moves >= 2 m forward at 0.5-2.2 m/s, turns < 45 deg, an ankle lifts >= 12 cm",
-                   lambda d: d.forward >= 2.0 and 0.5 <= d.speed <= 2.2 and _straight(d)
-                   and d.ankle_lift >= 0.12),
-    "run": Action("a person runs forward.", "moves >= 3 m forward at >= 1.8 m/s",
-                  lambda d: d.forward >= 3.0 and d.speed >= 1.8),
-    "dash": Action("a person dashes forward.", "moves >= 4 m forward at >= 2.4 m/s",
-                   lambda d: d.forward >= 4.0 and d.speed >= 2.4),
-    "walk-back": Action("a person walks backwards.", "moves >= 1.5 m backwards",
-                        lambda d: d.forward <= -1.5),
-    "walk-left": Action("a person walks diagonally forward to the left.",
-                        "moves >= 1 m forward and >= 1 m to its left, turns < 45 deg",
-                        lambda d: d.forward >= 1.0 and d.left >= 1.0 and _straight(d)),
-    "walk-right": Action("a person walks diagonally forward to the right.",
-                         "moves >= 1 m forward and >= 1 m to its right, turns < 45 deg",
-                         lambda d: d.forward >= 1.0 and d.left <= -1.0 and _straight(d)),
-    "walk-turn-left": Action("a person walks forward and turns left.",
-                             "walks >= 1.5 m and turns >= 45 deg to the left",
-                             lambda d: d.path >= 1.5 and d.turn >= 45.0),
-    "walk-turn-right": Action("a person walks forward and turns right.",
-                              "walks >= 1.5 m and turns >= 45 deg to the right",
-                              lambda d: d.path >= 1.5 and d.turn <= -45.0),
-    "bow": Action("a person bows.", "leans the torso >= 20 deg further forward, stays in place",
-                  lambda d: d.pitch >= 20.0 and _in_place(d)),
-    "raise-up-left-hand": Action("a person raises the left hand.",
-                                 "left wrist >= 5 cm above its shoulder, right wrist below its own",
-                                 lambda d: _raised(d, LEFT) and _lowered(d, RIGHT)),
-    "raise-up-right-hand": Action("a person raises the right hand.",
-                                  "right wrist >= 5 cm above its shoulder, left wrist below its own",
-                                  lambda d: _raised(d, RIGHT) and _lowered(d, LEFT)),
-    "raise-up-both-hands": Action("a person raises both hands.",
-                                  "both wrists >= 5 cm above their shoulders",
-                                  lambda d: _raised(d, LEFT) and _raised(d, RIGHT)),
-    "wave-left-hand": Action("a person waves the left hand.",
-                             "the raised left wrist swings side to side >= 2 times, right wrist "
-                             "below its shoulder",
-                             lambda d: _raised(d, LEFT) and d.swings[LEFT] >= 2
-                             and _lowered(d, RIGHT)),
-    "wave-right-hand": Action("a person waves the right hand.",
-                              "the raised right wrist swings side to side >= 2 times, left wrist "
-                              "below its shoulder",
-                              lambda d: _raised(d, RIGHT) and d.swings[RIGHT] >= 2
-                              and _lowered(d, LEFT)),
-    "wave-both-hands": Action("a person waves both hands.",
-                              "both raised wrists swing side to side >= 2 times",
-                              lambda d: min(d.swings) >= 2 and _raised(d, LEFT)
-                              and _raised(d, RIGHT)),
-    "bye": Action("a person waves goodbye.",
-                  "a wrist at chest height or above swings side to side >= 2 times, in place",
-                  lambda d: max(d.swings) >= 2 and _in_place(d)),
-    "byebye": Action("a person waves goodbye energetically.",
-                     "a wrist at chest height or above swings side to side >= 2 times, "
-                     "near its place (< 1.5 m)",
-                     lambda d: max(d.swings) >= 2 and d.path < 1.5),
-    "guide": Action("a person shows the way with an arm.",
-                    "a wrist reaches >= 0.5 m from the pelvis, in place",
-                    lambda d: d.reach >= 0.5 and _in_place(d)),
-    "call": Action("a person calls someone over with a hand.",
-                   "a wrist reaches >= 0.35 m from the pelvis and moves >= 1.5 m/s, in place",
-                   lambda d: d.reach >= 0.35 and d.wrist_speed >= 1.5 and _in_place(d)),
-    "respond": Action("a person responds to someone.",
-                      "a wrist rises above its shoulder, in place",
-                      lambda d: max(d.wrist_over_shoulder) >= 0.05 and _in_place(d)),
-    "punch": Action("a person punches forward.",
-                    "a wrist reaches >= 0.4 m in front of the pelvis at >= 3.5 m/s",
-                    lambda d: d.forward_reach >= 0.4 and d.wrist_speed >= 3.5),
-    "kick": Action("a person kicks with the right leg.",
-                   "an ankle lifts >= 0.5 m above the floor without running (< 2 m/s)",
-                   lambda d: d.ankle_lift >= 0.5 and d.speed < 2.0),
-    "slash": Action("a person slashes with a sword.",
-                    "a wrist above its shoulder and a wrist reaching >= 0.45 m at >= 4 m/s",
-                    lambda d: max(d.wrist_over_shoulder) >= 0.05 and d.reach >= 0.45
-                    and d.wrist_speed >= 4.0),
-    "dance-short": Action("a person dances.",
-                          "wrists reach >= 0.5 m at >= 4 m/s and an ankle lifts >= 0.4 m",
-                          lambda d: d.reach >= 0.5 and d.wrist_speed >= 4.0
-                          and d.ankle_lift >= 0.4),
-}  # fmt: skip
+    "walk": Action(
+        "a person walks forward.",
+        "moves >= 2 m forward at 0.5-2.2 m/s, turns < 45 deg, an ankle lifts >= 12 cm",
+        lambda d: (
+            d.forward >= 2.0 and 0.5 <= d.speed <= 2.2 and _straight(d) and d.ankle_lift >= 0.12
+        ),
+    ),
+    "run": Action(
+        "a person runs forward.",
+        "moves >= 3 m forward at >= 1.8 m/s",
+        lambda d: d.forward >= 3.0 and d.speed >= 1.8,
+    ),
+    "dash": Action(
+        "a person dashes forward.",
+        "moves >= 4 m forward at >= 2.4 m/s",
+        lambda d: d.forward >= 4.0 and d.speed >= 2.4,
+    ),
+    "walk-back": Action(
+        "a person walks backwards.", "moves >= 1.5 m backwards", lambda d: d.forward <= -1.5
+    ),
+    "walk-left": Action(
+        "a person walks diagonally forward to the left.",
+        "moves >= 1 m forward and >= 1 m to its left, turns < 45 deg",
+        lambda d: d.forward >= 1.0 and d.left >= 1.0 and _straight(d),
+    ),
+    "walk-right": Action(
+        "a person walks diagonally forward to the right.",
+        "moves >= 1 m forward and >= 1 m to its right, turns < 45 deg",
+        lambda d: d.forward >= 1.0 and d.left <= -1.0 and _straight(d),
+    ),
+    "walk-turn-left": Action(
+        "a person walks forward and turns left.",
+        "walks >= 1.5 m and turns >= 45 deg to the left",
+        lambda d: d.path >= 1.5 and d.turn >= 45.0,
+    ),
+    "walk-turn-right": Action(
+        "a person walks forward and turns right.",
+        "walks >= 1.5 m and turns >= 45 deg to the right",
+        lambda d: d.path >= 1.5 and d.turn <= -45.0,
+    ),
+    "bow": Action(
+        "a person bows.",
+        "leans the torso >= 20 deg further forward, stays in place",
+        lambda d: d.pitch >= 20.0 and _in_place(d),
+    ),
+    "raise-up-left-hand": Action(
+        "a person raises the left hand.",
+        "left wrist >= 5 cm above its shoulder, right wrist below its own",
+        lambda d: _raised(d, LEFT) and _lowered(d, RIGHT),
+    ),
+    "raise-up-right-hand": Action(
+        "a person raises the right hand.",
+        "right wrist >= 5 cm above its shoulder, left wrist below its own",
+        lambda d: _raised(d, RIGHT) and _lowered(d, LEFT),
+    ),
+    "raise-up-both-hands": Action(
+        "a person raises both hands.",
+        "both wrists >= 5 cm above their shoulders",
+        lambda d: _raised(d, LEFT) and _raised(d, RIGHT),
+    ),
+    "wave-left-hand": Action(
+        "a person waves the left hand.",
+        "the raised left wrist swings side to side >= 2 times, right wrist below its shoulder",
+        lambda d: _raised(d, LEFT) and d.swings[LEFT] >= 2 and _lowered(d, RIGHT),
+    ),
+    "wave-right-hand": Action(
+        "a person waves the right hand.",
+        "the raised right wrist swings side to side >= 2 times, left wrist below its shoulder",
+        lambda d: _raised(d, RIGHT) and d.swings[RIGHT] >= 2 and _lowered(d, LEFT),
+    ),
+    "wave-both-hands": Action(
+        "a person waves both hands.",
+        "both raised wrists swing side to side >= 2 times",
+        lambda d: min(d.swings) >= 2 and _raised(d, LEFT) and _raised(d, RIGHT),
+    ),
+    "bye": Action(
+        "a person waves goodbye.",
+        "a wrist at chest height or above swings side to side >= 2 times, in place",
+        lambda d: max(d.swings) >= 2 and _in_place(d),
+    ),
+    "byebye": Action(
+        "a person waves goodbye energetically.",
+        "a wrist at chest height or above swings side to side >= 2 times, near its place (< 1.5 m)",
+        lambda d: max(d.swings) >= 2 and d.path < 1.5,
+    ),
+    "guide": Action(
+        "a person shows the way with an arm.",
+        "a wrist reaches >= 0.5 m from the pelvis, in place",
+        lambda d: d.reach >= 0.5 and _in_place(d),
+    ),
+    "call": Action(
+        "a person calls someone over with a hand.",
+        "a wrist reaches >= 0.35 m from the pelvis and moves >= 1.5 m/s, in place",
+        lambda d: d.reach >= 0.35 and d.wrist_speed >= 1.5 and _in_place(d),
+    ),
+    "respond": Action(
+        "a person responds to someone.",
+        "a wrist rises above its shoulder, in place",
+        lambda d: max(d.wrist_over_shoulder) >= 0.05 and _in_place(d),
+    ),
+    "punch": Action(
+        "a person punches forward.",
+        "a wrist reaches >= 0.4 m in front of the pelvis at >= 3.5 m/s",
+        lambda d: d.forward_reach >= 0.4 and d.wrist_speed >= 3.5,
+    ),
+    "kick": Action(
+        "a person kicks with the right leg.",
+        "an ankle lifts >= 0.5 m above the floor without running (< 2 m/s)",
+        lambda d: d.ankle_lift >= 0.5 and d.speed < 2.0,
+    ),
+    "slash": Action(
+        "a person slashes with a sword.",
+        "a wrist above its shoulder and a wrist reaching >= 0.45 m at >= 4 m/s",
+        lambda d: max(d.wrist_over_shoulder) >= 0.05 and d.reach >= 0.45 and d.wrist_speed >= 4.0,
+    ),
+    "dance-short": Action(
+        "a person dances.",
+        "wrists reach >= 0.5 m at >= 4 m/s and an ankle lifts >= 0.4 m",
+        lambda d: d.reach >= 0.5 and d.wrist_speed >= 4.0 and d.ankle_lift >= 0.4,
+    ),
+}
 ACTIONS["dance-long"] = ACTIONS["dance-short"]
 
 

@@ -22,9 +22,17 @@ from scipy.spatial.distance import cdist
 from dcmotion.motion.skeleton import T2M
 
 __all__ = [
-    "activation_statistics", "diversity", "fid", "fid_from_embeddings", "mm_dist", "mpjpe",
-    "multimodality", "per_joint_error", "r_precision", "text_motion_matching",
-]  # fmt: skip
+    "activation_statistics",
+    "diversity",
+    "fid",
+    "fid_from_embeddings",
+    "mm_dist",
+    "mpjpe",
+    "multimodality",
+    "per_joint_error",
+    "r_precision",
+    "text_motion_matching",
+]
 
 # The T2M protocol's sizes (T2M's final_evaluations.py, EricGuo5513/text-to-motion @ 72df96e).
 R_PRECISION_BATCH = 32

@@ -73,10 +73,18 @@ from dcmotion.motion.layout import feature_layout
 from dcmotion.motion.normalizer import Normalizer
 
 __all__ = [
-    "EvaluatorConfig", "Evaluator", "MovementConvEncoder", "MovementConvDecoder",
-    "TextEncoderBiGRUCo", "MotionEncoderBiGRUCo", "EvaluatorCheckpointError",
-    "load_official_evaluator", "CHECKPOINT_PARTS", "CHECKPOINT_FILE", "STATS_FOLDERS",
-]  # fmt: skip
+    "EvaluatorConfig",
+    "Evaluator",
+    "MovementConvEncoder",
+    "MovementConvDecoder",
+    "TextEncoderBiGRUCo",
+    "MotionEncoderBiGRUCo",
+    "EvaluatorCheckpointError",
+    "load_official_evaluator",
+    "CHECKPOINT_PARTS",
+    "CHECKPOINT_FILE",
+    "STATS_FOLDERS",
+]
 
 #: Where the evaluator lies inside `checkpoints/<dataset>/`.
 CHECKPOINT_FILE = Path("text_mot_match", "model", "finest.tar")

@@ -74,9 +74,7 @@ def _finite(value: float, name: str) -> float:
 def _foot_indices(foot_joints, num_joints: int) -> list[int]:
     feet = [int(j) for j in np.atleast_1d(np.asarray(foot_joints))]
     if not feet or any(not 0 <= j < num_joints for j in feet):
-        raise ValueError(
-            f"foot_joints: expected joint indices in [0, {num_joints}), got {feet}"
-        )
+        raise ValueError(f"foot_joints: expected joint indices in [0, {num_joints}), got {feet}")
     return feet
 
 
@@ -172,9 +170,7 @@ def ground_penetration(joints, floor_height: float = 0.0, lengths=None) -> float
     return float(np.mean([np.maximum(-_lowest_height(c, floor_height), 0.0).mean() for c in clips]))
 
 
-def floating(
-    joints, threshold: float = 0.05, floor_height: float = 0.0, lengths=None
-) -> float:
+def floating(joints, threshold: float = 0.05, floor_height: float = 0.0, lengths=None) -> float:
     """Mean height of the lowest joint above the floor while it floats, in metres.
 
     Per frame: the lowest joint's height h above the floor if h > `threshold`, else 0; averaged

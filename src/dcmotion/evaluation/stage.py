@@ -1,7 +1,8 @@
 """Training a T2M-style text-motion evaluator: `dcmotion train evaluator --data DIR --out RUN`.
 
-T2M trains its evaluator (`Evaluator`: T2M networks/modules.py, train_tex_mot_match.py) in two phases, and so does this
-stage; each phase is one ordinary `fit` run with the one checkpoint format:
+T2M trains its evaluator (`Evaluator`: T2M networks/modules.py, train_tex_mot_match.py) in
+two phases, and so does this stage; each phase is one ordinary `fit` run with the one
+checkpoint format:
 
     RUN/movement   phase "movement": the movement autoencoder. `MovementConvEncoder` (features
                    without the foot contacts -> one code per 4 frames) and `MovementConvDecoder`
@@ -30,9 +31,10 @@ from the data folder, `dim_word` from the word vectorizer.
 
 Normalisation. T2M trains both phases (and runs its evaluator) on features normalised with
 Mean / Std, the std of the root and foot-contact groups divided by 25 (feat_bias 5 applied twice,
-T2M train_comp_v6.py, MoMask train_vq.py); so `data.feat_bias` is 25 here. The movement run's statistics travel in
-its checkpoint, the matching phase reuses them, and `load_evaluator` returns them as
-`evaluator.normalizer`: feed the evaluator `evaluator.normalizer.normalize(raw_features)`.
+T2M train_comp_v6.py, MoMask train_vq.py); so `data.feat_bias` is 25 here. The movement run's
+statistics travel in its checkpoint, the matching phase reuses them, and `load_evaluator`
+returns them as `evaluator.normalizer`: feed the evaluator
+`evaluator.normalizer.normalize(raw_features)`.
 
 Words. The text encoder reads word vectors + POS one-hots of HumanML3D's `word/POS` tokens
 (`dcmotion.evaluation.words`): `words.vectorizer` "minilm" (384-d, no download; the default) or
@@ -76,17 +78,26 @@ from torch.nn import functional as F
 from torch.utils.data import Dataset
 
 from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
-from dcmotion.data.dataset import TrainingBatch, MotionWindowDataset
+from dcmotion.data.dataset import MotionWindowDataset, TrainingBatch
 from dcmotion.evaluation.metrics import (
-    R_PRECISION_BATCH, TOP_K, as_float_array, text_motion_matching,
-)  # fmt: skip
+    R_PRECISION_BATCH,
+    TOP_K,
+    as_float_array,
+    text_motion_matching,
+)
 from dcmotion.evaluation.models import (
-    Evaluator, EvaluatorConfig, MovementConvDecoder, MovementConvEncoder,
-)  # fmt: skip
+    Evaluator,
+    EvaluatorConfig,
+    MovementConvDecoder,
+    MovementConvEncoder,
+)
 from dcmotion.evaluation.words import (
-    CaptionBatch, GloveVectorizer, MiniLMVectorizer, WordVectorizer,
+    CaptionBatch,
+    GloveVectorizer,
+    MiniLMVectorizer,
+    WordVectorizer,
     process_caption_batch,
-)  # fmt: skip
+)
 from dcmotion.motion.layout import feature_layout
 from dcmotion.motion.normalizer import Normalizer
 from dcmotion.training.checkpoint import Checkpoint, CheckpointError, load_checkpoint
@@ -95,13 +106,27 @@ from dcmotion.training.config import ConfigError, from_dict
 from dcmotion.training.loop import RunResult, TrainConfig, fit
 
 __all__ = [
-    "EvaluatorDataConfig", "WordsConfig", "EvaluatorModelConfig", "AutoencoderConfig",
+    "EvaluatorDataConfig",
+    "WordsConfig",
+    "EvaluatorModelConfig",
+    "AutoencoderConfig",
     "MatchingConfig",
-    "EvaluatorStageConfig", "EvaluatorStage", "MovementAutoencoder", "MatchingBatch",
-    "movement_losses", "margin_loss", "matching_metrics", "embed_pairs", "build_vectorizer",
-    "vectorizer_identity", "train_evaluator", "load_evaluator", "load_evaluator_vectorizer",
-    "PHASES", "T2M_FEAT_BIAS",
-]  # fmt: skip
+    "EvaluatorStageConfig",
+    "EvaluatorStage",
+    "MovementAutoencoder",
+    "MatchingBatch",
+    "movement_losses",
+    "margin_loss",
+    "matching_metrics",
+    "embed_pairs",
+    "build_vectorizer",
+    "vectorizer_identity",
+    "train_evaluator",
+    "load_evaluator",
+    "load_evaluator_vectorizer",
+    "PHASES",
+    "T2M_FEAT_BIAS",
+]
 
 #: The phases, in the order `train_evaluator` runs them (also the sub-folders of a run).
 PHASES = ("movement", "matching")
@@ -201,8 +226,9 @@ class EvaluatorStageConfig:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
-    def for_phase(self, phase: str, movement: str | os.PathLike | None = None
-                  ) -> EvaluatorStageConfig:  # fmt: skip
+    def for_phase(
+        self, phase: str, movement: str | os.PathLike | None = None
+    ) -> EvaluatorStageConfig:
         """The config of one phase run of this two-phase config (see the module docstring)."""
         if phase not in PHASES:
             raise ValueError(f"unknown phase {phase!r}; expected one of {list(PHASES)}")
@@ -298,8 +324,9 @@ class MatchingBatch(NamedTuple):
         return len(self.motion)
 
 
-def matching_metrics(text_emb, motion_emb, margin: float | None = None,
-                     seed: int = VAL_SHUFFLE_SEED) -> dict[str, float]:  # fmt: skip
+def matching_metrics(
+    text_emb, motion_emb, margin: float | None = None, seed: int = VAL_SHUFFLE_SEED
+) -> dict[str, float]:
     """T2M's retrieval metrics of N matched pairs (row i of each (N, D) array), in a random order.
 
     The pairs are shuffled (`seed`) and cut into galleries of 32 (the last N mod 32 dropped):
@@ -315,9 +342,13 @@ def matching_metrics(text_emb, motion_emb, margin: float | None = None,
     out["mm_dist"] = float(result["mm_dist"])
     if margin is not None:
         used = result["num_samples"]
-        out.update(_gallery_loss(text[:used].reshape(-1, R_PRECISION_BATCH, text.shape[-1]),
-                                 motion[:used].reshape(-1, R_PRECISION_BATCH, motion.shape[-1]),
-                                 margin))  # fmt: skip
+        out.update(
+            _gallery_loss(
+                text[:used].reshape(-1, R_PRECISION_BATCH, text.shape[-1]),
+                motion[:used].reshape(-1, R_PRECISION_BATCH, motion.shape[-1]),
+                margin,
+            )
+        )
     return out
 
 
@@ -354,8 +385,9 @@ def embed_pairs(evaluator: Evaluator, loader) -> tuple[Tensor, Tensor]:
         for batch in loader:
             text = CaptionBatch(*(x.to(device) for x in batch.text))
             texts.append(evaluator.embed_text(*text).cpu())
-            motions.append(evaluator.embed_motion(batch.motion.motion.to(device),
-                                                  batch.motion.lengths).cpu())  # fmt: skip
+            motions.append(
+                evaluator.embed_motion(batch.motion.motion.to(device), batch.motion.lengths).cpu()
+            )
     return torch.cat(texts), torch.cat(motions)
 
 
@@ -385,15 +417,24 @@ def vectorizer_identity(vectorizer: WordVectorizer) -> dict[str, Any]:
         digest.update(np.ascontiguousarray(vectorizer.table).tobytes())
     else:
         raise TypeError(f"no identity for a {type(vectorizer).__name__}")
-    return {"vectorizer": kind, "path": path, **extra, "dim": int(vectorizer.dim),
-            "sha256": digest.hexdigest()}  # fmt: skip
+    return {
+        "vectorizer": kind,
+        "path": path,
+        **extra,
+        "dim": int(vectorizer.dim),
+        "sha256": digest.hexdigest(),
+    }
 
 
 # -- the stage --------------------------------------------------------------------------------
 def _normalizer_extra(normalizer: Normalizer) -> dict:
     state = normalizer.state_dict()
-    return {"mean": state["mean"].tolist(), "std": state["std"].tolist(),
-            "skeleton": state["skeleton"], "feat_bias": state["feat_bias"]}  # fmt: skip
+    return {
+        "mean": state["mean"].tolist(),
+        "std": state["std"].tolist(),
+        "skeleton": state["skeleton"],
+        "feat_bias": state["feat_bias"],
+    }
 
 
 def _load_phase(path: str | os.PathLike, phase: str) -> Checkpoint:
@@ -437,17 +478,20 @@ class EvaluatorStage:
             return
         self.best_metric, self.best_mode = "val/loss", "min"
         if config.movement is None:
-            raise ValueError("evaluator phase 'matching': set movement to the movement run "
-                             "(RUN/movement)")  # fmt: skip
+            raise ValueError(
+                "evaluator phase 'matching': set movement to the movement run (RUN/movement)"
+            )
         self.movement = _load_phase(config.movement, "movement")
         self.normalizer = self._movement_normalizer(self.movement)
         self.vectorizer = build_vectorizer(config.words)
         self.words = vectorizer_identity(self.vectorizer)
-        self.evaluator_config = EvaluatorConfig(dataset=self.folder.skeleton,
-                                                dim_word=self.vectorizer.dim, **sizes)  # fmt: skip
+        self.evaluator_config = EvaluatorConfig(
+            dataset=self.folder.skeleton, dim_word=self.vectorizer.dim, **sizes
+        )
         self._check_movement_sizes(self.movement)
-        self._parents = {"movement": {"path": str(self.movement.path),
-                                      "sha256": self.movement.sha256}}  # fmt: skip
+        self._parents = {
+            "movement": {"path": str(self.movement.path), "sha256": self.movement.sha256}
+        }
 
     def _movement_normalizer(self, ckpt: Checkpoint) -> Normalizer:
         normalizer = Normalizer.from_state_dict(ckpt.extra["normalizer"])
@@ -468,24 +512,35 @@ class EvaluatorStage:
 
     def _check_movement_sizes(self, ckpt: Checkpoint) -> None:
         theirs, ours = ckpt.extra["evaluator"], asdict(self.evaluator_config)
-        differ = [f"model.{k}: {theirs[k]} in the movement run, {ours[k]} here"
-                  for k in ("dim_movement_enc_hidden", "dim_movement_latent")
-                  if theirs[k] != ours[k]]  # fmt: skip
+        differ = [
+            f"model.{k}: {theirs[k]} in the movement run, {ours[k]} here"
+            for k in ("dim_movement_enc_hidden", "dim_movement_latent")
+            if theirs[k] != ours[k]
+        ]
         if differ:
-            raise ValueError(f"evaluator: the movement run {ckpt.path} has other sizes ("
-                             + "; ".join(differ) + ")")  # fmt: skip
+            raise ValueError(
+                f"evaluator: the movement run {ckpt.path} has other sizes ("
+                + "; ".join(differ)
+                + ")"
+            )
 
     # -- data -------------------------------------------------------------------------------------
     def _pairs(self, split: str, seed: int) -> Text2MotionDataset:
         d = self.config.data
-        return Text2MotionDataset(self.folder, split, self.normalizer,
-                                  min_motion_len=d.min_motion_len,
-                                  max_motion_length=d.max_motion_length, seed=seed)  # fmt: skip
+        return Text2MotionDataset(
+            self.folder,
+            split,
+            self.normalizer,
+            min_motion_len=d.min_motion_len,
+            max_motion_length=d.max_motion_length,
+            seed=seed,
+        )
 
     def _windows(self, split: str, seed: int) -> MotionWindowDataset:
         window = self.config.autoencoder.window_size
-        return MotionWindowDataset(self.folder, split, self.normalizer, window_size=window,
-                                   seed=seed)  # fmt: skip
+        return MotionWindowDataset(
+            self.folder, split, self.normalizer, window_size=window, seed=seed
+        )
 
     def train_dataset(self):
         split, seed = self.config.data.train_split, self.config.train.seed
@@ -507,8 +562,9 @@ class EvaluatorStage:
         # padded to max_motion_length, never trimmed: T2M's embedding of a crop depends on the
         # zero frames after it (models.py, "Padding"), so it must not depend on the batch
         motion = collate(items, trim=False)
-        text = process_caption_batch([it.tokens for it in items], self.vectorizer,
-                                     self.evaluator_config.max_text_len)  # fmt: skip
+        text = process_caption_batch(
+            [it.tokens for it in items], self.vectorizer, self.evaluator_config.max_text_len
+        )
         return MatchingBatch(motion, text)
 
     def frames(self, batch) -> int:
@@ -521,8 +577,9 @@ class EvaluatorStage:
             return MovementAutoencoder(self.evaluator_config)
         model = _MatchingEvaluator(self.evaluator_config, self.normalizer)
         prefix = "movement_encoder."
-        state = {k[len(prefix):]: v for k, v in self.movement.state_dict.items()
-                 if k.startswith(prefix)}  # fmt: skip
+        state = {
+            k[len(prefix) :]: v for k, v in self.movement.state_dict.items() if k.startswith(prefix)
+        }
         model.movement_encoder.load_state_dict(state)
         model.movement_encoder.requires_grad_(False)  # frozen, as T2M: in no optimizer step
         return model
@@ -536,8 +593,11 @@ class EvaluatorStage:
             motion = batch.motion.to(device)
             terms = movement_losses(motion, *model(motion))
             a = self.config.autoencoder
-            loss = terms["rec_l1"] + a.sparsity_weight * terms["sparsity"] \
+            loss = (
+                terms["rec_l1"]
+                + a.sparsity_weight * terms["sparsity"]
                 + a.smooth_weight * terms["smooth"]
+            )
             return loss, {k: float(v.detach()) for k, v in terms.items()}
         text = CaptionBatch(*(x.to(device) for x in batch.text))
         text_emb, motion_emb = model(text, batch.motion.motion.to(device), batch.motion.lengths)
@@ -551,9 +611,11 @@ class EvaluatorStage:
         return pos + neg, {"loss_pos": float(pos.detach()), "loss_neg": float(neg.detach())}
 
     def checkpoint_extra(self, model) -> dict:
-        extra = {"evaluator": asdict(self.evaluator_config),
-                 "normalizer": _normalizer_extra(self.normalizer),
-                 "dataset": str(self.folder.root)}  # fmt: skip
+        extra = {
+            "evaluator": asdict(self.evaluator_config),
+            "normalizer": _normalizer_extra(self.normalizer),
+            "dataset": str(self.folder.root),
+        }
         if self.words is not None:
             extra["words"] = self.words
         return extra
@@ -574,14 +636,18 @@ class EvaluatorStage:
             shape = (reps, per_pass, text.shape[-1])
             text, motion = text[: reps * per_pass].double(), motion[: reps * per_pass].double()
             out["mm_dist"] = float(F.pairwise_distance(text, motion).mean())
-            out.update(_gallery_loss(text.reshape(shape), motion.reshape(shape),
-                                     self.config.matching.margin))  # fmt: skip
+            out.update(
+                _gallery_loss(
+                    text.reshape(shape), motion.reshape(shape), self.config.matching.margin
+                )
+            )
             return {f"val/{k}": v for k, v in out.items()}
         sums: dict[str, float] = {}
         for r in range(self.config.matching.val_replications):
             part = slice(r * per_pass, (r + 1) * per_pass)
-            metrics = matching_metrics(text[part], motion[part], self.config.matching.margin,
-                                       seed=VAL_SHUFFLE_SEED + r)  # fmt: skip
+            metrics = matching_metrics(
+                text[part], motion[part], self.config.matching.margin, seed=VAL_SHUFFLE_SEED + r
+            )
             for k, v in metrics.items():
                 sums[k] = sums.get(k, 0.0) + v / self.config.matching.val_replications
         return {f"val/{k}": v for k, v in {**out, **sums}.items()}
@@ -599,8 +665,9 @@ class EvaluatorStage:
                 sums[k] = sums.get(k, 0.0) + float(v) * n
             count += n
         out = {k: v / max(count, 1) for k, v in sums.items()}
-        out["loss"] = out["rec_l1"] + a.sparsity_weight * out["sparsity"] \
-            + a.smooth_weight * out["smooth"]
+        out["loss"] = (
+            out["rec_l1"] + a.sparsity_weight * out["sparsity"] + a.smooth_weight * out["smooth"]
+        )
         return {f"val/{k}": v for k, v in out.items()}
 
 
@@ -615,8 +682,9 @@ def _finished(run_dir: Path, config: EvaluatorStageConfig) -> RunResult | None:
     return RunResult(run_dir=run_dir, step=ckpt.step, best=None, last_metrics=ckpt.meta["metrics"])
 
 
-def train_evaluator(config: EvaluatorStageConfig, run_dir: str | os.PathLike,
-                    resume: bool = False) -> dict[str, RunResult]:  # fmt: skip
+def train_evaluator(
+    config: EvaluatorStageConfig, run_dir: str | os.PathLike, resume: bool = False
+) -> dict[str, RunResult]:
     """Both phases of a two-phase `config`: RUN/movement, then RUN/matching on it.
 
     With `resume`, a phase that finished is skipped and one that stopped continues where it
@@ -634,14 +702,16 @@ def train_evaluator(config: EvaluatorStageConfig, run_dir: str | os.PathLike,
             results[phase] = done
             continue
         stage = EvaluatorStage(phase_config)
-        results[phase] = fit(stage, phase_config, phase_dir,
-                             resume=resume and (phase_dir / "last").is_dir())  # fmt: skip
+        results[phase] = fit(
+            stage, phase_config, phase_dir, resume=resume and (phase_dir / "last").is_dir()
+        )
     return results
 
 
 # -- loading ----------------------------------------------------------------------------------
-def load_evaluator(path: str | os.PathLike, *, skeleton: str | None = None,
-                   map_location: str = "cpu") -> Evaluator:  # fmt: skip
+def load_evaluator(
+    path: str | os.PathLike, *, skeleton: str | None = None, map_location: str = "cpu"
+) -> Evaluator:
     """A trained evaluator, frozen, in eval mode.
 
     `path`: a `train_evaluator` run folder (its matching/), a matching run (its best/, else
@@ -660,8 +730,9 @@ def load_evaluator(path: str | os.PathLike, *, skeleton: str | None = None,
             `skeleton`'s, or weights that do not fit the recorded sizes.
     """
     path = Path(path)
-    if (path / "matching").is_dir() and not any((path / sub).exists() for sub in
-                                                ("model.json", "best", "last")):  # fmt: skip
+    if (path / "matching").is_dir() and not any(
+        (path / sub).exists() for sub in ("model.json", "best", "last")
+    ):
         path = path / "matching"
     ckpt = _load_phase(path, "matching")
     try:
@@ -675,26 +746,37 @@ def load_evaluator(path: str | os.PathLike, *, skeleton: str | None = None,
             f"data has {feature_layout(skeleton).dim}-d {skeleton!r} features"
         )
     if normalizer.layout.dim != config.dim_pose:
-        raise CheckpointError(f"{ckpt.path}: statistics of {normalizer.layout.dim} features for "
-                              f"an evaluator of {config.dim_pose}")  # fmt: skip
+        raise CheckpointError(
+            f"{ckpt.path}: statistics of {normalizer.layout.dim} features for "
+            f"an evaluator of {config.dim_pose}"
+        )
     evaluator = Evaluator(config, normalizer)
     expected = evaluator.state_dict()
     problems = [f"missing {k}" for k in expected if k not in ckpt.state_dict]
     problems += [f"unexpected {k}" for k in ckpt.state_dict if k not in expected]
-    problems += [f"{k}: {tuple(v.shape)} in the file, {tuple(expected[k].shape)} in the model"
-                 for k, v in ckpt.state_dict.items()
-                 if k in expected and v.shape != expected[k].shape]  # fmt: skip
+    problems += [
+        f"{k}: {tuple(v.shape)} in the file, {tuple(expected[k].shape)} in the model"
+        for k, v in ckpt.state_dict.items()
+        if k in expected and v.shape != expected[k].shape
+    ]
     if problems:
-        raise CheckpointError(f"{ckpt.path}: weights do not fit the recorded evaluator sizes: "
-                              + "; ".join(problems[:6]))  # fmt: skip
+        raise CheckpointError(
+            f"{ckpt.path}: weights do not fit the recorded evaluator sizes: "
+            + "; ".join(problems[:6])
+        )
     evaluator.load_state_dict(ckpt.state_dict)
-    evaluator.source = {"checkpoint": str(ckpt.path), "step": ckpt.step, "sha256": ckpt.sha256,
-                        "words": ckpt.extra.get("words")}  # fmt: skip
+    evaluator.source = {
+        "checkpoint": str(ckpt.path),
+        "step": ckpt.step,
+        "sha256": ckpt.sha256,
+        "words": ckpt.extra.get("words"),
+    }
     return evaluator.to(map_location).eval().requires_grad_(False)
 
 
-def load_evaluator_vectorizer(evaluator: Evaluator, path: str | os.PathLike | None = None
-                              ) -> WordVectorizer:  # fmt: skip
+def load_evaluator_vectorizer(
+    evaluator: Evaluator, path: str | os.PathLike | None = None
+) -> WordVectorizer:
     """The word vectorizer `evaluator` (from `load_evaluator`) was trained with.
 
     `path` replaces the recorded folder (moved GloVe files). Raises CheckpointError if the
@@ -703,9 +785,11 @@ def load_evaluator_vectorizer(evaluator: Evaluator, path: str | os.PathLike | No
     words = evaluator.source.get("words")
     if not words:
         raise CheckpointError("this evaluator records no word vectorizer (not from load_evaluator)")
-    config = WordsConfig(vectorizer=words["vectorizer"],
-                         path=str(path) if path is not None else words.get("path"),
-                         prefix=words.get("prefix", "our_vab"))  # fmt: skip
+    config = WordsConfig(
+        vectorizer=words["vectorizer"],
+        path=str(path) if path is not None else words.get("path"),
+        prefix=words.get("prefix", "our_vab"),
+    )
     vectorizer = build_vectorizer(config)
     found = vectorizer_identity(vectorizer)
     for key in ("vectorizer", "dim", "sha256"):

@@ -29,19 +29,33 @@ from typing import Literal
 import numpy as np
 import torch
 
-from dcmotion.evaluation.metrics import diversity, fid_from_embeddings, multimodality, text_motion_matching
+from dcmotion.evaluation.metrics import (
+    diversity,
+    fid_from_embeddings,
+    multimodality,
+    text_motion_matching,
+)
 from dcmotion.evaluation.protocol import format_mean_ci, mean_confidence_interval
 
-__all__ = ["ProtocolConfig", "evaluate_model", "merge_results", "format_table", "embed_motions",
-           "METRICS"]
+__all__ = [
+    "ProtocolConfig",
+    "evaluate_model",
+    "merge_results",
+    "format_table",
+    "embed_motions",
+    "METRICS",
+]
 
 #: metric key -> (column title, better)
 METRICS = {
-    "r_precision_top1": ("R@1 ↑", "higher"), "r_precision_top2": ("R@2 ↑", "higher"),
-    "r_precision_top3": ("R@3 ↑", "higher"), "fid": ("FID ↓", "lower"),
-    "mm_dist": ("MM-Dist ↓", "lower"), "diversity": ("Diversity →", "real"),
+    "r_precision_top1": ("R@1 ↑", "higher"),
+    "r_precision_top2": ("R@2 ↑", "higher"),
+    "r_precision_top3": ("R@3 ↑", "higher"),
+    "fid": ("FID ↓", "lower"),
+    "mm_dist": ("MM-Dist ↓", "lower"),
+    "diversity": ("Diversity →", "real"),
     "multimodality": ("MModality ↑", "higher"),
-}  # fmt: skip
+}
 PHYSICAL = ("skate_ratio", "penetration_m", "floating_m", "jerk")
 
 
@@ -68,7 +82,9 @@ def subset_entries(entries: list, subset: str, fps: float) -> list:
         for e in entries:
             caps = [c for c in e.captions if _complex(c)]
             if caps:
-                out.append(replace(e, captions=tuple(caps) if isinstance(e.captions, tuple) else caps))
+                out.append(
+                    replace(e, captions=tuple(caps) if isinstance(e.captions, tuple) else caps)
+                )
         return out
     raise ValueError(f"unknown subset {subset!r}; expected one of {SUBSETS}")
 
@@ -105,8 +121,9 @@ class ProtocolConfig:
                 "--diversity-pairs or use a larger split"
             )
         if self.mm_prompts and self.mm_repeats < max(2, self.mm_pairs):
-            raise ValueError(f"mm_repeats ({self.mm_repeats}) must be at least mm_pairs "
-                             f"({self.mm_pairs}) and 2")  # fmt: skip
+            raise ValueError(
+                f"mm_repeats ({self.mm_repeats}) must be at least mm_pairs ({self.mm_pairs}) and 2"
+            )
 
 
 def embed_motions(evaluator, features: list[np.ndarray], device) -> torch.Tensor:
@@ -131,8 +148,9 @@ def _embed_texts(evaluator, vectorizer, tokens: list[list[str]], device) -> torc
 
     cap = process_caption_batch(tokens, vectorizer)
     with torch.no_grad():
-        return evaluator.embed_text(cap.word_embs.to(device), cap.pos_onehot.to(device),
-                                    cap.lengths).cpu()  # fmt: skip
+        return evaluator.embed_text(
+            cap.word_embs.to(device), cap.pos_onehot.to(device), cap.lengths
+        ).cpu()
 
 
 def _physical(joints: list[np.ndarray], fps: float) -> dict[str, float]:
@@ -151,15 +169,23 @@ def _pass(dataset, order, batch_size, fn):
     """Run fn(items) over full batches of `order`; returns the concatenated outputs."""
     outs = []
     for start in range(0, len(order) - batch_size + 1, batch_size):
-        outs.append(fn([dataset[int(i)] for i in order[start:start + batch_size]]))
+        outs.append(fn([dataset[int(i)] for i in order[start : start + batch_size]]))
     return outs
 
 
 def evaluate_model(
-    generate: Callable | None, evaluator, vectorizer, data_dir, split: str, config: ProtocolConfig,
-    *, progress: Callable[[str], None] | None = None, device: str = "cpu",
-    only: Sequence[int] | None = None, source_conditioned: bool = False,
-) -> dict:  # fmt: skip
+    generate: Callable | None,
+    evaluator,
+    vectorizer,
+    data_dir,
+    split: str,
+    config: ProtocolConfig,
+    *,
+    progress: Callable[[str], None] | None = None,
+    device: str = "cpu",
+    only: Sequence[int] | None = None,
+    source_conditioned: bool = False,
+) -> dict:
     """Run the protocol (module docstring) and return a JSON-able result.
 
     Args:
@@ -196,8 +222,10 @@ def evaluate_model(
         raise ValueError("rows made from the real clips have no MultiModality (mm_prompts=0)")
     reps = list(range(config.replications)) if only is None else sorted(set(only))
     if not reps or not all(0 <= r < config.replications for r in reps):
-        raise ValueError(f"replications to run must be among 0..{config.replications - 1}, "
-                         f"got {list(only or [])}")  # fmt: skip
+        raise ValueError(
+            f"replications to run must be among 0..{config.replications - 1}, "
+            f"got {list(only or [])}"
+        )
     for rep in reps:
         seed = config.seed * 1000 + rep
         ds = Text2MotionDataset(folder, split, None, seed=seed)
@@ -207,8 +235,10 @@ def evaluate_model(
         if rep == reps[0]:
             config.validate(len(ds))
             if ds[0].motion.shape[-1] != feature_dim:
-                raise ValueError(f"the evaluator takes {feature_dim}-d features, {data_dir} has "
-                                 f"{ds[0].motion.shape[-1]}-d ones")  # fmt: skip
+                raise ValueError(
+                    f"the evaluator takes {feature_dim}-d features, {data_dir} has "
+                    f"{ds[0].motion.shape[-1]}-d ones"
+                )
         order = np.random.default_rng(seed).permutation(len(ds))
 
         def score(items, make_motion):
@@ -244,16 +274,27 @@ def evaluate_model(
             ds2.entries = subset_entries(ds2.entries, config.subset, fps)
         ds2.set_epoch(0)
         again = _pass(ds2, order, config.batch_size, lambda items: score(items, real_motion))
-        rows = {"Real": (torch.cat([a[0] for a in again]), torch.cat([a[1] for a in again]),
-                         [j for a in again for j in a[2]])}  # fmt: skip
+        rows = {
+            "Real": (
+                torch.cat([a[0] for a in again]),
+                torch.cat([a[1] for a in again]),
+                [j for a in again for j in a[2]],
+            )
+        }
         if generate is not None:
             gen = _pass(ds, order, config.batch_size, lambda items: score(items, model_motion))
-            rows["Model"] = (real_text, torch.cat([g[1] for g in gen]), [j for g in gen for j in g[2]])
+            rows["Model"] = (
+                real_text,
+                torch.cat([g[1] for g in gen]),
+                [j for g in gen for j in g[2]],
+            )
         for name, (text, motion, joints) in rows.items():
             match = text_motion_matching(text.numpy(), motion.numpy(), config.batch_size)
-            r = {"fid": fid_from_embeddings(motion.numpy(), real_emb.numpy()),
-                 "mm_dist": match["mm_dist"],
-                 "diversity": diversity(motion.numpy(), config.diversity_pairs, seed=seed)}  # fmt: skip
+            r = {
+                "fid": fid_from_embeddings(motion.numpy(), real_emb.numpy()),
+                "mm_dist": match["mm_dist"],
+                "diversity": diversity(motion.numpy(), config.diversity_pairs, seed=seed),
+            }
             for k in range(3):
                 r[f"r_precision_top{k + 1}"] = float(match["r_precision"][k])
             per_rep[name].append(r)
@@ -267,21 +308,33 @@ def evaluate_model(
                 lengths = [it.length] * config.mm_repeats if config.lengths == "gt" else None
                 feats, _ = generate([it.caption] * config.mm_repeats, lengths, seed * 7919 + int(p))
                 mm.append(embed_motions(evaluator, feats, device).numpy())
-            per_rep["Model"][-1]["multimodality"] = multimodality(np.stack(mm), config.mm_pairs,
-                                                                  seed=seed)  # fmt: skip
-        log(f"replication {rep + 1}/{config.replications}: " + ", ".join(
-            f"{name} FID {v[-1]['fid']:.3f} R@3 {v[-1]['r_precision_top3']:.3f}"
-            for name, v in per_rep.items()) + f" ({time.perf_counter() - t_start:.0f} s)")  # fmt: skip
+            per_rep["Model"][-1]["multimodality"] = multimodality(
+                np.stack(mm), config.mm_pairs, seed=seed
+            )
+        log(
+            f"replication {rep + 1}/{config.replications}: "
+            + ", ".join(
+                f"{name} FID {v[-1]['fid']:.3f} R@3 {v[-1]['r_precision_top3']:.3f}"
+                for name, v in per_rep.items()
+            )
+            + f" ({time.perf_counter() - t_start:.0f} s)"
+        )
 
     if generate is None:
         physical.pop("Model")
     return {
-        "protocol": {**asdict(config), "split": split, "data": str(data_dir),
-                     "name": "T2M final_evaluations (dcmotion.evaluation.t2m)"},
-        "summary": _summarize(per_rep, physical), "replications": per_rep,
-        "physical_replications": physical, "replication_indices": reps,
+        "protocol": {
+            **asdict(config),
+            "split": split,
+            "data": str(data_dir),
+            "name": "T2M final_evaluations (dcmotion.evaluation.t2m)",
+        },
+        "summary": _summarize(per_rep, physical),
+        "replications": per_rep,
+        "physical_replications": physical,
+        "replication_indices": reps,
         "seconds": time.perf_counter() - t_start,
-    }  # fmt: skip
+    }
 
 
 def _summarize(per_rep: dict[str, list[dict]], physical: dict[str, list[dict]]) -> dict:
@@ -310,19 +363,27 @@ def merge_results(parts: list[dict], seconds: float | None = None) -> dict:
     protocol = parts[0]["protocol"]
     if any(p["protocol"] != protocol for p in parts):
         raise ValueError("evaluation parts ran under different protocols")
-    entries = sorted(((r, p, i) for p in parts for i, r in enumerate(p["replication_indices"])),
-                     key=lambda e: e[0])  # fmt: skip
+    entries = sorted(
+        ((r, p, i) for p in parts for i, r in enumerate(p["replication_indices"])),
+        key=lambda e: e[0],
+    )
     indices = [r for r, _, _ in entries]
     if indices != list(range(protocol["replications"])):
-        raise ValueError(f"evaluation parts cover replications {indices}, expected each of "
-                         f"0..{protocol['replications'] - 1} once")  # fmt: skip
+        raise ValueError(
+            f"evaluation parts cover replications {indices}, expected each of "
+            f"0..{protocol['replications'] - 1} once"
+        )
     rows = list(parts[0]["replications"])
     per_rep = {n: [p["replications"][n][i] for _, p, i in entries] for n in rows}
     physical = {n: [p["physical_replications"][n][i] for _, p, i in entries] for n in rows}
-    return {"protocol": protocol, "summary": _summarize(per_rep, physical),
-            "replications": per_rep, "physical_replications": physical,
-            "replication_indices": indices,
-            "seconds": max(p["seconds"] for p in parts) if seconds is None else seconds}
+    return {
+        "protocol": protocol,
+        "summary": _summarize(per_rep, physical),
+        "replications": per_rep,
+        "physical_replications": physical,
+        "replication_indices": indices,
+        "seconds": max(p["seconds"] for p in parts) if seconds is None else seconds,
+    }
 
 
 def format_table(results: dict[str, dict], title: str | None = None, physical: bool = False) -> str:

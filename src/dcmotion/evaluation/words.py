@@ -52,45 +52,150 @@ import torch
 from dcmotion.io.files import MotionFileError, load_npy
 
 __all__ = [
-    "POS_ENUMERATOR", "VIP_WORDS", "MAX_TEXT_LEN", "SOS", "EOS", "UNK", "WordVectorizer",
-    "GloveVectorizer", "MiniLMVectorizer", "WordVectorFileError", "CaptionVectors",
-    "CaptionBatch", "pos_category", "pos_one_hot", "pad_caption_tokens",
-    "process_caption_tokens", "process_caption_batch",
-]  # fmt: skip
+    "POS_ENUMERATOR",
+    "VIP_WORDS",
+    "MAX_TEXT_LEN",
+    "SOS",
+    "EOS",
+    "UNK",
+    "WordVectorizer",
+    "GloveVectorizer",
+    "MiniLMVectorizer",
+    "WordVectorFileError",
+    "CaptionVectors",
+    "CaptionBatch",
+    "pos_category",
+    "pos_one_hot",
+    "pad_caption_tokens",
+    "process_caption_tokens",
+    "process_caption_batch",
+]
 
 #: The 15 POS classes of the one-hot, in T2M's order: nine spaCy coarse tags, five VIP classes,
 #: OTHER.
 POS_ENUMERATOR: dict[str, int] = {
-    "VERB": 0, "NOUN": 1, "DET": 2, "ADP": 3, "NUM": 4, "AUX": 5, "PRON": 6, "ADJ": 7, "ADV": 8,
-    "Loc_VIP": 9, "Body_VIP": 10, "Obj_VIP": 11, "Act_VIP": 12, "Desc_VIP": 13, "OTHER": 14,
-}  # fmt: skip
+    "VERB": 0,
+    "NOUN": 1,
+    "DET": 2,
+    "ADP": 3,
+    "NUM": 4,
+    "AUX": 5,
+    "PRON": 6,
+    "ADJ": 7,
+    "ADV": 8,
+    "Loc_VIP": 9,
+    "Body_VIP": 10,
+    "Obj_VIP": 11,
+    "Act_VIP": 12,
+    "Desc_VIP": 13,
+    "OTHER": 14,
+}
 
 #: Words whose POS class is replaced by a VIP class, checked in this order (the lists are
 #: disjoint, so the order never matters).
 VIP_WORDS: dict[str, frozenset[str]] = {
-    "Loc_VIP": frozenset({
-        "left", "right", "clockwise", "counterclockwise", "anticlockwise", "forward", "back",
-        "backward", "up", "down", "straight", "curve",
-    }),
-    "Body_VIP": frozenset({
-        "arm", "chin", "foot", "feet", "face", "hand", "mouth", "leg", "waist", "eye", "knee",
-        "shoulder", "thigh",
-    }),
-    "Obj_VIP": frozenset({
-        "stair", "dumbbell", "chair", "window", "floor", "car", "ball", "handrail", "baseball",
-        "basketball",
-    }),
-    "Act_VIP": frozenset({
-        "walk", "run", "swing", "pick", "bring", "kick", "put", "squat", "throw", "hop", "dance",
-        "jump", "turn", "stumble", "stop", "sit", "lift", "lower", "raise", "wash", "stand",
-        "kneel", "stroll", "rub", "bend", "balance", "flap", "jog", "shuffle", "lean", "rotate",
-        "spin", "spread", "climb",
-    }),
-    "Desc_VIP": frozenset({
-        "slowly", "carefully", "fast", "careful", "slow", "quickly", "happy", "angry", "sad",
-        "happily", "angrily", "sadly",
-    }),
-}  # fmt: skip
+    "Loc_VIP": frozenset(
+        {
+            "left",
+            "right",
+            "clockwise",
+            "counterclockwise",
+            "anticlockwise",
+            "forward",
+            "back",
+            "backward",
+            "up",
+            "down",
+            "straight",
+            "curve",
+        }
+    ),
+    "Body_VIP": frozenset(
+        {
+            "arm",
+            "chin",
+            "foot",
+            "feet",
+            "face",
+            "hand",
+            "mouth",
+            "leg",
+            "waist",
+            "eye",
+            "knee",
+            "shoulder",
+            "thigh",
+        }
+    ),
+    "Obj_VIP": frozenset(
+        {
+            "stair",
+            "dumbbell",
+            "chair",
+            "window",
+            "floor",
+            "car",
+            "ball",
+            "handrail",
+            "baseball",
+            "basketball",
+        }
+    ),
+    "Act_VIP": frozenset(
+        {
+            "walk",
+            "run",
+            "swing",
+            "pick",
+            "bring",
+            "kick",
+            "put",
+            "squat",
+            "throw",
+            "hop",
+            "dance",
+            "jump",
+            "turn",
+            "stumble",
+            "stop",
+            "sit",
+            "lift",
+            "lower",
+            "raise",
+            "wash",
+            "stand",
+            "kneel",
+            "stroll",
+            "rub",
+            "bend",
+            "balance",
+            "flap",
+            "jog",
+            "shuffle",
+            "lean",
+            "rotate",
+            "spin",
+            "spread",
+            "climb",
+        }
+    ),
+    "Desc_VIP": frozenset(
+        {
+            "slowly",
+            "carefully",
+            "fast",
+            "careful",
+            "slow",
+            "quickly",
+            "happy",
+            "angry",
+            "sad",
+            "happily",
+            "angrily",
+            "sadly",
+        }
+    ),
+}
 
 #: Most caption tokens the text encoder reads; with sos and eos a caption is 22 rows.
 MAX_TEXT_LEN = 20
@@ -220,8 +325,11 @@ class GloveVectorizer(WordVectorizer):
                 f"{missing[:5]}"
             )
         rows = len(vectors)
-        bad = [(w, word2idx[w]) for w in words
-               if not isinstance(word2idx[w], int) or not 0 <= word2idx[w] < rows]  # fmt: skip
+        bad = [
+            (w, word2idx[w])
+            for w in words
+            if not isinstance(word2idx[w], int) or not 0 <= word2idx[w] < rows
+        ]
         if bad:
             raise WordVectorFileError(
                 f"{idx_path}: indices outside the {rows} rows of {data_path.name}, e.g. {bad[:5]}"
@@ -270,8 +378,11 @@ class MiniLMVectorizer(WordVectorizer):
         self.tokenizer = tokenizer
         self.source = source
         self.dim = int(self.table.shape[1])
-        self._special = {SOS: tokenizer.cls_token_id, EOS: tokenizer.sep_token_id,
-                         UNK: tokenizer.unk_token_id}  # fmt: skip
+        self._special = {
+            SOS: tokenizer.cls_token_id,
+            EOS: tokenizer.sep_token_id,
+            UNK: tokenizer.unk_token_id,
+        }
         self._cache: dict[str, np.ndarray | None] = {}
 
     @classmethod

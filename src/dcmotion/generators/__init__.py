@@ -9,23 +9,47 @@ the text as tensors (pooled (B, C), optional words (B, L, C') and mask), never a
 """
 
 from dcmotion.generators.autoregressive import (
-    AutoregressiveGenerator, AutoregressiveGeneratorConfig,
-)  # fmt: skip
+    AutoregressiveGenerator,
+    AutoregressiveGeneratorConfig,
+)
 from dcmotion.generators.length import (
-    LengthEstimator, LengthEstimatorConfig, check_lengths, class_to_frames, frames_to_class,
+    LengthEstimator,
+    LengthEstimatorConfig,
+    check_lengths,
+    class_to_frames,
+    frames_to_class,
     length_accuracy,
-)  # fmt: skip
+)
 from dcmotion.generators.masked import FREE, MaskedGeneratorConfig, MaskedStructuralGenerator
 from dcmotion.generators.sampling import guide, sample_logits, top_k_filter
 from dcmotion.generators.schedule import (
-    SCHEDULES, masked_counts, masking_ratio, momask_remask_counts,
-)  # fmt: skip
+    SCHEDULES,
+    masked_counts,
+    masking_ratio,
+    momask_remask_counts,
+)
 from dcmotion.generators.transformer import GeneratorConfig, drop_condition, null_condition
 
 __all__ = [
-    "AutoregressiveGenerator", "AutoregressiveGeneratorConfig", "FREE", "GeneratorConfig",
-    "LengthEstimator", "LengthEstimatorConfig", "MaskedGeneratorConfig",
-    "MaskedStructuralGenerator", "SCHEDULES", "check_lengths", "class_to_frames",
-    "drop_condition", "frames_to_class", "guide", "length_accuracy", "masked_counts",
-    "masking_ratio", "momask_remask_counts", "null_condition", "sample_logits", "top_k_filter",
-]  # fmt: skip
+    "AutoregressiveGenerator",
+    "AutoregressiveGeneratorConfig",
+    "FREE",
+    "GeneratorConfig",
+    "LengthEstimator",
+    "LengthEstimatorConfig",
+    "MaskedGeneratorConfig",
+    "MaskedStructuralGenerator",
+    "SCHEDULES",
+    "check_lengths",
+    "class_to_frames",
+    "drop_condition",
+    "frames_to_class",
+    "guide",
+    "length_accuracy",
+    "masked_counts",
+    "masking_ratio",
+    "momask_remask_counts",
+    "null_condition",
+    "sample_logits",
+    "top_k_filter",
+]

@@ -26,9 +26,14 @@ from torch import Tensor, nn
 from dcmotion.generators.length import check_lengths
 from dcmotion.generators.sampling import sample_logits
 from dcmotion.generators.transformer import (
-    ConditionalTransformer, GeneratorConfig, check_condition, check_tokens,
-    check_training_batch, drop_condition, guided_logits, init_weights,
-)  # fmt: skip
+    ConditionalTransformer,
+    GeneratorConfig,
+    check_condition,
+    check_training_batch,
+    drop_condition,
+    guided_logits,
+    init_weights,
+)
 from dcmotion.seeding import Generators
 
 __all__ = ["AutoregressiveGeneratorConfig", "AutoregressiveGenerator"]
@@ -59,33 +64,56 @@ class AutoregressiveGenerator(nn.Module):
         init_weights(self.token_embedding)
         init_weights(self.head)
 
-    def _logits(self, prefix: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
-                word_mask: Tensor | None) -> Tensor:  # fmt: skip
-        hidden = self.transformer(self.token_embedding(prefix), cond, units, causal=True,
-                                  words=words, word_mask=word_mask)  # fmt: skip
+    def _logits(
+        self,
+        prefix: Tensor,
+        cond: Tensor,
+        units: Tensor,
+        words: Tensor | None,
+        word_mask: Tensor | None,
+    ) -> Tensor:
+        hidden = self.transformer(
+            self.token_embedding(prefix), cond, units, causal=True, words=words, word_mask=word_mask
+        )
         # outputs at the length token and y_1..y_n predict y_1..y_{n+1}
         return self.head(hidden[:, 1:])
 
-    def _guided_logits(self, prefix: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
-                       word_mask: Tensor | None, guidance: float) -> Tensor:  # fmt: skip
+    def _guided_logits(
+        self,
+        prefix: Tensor,
+        cond: Tensor,
+        units: Tensor,
+        words: Tensor | None,
+        word_mask: Tensor | None,
+        guidance: float,
+    ) -> Tensor:
         return guided_logits(self._logits, prefix, cond, units, words, word_mask, guidance)
 
     def _check_prefix(self, prefix: Tensor, batch: int) -> None:
         c = self.config
         if prefix.dim() != 2 or prefix.shape[0] != batch or prefix.shape[1] > c.num_tokens - 1:
-            raise ValueError(f"prefix must be (B = {batch}, n) with n <= N - 1 = "
-                             f"{c.num_tokens - 1}, got {tuple(prefix.shape)}")  # fmt: skip
+            raise ValueError(
+                f"prefix must be (B = {batch}, n) with n <= N - 1 = "
+                f"{c.num_tokens - 1}, got {tuple(prefix.shape)}"
+            )
         if prefix.is_floating_point() or prefix.dtype == torch.bool:
             raise ValueError(f"prefix must be integer ids, got dtype {prefix.dtype}")
         bad = (prefix < 0) | (prefix >= c.num_codes)
         if bad.any():
-            raise ValueError(f"prefix holds id {int(prefix[bad][0])}, outside [0, K = "
-                             f"{c.num_codes})")  # fmt: skip
+            raise ValueError(
+                f"prefix holds id {int(prefix[bad][0])}, outside [0, K = {c.num_codes})"
+            )
 
     def logits(
-        self, prefix: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], *,
-        words: Tensor | None = None, word_mask: Tensor | None = None, guidance: float = 1.0,
-    ) -> Tensor:  # fmt: skip
+        self,
+        prefix: Tensor,
+        cond: Tensor,
+        lengths: Tensor | Sequence[int],
+        *,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
+        guidance: float = 1.0,
+    ) -> Tensor:
         """prefix (B, n) = y_1..y_n, 0 <= n <= N - 1 -> logits (B, n + 1, K) for y_1..y_{n+1}.
 
         Teacher forcing is `logits(tokens[:, :-1], ...)` (B, N, K); the next token during
@@ -94,30 +122,40 @@ class AutoregressiveGenerator(nn.Module):
         c = self.config
         cond, words, word_mask = check_condition(cond, words, word_mask, c)
         self._check_prefix(prefix, cond.shape[0])
-        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
-                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        units = check_lengths(
+            lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
+        ).to(cond.device)
         return self._guided_logits(prefix, cond, units, words, word_mask, guidance)
 
     def loss(
-        self, tokens: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], *,
-        words: Tensor | None = None, word_mask: Tensor | None = None,
+        self,
+        tokens: Tensor,
+        cond: Tensor,
+        lengths: Tensor | Sequence[int],
+        *,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
         generator: torch.Generator | None = None,
-    ) -> tuple[Tensor, dict[str, float]]:  # fmt: skip
+    ) -> tuple[Tensor, dict[str, float]]:
         """Next-token cross-entropy of tokens (B, N) given text and lengths (B,) frames.
 
         Returns (loss, metrics): `ce` and `acc`, the teacher-forced argmax accuracy over all N
         positions (on the corrupted inputs the model was given).
         """
         c = self.config
-        cond, words, word_mask, units = check_training_batch(tokens, cond, lengths, words,
-                                                             word_mask, c)  # fmt: skip
+        cond, words, word_mask, units = check_training_batch(
+            tokens, cond, lengths, words, word_mask, c
+        )
         prefix = tokens[:, :-1]
         if self.training and c.pkeep < 1.0:  # corruption is a training regulariser only
             keep = torch.rand(prefix.shape, generator=generator, device=prefix.device) < c.pkeep
-            noise = torch.randint(0, c.num_codes, prefix.shape, generator=generator,
-                                  device=prefix.device)  # fmt: skip
+            noise = torch.randint(
+                0, c.num_codes, prefix.shape, generator=generator, device=prefix.device
+            )
             prefix = torch.where(keep, prefix, noise)
-        cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob if self.training else 0.0, generator)
+        cond, word_mask, _ = drop_condition(
+            cond, word_mask, c.cond_drop_prob if self.training else 0.0, generator
+        )
         logits = self._logits(prefix, cond, units, words, word_mask)  # (B, N, K)
         loss = F.cross_entropy(logits.flatten(0, 1), tokens.flatten())
         accuracy = (logits.detach().argmax(-1) == tokens).float().mean()
@@ -125,10 +163,17 @@ class AutoregressiveGenerator(nn.Module):
 
     @torch.no_grad()
     def generate(
-        self, cond: Tensor, lengths: Tensor | Sequence[int], *, words: Tensor | None = None,
-        word_mask: Tensor | None = None, guidance: float = 1.0, temperature: float = 1.0,
-        topk: int | None = None, generator: Generators = None,
-    ) -> Tensor:  # fmt: skip
+        self,
+        cond: Tensor,
+        lengths: Tensor | Sequence[int],
+        *,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
+        guidance: float = 1.0,
+        temperature: float = 1.0,
+        topk: int | None = None,
+        generator: Generators = None,
+    ) -> Tensor:
         """Tokens (B, N) int64 for text (B, C) and lengths (B,) frames, left to right.
 
         Token i is drawn from the logits of the prefix y_1..y_{i-1} alone; sampling settings as
@@ -138,8 +183,9 @@ class AutoregressiveGenerator(nn.Module):
         """
         c = self.config
         cond, words, word_mask = check_condition(cond, words, word_mask, c)
-        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
-                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        units = check_lengths(
+            lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
+        ).to(cond.device)
         tokens = torch.empty(cond.shape[0], 0, dtype=torch.long, device=cond.device)
         was_training = self.training
         self.eval()

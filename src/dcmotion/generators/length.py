@@ -29,9 +29,16 @@ from torch import Tensor, nn
 from dcmotion.seeding import Generators, multinomial
 
 __all__ = [
-    "LengthEstimator", "LengthEstimatorConfig", "check_lengths", "class_to_frames",
-    "frames_to_class", "length_accuracy", "UNIT_LENGTH", "MIN_LENGTH_UNITS", "MAX_LENGTH_UNITS",
-]  # fmt: skip
+    "LengthEstimator",
+    "LengthEstimatorConfig",
+    "check_lengths",
+    "class_to_frames",
+    "frames_to_class",
+    "length_accuracy",
+    "UNIT_LENGTH",
+    "MIN_LENGTH_UNITS",
+    "MAX_LENGTH_UNITS",
+]
 
 #: Frames per length unit (the tokenizers' temporal downsampling; crops are multiples of it).
 UNIT_LENGTH = 4
@@ -44,9 +51,12 @@ ACCURACY_TOLERANCE = 8
 
 
 def check_lengths(
-    lengths: Tensor | Sequence[int], min_units: int, max_units: int, unit_length: int = UNIT_LENGTH,
+    lengths: Tensor | Sequence[int],
+    min_units: int,
+    max_units: int,
+    unit_length: int = UNIT_LENGTH,
     batch: int | None = None,
-) -> Tensor:  # fmt: skip
+) -> Tensor:
     """Validate target lengths in frames and return them in units.
 
     lengths: (B,) integer frames (a tensor or a sequence of ints). Returns (B,) int64 units
@@ -63,8 +73,10 @@ def check_lengths(
     bad = (lengths < lo) | (lengths > hi)
     if bad.any():
         value = int(lengths[bad][0])
-        raise ValueError(f"length {value} frames is outside the supported range [{lo}, {hi}] "
-                         f"frames ({min_units}..{max_units} units of {unit_length})")  # fmt: skip
+        raise ValueError(
+            f"length {value} frames is outside the supported range [{lo}, {hi}] "
+            f"frames ({min_units}..{max_units} units of {unit_length})"
+        )
     return lengths.long() // unit_length
 
 
@@ -78,19 +90,25 @@ def class_to_frames(classes: Tensor, unit_length: int = UNIT_LENGTH) -> Tensor:
     return (torch.as_tensor(classes).long() + 1) * unit_length
 
 
-def length_accuracy(pred_frames: Tensor, true_frames: Tensor,
-                    tolerance: int = ACCURACY_TOLERANCE) -> float:  # fmt: skip
+def length_accuracy(
+    pred_frames: Tensor, true_frames: Tensor, tolerance: int = ACCURACY_TOLERANCE
+) -> float:
     """Fraction of predictions within +-tolerance frames of the truth (inclusive)."""
     pred, true = torch.as_tensor(pred_frames), torch.as_tensor(true_frames)
     if pred.shape != true.shape or pred.numel() == 0:
-        raise ValueError(f"need two non-empty tensors of one shape, got {tuple(pred.shape)} "
-                         f"and {tuple(true.shape)}")  # fmt: skip
+        raise ValueError(
+            f"need two non-empty tensors of one shape, got {tuple(pred.shape)} "
+            f"and {tuple(true.shape)}"
+        )
     return float(((pred.long() - true.long()).abs() <= tolerance).float().mean())
 
 
 @dataclass
 class LengthEstimatorConfig:
-    """MoMask's length estimator MLP (models/vq/model.py `LengthEstimator`) with the input size of our text vector."""
+    """MoMask's length estimator MLP (models/vq/model.py `LengthEstimator`).
+
+    With the input size of our text vector.
+    """
 
     cond_dim: int = 384  # C: the text encoder's pooled size (MiniLM 384; MoMask's CLIP 512)
     hidden: tuple[int, ...] = (512, 256, 128)
@@ -101,13 +119,16 @@ class LengthEstimatorConfig:
 
     def validate(self) -> None:
         if self.cond_dim < 1 or not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"cond_dim and hidden sizes must be positive, got {self.cond_dim}, "
-                             f"{self.hidden}")  # fmt: skip
+            raise ValueError(
+                f"cond_dim and hidden sizes must be positive, got {self.cond_dim}, {self.hidden}"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 1 <= self.min_length_units <= self.max_length_units or self.unit_length < 1:
-            raise ValueError(f"need 1 <= min_length_units ({self.min_length_units}) <= "
-                             f"max_length_units ({self.max_length_units}), unit_length >= 1")
+            raise ValueError(
+                f"need 1 <= min_length_units ({self.min_length_units}) <= "
+                f"max_length_units ({self.max_length_units}), unit_length >= 1"
+            )
 
 
 class LengthEstimator(nn.Module):
@@ -153,8 +174,9 @@ class LengthEstimator(nn.Module):
         Metrics: `ce`, `acc` (argmax class exact) and `acc_8` (argmax within +-8 frames).
         """
         c = self.config
-        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
-                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        units = check_lengths(
+            lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
+        ).to(cond.device)
         logits = self(cond)
         target = units - 1
         loss = F.cross_entropy(logits, target)
@@ -162,17 +184,23 @@ class LengthEstimator(nn.Module):
         metrics = {
             "ce": float(loss.detach()),
             "acc": float((pred == target).float().mean()),
-            "acc_8": length_accuracy(class_to_frames(pred, c.unit_length).cpu(),
-                                     torch.as_tensor(lengths).cpu()),
+            "acc_8": length_accuracy(
+                class_to_frames(pred, c.unit_length).cpu(), torch.as_tensor(lengths).cpu()
+            ),
         }
         return loss, metrics
 
     @torch.no_grad()
-    def predict(self, cond: Tensor, mode: Literal["sample", "argmax"] = "sample",
-                generator: Generators = None) -> Tensor:  # fmt: skip
+    def predict(
+        self,
+        cond: Tensor,
+        mode: Literal["sample", "argmax"] = "sample",
+        generator: Generators = None,
+    ) -> Tensor:
         """Lengths in frames (B,) int64 for text vectors (B, C): drawn from the predicted
         distribution (`"sample"`, MoMask's choice) or its most likely class (`"argmax"`).
-        generator: one, or one per sample (`dcmotion.seeding`). Runs in eval mode (no dropout) and restores the previous mode."""
+        generator: one, or one per sample (`dcmotion.seeding`). Runs in eval mode (no dropout)
+        and restores the previous mode."""
         if mode not in ("sample", "argmax"):
             raise ValueError(f"mode must be 'sample' or 'argmax', got {mode!r}")
         was_training = self.training

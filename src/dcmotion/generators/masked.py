@@ -5,8 +5,8 @@ tokens y (B, N) of the tokenizer, some replaced by [MASK] (id K); the output is 
 over the K codes at every position. Text and target length enter as two prefix tokens
 (`transformer.py`), optionally also through cross-attention to per-word features.
 
-Training (`loss`), MoMask's recipe (models/mask_transformer/transformer.py) for the paper's "mask with ratio rho,
-cross-entropy on the masked positions":
+Training (`loss`), MoMask's recipe (models/mask_transformer/transformer.py) for the paper's
+"mask with ratio rho, cross-entropy on the masked positions":
 1. per sample u ~ U(0, 1), masked fraction gamma(u) of the config's schedule; the number masked
    is max(1, round(N gamma(u))), the positions the first ones of a random permutation;
 2. BERT-style corruption of the masked inputs: 10% a random code, 88% of the rest [MASK], the
@@ -39,9 +39,15 @@ from dcmotion.generators.length import check_lengths
 from dcmotion.generators.sampling import sample_logits
 from dcmotion.generators.schedule import Schedule, masked_counts, masking_ratio
 from dcmotion.generators.transformer import (
-    ConditionalTransformer, GeneratorConfig, check_condition, check_tokens,
-    check_training_batch, drop_condition, guided_logits, init_weights,
-)  # fmt: skip
+    ConditionalTransformer,
+    GeneratorConfig,
+    check_condition,
+    check_tokens,
+    check_training_batch,
+    drop_condition,
+    guided_logits,
+    init_weights,
+)
 from dcmotion.seeding import Generators, rand
 
 __all__ = ["MaskedGeneratorConfig", "MaskedStructuralGenerator", "FREE"]
@@ -81,20 +87,40 @@ class MaskedStructuralGenerator(nn.Module):
         init_weights(self.head)
 
     # -- the network ------------------------------------------------------------------------
-    def _logits(self, inputs: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
-                word_mask: Tensor | None) -> Tensor:  # fmt: skip
-        hidden = self.transformer(self.token_embedding(inputs), cond, units, words=words,
-                                  word_mask=word_mask)  # fmt: skip
+    def _logits(
+        self,
+        inputs: Tensor,
+        cond: Tensor,
+        units: Tensor,
+        words: Tensor | None,
+        word_mask: Tensor | None,
+    ) -> Tensor:
+        hidden = self.transformer(
+            self.token_embedding(inputs), cond, units, words=words, word_mask=word_mask
+        )
         return self.head(hidden[:, 2:])  # drop the text and length prefix
 
-    def _guided_logits(self, inputs: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
-                       word_mask: Tensor | None, guidance: float) -> Tensor:  # fmt: skip
+    def _guided_logits(
+        self,
+        inputs: Tensor,
+        cond: Tensor,
+        units: Tensor,
+        words: Tensor | None,
+        word_mask: Tensor | None,
+        guidance: float,
+    ) -> Tensor:
         return guided_logits(self._logits, inputs, cond, units, words, word_mask, guidance)
 
     def logits(
-        self, inputs: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], *,
-        words: Tensor | None = None, word_mask: Tensor | None = None, guidance: float = 1.0,
-    ) -> Tensor:  # fmt: skip
+        self,
+        inputs: Tensor,
+        cond: Tensor,
+        lengths: Tensor | Sequence[int],
+        *,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
+        guidance: float = 1.0,
+    ) -> Tensor:
         """inputs (B, N) ids in [0, K] (K = [MASK]) -> logits (B, N, K).
 
         guidance s != 1 returns uncond + s (cond - uncond), the unconditional pass using the
@@ -104,13 +130,15 @@ class MaskedStructuralGenerator(nn.Module):
         c = self.config
         check_tokens(inputs, c, "inputs", allow=(self.mask_id,))
         cond, words, word_mask = check_condition(cond, words, word_mask, c)
-        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
-                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        units = check_lengths(
+            lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
+        ).to(cond.device)
         return self._guided_logits(inputs, cond, units, words, word_mask, guidance)
 
     # -- training ----------------------------------------------------------------------------
-    def mask_tokens(self, tokens: Tensor,
-                    generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+    def mask_tokens(
+        self, tokens: Tensor, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Training corruption (module docstring, steps 1-2).
 
         tokens (B, N) -> (inputs (B, N) ids in [0, K], masked (B, N) bool: the positions the
@@ -135,20 +163,28 @@ class MaskedStructuralGenerator(nn.Module):
         return inputs, masked
 
     def loss(
-        self, tokens: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], *,
-        words: Tensor | None = None, word_mask: Tensor | None = None,
+        self,
+        tokens: Tensor,
+        cond: Tensor,
+        lengths: Tensor | Sequence[int],
+        *,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
         generator: torch.Generator | None = None,
-    ) -> tuple[Tensor, dict[str, float]]:  # fmt: skip
+    ) -> tuple[Tensor, dict[str, float]]:
         """Masked-token cross-entropy of true tokens (B, N) given text and lengths (B,) frames.
 
         Returns (loss, metrics): `ce` (the loss) and `acc`, the argmax accuracy on the masked
         positions. `generator` makes the masking and dropout reproducible (validation).
         """
         c = self.config
-        cond, words, word_mask, units = check_training_batch(tokens, cond, lengths, words,
-                                                             word_mask, c)  # fmt: skip
+        cond, words, word_mask, units = check_training_batch(
+            tokens, cond, lengths, words, word_mask, c
+        )
         inputs, masked = self.mask_tokens(tokens, generator)
-        cond, word_mask, _ = drop_condition(cond, word_mask, c.cond_drop_prob if self.training else 0.0, generator)
+        cond, word_mask, _ = drop_condition(
+            cond, word_mask, c.cond_drop_prob if self.training else 0.0, generator
+        )
         logits = self._logits(inputs, cond, units, words, word_mask)
         target = tokens[masked]
         loss = F.cross_entropy(logits[masked], target)
@@ -158,12 +194,21 @@ class MaskedStructuralGenerator(nn.Module):
     # -- inference ---------------------------------------------------------------------------
     @torch.no_grad()
     def generate(
-        self, cond: Tensor, lengths: Tensor | Sequence[int], *, words: Tensor | None = None,
-        word_mask: Tensor | None = None, steps: int = 10, guidance: float = 4.0,
-        temperature: float = 1.0, topk: int | None = None, schedule: Schedule | None = None,
-        generator: Generators = None, fixed_tokens: Tensor | None = None,
+        self,
+        cond: Tensor,
+        lengths: Tensor | Sequence[int],
+        *,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
+        steps: int = 10,
+        guidance: float = 4.0,
+        temperature: float = 1.0,
+        topk: int | None = None,
+        schedule: Schedule | None = None,
+        generator: Generators = None,
+        fixed_tokens: Tensor | None = None,
         return_history: bool = False,
-    ) -> Tensor | tuple[Tensor, Tensor]:  # fmt: skip
+    ) -> Tensor | tuple[Tensor, Tensor]:
         """Structural tokens for text (B, C) and lengths (B,) frames by S masked steps.
 
         Args:
@@ -186,8 +231,9 @@ class MaskedStructuralGenerator(nn.Module):
         """
         c = self.config
         cond, words, word_mask = check_condition(cond, words, word_mask, c)
-        units = check_lengths(lengths, c.min_length_units, c.max_length_units, c.unit_length,
-                              batch=cond.shape[0]).to(cond.device)  # fmt: skip
+        units = check_lengths(
+            lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
+        ).to(cond.device)
         schedule = c.schedule if schedule is None else schedule
         if steps < 1:
             raise ValueError(f"steps must be at least 1, got {steps}")

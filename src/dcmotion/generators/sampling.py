@@ -38,9 +38,11 @@ def top_k_filter(logits: Tensor, k: int | None) -> Tensor:
 
 
 def sample_logits(
-    logits: Tensor, temperature: float = 1.0, topk: int | None = None,
+    logits: Tensor,
+    temperature: float = 1.0,
+    topk: int | None = None,
     generator: Generators = None,
-) -> tuple[Tensor, Tensor]:  # fmt: skip
+) -> tuple[Tensor, Tensor]:
     """Draw one id per row of `logits` (..., K).
 
     generator: one for the whole tensor, or one per entry of the first axis (B generators for

@@ -15,11 +15,12 @@ predicts every masked position, and afterwards exactly
 tokens stay masked (L = the number of free positions, N without editing), so step S-1 leaves
 none. This is the paper's rho(t) for t = 1..S evaluated *after* step t.
 
-How MoMask's loop relates (MoMask models/mask_transformer/transformer.py). MoMask evaluates at t_i = i / (S - 1),
-i = 0..S-1, and *before* predicting step i re-masks max(1, round(L cos(pi t_i / 2))) tokens; its
-last step therefore predicts a single token. Its counts are [L] + our `"cos"` counts for S - 1
-steps (without their final 0) + [1]: MoMask's 10 steps are our 9 plus one step spent on the last
-token (`momask_remask_counts` gives them, for comparison only).
+How MoMask's loop relates (MoMask models/mask_transformer/transformer.py). MoMask evaluates
+at t_i = i / (S - 1), i = 0..S-1, and *before* predicting step i re-masks
+max(1, round(L cos(pi t_i / 2))) tokens; its last step therefore predicts a single token. Its
+counts are [L] + our `"cos"` counts for S - 1 steps (without their final 0) + [1]: MoMask's 10
+steps are our 9 plus one step spent on the last token (`momask_remask_counts` gives them, for
+comparison only).
 
 Rounding is Python's `round` (half to even, like `torch.round`); the values near .5 that occur in
 practice are not exact ties (24.500000000000007 for L = 49, x = 1/2 under "cos2").

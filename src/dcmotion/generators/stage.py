@@ -16,7 +16,10 @@ from pathlib import Path
 
 import torch
 
-from dcmotion.generators.autoregressive import AutoregressiveGenerator, AutoregressiveGeneratorConfig
+from dcmotion.generators.autoregressive import (
+    AutoregressiveGenerator,
+    AutoregressiveGeneratorConfig,
+)
 from dcmotion.generators.length import LengthEstimator, LengthEstimatorConfig
 from dcmotion.generators.masked import MaskedGeneratorConfig, MaskedStructuralGenerator
 from dcmotion.training.checkpoint import CheckpointError, load_checkpoint
@@ -24,9 +27,13 @@ from dcmotion.training.common import DataConfig, FrozenTokenizerStage, TextConfi
 from dcmotion.training.loop import TrainConfig
 
 __all__ = [
-    "MaskedStageConfig", "ARStageConfig", "LengthStageConfig", "GeneratorStage", "load_generator",
+    "MaskedStageConfig",
+    "ARStageConfig",
+    "LengthStageConfig",
+    "GeneratorStage",
+    "load_generator",
     "STAGES",
-]  # fmt: skip
+]
 
 
 @dataclass
@@ -71,8 +78,10 @@ class GeneratorStage(FrozenTokenizerStage):
         if kind in ("generator", "ar"):
             tk = self.tokenizer.config
             if self.tokenizer.kind in ("ae", "cont"):
-                raise ValueError(f"{config.tokenizer}: a {self.tokenizer.kind!r} tokenizer has no "
-                                 "structural tokens to generate")  # fmt: skip
+                raise ValueError(
+                    f"{config.tokenizer}: a {self.tokenizer.kind!r} tokenizer has no "
+                    "structural tokens to generate"
+                )
             m.num_codes, m.num_tokens = tk.num_codes, tk.num_tokens
         m.cond_dim = self.text_encoder.dim
         if getattr(m, "cross_attention", False) and m.word_dim is None:
@@ -99,8 +108,7 @@ class GeneratorStage(FrozenTokenizerStage):
         words = {}
         if self._uses_words:  # per-word features for the cross-attention
             words = {"words": text.tokens.to(device), "word_mask": text.mask.to(device)}
-        return model.loss(self._tokens(batch, device), cond, lengths, generator=generator,
-                          **words)  # fmt: skip
+        return model.loss(self._tokens(batch, device), cond, lengths, generator=generator, **words)
 
     def loss(self, model, batch):
         return self._step(model, batch)
@@ -145,8 +153,9 @@ def load_generator(path: str | Path, tokenizer=None, text_encoder=None, map_loca
     ckpt = load_checkpoint(path, map_location=map_location)
     kind = ckpt.stage
     if kind not in STAGES:
-        raise CheckpointError(f"{ckpt.path}: a {kind!r} checkpoint, expected one of "
-                              f"{sorted(STAGES)}")  # fmt: skip
+        raise CheckpointError(
+            f"{ckpt.path}: a {kind!r} checkpoint, expected one of {sorted(STAGES)}"
+        )
     model_cls = STAGES[kind][1]
     model_config = from_dict(MODEL_CONFIGS[kind], ckpt.config["model"], where=f"{ckpt.path} model")
     check_parents(ckpt, None if kind == "length" else tokenizer, text_encoder)

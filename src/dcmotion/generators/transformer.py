@@ -25,11 +25,21 @@ import torch
 from torch import Tensor, nn
 
 from dcmotion.generators.length import (
-    MAX_LENGTH_UNITS, MIN_LENGTH_UNITS, UNIT_LENGTH, check_lengths,
-)  # fmt: skip
+    MAX_LENGTH_UNITS,
+    MIN_LENGTH_UNITS,
+    UNIT_LENGTH,
+    check_lengths,
+)
 
-__all__ = ["GeneratorConfig", "ConditionalTransformer", "check_condition", "check_training_batch",
-           "drop_condition", "null_condition", "check_tokens"]  # fmt: skip
+__all__ = [
+    "GeneratorConfig",
+    "ConditionalTransformer",
+    "check_condition",
+    "check_training_batch",
+    "drop_condition",
+    "null_condition",
+    "check_tokens",
+]
 
 
 @dataclass
@@ -56,31 +66,43 @@ class GeneratorConfig:
     max_length_units: int = MAX_LENGTH_UNITS  # 196 frames
 
     def validate(self) -> None:
-        for name in ("num_codes", "num_tokens", "cond_dim", "d_model", "num_layers", "num_heads",
-                     "ff_size", "unit_length"):  # fmt: skip
+        for name in (
+            "num_codes",
+            "num_tokens",
+            "cond_dim",
+            "d_model",
+            "num_layers",
+            "num_heads",
+            "ff_size",
+            "unit_length",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if self.word_dim is not None and self.word_dim < 1:
             raise ValueError(f"word_dim must be positive or null, got {self.word_dim}")
         if self.d_model % self.num_heads:
-            raise ValueError(f"d_model ({self.d_model}) must be divisible by num_heads "
-                             f"({self.num_heads})")  # fmt: skip
+            raise ValueError(
+                f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.cond_drop_prob <= 1.0:
             raise ValueError(f"cond_drop_prob must be in [0, 1], got {self.cond_drop_prob}")
         if not 1 <= self.min_length_units <= self.max_length_units:
-            raise ValueError(f"need 1 <= min_length_units ({self.min_length_units}) <= "
-                             f"max_length_units ({self.max_length_units})")  # fmt: skip
+            raise ValueError(
+                f"need 1 <= min_length_units ({self.min_length_units}) <= "
+                f"max_length_units ({self.max_length_units})"
+            )
 
     @property
     def words_dim(self) -> int:
         return self.cond_dim if self.word_dim is None else self.word_dim
 
 
-def check_tokens(tokens: Tensor, config: GeneratorConfig, name: str = "tokens",
-                 allow: tuple[int, ...] = ()) -> None:  # fmt: skip
+def check_tokens(
+    tokens: Tensor, config: GeneratorConfig, name: str = "tokens", allow: tuple[int, ...] = ()
+) -> None:
     """Raise ValueError unless `tokens` is (B, N) integer with ids in [0, K) (or in `allow`)."""
     if tokens.dim() != 2 or tokens.shape[1] != config.num_tokens:
         raise ValueError(f"{name} must be (B, N = {config.num_tokens}), got {tuple(tokens.shape)}")
@@ -90,13 +112,17 @@ def check_tokens(tokens: Tensor, config: GeneratorConfig, name: str = "tokens",
     for extra in allow:
         bad &= tokens != extra
     if bad.any():
-        raise ValueError(f"{name} holds id {int(tokens[bad][0])}, outside [0, K = "
-                         f"{config.num_codes})")  # fmt: skip
+        raise ValueError(
+            f"{name} holds id {int(tokens[bad][0])}, outside [0, K = {config.num_codes})"
+        )
 
 
 def check_condition(
-    cond: Tensor, words: Tensor | None, word_mask: Tensor | None, config: GeneratorConfig,
-) -> tuple[Tensor, Tensor | None, Tensor | None]:  # fmt: skip
+    cond: Tensor,
+    words: Tensor | None,
+    word_mask: Tensor | None,
+    config: GeneratorConfig,
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """Validate the condition tensors (module docstring); returns (cond, words, word_mask) with
     word_mask filled in (all True) when words are given without one. Words are dropped (None)
     when the model has no cross-attention."""
@@ -106,20 +132,27 @@ def check_condition(
         return cond, None, None
     batch = cond.shape[0]
     if words.dim() != 3 or words.shape[0] != batch or words.shape[2] != config.words_dim:
-        raise ValueError(f"words must be (B = {batch}, L, C' = {config.words_dim}), got "
-                         f"{tuple(words.shape)}")  # fmt: skip
+        raise ValueError(
+            f"words must be (B = {batch}, L, C' = {config.words_dim}), got {tuple(words.shape)}"
+        )
     if word_mask is None:
         word_mask = torch.ones(words.shape[:2], dtype=torch.bool, device=words.device)
     if word_mask.shape != words.shape[:2] or word_mask.dtype != torch.bool:
-        raise ValueError(f"word_mask must be bool {tuple(words.shape[:2])}, got "
-                         f"{word_mask.dtype} {tuple(word_mask.shape)}")  # fmt: skip
+        raise ValueError(
+            f"word_mask must be bool {tuple(words.shape[:2])}, got "
+            f"{word_mask.dtype} {tuple(word_mask.shape)}"
+        )
     return cond, words, word_mask
 
 
 def check_training_batch(
-    tokens: Tensor, cond: Tensor, lengths: Tensor | Sequence[int], words: Tensor | None,
-    word_mask: Tensor | None, config: GeneratorConfig,
-) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor]:  # fmt: skip
+    tokens: Tensor,
+    cond: Tensor,
+    lengths: Tensor | Sequence[int],
+    words: Tensor | None,
+    word_mask: Tensor | None,
+    config: GeneratorConfig,
+) -> tuple[Tensor, Tensor | None, Tensor | None, Tensor]:
     """Validate one training batch of either generator's `loss`.
 
     tokens (B, N) ids, cond (B, C), lengths (B,) in frames, optional words (B, L, C') and
@@ -130,8 +163,13 @@ def check_training_batch(
     cond, words, word_mask = check_condition(cond, words, word_mask, config)
     if tokens.shape[0] != cond.shape[0]:
         raise ValueError(f"tokens has batch {tokens.shape[0]}, cond {cond.shape[0]}")
-    units = check_lengths(lengths, config.min_length_units, config.max_length_units,
-                          config.unit_length, batch=cond.shape[0]).to(cond.device)  # fmt: skip
+    units = check_lengths(
+        lengths,
+        config.min_length_units,
+        config.max_length_units,
+        config.unit_length,
+        batch=cond.shape[0],
+    ).to(cond.device)
     return cond, words, word_mask, units
 
 
@@ -141,8 +179,11 @@ def null_condition(cond: Tensor, word_mask: Tensor | None) -> tuple[Tensor, Tens
 
 
 def drop_condition(
-    cond: Tensor, word_mask: Tensor | None, prob: float, generator: torch.Generator | None = None,
-) -> tuple[Tensor, Tensor | None, Tensor]:  # fmt: skip
+    cond: Tensor,
+    word_mask: Tensor | None,
+    prob: float,
+    generator: torch.Generator | None = None,
+) -> tuple[Tensor, Tensor | None, Tensor]:
     """Condition dropout: replace each sample's condition by the null one with probability p.
 
     Returns (cond (B, C), word_mask (B, L) or None, dropped (B,) bool).
@@ -154,8 +195,15 @@ def drop_condition(
     return cond, word_mask, dropped
 
 
-def guided_logits(logits_fn, inputs: Tensor, cond: Tensor, units: Tensor, words: Tensor | None,
-                  word_mask: Tensor | None, guidance: float) -> Tensor:
+def guided_logits(
+    logits_fn,
+    inputs: Tensor,
+    cond: Tensor,
+    units: Tensor,
+    words: Tensor | None,
+    word_mask: Tensor | None,
+    guidance: float,
+) -> Tensor:
     """Classifier-free guidance around `logits_fn(inputs, cond, units, words, word_mask)`.
 
     Scale 1 is the conditional model itself (no unconditional pass); otherwise one doubled
@@ -167,10 +215,12 @@ def guided_logits(logits_fn, inputs: Tensor, cond: Tensor, units: Tensor, words:
         return logits_fn(inputs, cond, units, words, word_mask)
     null_cond, null_mask = null_condition(cond, word_mask)
     both = logits_fn(
-        torch.cat([inputs, inputs]), torch.cat([cond, null_cond]), torch.cat([units, units]),
+        torch.cat([inputs, inputs]),
+        torch.cat([cond, null_cond]),
+        torch.cat([units, units]),
         None if words is None else torch.cat([words, words]),
         None if word_mask is None else torch.cat([word_mask, null_mask]),
-    )  # fmt: skip
+    )
     cond_logits, uncond_logits = both.chunk(2)
     return guide(cond_logits, uncond_logits, guidance)
 
@@ -202,16 +252,25 @@ class ConditionalTransformer(nn.Module):
         # one row per length unit 0..max; rows below min_length_units are never used
         self.length_embedding = nn.Embedding(c.max_length_units + 1, c.d_model)
         self.position = nn.Parameter(torch.zeros(c.num_tokens, c.d_model))
-        layer = dict(d_model=c.d_model, nhead=c.num_heads, dim_feedforward=c.ff_size,
-                     dropout=c.dropout, activation="gelu", batch_first=True, norm_first=True)
+        layer = dict(
+            d_model=c.d_model,
+            nhead=c.num_heads,
+            dim_feedforward=c.ff_size,
+            dropout=c.dropout,
+            activation="gelu",
+            batch_first=True,
+            norm_first=True,
+        )
         if c.cross_attention:
             self.word_proj = nn.Linear(c.words_dim, c.d_model)
             self.null_word = nn.Parameter(torch.zeros(1, 1, c.d_model))
-            self.layers = nn.ModuleList(nn.TransformerDecoderLayer(**layer)
-                                        for _ in range(c.num_layers))  # fmt: skip
+            self.layers = nn.ModuleList(
+                nn.TransformerDecoderLayer(**layer) for _ in range(c.num_layers)
+            )
         else:
-            self.layers = nn.ModuleList(nn.TransformerEncoderLayer(**layer)
-                                        for _ in range(c.num_layers))  # fmt: skip
+            self.layers = nn.ModuleList(
+                nn.TransformerEncoderLayer(**layer) for _ in range(c.num_layers)
+            )
         self.norm = nn.LayerNorm(c.d_model)
         self.apply(init_weights)
         nn.init.normal_(self.position, std=0.02)
@@ -219,9 +278,15 @@ class ConditionalTransformer(nn.Module):
             nn.init.normal_(self.null_word, std=0.02)
 
     def forward(
-        self, token_embeddings: Tensor, cond: Tensor, units: Tensor, *, causal: bool = False,
-        words: Tensor | None = None, word_mask: Tensor | None = None,
-    ) -> Tensor:  # fmt: skip
+        self,
+        token_embeddings: Tensor,
+        cond: Tensor,
+        units: Tensor,
+        *,
+        causal: bool = False,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
+    ) -> Tensor:
         """token_embeddings (B, n, d) with n <= N, cond (B, C), units (B,) -> (B, 2 + n, d).
 
         Learned positions 0..n-1 are added to the tokens; the two prefix tokens have none (they
@@ -241,8 +306,9 @@ class ConditionalTransformer(nn.Module):
                 memory = torch.cat([memory, self.word_proj(words)], dim=1)
                 keep = torch.cat([keep, word_mask], dim=1)
             for layer in self.layers:
-                x = layer(x, memory, tgt_mask=mask, tgt_is_causal=causal,
-                          memory_key_padding_mask=~keep)  # fmt: skip
+                x = layer(
+                    x, memory, tgt_mask=mask, tgt_is_causal=causal, memory_key_padding_mask=~keep
+                )
         else:
             for layer in self.layers:
                 x = layer(x, src_mask=mask, is_causal=causal)

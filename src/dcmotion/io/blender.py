@@ -23,13 +23,20 @@ from pathlib import Path
 from dcmotion.io.files import MotionFileError, atomic_path
 
 __all__ = [
-    "BlenderError", "BlenderMissing", "INSTALL_HINT", "find_blender", "glb_to_fbx", "sample_joints",
-]  # fmt: skip
+    "BlenderError",
+    "BlenderMissing",
+    "INSTALL_HINT",
+    "find_blender",
+    "glb_to_fbx",
+    "sample_joints",
+]
 
 #: How to get Blender, for error messages.
-INSTALL_HINT = ("install Blender (Debian/Ubuntu: `apt-get install blender`; other systems: "
-                "https://www.blender.org/download/) so that `blender` is on PATH, or set "
-                "DCMOTION_BLENDER to its executable")  # fmt: skip
+INSTALL_HINT = (
+    "install Blender (Debian/Ubuntu: `apt-get install blender`; other systems: "
+    "https://www.blender.org/download/) so that `blender` is on PATH, or set "
+    "DCMOTION_BLENDER to its executable"
+)
 
 
 class BlenderError(MotionFileError):
@@ -64,7 +71,9 @@ scene.render.fps = max(1, round(fps))
 scene.render.fps_base = scene.render.fps / fps
 """
 
-_TO_FBX = _PRELUDE + """
+_TO_FBX = (
+    _PRELUDE
+    + """
 bpy.ops.import_scene.gltf(filepath=args[0])
 arm = [o for o in scene.objects if o.type == 'ARMATURE'][0]
 start, end = arm.animation_data.action.frame_range
@@ -73,8 +82,11 @@ bpy.ops.export_scene.fbx(filepath=args[1], bake_anim=True, add_leaf_bones=False,
                          bake_anim_use_all_actions=False, bake_anim_use_nla_strips=False,
                          bake_anim_simplify_factor=0.0)
 """
+)
 
-_SAMPLE = _PRELUDE + """
+_SAMPLE = (
+    _PRELUDE
+    + """
 import json
 if args[0].lower().endswith('.bvh'):
     import builtins
@@ -103,26 +115,38 @@ meshes = [{'name': o.name, 'vertices': len(o.data.vertices),
 json.dump({'frames': frames, 'meshes': meshes, 'bones': [b.name for b in arm.pose.bones]},
           open(args[1], 'w'))
 """
+)
 
 
 def _run(script: str, args: list[str], what: str, timeout: float) -> None:
     blender = find_blender()
     if blender is None:
         raise BlenderMissing(f"{what} needs Blender, which was not found: {INSTALL_HINT}")
-    cmd = [blender, "-b", "--factory-startup", "--python-exit-code", "1", "--python-expr",
-           script, "--", *args]  # fmt: skip
+    cmd = [
+        blender,
+        "-b",
+        "--factory-startup",
+        "--python-exit-code",
+        "1",
+        "--python-expr",
+        script,
+        "--",
+        *args,
+    ]
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
         raise BlenderError(f"{what}: Blender did not finish in {timeout:.0f} s") from None
     if done.returncode != 0:
         tail = "\n".join((done.stdout + done.stderr).strip().splitlines()[-8:])
-        raise BlenderError(f"{what}: Blender ({blender}) failed with exit code "
-                              f"{done.returncode}:\n{tail}")  # fmt: skip
+        raise BlenderError(
+            f"{what}: Blender ({blender}) failed with exit code {done.returncode}:\n{tail}"
+        )
 
 
-def glb_to_fbx(glb: str | os.PathLike, fbx: str | os.PathLike, fps: float,
-               timeout: float = 300.0) -> None:  # fmt: skip
+def glb_to_fbx(
+    glb: str | os.PathLike, fbx: str | os.PathLike, fps: float, timeout: float = 300.0
+) -> None:
     """Convert a .glb to .fbx with Blender's importer and exporter (written atomically).
 
     Raises:
@@ -146,6 +170,7 @@ def sample_joints(path: str | os.PathLike, fps: float, timeout: float = 300.0) -
         out = Path(tmp) / "joints.json"
         _run(_SAMPLE, [str(path), str(out), repr(float(fps))], f"{path}", timeout)
         data = json.loads(out.read_text())
-    data["frames"] = [{name: [x, z, -y] for name, (x, y, z) in frame.items()}
-                      for frame in data["frames"]]  # fmt: skip
+    data["frames"] = [
+        {name: [x, z, -y] for name, (x, y, z) in frame.items()} for frame in data["frames"]
+    ]
     return data

@@ -52,10 +52,18 @@ from dcmotion.motion.rotation import euler_to_matrix, matrix_to_euler, matrix_to
 from dcmotion.motion.skeleton import T2M
 
 __all__ = [
-    "BvhMotion", "CHANNEL_NAMES", "T2M_BVH_REST_DIRECTIONS", "T2M_BVH_END_SITES",
-    "end_site_positions", "format_bvh", "parse_bvh", "read_bvh", "t2m_to_bvh",
-    "tree_forward_kinematics", "write_bvh",
-]  # fmt: skip
+    "BvhMotion",
+    "CHANNEL_NAMES",
+    "T2M_BVH_REST_DIRECTIONS",
+    "T2M_BVH_END_SITES",
+    "end_site_positions",
+    "format_bvh",
+    "parse_bvh",
+    "read_bvh",
+    "t2m_to_bvh",
+    "tree_forward_kinematics",
+    "write_bvh",
+]
 
 #: The six channel names of the format, in their usual spelling (matched case-insensitively).
 CHANNEL_NAMES = ("Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation")
@@ -214,8 +222,9 @@ class BvhMotion:
     @property
     def end_positions(self) -> np.ndarray:
         """(T, E, 3) global End Site positions."""
-        return end_site_positions(self.positions, self.global_rotations, self.end_site_parents,
-                                  self.end_site_offsets)  # fmt: skip
+        return end_site_positions(
+            self.positions, self.global_rotations, self.end_site_parents, self.end_site_offsets
+        )
 
 
 def tree_forward_kinematics(
@@ -335,8 +344,9 @@ def _parse_hierarchy(tokens: _Tokens):
             tok, tok_line = tokens.next("a channel name")
             canon = _CHANNEL_LOOKUP.get(tok.lower())
             if canon is None:
-                raise tokens.error(f"a channel name (one of {', '.join(CHANNEL_NAMES)})",
-                                   tok_line, repr(tok))  # fmt: skip
+                raise tokens.error(
+                    f"a channel name (one of {', '.join(CHANNEL_NAMES)})", tok_line, repr(tok)
+                )
             if canon in chans:
                 raise tokens.error(f"each channel once for joint {name!r}", tok_line, repr(tok))
             chans.append(canon)
@@ -390,10 +400,13 @@ def parse_bvh(data: bytes | str, *, scale: float = 1.0, source: str = "<string>"
     m = _MOTION_RE.search(data)
     if m is None:
         if b"HIERARCHY" not in data[:1000]:
-            raise MotionFileError(f"{source}: not a BVH file: expected 'HIERARCHY' at the start "
-                                  "and a MOTION section")  # fmt: skip
-        raise MotionFileError(f"{source}: missing MOTION section: expected a line 'MOTION' after "
-                              "the HIERARCHY (the file may be truncated)")  # fmt: skip
+            raise MotionFileError(
+                f"{source}: not a BVH file: expected 'HIERARCHY' at the start and a MOTION section"
+            )
+        raise MotionFileError(
+            f"{source}: missing MOTION section: expected a line 'MOTION' after "
+            "the HIERARCHY (the file may be truncated)"
+        )
     try:
         header = data[: m.start()].decode("utf-8")
     except UnicodeDecodeError:
@@ -406,8 +419,9 @@ def parse_bvh(data: bytes | str, *, scale: float = 1.0, source: str = "<string>"
     pos = _skip_blank_lines(data, m.end() + 1)
     fm = _FRAMES_RE.match(data, pos)
     if fm is None or not fm.group(1).isdigit():
-        raise MotionFileError(f"{source}: line {line_of(pos)}: expected 'Frames: <count>' after "
-                              "MOTION")  # fmt: skip
+        raise MotionFileError(
+            f"{source}: line {line_of(pos)}: expected 'Frames: <count>' after MOTION"
+        )
     num_frames = int(fm.group(1))
     pos = fm.end()
     tm = _FRAME_TIME_RE.match(data, pos)
@@ -418,18 +432,25 @@ def parse_bvh(data: bytes | str, *, scale: float = 1.0, source: str = "<string>"
         except ValueError:
             pass
     if frame_time is None or not (np.isfinite(frame_time) and frame_time > 0):
-        raise MotionFileError(f"{source}: line {line_of(pos)}: expected 'Frame Time: <seconds>' "
-                              "with a positive number")  # fmt: skip
+        raise MotionFileError(
+            f"{source}: line {line_of(pos)}: expected 'Frame Time: <seconds>' "
+            "with a positive number"
+        )
     if not MIN_FRAME_TIME_S <= frame_time <= MAX_FRAME_TIME_S:
-        raise MotionFileError(f"{source}: line {line_of(pos)}: Frame Time {frame_time:g} s "
-                              f"({1 / frame_time:.3g} fps); expected {MIN_FRAME_TIME_S:g} to "
-                              f"{MAX_FRAME_TIME_S:g} s per frame ({1 / MAX_FRAME_TIME_S:g} to "
-                              f"{1 / MIN_FRAME_TIME_S:g} fps)")  # fmt: skip
+        raise MotionFileError(
+            f"{source}: line {line_of(pos)}: Frame Time {frame_time:g} s "
+            f"({1 / frame_time:.3g} fps); expected {MIN_FRAME_TIME_S:g} to "
+            f"{MAX_FRAME_TIME_S:g} s per frame ({1 / MAX_FRAME_TIME_S:g} to "
+            f"{1 / MIN_FRAME_TIME_S:g} fps)"
+        )
     body_start = tm.end()
     width = sum(len(c) for c in channels)
     values = _parse_frames(data, body_start, num_frames, width, names, channels, source, line_of)
-    scale_cols = [i for i, name in enumerate(c for chans in channels for c in chans)
-                  if name.endswith("position")]  # fmt: skip
+    scale_cols = [
+        i
+        for i, name in enumerate(c for chans in channels for c in chans)
+        if name.endswith("position")
+    ]
     if scale != 1.0:
         values[:, scale_cols] *= scale
     return BvhMotion(
@@ -564,8 +585,9 @@ def format_bvh(motion: BvhMotion) -> str:
             emit(c, depth + 1)
         for e in ends.get(j, []):
             offset = _fmt(motion.end_site_offsets[e])
-            lines.extend((f"{pad}\tEnd Site", f"{pad}\t{{", f"{pad}\t\tOFFSET {offset}",
-                          f"{pad}\t}}"))
+            lines.extend(
+                (f"{pad}\tEnd Site", f"{pad}\t{{", f"{pad}\t\tOFFSET {offset}", f"{pad}\t}}")
+            )
         lines.append(pad + "}")
 
     for root in (j for j in order if parents[j] < 0):
@@ -618,8 +640,9 @@ def _as_t2m_joints(motion) -> np.ndarray:
     return arr.astype(np.float64)
 
 
-def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target",
-               contacts=None) -> BvhMotion:  # fmt: skip
+def t2m_to_bvh(
+    motion, *, fps: float | None = None, bone_lengths: str = "target", contacts=None
+) -> BvhMotion:
     """A 22-joint BVH motion of the rigid t2m skeleton fitted to a motion.
 
     The file is in metres, Y up, with the t2m joint names; the root (pelvis) has 6 channels and
@@ -653,8 +676,10 @@ def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target"
         rigid = fit_skeleton(motion, contacts, fps=fps, bone_lengths=bone_lengths)
     fps = float(rigid.fps if fps is None else fps)
     if not 1 / MAX_FRAME_TIME_S <= fps <= 1 / MIN_FRAME_TIME_S:
-        raise ValueError(f"fps {fps:g}: expected {1 / MAX_FRAME_TIME_S:g} to "
-                         f"{1 / MIN_FRAME_TIME_S:g} frames per second")  # fmt: skip
+        raise ValueError(
+            f"fps {fps:g}: expected {1 / MAX_FRAME_TIME_S:g} to "
+            f"{1 / MIN_FRAME_TIME_S:g} frames per second"
+        )
     num, parents = skel.num_joints, skel.parents
     idx = skel.index
     children = [[c for c in range(num) if parents[c] == j] for j in range(num)]
@@ -708,8 +733,7 @@ def t2m_to_bvh(motion, *, fps: float | None = None, bone_lengths: str = "target"
     )
 
 
-def write_bvh(path: str | os.PathLike, motion, *, fps: float | None = None,
-              contacts=None) -> None:  # fmt: skip
+def write_bvh(path: str | os.PathLike, motion, *, fps: float | None = None, contacts=None) -> None:
     """Write a BVH file atomically.
 
     Args:

@@ -122,14 +122,17 @@ class Camera:
         span = np.maximum(hi - lo, 1e-9)
         self.scale = FILL * min((x1 - x0) / span[0], (y1 - y0) / span[1])
         mid = (lo + hi) / 2
-        self.offset = np.array([(x0 + x1) / 2 - mid[0] * self.scale,
-                                (y0 + y1) / 2 + mid[1] * self.scale])  # fmt: skip
+        self.offset = np.array(
+            [(x0 + x1) / 2 - mid[0] * self.scale, (y0 + y1) / 2 + mid[1] * self.scale]
+        )
 
     def pixels(self, points: np.ndarray) -> np.ndarray:
         """(..., 3) data points -> (..., 2) pixel coordinates (x right, y down), float."""
         uv = self.project(points)
-        return np.stack((self.offset[0] + uv[..., 0] * self.scale,
-                         self.offset[1] - uv[..., 1] * self.scale), axis=-1)  # fmt: skip
+        return np.stack(
+            (self.offset[0] + uv[..., 0] * self.scale, self.offset[1] - uv[..., 1] * self.scale),
+            axis=-1,
+        )
 
 
 class Scene:
@@ -143,11 +146,24 @@ class Scene:
         Other arguments as in `dcmotion.io.render.render_frames`.
     """
 
-    def __init__(self, joints_m: np.ndarray, *, chains: list[list[int]], sides: list[str],
-                 colors: dict[str, tuple[int, int, int]], root: int, head: int,
-                 bounds: tuple[np.ndarray, np.ndarray], fps: float, caption: str | None,
-                 size: tuple[int, int], elev: float, azim: float, show_clock: bool = True,
-                 show_legend: bool = True) -> None:  # fmt: skip
+    def __init__(
+        self,
+        joints_m: np.ndarray,
+        *,
+        chains: list[list[int]],
+        sides: list[str],
+        colors: dict[str, tuple[int, int, int]],
+        root: int,
+        head: int,
+        bounds: tuple[np.ndarray, np.ndarray],
+        fps: float,
+        caption: str | None,
+        size: tuple[int, int],
+        elev: float,
+        azim: float,
+        show_clock: bool = True,
+        show_legend: bool = True,
+    ) -> None:
         from PIL import Image, ImageDraw
 
         width, height = size
@@ -224,26 +240,42 @@ class Scene:
             font = _font(font_px)
             line_h = 1.2 * font_px
             for i, line in enumerate(title.split("\n")):
-                draw.text((width / 2, 0.01 * height + i * line_h), line, fill=(0, 0, 0),
-                          font=font, anchor="mt")  # fmt: skip
+                draw.text(
+                    (width / 2, 0.01 * height + i * line_h),
+                    line,
+                    fill=(0, 0, 0),
+                    font=font,
+                    anchor="mt",
+                )
         baseline = height - 0.5 * font_px
         if show_legend:
             bold = _font(font_px, bold=True)
             step = 3.2 * font_px
             for i, (label, side) in enumerate((("left", "left"), ("right", "right"))):
-                draw.text((0.02 * width + i * step, baseline), label, fill=colors[side],
-                          font=bold, anchor="ls")  # fmt: skip
+                draw.text(
+                    (0.02 * width + i * step, baseline),
+                    label,
+                    fill=colors[side],
+                    font=bold,
+                    anchor="ls",
+                )
         self.background_rgb = background
 
         # --- the palette: the background's colours, then entries for what moves -----------
         # the clock's antialiased text is a ramp from the page's white to its grey
-        moving = {"walked": WALKED_COLOR, "shadow": SHADOW_COLOR,
-                  **{side: colors[side] for side in ("left", "right", "center")}}  # fmt: skip
-        ramp = [tuple(int(round(255 + (c - 255) * k / (CLOCK_LEVELS - 1))) for c in CLOCK_COLOR)
-                for k in range(1, CLOCK_LEVELS)]  # fmt: skip
+        moving = {
+            "walked": WALKED_COLOR,
+            "shadow": SHADOW_COLOR,
+            **{side: colors[side] for side in ("left", "right", "center")},
+        }
+        ramp = [
+            tuple(int(round(255 + (c - 255) * k / (CLOCK_LEVELS - 1))) for c in CLOCK_COLOR)
+            for k in range(1, CLOCK_LEVELS)
+        ]
         reserved = len(moving) + len(ramp)
-        base = background.quantize(colors=256 - reserved, method=Image.Quantize.MEDIANCUT,
-                                   dither=Image.Dither.NONE)  # fmt: skip
+        base = background.quantize(
+            colors=256 - reserved, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
+        )
         palette = base.getpalette()[: 3 * (256 - reserved)]
         palette += [0, 0, 0] * (256 - reserved - len(palette) // 3)
         self.index = {}
@@ -261,10 +293,12 @@ class Scene:
         longest = self._clock_text(n_frames - 1, n_frames)
         left, top_, right, bottom_ = self.clock_font.getbbox(longest, anchor="rs")
         self.clock_xy = (0.98 * width, baseline)
-        self.clock_box = (max(0, int(np.floor(self.clock_xy[0] + left)) - 1),
-                          max(0, int(np.floor(baseline + top_)) - 1),
-                          min(width, int(np.ceil(self.clock_xy[0] + right)) + 1),
-                          min(height, int(np.ceil(baseline + bottom_)) + 1))  # fmt: skip
+        self.clock_box = (
+            max(0, int(np.floor(self.clock_xy[0] + left)) - 1),
+            max(0, int(np.floor(baseline + top_)) - 1),
+            min(width, int(np.ceil(self.clock_xy[0] + right)) + 1),
+            min(height, int(np.ceil(baseline + bottom_)) + 1),
+        )
         self.clock_background = np.asarray(base.crop(self.clock_box))
 
     def _clock_text(self, t: int, n: int) -> str:
@@ -276,9 +310,13 @@ class Scene:
 
         x0, y0, x1, y1 = self.clock_box
         mask = Image.new("L", (x1 - x0, y1 - y0), 0)
-        ImageDraw.Draw(mask).text((self.clock_xy[0] - x0, self.clock_xy[1] - y0),
-                                  self._clock_text(t, len(self.joints)), fill=255,
-                                  font=self.clock_font, anchor="rs")  # fmt: skip
+        ImageDraw.Draw(mask).text(
+            (self.clock_xy[0] - x0, self.clock_xy[1] - y0),
+            self._clock_text(t, len(self.joints)),
+            fill=255,
+            font=self.clock_font,
+            anchor="rs",
+        )
         level = (np.asarray(mask, dtype=np.uint16) * (CLOCK_LEVELS - 1) + 127) // 255
         patch = np.where(level > 0, self.clock_index[level], self.clock_background)
         return Image.frombytes("P", mask.size, patch.astype(np.uint8).tobytes())
@@ -294,8 +332,7 @@ class Scene:
         w = self.bone_width
         walked = [tuple(p) for p in self.path_px[: t + 1].tolist()]
         if len(walked) > 1:
-            draw.line(walked, fill=self.index["walked"], width=_width(1.6),
-                      joint="curve")  # fmt: skip
+            draw.line(walked, fill=self.index["walked"], width=_width(1.6), joint="curve")
         shadow = self.shadow_px[t]
         for chain in self.chains:
             _polyline(draw, shadow[chain], self.index["shadow"], w)

@@ -15,9 +15,17 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["MotionFileError", "OutputExistsError", "atomic_path", "atomic_dir",
-           "atomic_write_bytes", "atomic_write_text", "save_npy", "load_npy",
-           "read_npy_header"]  # fmt: skip
+__all__ = [
+    "MotionFileError",
+    "OutputExistsError",
+    "atomic_path",
+    "atomic_dir",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "save_npy",
+    "load_npy",
+    "read_npy_header",
+]
 
 
 class MotionFileError(ValueError):
@@ -130,13 +138,20 @@ def read_npy_header(path: str | os.PathLike) -> tuple[tuple[int, ...], np.dtype,
                 shape, _, dtype = np.lib.format.read_array_header_2_0(fh)
             offset = fh.tell()
     except Exception as exc:  # noqa: BLE001 - numpy raises ValueError/EOFError/SyntaxError
-        raise MotionFileError(f"{path}: not a readable .npy header ({type(exc).__name__}: "
-                              f"{exc}); the file may be damaged or of another format") from None  # fmt: skip
+        raise MotionFileError(
+            f"{path}: not a readable .npy header ({type(exc).__name__}: "
+            f"{exc}); the file may be damaged or of another format"
+        ) from None
     return tuple(int(n) for n in shape), dtype, offset
 
 
-def load_npy(path: str | os.PathLike, *, ndim: int | None = None, max_frames: int | None = None,
-             max_mb: float | None = None) -> np.ndarray:  # fmt: skip
+def load_npy(
+    path: str | os.PathLike,
+    *,
+    ndim: int | None = None,
+    max_frames: int | None = None,
+    max_mb: float | None = None,
+) -> np.ndarray:
     """Load a real numeric `.npy` file, raising `MotionFileError` that names the file on any
     problem.
 
@@ -169,8 +184,9 @@ def load_npy(path: str | os.PathLike, *, ndim: int | None = None, max_frames: in
     if dtype.hasobject or not np.issubdtype(dtype, np.number):
         raise MotionFileError(f"{path}: expected a numeric array, got dtype {dtype}")
     if np.issubdtype(dtype, np.complexfloating):
-        raise MotionFileError(f"{path}: complex dtype {dtype}; expected real numbers (float or "
-                              "int)")  # fmt: skip
+        raise MotionFileError(
+            f"{path}: complex dtype {dtype}; expected real numbers (float or int)"
+        )
     if ndim is not None and len(shape) != ndim:
         raise MotionFileError(f"{path}: expected a {ndim}-d array, got shape {shape}")
     if max_frames is not None and shape and shape[0] > max_frames:
@@ -180,10 +196,12 @@ def load_npy(path: str | os.PathLike, *, ndim: int | None = None, max_frames: in
     need = int(np.prod(shape, dtype=np.float64) * dtype.itemsize)
     have = path.stat().st_size - offset
     if need > have:
-        raise MotionFileError(f"{path}: not a readable .npy array: the header claims shape "
-                              f"{shape} of {dtype} ({need:,} "
-                              f"bytes) but the file holds {have:,} bytes; it is truncated or "
-                              "damaged")  # fmt: skip
+        raise MotionFileError(
+            f"{path}: not a readable .npy array: the header claims shape "
+            f"{shape} of {dtype} ({need:,} "
+            f"bytes) but the file holds {have:,} bytes; it is truncated or "
+            "damaged"
+        )
     try:
         array = np.load(path, allow_pickle=False)
     except Exception as exc:  # numpy raises ValueError/EOFError/OSError/UnpicklingError

@@ -81,8 +81,9 @@ _PIECES = (
 
 
 # --- the body ------------------------------------------------------------------------------------
-def _capsule(a: np.ndarray, b: np.ndarray, ra: float, rb: float, around: int = 10,
-             cap_rings: int = 3):  # fmt: skip
+def _capsule(
+    a: np.ndarray, b: np.ndarray, ra: float, rb: float, around: int = 10, cap_rings: int = 3
+):
     """Vertices (V, 3), normals (V, 3) and triangles (F, 3) of a tapered capsule a -> b."""
     axis = b - a
     length = float(np.linalg.norm(axis))
@@ -171,8 +172,15 @@ class _Builder:
         self.views: list[dict] = []
         self.accessors: list[dict] = []
 
-    def add(self, array: np.ndarray, kind: str, component: int, *, target: int | None = None,
-            minmax: bool = False) -> int:  # fmt: skip
+    def add(
+        self,
+        array: np.ndarray,
+        kind: str,
+        component: int,
+        *,
+        target: int | None = None,
+        minmax: bool = False,
+    ) -> int:
         dtype = {_FLOAT: "<f4", _UBYTE: "u1", _USHORT: "<u2", _UINT: "<u4"}[component]
         data = np.ascontiguousarray(array, dtype=dtype)
         while len(self.blob) % 4:
@@ -184,8 +192,12 @@ class _Builder:
         self.views.append(view)
         width = {"SCALAR": 1, "VEC3": 3, "VEC4": 4, "MAT4": 16}[kind]
         flat = data.reshape(-1, width)
-        accessor = {"bufferView": len(self.views) - 1, "componentType": component,
-                    "count": len(flat), "type": kind}  # fmt: skip
+        accessor = {
+            "bufferView": len(self.views) - 1,
+            "componentType": component,
+            "count": len(flat),
+            "type": kind,
+        }
         if minmax:
             cast = float if component == _FLOAT else int
             accessor["min"] = [cast(x) for x in flat.min(0)]
@@ -231,8 +243,7 @@ def glb_bytes(motion, *, fps: float | None = None, contacts=None) -> bytes:
     skin_weights = np.zeros((len(mesh["positions"]), 4), dtype=np.float32)
     skin_weights[:, 0] = 1.0
     attributes = {
-        "POSITION": build.add(mesh["positions"], "VEC3", _FLOAT, target=_ARRAY_BUFFER,
-                              minmax=True),  # fmt: skip
+        "POSITION": build.add(mesh["positions"], "VEC3", _FLOAT, target=_ARRAY_BUFFER, minmax=True),
         "NORMAL": build.add(mesh["normals"], "VEC3", _FLOAT, target=_ARRAY_BUFFER),
         "JOINTS_0": build.add(skin_joints, "VEC4", _UBYTE, target=_ARRAY_BUFFER),
         "WEIGHTS_0": build.add(skin_weights, "VEC4", _FLOAT, target=_ARRAY_BUFFER),
@@ -241,8 +252,7 @@ def glb_bytes(motion, *, fps: float | None = None, contacts=None) -> bytes:
     for m, (name, _) in enumerate(MATERIALS):
         tris = mesh[f"triangles_{name}"].reshape(-1)
         indices = build.add(tris, "SCALAR", _USHORT, target=_ELEMENT_ARRAY_BUFFER)
-        primitives.append({"attributes": attributes, "indices": indices, "material": m,
-                           "mode": 4})  # fmt: skip
+        primitives.append({"attributes": attributes, "indices": indices, "material": m, "mode": 4})
 
     # inverse bind matrices: the rest transforms are pure translations (rest rotations are
     # the identity); glTF matrices are column-major
@@ -254,38 +264,66 @@ def glb_bytes(motion, *, fps: float | None = None, contacts=None) -> bytes:
     time_acc = build.add(times, "SCALAR", _FLOAT, minmax=True)
     quats = _continuous_quaternions(rigid.local_quaternions)[..., [1, 2, 3, 0]]  # xyzw
     quats = quats / np.linalg.norm(quats, axis=-1, keepdims=True)
-    samplers = [{"input": time_acc, "interpolation": "LINEAR",
-                 "output": build.add(rigid.root_translation, "VEC3", _FLOAT)}]  # fmt: skip
+    samplers = [
+        {
+            "input": time_acc,
+            "interpolation": "LINEAR",
+            "output": build.add(rigid.root_translation, "VEC3", _FLOAT),
+        }
+    ]
     channels = [{"sampler": 0, "target": {"node": 0, "path": "translation"}}]
     children = [[c for c, p in enumerate(parents) if p == j] for j in range(num)]
     for j in range(num):
         if not children[j] and j != 0:
             continue  # leaves keep the identity
-        samplers.append({"input": time_acc, "interpolation": "LINEAR",
-                         "output": build.add(quats[:, j], "VEC4", _FLOAT)})  # fmt: skip
+        samplers.append(
+            {
+                "input": time_acc,
+                "interpolation": "LINEAR",
+                "output": build.add(quats[:, j], "VEC4", _FLOAT),
+            }
+        )
         channels.append({"sampler": len(samplers) - 1, "target": {"node": j, "path": "rotation"}})
 
     nodes = []
     for j in range(num):
-        node = {"name": names[j], "translation": [float(x) for x in
-                                                  (rest[j] if parents[j] < 0 else
-                                                   rigid.offsets[j])]}  # fmt: skip
+        node = {
+            "name": names[j],
+            "translation": [float(x) for x in (rest[j] if parents[j] < 0 else rigid.offsets[j])],
+        }
         if children[j]:
             node["children"] = children[j]
         nodes.append(node)
     nodes.append({"name": "body", "mesh": 0, "skin": 0})
     document = {
-        "asset": {"version": "2.0", "generator": "dcmotion",
-                  "extras": {"fps": fps, "frames": rigid.num_frames}},  # fmt: skip
+        "asset": {
+            "version": "2.0",
+            "generator": "dcmotion",
+            "extras": {"fps": fps, "frames": rigid.num_frames},
+        },
         "scene": 0,
         "scenes": [{"name": "motion", "nodes": [0, num]}],
         "nodes": nodes,
         "meshes": [{"name": "body", "primitives": primitives}],
-        "materials": [{"name": name, "pbrMetallicRoughness": {
-            "baseColorFactor": list(rgba), "metallicFactor": 0.0, "roughnessFactor": 0.8}}
-            for name, rgba in MATERIALS],  # fmt: skip
-        "skins": [{"name": "t2m", "joints": list(range(num)), "skeleton": 0,
-                   "inverseBindMatrices": ibm_acc}],  # fmt: skip
+        "materials": [
+            {
+                "name": name,
+                "pbrMetallicRoughness": {
+                    "baseColorFactor": list(rgba),
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": 0.8,
+                },
+            }
+            for name, rgba in MATERIALS
+        ],
+        "skins": [
+            {
+                "name": "t2m",
+                "joints": list(range(num)),
+                "skeleton": 0,
+                "inverseBindMatrices": ibm_acc,
+            }
+        ],
         "animations": [{"name": "motion", "samplers": samplers, "channels": channels}],
         "buffers": [{"byteLength": len(build.blob)}],
         "bufferViews": build.views,
@@ -299,13 +337,18 @@ def _pack(document: dict, blob: bytes) -> bytes:
     text += b" " * (-len(text) % 4)
     blob += b"\0" * (-len(blob) % 4)
     total = 12 + 8 + len(text) + 8 + len(blob)
-    return b"".join((struct.pack("<III", _GLB_MAGIC, 2, total),
-                     struct.pack("<II", len(text), _JSON_CHUNK), text,
-                     struct.pack("<II", len(blob), _BIN_CHUNK), blob))  # fmt: skip
+    return b"".join(
+        (
+            struct.pack("<III", _GLB_MAGIC, 2, total),
+            struct.pack("<II", len(text), _JSON_CHUNK),
+            text,
+            struct.pack("<II", len(blob), _BIN_CHUNK),
+            blob,
+        )
+    )
 
 
-def write_glb(path: str | os.PathLike, motion, *, fps: float | None = None,
-              contacts=None) -> None:  # fmt: skip
+def write_glb(path: str | os.PathLike, motion, *, fps: float | None = None, contacts=None) -> None:
     """Write a .glb file atomically (see `glb_bytes` for the arguments)."""
     atomic_write_bytes(path, glb_bytes(motion, fps=fps, contacts=contacts))
 
@@ -321,8 +364,10 @@ def read_glb(path: str | os.PathLike) -> tuple[dict, bytes]:
         raise MotionFileError(f"{path}: not a binary glTF file (expected the 'glTF' magic)")
     _, version, total = struct.unpack_from("<III", data)
     if version != 2 or total != len(data):
-        raise MotionFileError(f"{path}: glTF version {version}, {len(data)} bytes; expected "
-                              f"version 2 and {total} bytes")  # fmt: skip
+        raise MotionFileError(
+            f"{path}: glTF version {version}, {len(data)} bytes; expected "
+            f"version 2 and {total} bytes"
+        )
     pos, document, blob = 12, None, b""
     while pos + 8 <= len(data):
         length, kind = struct.unpack_from("<II", data, pos)

@@ -20,8 +20,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MAX_MOTION_SECONDS", "MAX_MOTION_FILE_MB", "MAX_POSITION_M", "MIN_FRAME_TIME_S",
-           "MAX_FRAME_TIME_S", "max_frames", "check_file_size", "check_frames", "check_positions"]  # fmt: skip
+__all__ = [
+    "MAX_MOTION_SECONDS",
+    "MAX_MOTION_FILE_MB",
+    "MAX_POSITION_M",
+    "MIN_FRAME_TIME_S",
+    "MAX_FRAME_TIME_S",
+    "max_frames",
+    "check_file_size",
+    "check_frames",
+    "check_positions",
+]
 
 MAX_MOTION_SECONDS = 300.0
 MAX_MOTION_FILE_MB = 64
@@ -41,8 +50,10 @@ def check_file_size(path, error=ValueError, max_mb: float = MAX_MOTION_FILE_MB) 
 
     size = os.path.getsize(path)
     if size > max_mb * 2**20:
-        raise error(f"{path}: {size / 2**20:.1f} MiB; motion files are limited to {max_mb:g} MiB "
-                    f"({MAX_MOTION_SECONDS / 60:g} minutes of motion is far less)")  # fmt: skip
+        raise error(
+            f"{path}: {size / 2**20:.1f} MiB; motion files are limited to {max_mb:g} MiB "
+            f"({MAX_MOTION_SECONDS / 60:g} minutes of motion is far less)"
+        )
     return size
 
 
@@ -50,8 +61,10 @@ def check_frames(frames: int, name, error=ValueError, fps: float = 20.0) -> None
     """`error` naming `name` when `frames` exceed MAX_MOTION_SECONDS at `fps`."""
     limit = max_frames(fps)
     if frames > limit:
-        raise error(f"{name}: {frames} frames ({frames / fps:.0f} s at {fps:g} fps); motions are "
-                    f"limited to {limit} frames ({MAX_MOTION_SECONDS:g} s)")  # fmt: skip
+        raise error(
+            f"{name}: {frames} frames ({frames / fps:.0f} s at {fps:g} fps); motions are "
+            f"limited to {limit} frames ({MAX_MOTION_SECONDS:g} s)"
+        )
 
 
 def check_positions(joints: np.ndarray, name, error=ValueError) -> None:
@@ -61,11 +74,15 @@ def check_positions(joints: np.ndarray, name, error=ValueError) -> None:
     finite = np.isfinite(joints)
     if not finite.all():
         frame = int(np.argwhere(~finite)[0][0])
-        raise error(f"{name}: NaN or infinite joint positions (first at frame {frame}); expected "
-                    "finite values")  # fmt: skip
+        raise error(
+            f"{name}: NaN or infinite joint positions (first at frame {frame}); expected "
+            "finite values"
+        )
     far = np.abs(joints) > MAX_POSITION_M
     if far.any():
         frame, joint, axis = (int(i) for i in np.argwhere(far)[0])
-        raise error(f"{name}: joint {joint} at frame {frame} is {float(joints[frame, joint, axis]):.3g} m "
-                    f"along {'xyz'[axis]}; positions are limited to +-{MAX_POSITION_M:g} m (a "
-                    "wrong unit, or damaged or un-normalised data?)")  # fmt: skip
+        raise error(
+            f"{name}: joint {joint} at frame {frame} is {float(joints[frame, joint, axis]):.3g} m "
+            f"along {'xyz'[axis]}; positions are limited to +-{MAX_POSITION_M:g} m (a "
+            "wrong unit, or damaged or un-normalised data?)"
+        )

@@ -17,8 +17,10 @@ def _cell(value) -> str:
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> list[str]:
     """The lines of a table: the header, the `| --- |` rule, one line per row (each row as many
     cells as the header; cells are written with `str`)."""
-    lines = ["| " + " | ".join(_cell(h) for h in header) + " |",
-             "| " + " | ".join("---" for _ in header) + " |"]  # fmt: skip
+    lines = [
+        "| " + " | ".join(_cell(h) for h in header) + " |",
+        "| " + " | ".join("---" for _ in header) + " |",
+    ]
     for row in rows:
         row = list(row)
         if len(row) != len(header):

@@ -138,7 +138,9 @@ class StagedOutputs:
             self._created = missing  # deepest first
             self._staging = Path(tempfile.mkdtemp(prefix=".dcmotion-staging-", dir=self.folder))
         except OSError as exc:
-            raise MotionFileError(f"{self.folder}: cannot write here ({exc.strerror or exc})") from None
+            raise MotionFileError(
+                f"{self.folder}: cannot write here ({exc.strerror or exc})"
+            ) from None
         return self
 
     def path(self, name: str) -> Path:
@@ -187,9 +189,17 @@ class StagedOutputs:
         return False
 
 
-def write_motion(outputs: StagedOutputs, stem: str, features: np.ndarray, joints: np.ndarray,
-                 skeleton: str, fps: float, caption: str, record: dict[str, Any],
-                 video: str | None = "gif") -> dict[str, str]:  # fmt: skip
+def write_motion(
+    outputs: StagedOutputs,
+    stem: str,
+    features: np.ndarray,
+    joints: np.ndarray,
+    skeleton: str,
+    fps: float,
+    caption: str,
+    record: dict[str, Any],
+    video: str | None = "gif",
+) -> dict[str, str]:
     """Write one sample's files into `outputs`; returns kind -> file name (also in the record).
 
     features (T, F) de-normalised, as the model produced them; joints (T, J, 3) in the
@@ -227,15 +237,23 @@ def write_motion(outputs: StagedOutputs, stem: str, features: np.ndarray, joints
         rigid = fit_skeleton(model_joints, contacts, fps=fps)
         joints = rigid.joints
         err = np.linalg.norm(rigid.joints - model_joints, axis=-1)
-        extra["skeleton_fit"] = {"mean_error_m": round(float(err.mean()), 5),
-                                 "max_error_m": round(float(err.max()), 5)}  # fmt: skip
+        extra["skeleton_fit"] = {
+            "mean_error_m": round(float(err.mean()), 5),
+            "max_error_m": round(float(err.max()), 5),
+        }
     features = np.array(features, dtype=np.float32)
     joints = np.array(joints, dtype=np.float32)
     save_npy(outputs.path(files["features"]), features)
     save_npy(outputs.path(files["joints"]), joints)
     if "animation" in files:
-        outputs.submit(render_motion, outputs.path(files["animation"]), joints, skeleton,
-                       caption=caption, fps=fps)  # fmt: skip
+        outputs.submit(
+            render_motion,
+            outputs.path(files["animation"]),
+            joints,
+            skeleton,
+            caption=caption,
+            fps=fps,
+        )
     if rigid is not None:
         outputs.submit(write_bvh, outputs.path(files["bvh"]), rigid, fps=fps)
         outputs.submit(write_glb, outputs.path(files["glb"]), rigid, fps=fps)

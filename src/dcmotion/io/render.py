@@ -37,14 +37,27 @@ import numpy as np
 
 from dcmotion.io.files import MotionFileError, atomic_path, load_npy
 from dcmotion.motion import (
-    SKELETONS, MotionShapeError, Normalizer, Skeleton, feature_layout, features_to_joints,
+    SKELETONS,
+    MotionShapeError,
+    Normalizer,
+    Skeleton,
+    feature_layout,
+    features_to_joints,
     get_skeleton,
-)  # fmt: skip
+)
 
 __all__ = [
-    "LEFT_COLOR", "RIGHT_COLOR", "CENTER_COLOR", "VIDEO_SUFFIXES", "render_frames",
-    "render_motion", "save_contact_sheet", "chain_sides", "infer_skeleton", "load_joints",
-]  # fmt: skip
+    "LEFT_COLOR",
+    "RIGHT_COLOR",
+    "CENTER_COLOR",
+    "VIDEO_SUFFIXES",
+    "render_frames",
+    "render_motion",
+    "save_contact_sheet",
+    "chain_sides",
+    "infer_skeleton",
+    "load_joints",
+]
 
 #: Bone colours as RGB in 0..255 (Okabe-Ito blue, vermillion, near-black).
 LEFT_COLOR = (0, 114, 178)
@@ -88,8 +101,7 @@ def _check_joints(joints: np.ndarray, skel: Skeleton, min_frames: int) -> np.nda
         )
     if joints.shape[0] < min_frames:
         raise MotionShapeError(
-            f"joints: motion has {joints.shape[0]} frame(s), at least {min_frames} needed to "
-            "render"
+            f"joints: motion has {joints.shape[0]} frame(s), at least {min_frames} needed to render"
         )
     if not np.isfinite(joints).all():
         first = tuple(int(i) for i in np.argwhere(~np.isfinite(joints))[0])
@@ -235,20 +247,39 @@ def _bounds(joints_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _scene(joints_m: np.ndarray, skel: Skeleton, *, fps: float, caption: str | None,
-           size: tuple[int, int], elev: float, azim: float, show_clock: bool = True,
-           show_legend: bool = True):  # fmt: skip
+def _scene(
+    joints_m: np.ndarray,
+    skel: Skeleton,
+    *,
+    fps: float,
+    caption: str | None,
+    size: tuple[int, int],
+    elev: float,
+    azim: float,
+    show_clock: bool = True,
+    show_legend: bool = True,
+):
     """The clip's `fastrender.Scene`: joints (T, J, 3) in metres, the skeleton's chains and
     sides, the fixed bounds."""
     from dcmotion.io.fastrender import Scene
 
     colors = {"left": LEFT_COLOR, "right": RIGHT_COLOR, "center": CENTER_COLOR}
     return Scene(
-        joints_m, chains=[list(c) for c in skel.kinematic_chains], sides=chain_sides(skel),
-        colors=colors, root=skel.root, head=skel.kinematic_chains[_spine_chain(skel)][-1],
-        bounds=_bounds(joints_m), fps=fps, caption=caption, size=size, elev=elev, azim=azim,
-        show_clock=show_clock, show_legend=show_legend,
-    )  # fmt: skip
+        joints_m,
+        chains=[list(c) for c in skel.kinematic_chains],
+        sides=chain_sides(skel),
+        colors=colors,
+        root=skel.root,
+        head=skel.kinematic_chains[_spine_chain(skel)][-1],
+        bounds=_bounds(joints_m),
+        fps=fps,
+        caption=caption,
+        size=size,
+        elev=elev,
+        azim=azim,
+        show_clock=show_clock,
+        show_legend=show_legend,
+    )
 
 
 def _spine_chain(skel: Skeleton) -> int:
@@ -300,9 +331,16 @@ def render_frames(
         if not 0 <= i < len(joints):
             raise ValueError(f"frame index {i} out of range for a motion of {len(joints)} frames")
     scene = _scene(
-        joints * skel.unit_scale, skel, fps=_check_fps(fps, skel), caption=caption, size=size,
-        elev=elev, azim=azim, show_clock=show_clock, show_legend=show_legend,
-    )  # fmt: skip
+        joints * skel.unit_scale,
+        skel,
+        fps=_check_fps(fps, skel),
+        caption=caption,
+        size=size,
+        elev=elev,
+        azim=azim,
+        show_clock=show_clock,
+        show_legend=show_legend,
+    )
     width, height = size
     out = np.empty((len(indices), height, width, 3), dtype=np.uint8)
     for n, t in enumerate(indices):
@@ -325,21 +363,31 @@ def _write_gif(path: Path, images: Iterator, fps: float) -> None:
     1/100 s: exact for 20 and 12.5 fps."""
     images = list(images)
     images[0].save(
-        path, format="GIF", save_all=True, append_images=images[1:],
-        duration=round(1000.0 / fps), loop=0, optimize=False,  # the palette is already minimal
-    )  # fmt: skip
+        path,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=round(1000.0 / fps),
+        loop=0,
+        optimize=False,  # the palette is already minimal
+    )
 
 
-def _write_mp4(
-    path: Path, frames: Iterator[np.ndarray], fps: float, size: tuple[int, int]
-) -> None:
+def _write_mp4(path: Path, frames: Iterator[np.ndarray], fps: float, size: tuple[int, int]) -> None:
     """H.264 in yuv420p (plays everywhere; needs even sizes), streamed to imageio's ffmpeg."""
     import imageio_ffmpeg
 
     writer = imageio_ffmpeg.write_frames(
-        str(path), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p", quality=8,
-        macro_block_size=2, ffmpeg_log_level="error", output_params=["-preset", "veryfast"],
-    )  # fmt: skip
+        str(path),
+        size,
+        fps=fps,
+        codec="libx264",
+        pix_fmt_out="yuv420p",
+        quality=8,
+        macro_block_size=2,
+        ffmpeg_log_level="error",
+        output_params=["-preset", "veryfast"],
+    )
     writer.send(None)  # start ffmpeg
     try:
         for frame in frames:
@@ -383,9 +431,14 @@ def render_motion(
         size = (size[0] // 2 * 2, size[1] // 2 * 2)
     with atomic_path(path) as tmp:  # checks the folder before the (slower) drawing
         scene = _scene(
-            joints * skel.unit_scale, skel, fps=fps, caption=caption, size=size, elev=elev,
+            joints * skel.unit_scale,
+            skel,
+            fps=fps,
+            caption=caption,
+            size=size,
+            elev=elev,
             azim=azim,
-        )  # fmt: skip
+        )
         _write_video(tmp, scene, fps, suffix)
     return path
 
@@ -427,9 +480,15 @@ def save_contact_sheet(
         if not indices:
             raise ValueError("frames: no frame indices given")
     tiles = render_frames(
-        joints, skel, fps=fps, size=tile_size, elev=elev, azim=azim, frames=indices,
+        joints,
+        skel,
+        fps=fps,
+        size=tile_size,
+        elev=elev,
+        azim=azim,
+        frames=indices,
         show_legend=False,
-    )  # fmt: skip
+    )
     sheet = np.concatenate(list(tiles), axis=1)  # (H, N * W, 3)
     sheet = np.concatenate((_header(caption, sheet.shape[1]), sheet), axis=0)
     import imageio.v3 as iio
@@ -453,16 +512,24 @@ def _header(caption: str | None, width: int) -> np.ndarray:
     wrapped = ""
     if caption:
         room = width - 2 * legend_px if beside else width - 16
-        wrapped = textwrap.fill(caption.strip(), width=max(12, int(room / char_px)),
-                                max_lines=4, placeholder=" ...")  # fmt: skip
+        wrapped = textwrap.fill(
+            caption.strip(), width=max(12, int(room / char_px)), max_lines=4, placeholder=" ..."
+        )
     lines = (wrapped.count("\n") + 1 if wrapped else 0) + (0 if beside and wrapped else 1)
     line_px = font * 1.4 / 72 * _DPI
     height = int(lines * line_px + 12)
     fig = Figure(figsize=(width / _DPI, height / _DPI), dpi=_DPI)
     canvas = FigureCanvasAgg(fig)
     if wrapped:
-        fig.text(0.5, (height - 6) / height, wrapped, ha="center", va="top", fontsize=font,
-                 linespacing=1.2)  # fmt: skip
+        fig.text(
+            0.5,
+            (height - 6) / height,
+            wrapped,
+            ha="center",
+            va="top",
+            fontsize=font,
+            linespacing=1.2,
+        )
     legend_y = height / 2 - font / 2 / 72 * _DPI if beside and wrapped else 6.0  # pixels
     _legend(fig, font, 8 / width, legend_y / height)
     canvas.draw()

@@ -47,10 +47,18 @@ from dcmotion.motion.rotation import qslerp, quat_to_matrix
 from dcmotion.motion.skeleton import Skeleton, get_skeleton
 
 __all__ = [
-    "AXES", "UNITS", "JointMap", "JointMapError", "apply_joint_map", "bvh_to_t2m_joints",
-    "load_joint_map", "resample_local_motion", "resample_positions", "resample_times",
+    "AXES",
+    "UNITS",
+    "JointMap",
+    "JointMapError",
+    "apply_joint_map",
+    "bvh_to_t2m_joints",
+    "load_joint_map",
+    "resample_local_motion",
+    "resample_positions",
+    "resample_times",
     "shipped_joint_maps",
-]  # fmt: skip
+]
 
 #: Named unit scales (metres per unit).
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "inch": 0.0254}
@@ -94,8 +102,12 @@ class JointMap:
     def identity(cls, skeleton: str | Skeleton = "t2m", *, scale: float = 1.0) -> JointMap:
         """Each target joint from the source joint of the same name (e.g. dcmotion's BVH)."""
         skel = get_skeleton(skeleton)
-        return cls(joints={n: {n: 1.0} for n in skel.joint_names}, scale=scale,
-                   skeleton=skel.name, source=f"<identity map for {skel.name}>")  # fmt: skip
+        return cls(
+            joints={n: {n: 1.0} for n in skel.joint_names},
+            scale=scale,
+            skeleton=skel.name,
+            source=f"<identity map for {skel.name}>",
+        )
 
     @classmethod
     def from_dict(cls, data, source: str = "<joint map>") -> JointMap:
@@ -132,8 +144,10 @@ class JointMap:
         except (TypeError, ValueError):
             axes = np.zeros(0)
         if axes.shape != (3, 3) or not np.allclose(axes @ axes.T, np.eye(3), atol=1e-6):
-            raise fail(f"axes {data.get('axes')!r}: expected an orthogonal 3x3 matrix (rows: the "
-                       "Y-up x, y and z as combinations of the source axes)")  # fmt: skip
+            raise fail(
+                f"axes {data.get('axes')!r}: expected an orthogonal 3x3 matrix (rows: the "
+                "Y-up x, y and z as combinations of the source axes)"
+            )
 
         mirror = data.get("mirror", False)
         if not isinstance(mirror, bool):
@@ -141,12 +155,15 @@ class JointMap:
 
         entries = data.get("joints")
         if not isinstance(entries, dict):
-            raise fail(f"'joints': expected a mapping from the {skel.name} joint names to source "
-                       "joints")  # fmt: skip
+            raise fail(
+                f"'joints': expected a mapping from the {skel.name} joint names to source joints"
+            )
         unknown = [k for k in entries if k not in skel.joint_names]
         if unknown:
-            raise fail(f"joints: {unknown[0]!r} is not a {skel.name} joint; {skel.name} joints: "
-                       f"{list(skel.joint_names)}")  # fmt: skip
+            raise fail(
+                f"joints: {unknown[0]!r} is not a {skel.name} joint; {skel.name} joints: "
+                f"{list(skel.joint_names)}"
+            )
         missing = [n for n in skel.joint_names if n not in entries]
         if missing:
             raise fail(f"joints: no entry for {missing}; every {skel.name} joint needs one")
@@ -156,8 +173,10 @@ class JointMap:
             if isinstance(entry, str):
                 entry = {entry: 1.0}
             if not isinstance(entry, dict) or not entry:
-                raise fail(f"joints.{name}: expected a source joint name or a mapping "
-                           f"{{source joint: weight}}, got {entry!r}")  # fmt: skip
+                raise fail(
+                    f"joints.{name}: expected a source joint name or a mapping "
+                    f"{{source joint: weight}}, got {entry!r}"
+                )
             weights = {}
             for src, w in entry.items():
                 if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
@@ -167,8 +186,14 @@ class JointMap:
             if abs(total - 1.0) > 1e-6:
                 raise fail(f"joints.{name}: weights {weights} sum to {total:g}, expected 1")
             joints[name] = weights
-        return cls(joints=joints, scale=float(scale), axes=axes, mirror=mirror,
-                   skeleton=skel.name, source=source)  # fmt: skip
+        return cls(
+            joints=joints,
+            scale=float(scale),
+            axes=axes,
+            mirror=mirror,
+            skeleton=skel.name,
+            source=source,
+        )
 
     @property
     def source_joints(self) -> list[str]:
@@ -209,8 +234,9 @@ def load_joint_map(path_or_name: str | os.PathLike) -> JointMap:
         shipped = resources.files("dcmotion") / "io" / "maps" / f"{path_or_name}.yaml"
         text, source = shipped.read_text(encoding="utf-8"), f"{path_or_name} (shipped map)"
     else:
-        raise JointMapError(f"{source}: no such joint map file; shipped maps: "
-                            f"{shipped_joint_maps()}")  # fmt: skip
+        raise JointMapError(
+            f"{source}: no such joint map file; shipped maps: {shipped_joint_maps()}"
+        )
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -224,8 +250,8 @@ def _mirror_pairs(skel: Skeleton) -> list[int]:
     perm = list(range(len(names)))
     for i, n in enumerate(names):
         for a, b in (("left_", "right_"), ("right_", "left_")):
-            if n.startswith(a) and b + n[len(a):] in names:
-                perm[i] = names.index(b + n[len(a):])
+            if n.startswith(a) and b + n[len(a) :] in names:
+                perm[i] = names.index(b + n[len(a) :])
         if skel.name == "kit" and n[:1] in "LR" and len(n) > 1:
             other = ("R" if n[0] == "L" else "L") + n[1:]
             if other in names:

@@ -35,8 +35,11 @@ from __future__ import annotations
 import torch
 
 from dcmotion.motion.features import (
-    _check_features, _to_tensor, features_to_joints, features_to_root,
-)  # fmt: skip
+    _check_features,
+    _to_tensor,
+    features_to_joints,
+    features_to_root,
+)
 from dcmotion.motion.kinematics import gaussian_smooth_time
 from dcmotion.motion.layout import feature_layout
 from dcmotion.motion.rotation import qrot
@@ -57,9 +60,13 @@ def planted_weights(contacts: torch.Tensor, low: float = 0.3, high: float = 0.7)
 
 
 def remove_foot_sliding(
-    features, skeleton: str | Skeleton = "t2m", *, low: float = 0.3, high: float = 0.7,
+    features,
+    skeleton: str | Skeleton = "t2m",
+    *,
+    low: float = 0.3,
+    high: float = 0.7,
     sigma: float = 1.0,
-):  # fmt: skip
+):
     """Correct the root trajectory so that feet marked as planted do not slide (module docstring).
 
     Args:
@@ -106,8 +113,9 @@ def remove_foot_sliding(
     # row t of local_velocity: every joint's displacement t -> t+1 in the facing frame of t;
     # the whole body moved by -delta(t) more.
     shift = qrot(r_rot[..., :-1, :], delta)  # (..., T-1, 3)
-    vel = out[..., :-1, layout["local_velocity"]].reshape(*x.shape[:-2], x.shape[-2] - 1,
-                                                          skel.num_joints, 3)  # fmt: skip
+    vel = out[..., :-1, layout["local_velocity"]].reshape(
+        *x.shape[:-2], x.shape[-2] - 1, skel.num_joints, 3
+    )
     vel = vel - shift[..., None, :]
     out[..., :-1, layout["local_velocity"]] = vel.reshape(*vel.shape[:-2], -1)
     return restore(out)

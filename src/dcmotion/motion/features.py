@@ -19,18 +19,33 @@ import numpy as np
 import torch
 
 from dcmotion.motion.kinematics import (
-    facing_direction, forward_kinematics, inverse_kinematics, root_heading, set_bone_lengths,
-)  # fmt: skip
+    facing_direction,
+    forward_kinematics,
+    inverse_kinematics,
+    root_heading,
+    set_bone_lengths,
+)
 from dcmotion.motion.layout import feature_layout
 from dcmotion.motion.rotation import (
-    cont6d_to_quat, qbetween, qinv, qmul, qrot, quat_to_cont6d, yaw_quat,
-)  # fmt: skip
+    cont6d_to_quat,
+    qbetween,
+    qinv,
+    qmul,
+    qrot,
+    quat_to_cont6d,
+    yaw_quat,
+)
 from dcmotion.motion.skeleton import Skeleton, get_skeleton
 
 __all__ = [
-    "MotionShapeError", "HeadingWrapWarning", "canonicalize_joints", "joints_to_features",
-    "features_to_joints", "features_to_root", "heading_wrap_frames",
-]  # fmt: skip
+    "MotionShapeError",
+    "HeadingWrapWarning",
+    "canonicalize_joints",
+    "joints_to_features",
+    "features_to_joints",
+    "features_to_root",
+    "heading_wrap_frames",
+]
 
 #: Heading smoothing of HumanML3D's IK, in frames (gaussian sigma).
 HEADING_SMOOTH_SIGMA = 20.0
@@ -96,9 +111,7 @@ def _canonicalize(joints: torch.Tensor, skel: Skeleton) -> torch.Tensor:
     joints = set_bone_lengths(joints, skel)
     # floor: lowest point of the whole clip at y = 0
     floor = joints[..., 1].amin(dim=(-1, -2), keepdim=True)
-    joints = joints - torch.stack(
-        (torch.zeros_like(floor), floor, torch.zeros_like(floor)), dim=-1
-    )
+    joints = joints - torch.stack((torch.zeros_like(floor), floor, torch.zeros_like(floor)), dim=-1)
     # frame-0 root at the origin of the XZ plane
     origin = joints[..., :1, :1, :].clone()
     origin[..., 1] = 0.0
@@ -139,9 +152,7 @@ def heading_wrap_frames(features, skeleton: str | Skeleton = "t2m") -> list:
     return sorted(set((vel.abs() > 1.0).nonzero()[:, -1].tolist()))
 
 
-def joints_to_features(
-    joints, skeleton: str | Skeleton = "t2m", *, fix_heading_wrap: bool = False
-):
+def joints_to_features(joints, skeleton: str | Skeleton = "t2m", *, fix_heading_wrap: bool = False):
     """Joint positions -> HumanML3D features, as HumanML3D's `process_file` computes them.
 
     Steps: retarget to the target bone lengths, put on the floor, move frame-0 root to the XZ
@@ -222,7 +233,10 @@ def joints_to_features(
 
 # --- features -> joints --------------------------------------------------------------------------
 def _recover_root(features: torch.Tensor, skel: Skeleton) -> tuple[torch.Tensor, torch.Tensor]:
-    """HumanML3D's `recover_root_rot_pos`: (root rotation (..., T, 4), root position (..., T, 3))."""
+    """HumanML3D's `recover_root_rot_pos`.
+
+    Returns (root rotation (..., T, 4), root position (..., T, 3)).
+    """
     layout = feature_layout(skel)
     rot_vel = features[..., layout["root_rot_velocity"]].squeeze(-1)
     # exclusive cumulative sum: theta[0] = 0, theta[t] = sum_{k<t} rot_vel[k]
@@ -273,7 +287,8 @@ def features_to_joints(features, skeleton: str | Skeleton = "t2m", *, method: st
         joints = torch.cat((root[..., None, :], ric), dim=-2)
     elif method == "rot":
         rot6d = x[..., layout["rotations"]].reshape(*x.shape[:-1], skel.num_joints - 1, 6)
-        # the root's rotation enters as r_rot itself, not its inverse (HumanML3D motion_process.py, `recover_root_rot_pos`)
+        # the root's rotation enters as r_rot itself, not its inverse
+        # (HumanML3D motion_process.py, `recover_root_rot_pos`)
         local = torch.cat((r_rot[..., None, :], cont6d_to_quat(rot6d)), dim=-2)
         joints = forward_kinematics(local, root, skel, skel.target_offsets)
     else:

@@ -82,22 +82,43 @@ from dcmotion.motion.rotation import best_fit_rotation, matrix_to_quat, qbetween
 from dcmotion.motion.skeleton import T2M, Skeleton, get_skeleton
 
 __all__ = [
-    "RigidMotion", "T2M_REST_DIRECTIONS", "as_joints_and_contacts", "fit_skeleton",
+    "RigidMotion",
+    "T2M_REST_DIRECTIONS",
+    "as_joints_and_contacts",
+    "fit_skeleton",
     "foot_targets",
-]  # fmt: skip
+]
 
 #: Rest-pose direction of each t2m bone (unit vectors, Y up, facing +Z, left +X): a T-pose. The
 #: bones from the pelvis (hips, spine1) and from spine3 (neck, collars) take their directions
 #: from the motion instead (see the module docstring), so those rows are NaN.
 T2M_REST_DIRECTIONS = np.array(
     [
-        [0, 0, 0], [np.nan] * 3, [np.nan] * 3, [np.nan] * 3, [0, -1, 0], [0, -1, 0],
-        [0, 1, 0], [0, -1, 0], [0, -1, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1], [np.nan] * 3,
-        [np.nan] * 3, [np.nan] * 3, [0, 1, 0], [1, 0, 0], [-1, 0, 0], [1, 0, 0], [-1, 0, 0],
-        [1, 0, 0], [-1, 0, 0],
+        [0, 0, 0],
+        [np.nan] * 3,
+        [np.nan] * 3,
+        [np.nan] * 3,
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, 1, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, 1, 0],
+        [0, 0, 1],
+        [0, 0, 1],
+        [np.nan] * 3,
+        [np.nan] * 3,
+        [np.nan] * 3,
+        [0, 1, 0],
+        [1, 0, 0],
+        [-1, 0, 0],
+        [1, 0, 0],
+        [-1, 0, 0],
+        [1, 0, 0],
+        [-1, 0, 0],
     ],
     dtype=np.float64,
-)  # fmt: skip
+)
 T2M_REST_DIRECTIONS.setflags(write=False)
 
 # Joints with several children: (left child, right child, up child) span a body frame.
@@ -105,8 +126,14 @@ _T2M_FRAME_CHILDREN = {
     "pelvis": ("left_hip", "right_hip", "spine1"),
     "spine3": ("left_collar", "right_collar", "neck"),
 }
-_END_EFFECTORS = ("left_wrist", "right_wrist", "left_ankle", "right_ankle", "left_foot",
-                  "right_foot")  # fmt: skip
+_END_EFFECTORS = (
+    "left_wrist",
+    "right_wrist",
+    "left_ankle",
+    "right_ankle",
+    "left_foot",
+    "right_foot",
+)
 _END_WEIGHT, _HEAD_WEIGHT, _PLANTED_WEIGHT = 10.0, 3.0, 200.0
 
 
@@ -148,8 +175,9 @@ class RigidMotion:
     @cached_property
     def global_rotations(self) -> np.ndarray:
         """(T, J, 3, 3) rotation of each joint in the world."""
-        return _forward(self.skeleton.parents, self.offsets, self.local_rotations,
-                        self.root_translation)[1]  # fmt: skip
+        return _forward(
+            self.skeleton.parents, self.offsets, self.local_rotations, self.root_translation
+        )[1]
 
     @property
     def local_quaternions(self) -> np.ndarray:
@@ -238,8 +266,10 @@ def as_joints_and_contacts(motion, skeleton: str | Skeleton = "t2m"):
     contacts = None
     if arr.ndim == 2 and arr.shape[-1] == layout.dim:
         if not np.isfinite(arr).all():
-            raise MotionShapeError(f"features of shape {arr.shape}: expected all values finite, "
-                                   f"found {int((~np.isfinite(arr)).sum())} NaN/inf")  # fmt: skip
+            raise MotionShapeError(
+                f"features of shape {arr.shape}: expected all values finite, "
+                f"found {int((~np.isfinite(arr)).sum())} NaN/inf"
+            )
         contacts = arr[:, layout["foot_contact"]].copy()
         arr = features_to_joints(arr, skel)
     if arr.ndim != 3 or arr.shape[1:] != (skel.num_joints, 3):
@@ -250,14 +280,23 @@ def as_joints_and_contacts(motion, skeleton: str | Skeleton = "t2m"):
     if arr.shape[0] < 1:
         raise MotionShapeError(f"motion of shape {arr.shape}: expected at least 1 frame")
     if not np.isfinite(arr).all():
-        raise MotionShapeError(f"motion of shape {arr.shape}: expected all values finite, found "
-                               f"{int((~np.isfinite(arr)).sum())} NaN/inf")  # fmt: skip
+        raise MotionShapeError(
+            f"motion of shape {arr.shape}: expected all values finite, found "
+            f"{int((~np.isfinite(arr)).sum())} NaN/inf"
+        )
     return arr, contacts
 
 
-def foot_targets(joints: np.ndarray, contacts: np.ndarray, feet, *, threshold: float = 0.5,
-                 step_limit: float = 0.002, max_spread: float = 0.03,
-                 blend: int = 4) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def foot_targets(
+    joints: np.ndarray,
+    contacts: np.ndarray,
+    feet,
+    *,
+    threshold: float = 0.5,
+    step_limit: float = 0.002,
+    max_spread: float = 0.03,
+    blend: int = 4,
+) -> tuple[np.ndarray, np.ndarray]:
     """Targets with planted feet pinned, and which foot joints are pinned.
 
     A foot joint is planted at frame t when its contact channel is above `threshold` and its
@@ -282,8 +321,9 @@ def foot_targets(joints: np.ndarray, contacts: np.ndarray, feet, *, threshold: f
     """
     contacts = np.asarray(contacts, dtype=np.float64)
     if contacts.shape != (joints.shape[0], len(feet)):
-        raise MotionShapeError(f"contacts of shape {contacts.shape}: expected "
-                               f"({joints.shape[0]}, {len(feet)})")  # fmt: skip
+        raise MotionShapeError(
+            f"contacts of shape {contacts.shape}: expected ({joints.shape[0]}, {len(feet)})"
+        )
     frames = np.arange(joints.shape[0])
     step = np.zeros((joints.shape[0], len(feet)))
     step[:-1] = (np.diff(joints[:, feet], axis=0) ** 2).sum(-1)
@@ -353,10 +393,17 @@ def _initial_rotations(targets: np.ndarray, parents, offsets: np.ndarray) -> np.
 
 
 def fit_skeleton(
-    motion, contacts=None, *, skeleton: str | Skeleton = "t2m", fps: float | None = None,
-    bone_lengths="target", iterations: int = 6, damping: float = 1e-4, max_spread: float = 0.03,
+    motion,
+    contacts=None,
+    *,
+    skeleton: str | Skeleton = "t2m",
+    fps: float | None = None,
+    bone_lengths="target",
+    iterations: int = 6,
+    damping: float = 1e-4,
+    max_spread: float = 0.03,
     blend: int = 4,
-) -> RigidMotion:  # fmt: skip
+) -> RigidMotion:
     """Fit the rigid skeleton's rotations and root path to joints (see the module docstring).
 
     Args:
@@ -395,13 +442,16 @@ def fit_skeleton(
             parents_idx = [max(p, 0) for p in skel.parents]
             lengths = np.linalg.norm(joints - joints[:, parents_idx], axis=-1).mean(axis=0)
         else:
-            raise ValueError(f"bone_lengths must be 'target', 'mean' or an array, got "
-                             f"{bone_lengths!r}")  # fmt: skip
+            raise ValueError(
+                f"bone_lengths must be 'target', 'mean' or an array, got {bone_lengths!r}"
+            )
     else:
         lengths = np.asarray(bone_lengths, dtype=np.float64)
         if lengths.shape != (skel.num_joints,) or not np.isfinite(lengths).all():
-            raise ValueError(f"bone_lengths: expected ({skel.num_joints},) finite metres, got "
-                             f"shape {lengths.shape}")  # fmt: skip
+            raise ValueError(
+                f"bone_lengths: expected ({skel.num_joints},) finite metres, got "
+                f"shape {lengths.shape}"
+            )
 
     frames, num = joints.shape[:2]
     parents = skel.parents
@@ -415,8 +465,14 @@ def fit_skeleton(
         if not np.isfinite(contacts).all():
             raise MotionShapeError("contacts: expected all values finite")
         feet = list(skel.foot_joints)
-        targets, planted = foot_targets(joints, contacts, feet, step_limit=skel.contact_threshold,
-                                        max_spread=max_spread, blend=blend)
+        targets, planted = foot_targets(
+            joints,
+            contacts,
+            feet,
+            step_limit=skel.contact_threshold,
+            max_spread=max_spread,
+            blend=blend,
+        )
         weights[:, feet] = np.where(planted > 0, _PLANTED_WEIGHT, weights[:, feet])
 
     offsets = _rest_offsets(joints, skel, lengths)
@@ -455,8 +511,9 @@ def fit_skeleton(
         jac_flat = jac.reshape(frames, 3 * num, n_par)
         jw = jac_flat * w_rows[..., None]
         normal = np.swapaxes(jw, 1, 2) @ jac_flat
-        normal = normal + mu[:, None, None] * (eye_par * normal.diagonal(0, 1, 2)[:, None, :]
-                                               + eye_par * 1e-3)  # fmt: skip
+        normal = normal + mu[:, None, None] * (
+            eye_par * normal.diagonal(0, 1, 2)[:, None, :] + eye_par * 1e-3
+        )
         step = np.linalg.solve(normal, (np.swapaxes(jw, 1, 2) @ resid[..., None]))[..., 0]
         new_root = root + step[:, :3]
         axes = step[:, 3:].reshape(frames, len(rotating), 3)  # world axes
@@ -479,5 +536,12 @@ def fit_skeleton(
     local = u @ vt
     local[:, [j for j in range(num) if not children[j]]] = np.eye(3)  # leaves: no rotation
     pos, _ = _forward(parents, offsets, local, root)
-    return RigidMotion(joints=pos, local_rotations=local, root_translation=root,
-                       offsets=offsets, fps=fps, skeleton=skel, contacts=contacts)  # fmt: skip
+    return RigidMotion(
+        joints=pos,
+        local_rotations=local,
+        root_translation=root,
+        offsets=offsets,
+        fps=fps,
+        skeleton=skel,
+        contacts=contacts,
+    )

@@ -18,9 +18,13 @@ from dcmotion.motion.rotation import qbetween, qinv, qmul, qrot
 from dcmotion.motion.skeleton import Skeleton
 
 __all__ = [
-    "facing_direction", "gaussian_smooth_time", "root_heading", "inverse_kinematics",
-    "forward_kinematics", "set_bone_lengths",
-]  # fmt: skip
+    "facing_direction",
+    "gaussian_smooth_time",
+    "root_heading",
+    "inverse_kinematics",
+    "forward_kinematics",
+    "set_bone_lengths",
+]
 
 _EPS = 1e-12
 
@@ -186,4 +190,3 @@ def set_bone_lengths(joints: torch.Tensor, skeleton: Skeleton) -> torch.Tensor:
 def yaw_angle_of(forward: torch.Tensor) -> torch.Tensor:
     """Yaw (radians) of (..., 3) horizontal directions, 0 for +Z, positive towards +X."""
     return torch.atan2(forward[..., 0], forward[..., 2])
-

@@ -19,7 +19,7 @@ Code elsewhere asks for slices by name (`layout["ric"]`) instead of writing `4:6
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 from dcmotion.motion.skeleton import Skeleton, get_skeleton
 
@@ -85,7 +85,7 @@ class FeatureLayout:
         return [(g, slices[g]) for g in GROUPS]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _layout_for(name: str, num_joints: int) -> FeatureLayout:
     return FeatureLayout(skeleton=name, num_joints=num_joints)
 

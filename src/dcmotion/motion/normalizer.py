@@ -105,8 +105,10 @@ class Normalizer:
     def _params(self, x):
         mean, std = self.mean, self.effective_std
         if isinstance(x, torch.Tensor):
-            return (torch.as_tensor(mean, dtype=x.dtype, device=x.device),
-                    torch.as_tensor(std, dtype=x.dtype, device=x.device))  # fmt: skip
+            return (
+                torch.as_tensor(mean, dtype=x.dtype, device=x.device),
+                torch.as_tensor(std, dtype=x.dtype, device=x.device),
+            )
         return mean.astype(np.result_type(x, np.float32)), std.astype(np.result_type(x, np.float32))
 
     def _check(self, x) -> None:

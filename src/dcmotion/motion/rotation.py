@@ -35,11 +35,28 @@ import numpy as np
 import torch
 
 __all__ = [
-    "as_tensor_fn", "qmul", "qrot", "qinv", "qnormalize", "qbetween", "qfix", "quat_to_matrix",
-    "matrix_to_quat", "matrix_to_cont6d", "cont6d_to_matrix", "quat_to_cont6d", "cont6d_to_quat",
-    "axis_angle_to_quat", "quat_to_axis_angle", "yaw_quat", "qslerp", "euler_to_matrix",
-    "matrix_to_euler", "unwrap_euler", "best_fit_rotation",
-]  # fmt: skip
+    "as_tensor_fn",
+    "qmul",
+    "qrot",
+    "qinv",
+    "qnormalize",
+    "qbetween",
+    "qfix",
+    "quat_to_matrix",
+    "matrix_to_quat",
+    "matrix_to_cont6d",
+    "cont6d_to_matrix",
+    "quat_to_cont6d",
+    "cont6d_to_quat",
+    "axis_angle_to_quat",
+    "quat_to_axis_angle",
+    "yaw_quat",
+    "qslerp",
+    "euler_to_matrix",
+    "matrix_to_euler",
+    "unwrap_euler",
+    "best_fit_rotation",
+]
 
 _EPS = 1e-12
 
@@ -51,8 +68,10 @@ def as_tensor_fn(fn):
     def wrapper(*args, **kwargs):
         if not any(isinstance(a, np.ndarray) for a in args):
             return fn(*args, **kwargs)
-        targs = [torch.from_numpy(np.asarray(a, dtype=np.float64)) if isinstance(a, np.ndarray)
-                 else a for a in args]  # fmt: skip
+        targs = [
+            torch.from_numpy(np.asarray(a, dtype=np.float64)) if isinstance(a, np.ndarray) else a
+            for a in args
+        ]
         out = fn(*targs, **kwargs)
         if isinstance(out, tuple):
             return tuple(o.numpy() if isinstance(o, torch.Tensor) else o for o in out)
@@ -163,10 +182,16 @@ def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
     w, x, y, z = q.unbind(-1)
     s = 2.0 / (q * q).sum(-1).clamp_min(_EPS)
     rows = (
-        1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w),
-        s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w),
-        s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y),
-    )  # fmt: skip
+        1 - s * (y * y + z * z),
+        s * (x * y - z * w),
+        s * (x * z + y * w),
+        s * (x * y + z * w),
+        1 - s * (x * x + z * z),
+        s * (y * z - x * w),
+        s * (x * z - y * w),
+        s * (y * z + x * w),
+        1 - s * (x * x + y * y),
+    )
     return torch.stack(rows, dim=-1).reshape(*q.shape[:-1], 3, 3)
 
 

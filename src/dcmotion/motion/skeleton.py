@@ -106,39 +106,95 @@ class Skeleton:
             return self.joint_names.index(joint_name)
         except ValueError:
             raise KeyError(
-                f"skeleton {self.name!r} has no joint {joint_name!r}; joints: {list(self.joint_names)}"
+                f"skeleton {self.name!r} has no joint {joint_name!r}; "
+                f"joints: {list(self.joint_names)}"
             ) from None
 
 
 # --- HumanML3D / t2m: the first 22 SMPL joints --------------------------------------------------
 _T2M_NAMES = (
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
-    "left_ankle", "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar",
-    "right_collar", "head", "left_shoulder", "right_shoulder", "left_elbow", "right_elbow",
-    "left_wrist", "right_wrist",
-)  # fmt: skip
+    "pelvis",
+    "left_hip",
+    "right_hip",
+    "spine1",
+    "left_knee",
+    "right_knee",
+    "spine2",
+    "left_ankle",
+    "right_ankle",
+    "spine3",
+    "left_foot",
+    "right_foot",
+    "neck",
+    "left_collar",
+    "right_collar",
+    "head",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
+)
 
 # paramUtil.t2m_raw_offsets
 _T2M_RAW = np.array(
     [
-        [0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, -1, 0], [0, 1, 0],
-        [0, -1, 0], [0, -1, 0], [0, 1, 0], [0, 0, 1], [0, 0, 1], [0, 1, 0], [1, 0, 0],
-        [-1, 0, 0], [0, 0, 1], [0, -1, 0], [0, -1, 0], [0, -1, 0], [0, -1, 0], [0, -1, 0],
+        [0, 0, 0],
+        [1, 0, 0],
+        [-1, 0, 0],
+        [0, 1, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, 1, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, 1, 0],
+        [0, 0, 1],
+        [0, 0, 1],
+        [0, 1, 0],
+        [1, 0, 0],
+        [-1, 0, 0],
+        [0, 0, 1],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, -1, 0],
         [0, -1, 0],
     ],
     dtype=np.float64,
-)  # fmt: skip
+)
 
 # Bone lengths (m) of HumanML3D's target skeleton (clip 000021, frame 0). Every released
 # HumanML3D clip has exactly these lengths; measured here as the mean over the frames of the
 # official new_joints/000000.npy (per-frame spread below 1.5e-7 m).
 _T2M_LENGTHS = np.array(
     [
-        0.0, 0.1030740, 0.1098834, 0.1315682, 0.3936232, 0.3901882, 0.1431902, 0.4324330,
-        0.4256434, 0.0573647, 0.1433818, 0.1494191, 0.2193601, 0.1374868, 0.1433828,
-        0.1030392, 0.1316140, 0.1229844, 0.2568399, 0.2630919, 0.2660118, 0.2698763,
+        0.0,
+        0.1030740,
+        0.1098834,
+        0.1315682,
+        0.3936232,
+        0.3901882,
+        0.1431902,
+        0.4324330,
+        0.4256434,
+        0.0573647,
+        0.1433818,
+        0.1494191,
+        0.2193601,
+        0.1374868,
+        0.1433828,
+        0.1030392,
+        0.1316140,
+        0.1229844,
+        0.2568399,
+        0.2630919,
+        0.2660118,
+        0.2698763,
     ]
-)  # fmt: skip
+)
 
 T2M = Skeleton(
     name="t2m",
@@ -166,18 +222,55 @@ T2M = Skeleton(
 # joint 11 "r_hip" and 5 "sdr_r", which is the mirror of the MMM names; the index constants are
 # what defines the features, so they are kept exactly and the names are informative only.
 _KIT_NAMES = (
-    "root", "BP", "BT", "BLN", "BUN", "LS", "LE", "LW", "RS", "RE", "RW",
-    "LH", "LK", "LA", "LMrot", "LF", "RH", "RK", "RA", "RMrot", "RF",
-)  # fmt: skip
+    "root",
+    "BP",
+    "BT",
+    "BLN",
+    "BUN",
+    "LS",
+    "LE",
+    "LW",
+    "RS",
+    "RE",
+    "RW",
+    "LH",
+    "LK",
+    "LA",
+    "LMrot",
+    "LF",
+    "RH",
+    "RK",
+    "RA",
+    "RMrot",
+    "RF",
+)
 
 _KIT_RAW = np.array(
     [
-        [0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [0, 1, 0], [1, 0, 0], [0, -1, 0],
-        [0, -1, 0], [-1, 0, 0], [0, -1, 0], [0, -1, 0], [1, 0, 0], [0, -1, 0], [0, -1, 0],
-        [0, 0, 1], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, -1, 0], [0, 0, 1], [0, 0, 1],
+        [0, 0, 0],
+        [0, 1, 0],
+        [0, 1, 0],
+        [0, 1, 0],
+        [0, 1, 0],
+        [1, 0, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [-1, 0, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [1, 0, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, 0, 1],
+        [0, 0, 1],
+        [-1, 0, 0],
+        [0, -1, 0],
+        [0, -1, 0],
+        [0, 0, 1],
+        [0, 0, 1],
     ],
     dtype=np.float64,
-)  # fmt: skip
+)
 
 # KIT-ML's target skeleton is clip 03950, which is not available here. KIT-ML's joints come from
 # a fixed-proportion MMM skeleton (Language2Pose's preprocessing, chahuja/language2pose
@@ -189,10 +282,29 @@ _KIT_RAW = np.array(
 # (see docs/representation.md) and pass your own Skeleton if it differs.
 _KIT_LENGTHS = np.array(
     [
-        0.0, 80.0, 120.0, 44.0, 30.0, 110.0, 188.0, 145.0, 110.0, 188.0, 145.0,
-        52.0, 245.0, 246.0, 30.2736, 56.2893, 52.0, 245.0, 246.0, 30.2736, 56.2873,
+        0.0,
+        80.0,
+        120.0,
+        44.0,
+        30.0,
+        110.0,
+        188.0,
+        145.0,
+        110.0,
+        188.0,
+        145.0,
+        52.0,
+        245.0,
+        246.0,
+        30.2736,
+        56.2893,
+        52.0,
+        245.0,
+        246.0,
+        30.2736,
+        56.2873,
     ]
-)  # fmt: skip
+)
 
 KIT = Skeleton(
     name="kit",

@@ -8,5 +8,11 @@ A pipeline only runs inference: it loads from saved files and trains nothing.
 from dcmotion.pipelines.folders import PIPELINE_FILE, PipelineError, bundle_pipeline, resolve_stages
 from dcmotion.pipelines.text_to_motion import MotionBatch, TextToMotion
 
-__all__ = ["TextToMotion", "MotionBatch", "PipelineError", "PIPELINE_FILE", "bundle_pipeline",
-           "resolve_stages"]
+__all__ = [
+    "TextToMotion",
+    "MotionBatch",
+    "PipelineError",
+    "PIPELINE_FILE",
+    "bundle_pipeline",
+    "resolve_stages",
+]

@@ -29,17 +29,27 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["portable", "absolute_paths", "model_card", "load_evaluation", "source_names",
-           "copy_dataset_card", "CARD_FILE", "DATASET_CARD_FILES"]
+__all__ = [
+    "portable",
+    "absolute_paths",
+    "model_card",
+    "load_evaluation",
+    "source_names",
+    "copy_dataset_card",
+    "CARD_FILE",
+    "DATASET_CARD_FILES",
+]
 
 #: The model card's file name in a pipeline folder.
 CARD_FILE = "README.md"
 
 #: An absolute path inside text: POSIX (/a/b, two components at least, not part of a URL or a
 #: relative path such as m/s), home-relative (~/a) or Windows (C:\a).
-_ABSOLUTE = re.compile(r"(?<![\w.:/~\\-])/[\w.@+-]+(?:/[\w.@+-]+)+"
-                       r"|(?<![\w])~/[\w.@+-]+(?:/[\w.@+-]+)*"
-                       r"|\b[A-Za-z]:\\\\?[\w.@+-]+")  # fmt: skip
+_ABSOLUTE = re.compile(
+    r"(?<![\w.:/~\\-])/[\w.@+-]+(?:/[\w.@+-]+)+"
+    r"|(?<![\w])~/[\w.@+-]+(?:/[\w.@+-]+)*"
+    r"|\b[A-Za-z]:\\\\?[\w.@+-]+"
+)
 
 #: Validation numbers shown per stage in the card's training table.
 MAX_VALIDATION_SHOWN = 3
@@ -126,7 +136,7 @@ def absolute_paths(folder: str | os.PathLike) -> list[tuple[str, str]]:
         data = path.read_bytes()
         if path.suffix == ".safetensors":
             size = int.from_bytes(data[:8], "little") if len(data) >= 8 else 0
-            data = data[8:8 + size]
+            data = data[8 : 8 + size]
         text = data.decode("utf-8", errors="replace")
         found += [(str(path.relative_to(folder)), m) for m in _ABSOLUTE.findall(text)]
     return found
@@ -143,10 +153,13 @@ def load_evaluation(path: str | os.PathLike) -> dict:
         raise ValueError(f"{path}: no such evaluation file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ValueError(f"{path}: not a readable JSON file ({exc})") from None
-    if not isinstance(data, dict) or not (isinstance(data.get("rows"), dict)
-                                          or isinstance(data.get("reconstruction"), dict)):  # fmt: skip
-        raise ValueError(f"{path}: not a `dcmotion evaluate --json` file (expected an object "
-                         "with \"rows\" or \"reconstruction\")")  # fmt: skip
+    if not isinstance(data, dict) or not (
+        isinstance(data.get("rows"), dict) or isinstance(data.get("reconstruction"), dict)
+    ):
+        raise ValueError(
+            f"{path}: not a `dcmotion evaluate --json` file (expected an object "
+            'with "rows" or "reconstruction")'
+        )
     return {**data, "file": path.name}
 
 
@@ -177,9 +190,11 @@ def _metrics_section(evaluations: list[dict]) -> list[str]:
     from dcmotion.evaluation.t2m import METRICS, PHYSICAL
 
     if not evaluations:
-        return ["Not evaluated: no evaluation was given when this folder was bundled "
-                "(`dcmotion evaluate --model DIR --data DATA --json eval.json`, then "
-                "`dcmotion bundle ... --metrics eval.json`)."]  # fmt: skip
+        return [
+            "Not evaluated: no evaluation was given when this folder was bundled "
+            "(`dcmotion evaluate --model DIR --data DATA --json eval.json`, then "
+            "`dcmotion bundle ... --metrics eval.json`)."
+        ]
     lines: list[str] = []
     for ev in evaluations:
         protocol = ev.get("protocol", {})
@@ -199,8 +214,9 @@ def _metrics_section(evaluations: list[dict]) -> list[str]:
                 lines.append("| row | " + " | ".join(titles[k] for k in keys) + " |")
                 lines.append("| --- |" + " --- |" * len(keys))
                 for name, row in ev["rows"].items():
-                    lines.append(f"| {name} | " + " | ".join(_cell(row.get(k)) for k in keys)
-                                 + " |")  # fmt: skip
+                    lines.append(
+                        f"| {name} | " + " | ".join(_cell(row.get(k)) for k in keys) + " |"
+                    )
                 lines.append("")
             lines.pop()
         else:
@@ -233,8 +249,9 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
     folder = Path(folder)
     spec = _read_json(folder / "pipeline.json")
     stages = spec.get("stages", {})
-    metas = {name: _read_json(folder / entry["path"] / "model.json")
-             for name, entry in stages.items()}  # fmt: skip
+    metas = {
+        name: _read_json(folder / entry["path"] / "model.json") for name, entry in stages.items()
+    }
     dataset = _read_json(folder / "dataset" / "dataset.json")
     fps = float(dataset.get("fps", 20))
     licence = dataset.get("license")
@@ -244,22 +261,26 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
     lines += [
         "A DC-Motion pipeline (`dcmotion.pipelines.TextToMotion`): a sentence in, a 22-joint "
         "skeleton motion out, as HumanML3D features (T, 263) and joint positions (T, 22, 3) "
-        "in metres, Y up"
-        + (f", {dataset['fps']:g} fps" if "fps" in dataset else "") + ".",
+        "in metres, Y up" + (f", {dataset['fps']:g} fps" if "fps" in dataset else "") + ".",
         "",
-        "    dcmotion generate \"a person walks forward and turns left.\" --model THIS_FOLDER",
+        '    dcmotion generate "a person walks forward and turns left." --model THIS_FOLDER',
         "",
-    ]  # fmt: skip
+    ]
     lines += ["| stage | what it does | kind | weights sha256 |", "| --- | --- | --- | --- |"]
     for name, entry in stages.items():
         meta = metas[name]
         kind = meta.get("kind") or meta.get("extra", {}).get("kind") or meta.get("stage", "")
-        lines.append(f"| {name} | {STAGE_ROLES.get(name, '')} | {kind} | "
-                     f"`{str(entry.get('sha256', ''))[:16]}…` |")  # fmt: skip
+        lines.append(
+            f"| {name} | {STAGE_ROLES.get(name, '')} | {kind} | "
+            f"`{str(entry.get('sha256', ''))[:16]}…` |"
+        )
     storage = "float16 (cast to float32 when loaded)" if spec.get("half") else "float32"
     defaults = [f"weights stored as {storage}"]
-    for key, what in (("sampling_steps", "DDIM steps"), ("sampling_guidance", "guidance on the "
-                      "text"), ("output_smoothing", "output smoothing (sigma, frames)")):  # fmt: skip
+    for key, what in (
+        ("sampling_steps", "DDIM steps"),
+        ("sampling_guidance", "guidance on the text"),
+        ("output_smoothing", "output smoothing (sigma, frames)"),
+    ):
         if spec.get(key) is not None:
             defaults.append(f"{what} {spec[key]:g}")
     lines += ["", "Bundled settings: " + "; ".join(defaults) + ".", ""]
@@ -267,8 +288,11 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
     # -- training data and duration
     lines += ["## Training data", ""]
     if dataset:
-        lines.append(f"**{data_name}**" + (f", from {dataset['source']}" if "source" in dataset
-                                           else "") + ".")  # fmt: skip
+        lines.append(
+            f"**{data_name}**"
+            + (f", from {dataset['source']}" if "source" in dataset else "")
+            + "."
+        )
         facts = []
         if "clips" in dataset:
             facts.append(f"{dataset['clips']} clips")
@@ -282,43 +306,64 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
             lines += ["", "; ".join(facts) + "."]
         lines += ["", "The full dataset card is `dataset/README.md` (and `dataset/dataset.json`)."]
     else:
-        lines.append("No dataset card was bundled (the tokenizer's checkpoint names no dataset "
-                     "folder that was found).")  # fmt: skip
-    lines += ["", "## Training", "",
-              "Each stage's checkpoint is the one kept by its run (best validation, or last); "
-              "steps are optimiser steps.", "",
-              "| stage | checkpoint step | epoch | steps configured | batch | learning rate | "
-              "validation at that step |", "| --- | --- | --- | --- | --- | --- | --- |"]  # fmt: skip
+        lines.append(
+            "No dataset card was bundled (the tokenizer's checkpoint names no dataset "
+            "folder that was found)."
+        )
+    lines += [
+        "",
+        "## Training",
+        "",
+        "Each stage's checkpoint is the one kept by its run (best validation, or last); "
+        "steps are optimiser steps.",
+        "",
+        "| stage | checkpoint step | epoch | steps configured | batch | learning rate | "
+        "validation at that step |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for name in stages:
         meta = metas[name]
         train = meta.get("config", {}).get("train", {})
         metrics = meta.get("metrics") or {}
         # the first few validation numbers (the checkpoint's model.json has them all)
-        shown = ", ".join(f"{k.removeprefix('val/')} {v:.3g}" for k, v in list(metrics.items())
-                          [:MAX_VALIDATION_SHOWN] if isinstance(v, int | float))  # fmt: skip
-        lines.append(f"| {name} | {meta.get('step', '?')} | {meta.get('epoch', '?')} | "
-                     f"{train.get('max_steps', '?')} | {train.get('batch_size', '?')} | "
-                     f"{train.get('lr', '?')} | {shown or '-'} |")  # fmt: skip
+        shown = ", ".join(
+            f"{k.removeprefix('val/')} {v:.3g}"
+            for k, v in list(metrics.items())[:MAX_VALIDATION_SHOWN]
+            if isinstance(v, int | float)
+        )
+        lines.append(
+            f"| {name} | {meta.get('step', '?')} | {meta.get('epoch', '?')} | "
+            f"{train.get('max_steps', '?')} | {train.get('batch_size', '?')} | "
+            f"{train.get('lr', '?')} | {shown or '-'} |"
+        )
 
     # -- licence and use
     lines += ["", "## Licence", ""]
     if licence:
-        lines.append(f"**{licence}**, the licence of the training data"
-                     + (f": {dataset['license_note']}" if dataset.get("license_note") else ".")
-                     + " The dcmotion code itself is Apache-2.0; the weights in this folder are "
-                       "not.")  # fmt: skip
+        lines.append(
+            f"**{licence}**, the licence of the training data"
+            + (f": {dataset['license_note']}" if dataset.get("license_note") else ".")
+            + " The dcmotion code itself is Apache-2.0; the weights in this folder are "
+            "not."
+        )
     else:
-        lines.append("Not recorded: the dataset card gives no licence. Check the training "
-                     "data's terms before sharing this model.")  # fmt: skip
-    lines += ["", "## Intended use", "",
-              "- Research on text-to-motion generation, and reproducing or extending the "
-              "DC-Motion method on this data.",
-              "- Sketching character motion for animation from short English sentences "
-              "(the files `dcmotion generate` writes: BVH, `.npy`, GIF, ...), within the "
-              "licence" + (f" ({licence})" if licence else "") + ".",
-              "- Not for: commercial use where the licence forbids it; judging a real person's "
-              "movement, health or identity; anything safety-critical. Metrics on this data are "
-              "not comparable with published HumanML3D numbers."]  # fmt: skip
+        lines.append(
+            "Not recorded: the dataset card gives no licence. Check the training "
+            "data's terms before sharing this model."
+        )
+    lines += [
+        "",
+        "## Intended use",
+        "",
+        "- Research on text-to-motion generation, and reproducing or extending the "
+        "DC-Motion method on this data.",
+        "- Sketching character motion for animation from short English sentences "
+        "(the files `dcmotion generate` writes: BVH, `.npy`, GIF, ...), within the "
+        "licence" + (f" ({licence})" if licence else "") + ".",
+        "- Not for: commercial use where the licence forbids it; judging a real person's "
+        "movement, health or identity; anything safety-critical. Metrics on this data are "
+        "not comparable with published HumanML3D numbers.",
+    ]
 
     # -- metrics
     lines += ["", "## Metrics", ""] + _metrics_section(list(evaluations or []))
@@ -329,35 +374,56 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
     lengths = _length_range(metas)
     if lengths is not None:
         lo, hi = lengths
-        limits.append(f"Durations from {_seconds(lo, fps)} to {_seconds(hi, fps)} ({lo} to {hi} "
-                      "frames); longer motions need `dcmotion edit` sequences.")  # fmt: skip
+        limits.append(
+            f"Durations from {_seconds(lo, fps)} to {_seconds(hi, fps)} ({lo} to {hi} "
+            "frames); longer motions need `dcmotion edit` sequences."
+        )
     contents = dataset.get("per_content", {})
     if contents:
-        limits.append(f"It knows only what its data shows: {len(contents)} actions ("
-                      + ", ".join(sorted(contents)) + ")"
-                      + (f" in {len(dataset.get('per_style', {}))} styles" if
-                         dataset.get("per_style") else "")
-                      + "; a sentence about anything else still gets motion of these kinds.")  # fmt: skip
+        limits.append(
+            f"It knows only what its data shows: {len(contents)} actions ("
+            + ", ".join(sorted(contents))
+            + ")"
+            + (
+                f" in {len(dataset.get('per_style', {}))} styles"
+                if dataset.get("per_style")
+                else ""
+            )
+            + "; a sentence about anything else still gets motion of these kinds."
+        )
     if dataset.get("captions_per_clip"):
-        limits.append("Its captions were generated from the data's labels, so its vocabulary is "
-                      "small; paraphrases far from those captions are understood less well.")  # fmt: skip
+        limits.append(
+            "Its captions were generated from the data's labels, so its vocabulary is "
+            "small; paraphrases far from those captions are understood less well."
+        )
     unseen = dataset.get("test_unseen_combinations") or []
     if unseen:
-        limits.append("Held out of training (the `test_unseen` split): "
-                      + ", ".join(" + ".join(c) for c in unseen)
-                      + "; such combinations test generalisation beyond what it saw.")  # fmt: skip
-    limits.append("One body: the 22-joint HumanML3D (t2m) skeleton, no fingers or face; no "
-                  "contact with objects or other people.")  # fmt: skip
+        limits.append(
+            "Held out of training (the `test_unseen` split): "
+            + ", ".join(" + ".join(c) for c in unseen)
+            + "; such combinations test generalisation beyond what it saw."
+        )
+    limits.append(
+        "One body: the 22-joint HumanML3D (t2m) skeleton, no fingers or face; no "
+        "contact with objects or other people."
+    )
     if spec.get("half"):
-        limits.append("Weights stored in float16: samples differ slightly from the float32 "
-                      "checkpoints they came from (same seed, same settings).")  # fmt: skip
+        limits.append(
+            "Weights stored in float16: samples differ slightly from the float32 "
+            "checkpoints they came from (same seed, same settings)."
+        )
     lines += [f"- {item}" for item in limits]
-    lines += ["", "## Files", "",
-              "`pipeline.json` names each stage's folder and its weights' sha256 (checked when "
-              "the folder loads) and the sha256 of the checkpoint each was copied from "
-              "(`source_sha256`); each `STAGE/model.json` holds the stage's full training "
-              "configuration. Paths outside this folder are recorded by their last component "
-              "only.", ""]  # fmt: skip
+    lines += [
+        "",
+        "## Files",
+        "",
+        "`pipeline.json` names each stage's folder and its weights' sha256 (checked when "
+        "the folder loads) and the sha256 of the checkpoint each was copied from "
+        "(`source_sha256`); each `STAGE/model.json` holds the stage's full training "
+        "configuration. Paths outside this folder are recorded by their last component "
+        "only.",
+        "",
+    ]
     # paths inside free text (an evaluator named by its folder, a recorded command) as well
     return _ABSOLUTE.sub(lambda m: Path(m.group().replace("\\", "/")).name, "\n".join(lines))
 
@@ -365,8 +431,11 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
 def _length_range(metas: dict[str, dict]) -> tuple[int, int] | None:
     """(min, max) frames every generating stage accepts, from their model configs (the
     runtime check is `TextToMotion.length_range`)."""
-    configs = [metas[n].get("config", {}).get("model", {}) for n in ("generator", "diffusion")
-               if n in metas]  # fmt: skip
+    configs = [
+        metas[n].get("config", {}).get("model", {})
+        for n in ("generator", "diffusion")
+        if n in metas
+    ]
     configs = [c for c in configs if "unit_length" in c and "max_length_units" in c]
     if not configs:
         return None

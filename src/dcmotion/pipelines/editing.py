@@ -46,9 +46,17 @@ import numpy as np
 from dcmotion.motion.skeleton import get_skeleton
 
 __all__ = [
-    "EditError", "EditResult", "edit", "inbetween", "compose", "load_source", "parse_range",
-    "seconds_to_frames", "UPPER_BODY_JOINTS",
-]  # fmt: skip
+    "EditError",
+    "EditResult",
+    "edit",
+    "inbetween",
+    "compose",
+    "load_source",
+    "parse_range",
+    "seconds_to_frames",
+    "UPPER_BODY_JOINTS",
+]
+
 
 def upper_body_joints(skeleton: str = "t2m") -> tuple[int, ...]:
     """The joints above the pelvis: every descendant of the root's child that leads to the
@@ -116,8 +124,9 @@ def _rot_y(angle) -> np.ndarray:
     """(...,) angles -> (..., 3, 3) rotations about +Y (x' = cos x + sin z, z' = -sin x + cos z)."""
     c, s = np.cos(angle), np.sin(angle)
     o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1),
-                     np.stack([-s, z, c], -1)], -2)  # fmt: skip
+    return np.stack(
+        [np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2
+    )
 
 
 def _turn(joints: np.ndarray, angle, pivot: np.ndarray) -> np.ndarray:
@@ -143,8 +152,9 @@ def _local(pose: np.ndarray) -> np.ndarray:
 
 
 # -- placing a generated window between kept frames -------------------------------------------
-def _place(ext: np.ndarray, i0: int, i1: int, start: np.ndarray | None, end: np.ndarray | None
-           ) -> tuple[np.ndarray, float]:  # fmt: skip
+def _place(
+    ext: np.ndarray, i0: int, i1: int, start: np.ndarray | None, end: np.ndarray | None
+) -> tuple[np.ndarray, float]:
     """Move frames (m, J, 3) so that frame i0 sits on `start` (J, 3) and frame i1 on `end` (root
     ground position and facing); frames outside [i0, i1] move with their neighbour. Returns the
     moved frames and the correction it needed (metres + radians per second, as a cost)."""
@@ -191,8 +201,9 @@ class _Seams:
     end_vel: np.ndarray | None = None
 
 
-def _fit(candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int = 2
-         ) -> tuple[np.ndarray, dict]:  # fmt: skip
+def _fit(
+    candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int = 2
+) -> tuple[np.ndarray, dict]:
     """Choose candidate and start offset for an n-frame window whose first/last frames are the
     seams' kept frames, place it and blend it: (K, L, J, 3) -> (n, J, 3) and what was chosen.
 
@@ -209,7 +220,7 @@ def _fit(candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int 
             lo, hi = max(offset - 1, 0), min(offset + n + 1, length)
             i0 = offset - lo
             ext, correction = _place(cand[lo:hi], i0, i0 + n - 1, s.start, s.end)
-            win = ext[i0: i0 + n]
+            win = ext[i0 : i0 + n]
             v0 = win[0] - ext[i0 - 1] if i0 > 0 else win[1] - win[0]
             v1 = ext[i0 + n] - win[-1] if i0 + n < len(ext) else win[-1] - win[-2]
             cost = 0.1 * correction
@@ -235,13 +246,18 @@ def _fit(candidates: np.ndarray, n: int, seams: _Seams, width: int, stride: int 
     if s.end is not None:
         dv = None if s.end_vel is None else -(s.end_vel - v1)  # time runs backwards from the end
         out += _hermite_fade(n, width, s.end - win[-1], dv)[::-1]
-    return out, {"candidate": k, "offset": offset, "seam_cost": round(cost, 6),
-                 "correction": round(correction, 6)}  # fmt: skip
+    return out, {
+        "candidate": k,
+        "offset": offset,
+        "seam_cost": round(cost, 6),
+        "correction": round(correction, 6),
+    }
 
 
 # -- generation -------------------------------------------------------------------------------
-def _generate(pipe, text: str, frames: int, count: int, seed: int, sampling: dict,
-              extra: int = 0) -> np.ndarray:  # fmt: skip
+def _generate(
+    pipe, text: str, frames: int, count: int, seed: int, sampling: dict, extra: int = 0
+) -> np.ndarray:
     """(count, L, J, 3) candidates of L >= frames frames, `extra` more when the model's range
     allows (room to choose the window's start); L a multiple of `pipe.frame_unit` in the model's
     range."""
@@ -250,9 +266,11 @@ def _generate(pipe, text: str, frames: int, count: int, seed: int, sampling: dic
     length = int(math.ceil(max(frames + extra, lo) / unit)) * unit
     if length > hi:
         if frames > hi:
-            raise EditError(f"a span of {frames} frames ({frames / pipe.fps:.2f} s) is longer "
-                            f"than the model generates ({hi} frames, {hi / pipe.fps:.1f} s); "
-                            "split it into shorter ranges")  # fmt: skip
+            raise EditError(
+                f"a span of {frames} frames ({frames / pipe.fps:.2f} s) is longer "
+                f"than the model generates ({hi} frames, {hi / pipe.fps:.1f} s); "
+                "split it into shorter ranges"
+            )
         length = hi
     out = pipe([text] * count, [length] * count, seed=seed, **sampling)
     return np.stack([np.asarray(j, dtype=np.float64) for j in out.joints])
@@ -264,15 +282,22 @@ def _check_text(text: str) -> str:
     return text
 
 
-def _finish(pipe, joints: np.ndarray, kept: np.ndarray, text: str, segments, settings
-            ) -> EditResult:  # fmt: skip
+def _finish(
+    pipe, joints: np.ndarray, kept: np.ndarray, text: str, segments, settings
+) -> EditResult:
     from dcmotion.motion import joints_to_features
 
     joints = joints.astype(np.float32)
     features = joints_to_features(joints.astype(np.float64), pipe.skeleton, fix_heading_wrap=True)
-    return EditResult(joints=joints, features=np.asarray(features, dtype=np.float32),
-                      fps=pipe.fps, text=text, kept=kept, segments=segments,
-                      settings=settings)  # fmt: skip
+    return EditResult(
+        joints=joints,
+        features=np.asarray(features, dtype=np.float32),
+        fps=pipe.fps,
+        text=text,
+        kept=kept,
+        segments=segments,
+        settings=settings,
+    )
 
 
 def seconds_to_frames(seconds: float, fps: float) -> int:
@@ -298,8 +323,9 @@ def _check_source(source, skeleton: str = "t2m", name: str = "source") -> np.nda
     joints = np.asarray(source, dtype=np.float64)
     num_joints = get_skeleton(skeleton).num_joints
     if joints.ndim != 3 or joints.shape[1:] != (num_joints, 3):
-        raise EditError(f"{name}: expected {skeleton} joints of shape (T, {num_joints}, 3), "
-                        f"got {joints.shape}")  # fmt: skip
+        raise EditError(
+            f"{name}: expected {skeleton} joints of shape (T, {num_joints}, 3), got {joints.shape}"
+        )
     if joints.shape[0] < 2:
         raise EditError(f"{name}: {joints.shape[0]} frame(s); expected at least 2")
     if not np.isfinite(joints).all():
@@ -312,11 +338,20 @@ def _check_source(source, skeleton: str = "t2m", name: str = "source") -> np.nda
 
 # -- the edits --------------------------------------------------------------------------------
 def edit(
-    pipe, source, text: str, *, regenerate=(), prefix: float | None = None,
-    suffix: float | None = None, upper_body: bool = False, seconds: float | None = None,
-    seed: int = 0, candidates: int = DEFAULT_CANDIDATES, blend: float = DEFAULT_BLEND_S,
+    pipe,
+    source,
+    text: str,
+    *,
+    regenerate=(),
+    prefix: float | None = None,
+    suffix: float | None = None,
+    upper_body: bool = False,
+    seconds: float | None = None,
+    seed: int = 0,
+    candidates: int = DEFAULT_CANDIDATES,
+    blend: float = DEFAULT_BLEND_S,
     **sampling,
-) -> EditResult:  # fmt: skip
+) -> EditResult:
     """Edit a motion with a text; exactly one of the modes:
 
     Args:
@@ -358,12 +393,15 @@ def edit(
             # the window includes the kept frames on either side (its seams)
             n = (b - a) + (start is not None) + (end is not None)
             cands = _generate(pipe, text, n, candidates, seed + i, sampling, SEARCH_SLACK)
-            seams = _Seams(start, end,
-                           None if start is None or a < 2 else src[a - 1] - src[a - 2],
-                           None if end is None or b + 1 >= T else src[b + 1] - src[b])  # fmt: skip
+            seams = _Seams(
+                start,
+                end,
+                None if start is None or a < 2 else src[a - 1] - src[a - 2],
+                None if end is None or b + 1 >= T else src[b + 1] - src[b],
+            )
             window, info = _fit(cands, n, seams, width)
             lo = 1 if start is not None else 0
-            out[a:b] = window[lo: lo + (b - a)]
+            out[a:b] = window[lo : lo + (b - a)]
             kept[a:b] = False
             segments.append({"start": a, "end": b, "text": text, **info})
         return _finish(pipe, out, kept, text, segments, settings)
@@ -372,9 +410,11 @@ def edit(
     keep = seconds_to_frames(keep_s, fps)
     which = "prefix" if prefix is not None else "suffix"
     if not 1 <= keep < total or keep > T:
-        raise EditError(f"--{which} {keep_s} s ({keep} frames) must be more than 0 and less than "
-                        f"the result ({total} frames) and at most the source "
-                        f"({T} frames, {T / fps:.2f} s)")  # fmt: skip
+        raise EditError(
+            f"--{which} {keep_s} s ({keep} frames) must be more than 0 and less than "
+            f"the result ({total} frames) and at most the source "
+            f"({T} frames, {T / fps:.2f} s)"
+        )
     settings[which] = keep_s
     gap = total - keep
     n = gap + 1
@@ -387,7 +427,7 @@ def edit(
         kept = np.r_[np.ones(keep, bool), np.zeros(gap, bool)]
         seg = {"start": keep, "end": total}
     else:
-        tail = src[T - keep:]
+        tail = src[T - keep :]
         end = tail[0]
         seams = _Seams(end=end, end_vel=tail[1] - tail[0] if keep >= 2 else None)
         window, info = _fit(cands, n, seams, width)
@@ -405,8 +445,10 @@ def _check_ranges(ranges, frames: int, fps: float) -> list[tuple[int, int]]:
         if not (math.isfinite(a_s) and math.isfinite(b_s)) or b_s <= a_s:
             raise EditError(f"range {a_s:g}-{b_s:g} s is empty; expected START < END")
         if a_s < 0 or b_s > duration + 0.5 / fps:
-            raise EditError(f"range {a_s:g}-{b_s:g} s is outside the source (0-{duration:.2f} s, "
-                            f"{frames} frames at {fps:g} fps)")  # fmt: skip
+            raise EditError(
+                f"range {a_s:g}-{b_s:g} s is outside the source (0-{duration:.2f} s, "
+                f"{frames} frames at {fps:g} fps)"
+            )
         a, b = seconds_to_frames(a_s, fps), min(seconds_to_frames(b_s, fps), frames)
         if b - a < 2:
             raise EditError(f"range {a_s:g}-{b_s:g} s covers fewer than 2 frames")
@@ -416,8 +458,10 @@ def _check_ranges(ranges, frames: int, fps: float) -> list[tuple[int, int]]:
     spans.sort()
     for (a0, b0), (a1, b1) in zip(spans, spans[1:]):
         if a1 <= b0:  # a kept frame between them is each one's seam
-            raise EditError(f"ranges {a0 / fps:g}-{b0 / fps:g} s and {a1 / fps:g}-{b1 / fps:g} s "
-                            "overlap or touch; merge them or leave a gap")  # fmt: skip
+            raise EditError(
+                f"ranges {a0 / fps:g}-{b0 / fps:g} s and {a1 / fps:g}-{b1 / fps:g} s "
+                "overlap or touch; merge them or leave a gap"
+            )
     return spans
 
 
@@ -425,30 +469,46 @@ def _upper_body(pipe, src, text, seed, candidates, sampling, settings) -> EditRe
     T = src.shape[0]
     cands = _generate(pipe, text, T, candidates, seed, sampling)[:, :T]
     if cands.shape[1] < T:
-        raise EditError(f"the source has {T} frames; the model generates at most "
-                        f"{cands.shape[1]}")  # fmt: skip
+        raise EditError(f"the source has {T} frames; the model generates at most {cands.shape[1]}")
     legs = [j for j in range(src.shape[1]) if j not in UPPER_BODY_JOINTS and j != ROOT]
     src_local = _local(src)
-    costs = [float(np.linalg.norm(_local(c)[:, legs] - src_local[:, legs], axis=-1).mean())
-             for c in cands]  # fmt: skip
+    costs = [
+        float(np.linalg.norm(_local(c)[:, legs] - src_local[:, legs], axis=-1).mean())
+        for c in cands
+    ]
     k = int(np.argmin(costs))
     cand = cands[k]
     upper = list(UPPER_BODY_JOINTS)
     # the candidate's upper body relative to its pelvis, in its own facing frame, re-attached
     # to the source's pelvis and facing
-    rel = _turn(cand[:, upper] - cand[:, ROOT: ROOT + 1], -_heading(cand), np.zeros((T, 3)))
+    rel = _turn(cand[:, upper] - cand[:, ROOT : ROOT + 1], -_heading(cand), np.zeros((T, 3)))
     out = src.copy()
-    out[:, upper] = _turn(rel, _heading(src), np.zeros((T, 3))) + src[:, ROOT: ROOT + 1]
+    out[:, upper] = _turn(rel, _heading(src), np.zeros((T, 3))) + src[:, ROOT : ROOT + 1]
     kept = np.zeros(T, bool)
     settings = {**settings, "upper_body": True}
-    seg = {"start": 0, "end": T, "text": text, "candidate": k, "leg_cost": round(costs[k], 4),
-           "joints": "upper body"}  # fmt: skip
+    seg = {
+        "start": 0,
+        "end": T,
+        "text": text,
+        "candidate": k,
+        "leg_cost": round(costs[k], 4),
+        "joints": "upper body",
+    }
     return _finish(pipe, out, kept, text, [seg], settings)
 
 
-def inbetween(pipe, a, b, text: str, seconds: float, *, seed: int = 0,
-              candidates: int = DEFAULT_CANDIDATES, blend: float = DEFAULT_BLEND_S,
-              **sampling) -> EditResult:  # fmt: skip
+def inbetween(
+    pipe,
+    a,
+    b,
+    text: str,
+    seconds: float,
+    *,
+    seed: int = 0,
+    candidates: int = DEFAULT_CANDIDATES,
+    blend: float = DEFAULT_BLEND_S,
+    **sampling,
+) -> EditResult:
     """Motion from the last frame of `a` to the first frame of `b` (both (T, 22, 3), in one
     world frame) lasting `seconds`; the result is a[:-1], the in-between (its first frame is
     a[-1], its last b[0]), then b[1:]."""
@@ -458,30 +518,44 @@ def inbetween(pipe, a, b, text: str, seconds: float, *, seed: int = 0,
     fps = pipe.fps
     n = seconds_to_frames(seconds, fps)
     if n < 3:
-        raise EditError(f"--seconds {seconds}: the in-between needs at least 3 frames "
-                        f"({3 / fps:.2f} s)")  # fmt: skip
+        raise EditError(
+            f"--seconds {seconds}: the in-between needs at least 3 frames ({3 / fps:.2f} s)"
+        )
     cands = _generate(pipe, text, n, candidates, seed, sampling, SEARCH_SLACK)
     seams = _Seams(a[-1], b[0], a[-1] - a[-2], b[1] - b[0])
     window, info = _fit(cands, n, seams, seconds_to_frames(blend, fps))
     out = np.concatenate([a[:-1], window, b[1:]])
     kept = np.r_[np.ones(len(a) - 1, bool), np.zeros(n, bool), np.ones(len(b) - 1, bool)]
     seg = {"start": len(a) - 1, "end": len(a) - 1 + n, "text": text, **info}
-    settings = {"seed": seed, "candidates": candidates, "blend_s": blend, "seconds": seconds,
-                **sampling}  # fmt: skip
+    settings = {
+        "seed": seed,
+        "candidates": candidates,
+        "blend_s": blend,
+        "seconds": seconds,
+        **sampling,
+    }
     return _finish(pipe, out, kept, text, [seg], settings)
 
 
-def compose(pipe, texts: list[str], seconds: list[float], *, seed: int = 0,
-            candidates: int = DEFAULT_CANDIDATES, blend: float = DEFAULT_BLEND_S,
-            **sampling) -> EditResult:  # fmt: skip
+def compose(
+    pipe,
+    texts: list[str],
+    seconds: list[float],
+    *,
+    seed: int = 0,
+    candidates: int = DEFAULT_CANDIDATES,
+    blend: float = DEFAULT_BLEND_S,
+    **sampling,
+) -> EditResult:
     """One continuous motion of several actions: action i lasts seconds[i]; each one starts
     from the last frame of the one before (placed and blended as for a continuation)."""
     texts = [_check_text(t) for t in texts]
     if not texts:
         raise EditError("give at least one action")
     if len(seconds) != len(texts):
-        raise EditError(f"{len(texts)} actions but {len(seconds)} durations; give one duration "
-                        "per action")  # fmt: skip
+        raise EditError(
+            f"{len(texts)} actions but {len(seconds)} durations; give one duration per action"
+        )
     fps = pipe.fps
     lo, hi = pipe.length_range
     frames = [seconds_to_frames(s, fps) for s in seconds]
@@ -489,8 +563,10 @@ def compose(pipe, texts: list[str], seconds: list[float], *, seed: int = 0,
         # an action after the first also generates the frame it starts from
         top = hi if i == 0 else hi - 1
         if f < 4 or f > top:
-            raise EditError(f"{t!r}: {s} s ({f} frames) is outside 0.2-{top / fps:.2f} s "
-                            f"(action {i + 1}; the model generates at most {hi} frames)")  # fmt: skip
+            raise EditError(
+                f"{t!r}: {s} s ({f} frames) is outside 0.2-{top / fps:.2f} s "
+                f"(action {i + 1}; the model generates at most {hi} frames)"
+            )
     width = seconds_to_frames(blend, fps)
     first = _generate(pipe, texts[0], frames[0], 1, seed, sampling)[0]
     out = first[: frames[0]]
@@ -502,8 +578,13 @@ def compose(pipe, texts: list[str], seconds: list[float], *, seed: int = 0,
         window, info = _fit(cands, n, _Seams(start=start, start_vel=out[-1] - out[-2]), width)
         segments.append({"start": len(out), "end": len(out) + frames[i], "text": texts[i], **info})
         out = np.concatenate([out, window[1:]])
-    settings = {"seed": seed, "candidates": candidates, "blend_s": blend,
-                "seconds": list(seconds), **sampling}  # fmt: skip
+    settings = {
+        "seed": seed,
+        "candidates": candidates,
+        "blend_s": blend,
+        "seconds": list(seconds),
+        **sampling,
+    }
     return _finish(pipe, out, np.zeros(len(out), bool), " / ".join(texts), segments, settings)
 
 
@@ -512,12 +593,11 @@ def load_source(path: str | os.PathLike, skeleton: str = "t2m") -> np.ndarray:
     """A motion file as (T, 22, 3) joint positions in metres: features `.npy` (T, 263, not
     normalised), joints `.npy` (T, 22, 3), or a `.bvh` on the t2m skeleton at 20 fps (what
     `dcmotion generate` writes)."""
+    from dcmotion.io import limits
+    from dcmotion.io.files import MotionFileError, load_npy
     from dcmotion.motion import features_to_joints
     from dcmotion.motion.layout import feature_layout
     from dcmotion.motion.skeleton import get_skeleton
-
-    from dcmotion.io import limits
-    from dcmotion.io.files import MotionFileError, load_npy
 
     path = Path(path)
     skel = get_skeleton(skeleton)
@@ -537,8 +617,10 @@ def load_source(path: str | os.PathLike, skeleton: str = "t2m") -> np.ndarray:
                 raise EditError(f"{path}: NaN or infinite values in the features")
             arr = features_to_joints(arr.astype(np.float64), skel)
         elif not (arr.ndim == 3 and arr.shape[1:] == (skel.num_joints, 3)):
-            raise EditError(f"{path}: shape {arr.shape}; expected {skeleton} features (T, {dim}) "
-                            f"or joints (T, {skel.num_joints}, 3)")  # fmt: skip
+            raise EditError(
+                f"{path}: shape {arr.shape}; expected {skeleton} features (T, {dim}) "
+                f"or joints (T, {skel.num_joints}, 3)"
+            )
         return _check_source(arr, skeleton, str(path))
     if suffix == ".bvh":
         from dcmotion.io.bvh import read_bvh
@@ -549,13 +631,16 @@ def load_source(path: str | os.PathLike, skeleton: str = "t2m") -> np.ndarray:
         except Exception as exc:  # noqa: BLE001 - the parser's message names the line
             raise EditError(f"{path}: not a readable BVH file ({exc})") from None
         # before resampling, whose memory grows with the duration
-        limits.check_frames(round(bvh.num_frames * bvh.frame_time * skel.fps), path, EditError,
-                            skel.fps)  # fmt: skip
+        limits.check_frames(
+            round(bvh.num_frames * bvh.frame_time * skel.fps), path, EditError, skel.fps
+        )
         missing = [n for n in skel.joint_names if n not in bvh.joint_names]
         if missing:
-            raise EditError(f"{path}: not on the {skeleton} skeleton (no joint {missing[0]!r}; "
-                            f"expected the {len(skel.joint_names)} joints dcmotion writes); "
-                            "convert other skeletons with `dcmotion prepare bvh`")  # fmt: skip
+            raise EditError(
+                f"{path}: not on the {skeleton} skeleton (no joint {missing[0]!r}; "
+                f"expected the {len(skel.joint_names)} joints dcmotion writes); "
+                "convert other skeletons with `dcmotion prepare bvh`"
+            )
         positions, _ = resample_positions(bvh, skel.fps)
         idx = [bvh.joint_names.index(n) for n in skel.joint_names]
         return _check_source(positions[:, idx], skeleton, str(path))

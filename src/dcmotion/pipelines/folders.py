@@ -14,8 +14,16 @@ from pathlib import Path
 
 from dcmotion.io.files import OutputExistsError
 
-__all__ = ["PipelineError", "PIPELINE_FILE", "PIPELINE_FORMAT", "STAGE_ORDER", "resolve_stages",
-           "bundle_pipeline", "write_pipeline_folder", "inside_folder"]
+__all__ = [
+    "PipelineError",
+    "PIPELINE_FILE",
+    "PIPELINE_FORMAT",
+    "STAGE_ORDER",
+    "resolve_stages",
+    "bundle_pipeline",
+    "write_pipeline_folder",
+    "inside_folder",
+]
 
 #: The file that makes a folder a pipeline folder.
 PIPELINE_FILE = "pipeline.json"
@@ -31,7 +39,7 @@ class PipelineExistsError(PipelineError, OutputExistsError):
     """The pipeline folder to write exists and may not be replaced (no force)."""
 
 
-# -- resolving a model path -------------------------------------------------------------------------
+# -- resolving a model path ------------------------------------------------------------------------
 def _read_pipeline_file(folder: Path) -> dict[str, Path]:
     from dcmotion.training.checkpoint import load_checkpoint
 
@@ -44,23 +52,30 @@ def _read_pipeline_file(folder: Path) -> dict[str, Path]:
         raise PipelineError(f"{file}: not a {PIPELINE_FORMAT} file")
     stages = spec.get("stages", {})
     if not isinstance(stages, dict):
-        raise PipelineError(f"{file}: 'stages' is {stages!r}; expected an object of stage name -> "
-                            "{path, sha256}")  # fmt: skip
+        raise PipelineError(
+            f"{file}: 'stages' is {stages!r}; expected an object of stage name -> {{path, sha256}}"
+        )
     unknown = set(stages) - set(STAGE_ORDER)
     if unknown or "tokenizer" not in stages:
-        raise PipelineError(f"{file}: stages must include 'tokenizer' and be among "
-                            f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
+        raise PipelineError(
+            f"{file}: stages must include 'tokenizer' and be among "
+            f"{STAGE_ORDER}, got {sorted(stages)}"
+        )
     paths = {}
     for name, entry in stages.items():
         if not isinstance(entry, dict) or not isinstance(entry.get("path"), str):
-            raise PipelineError(f"{file}: stage {name!r} is {entry!r}; expected an object "
-                                '{"path": "<folder inside the model folder>", "sha256": ...}')  # fmt: skip
+            raise PipelineError(
+                f"{file}: stage {name!r} is {entry!r}; expected an object "
+                '{"path": "<folder inside the model folder>", "sha256": ...}'
+            )
         sub = inside_folder(folder, entry["path"], f"{file}: stage {name!r}")
         # the recorded hash here; the file itself is verified against it when the stage loads
         ckpt = load_checkpoint(sub, weights=False)
         if entry.get("sha256") and ckpt.sha256 != entry["sha256"]:
-            raise PipelineError(f"{sub}: weights hash {ckpt.sha256[:12]}... is not the "
-                                f"{entry['sha256'][:12]}... recorded in {file}")  # fmt: skip
+            raise PipelineError(
+                f"{sub}: weights hash {ckpt.sha256[:12]}... is not the "
+                f"{entry['sha256'][:12]}... recorded in {file}"
+            )
         paths[name] = sub
     return paths
 
@@ -71,8 +86,10 @@ def inside_folder(folder: Path, relative: str, what: str) -> Path:
     root = Path(folder).resolve()
     target = (root / relative).resolve()
     if Path(relative).is_absolute() or not target.is_relative_to(root):
-        raise PipelineError(f"{what}: path {relative!r} points outside the model folder {folder}; "
-                            "a pipeline folder's paths must stay inside it")  # fmt: skip
+        raise PipelineError(
+            f"{what}: path {relative!r} points outside the model folder {folder}; "
+            "a pipeline folder's paths must stay inside it"
+        )
     return Path(folder) / relative
 
 
@@ -91,34 +108,46 @@ def resolve_stages(path: str | Path) -> dict[str, Path]:
     except CheckpointError as exc:
         if any((p / "model.json").is_file() for p in (path, path / "best", path / "last")):
             raise  # a checkpoint, but damaged: its own message says how to restore it
-        raise PipelineError(f"{path}: neither a pipeline folder ({PIPELINE_FILE}) nor a "
-                            f"checkpoint ({exc})") from None  # fmt: skip
+        raise PipelineError(
+            f"{path}: neither a pipeline folder ({PIPELINE_FILE}) nor a checkpoint ({exc})"
+        ) from None
     parents = ckpt.meta.get("parents", {})
     if ckpt.stage == "diffusion":
         out = {"diffusion": ckpt.path}
     elif ckpt.stage in ("generator", "ar"):
         out = {"generator": ckpt.path}
     else:
-        raise PipelineError(f"{ckpt.path}: a {ckpt.stage!r} checkpoint; give a pipeline folder, "
-                            "a diffusion run or a generator run")  # fmt: skip
+        raise PipelineError(
+            f"{ckpt.path}: a {ckpt.stage!r} checkpoint; give a pipeline folder, "
+            "a diffusion run or a generator run"
+        )
     for name in ("tokenizer", "generator", "length"):
         if name in parents and name not in out:
             parent = Path(parents[name]["path"])
             if not parent.exists():
-                raise PipelineError(f"{ckpt.path}: its {name} {parent} is missing (moved or "
-                                    "deleted); assemble a pipeline folder with `dcmotion bundle`")  # fmt: skip
+                raise PipelineError(
+                    f"{ckpt.path}: its {name} {parent} is missing (moved or "
+                    "deleted); assemble a pipeline folder with `dcmotion bundle`"
+                )
             out[name] = parent
     if "tokenizer" not in out:
         raise PipelineError(f"{ckpt.path}: records no tokenizer")
     return out
 
 
-# -- assembling a pipeline folder -------------------------------------------------------------------
-def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: bool = False,
-                    dataset_card: str | Path | None = None, force: bool = False,
-                    sampling_steps: int | None = None, sampling_guidance: float | None = None,
-                    output_smoothing: float | None = None,
-                    evaluations: list[dict] | None = None) -> Path:  # fmt: skip
+# -- assembling a pipeline folder ------------------------------------------------------------------
+def bundle_pipeline(
+    out: str | Path,
+    stages: dict[str, str | Path],
+    *,
+    half: bool = False,
+    dataset_card: str | Path | None = None,
+    force: bool = False,
+    sampling_steps: int | None = None,
+    sampling_guidance: float | None = None,
+    output_smoothing: float | None = None,
+    evaluations: list[dict] | None = None,
+) -> Path:
     """Write a self-contained pipeline folder: one checkpoint folder per stage, `pipeline.json`,
     the model card README.md (`dcmotion.pipelines.card`), and no absolute path in any file.
 
@@ -146,36 +175,57 @@ def bundle_pipeline(out: str | Path, stages: dict[str, str | Path], *, half: boo
 
     unknown = set(stages) - set(STAGE_ORDER)
     if unknown or "tokenizer" not in stages:
-        raise PipelineError(f"bundle: stages must include 'tokenizer' and be among "
-                            f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
+        raise PipelineError(
+            f"bundle: stages must include 'tokenizer' and be among "
+            f"{STAGE_ORDER}, got {sorted(stages)}"
+        )
     loaded = {name: load_checkpoint(stages[name]) for name in STAGE_ORDER if name in stages}
-    return write_pipeline_folder(out, {name: (ckpt.state_dict, ckpt) for name, ckpt in loaded.items()},
-                                 half=half, dataset_card=dataset_card, force=force,
-                                 sampling_steps=sampling_steps, sampling_guidance=sampling_guidance,
-                                 output_smoothing=output_smoothing, evaluations=evaluations)  # fmt: skip
+    return write_pipeline_folder(
+        out,
+        {name: (ckpt.state_dict, ckpt) for name, ckpt in loaded.items()},
+        half=half,
+        dataset_card=dataset_card,
+        force=force,
+        sampling_steps=sampling_steps,
+        sampling_guidance=sampling_guidance,
+        output_smoothing=output_smoothing,
+        evaluations=evaluations,
+    )
 
 
-def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]], *,
-                          half: bool = False, dataset_card: str | Path | None = None,
-                          force: bool = False, sampling_steps: int | None = None,
-                          sampling_guidance: float | None = None,
-                          output_smoothing: float | None = None,
-                          evaluations: list[dict] | None = None) -> Path:  # fmt: skip
+def write_pipeline_folder(
+    out: str | Path,
+    stages: dict[str, tuple[dict, object]],
+    *,
+    half: bool = False,
+    dataset_card: str | Path | None = None,
+    force: bool = False,
+    sampling_steps: int | None = None,
+    sampling_guidance: float | None = None,
+    output_smoothing: float | None = None,
+    evaluations: list[dict] | None = None,
+) -> Path:
     """Write a pipeline folder from stage name -> (weights, the `Checkpoint` they came from:
     its config, metadata and hash); `bundle_pipeline` has the arguments. `TextToMotion.
     save_pretrained` passes the weights of the loaded modules, `bundle_pipeline` those of the
     checkpoint files."""
     from dcmotion.io.files import atomic_dir
     from dcmotion.pipelines.card import (
-        CARD_FILE, copy_dataset_card, model_card, portable, source_names,
-    )  # fmt: skip
+        CARD_FILE,
+        copy_dataset_card,
+        model_card,
+        portable,
+        source_names,
+    )
     from dcmotion.training.checkpoint import load_checkpoint, save_checkpoint
 
     out = Path(out)
     unknown = set(stages) - set(STAGE_ORDER)
     if unknown or "tokenizer" not in stages:
-        raise PipelineError(f"bundle: stages must include 'tokenizer' and be among "
-                            f"{STAGE_ORDER}, got {sorted(stages)}")  # fmt: skip
+        raise PipelineError(
+            f"bundle: stages must include 'tokenizer' and be among "
+            f"{STAGE_ORDER}, got {sorted(stages)}"
+        )
     if output_smoothing is not None and output_smoothing < 0:
         raise PipelineError(f"bundle: output smoothing must be >= 0 frames, got {output_smoothing}")
     if out.exists() and not force:
@@ -192,14 +242,18 @@ def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]
         for name in _parents_first(headers):
             weights, ckpt = stages[name]
             old_sha[name] = ckpt.sha256
-            state = {k: (v.half() if half and v.is_floating_point() else v)
-                     for k, v in weights.items()}  # fmt: skip
+            state = {
+                k: (v.half() if half and v.is_floating_point() else v) for k, v in weights.items()
+            }
             parents = {}
             for pname, info in ckpt.meta.get("parents", {}).items():
                 info = dict(info)
                 if pname in new_sha and info.get("sha256") == old_sha.get(pname):
-                    info = {"path": pname, "sha256": new_sha[pname],
-                            "source_sha256": info.get("sha256")}  # fmt: skip
+                    info = {
+                        "path": pname,
+                        "sha256": new_sha[pname],
+                        "source_sha256": info.get("sha256"),
+                    }
                 parents[pname] = info
             meta = ckpt.meta
             config = meta["config"]
@@ -219,19 +273,30 @@ def write_pipeline_folder(out: str | Path, stages: dict[str, tuple[dict, object]
                 config = json.loads(json.dumps(config))
                 config["model"]["output_smoothing"] = float(output_smoothing)
             extra = {k: v for k, v in meta.get("extra", {}).items() if k != "source"}
-            save_checkpoint(tmp / name, state, stage=meta["stage"], config=portable(config, known),
-                            kind=meta.get("kind"), step=meta.get("step", 0),
-                            epoch=meta.get("epoch", 0), metrics=meta.get("metrics"),
-                            extra={**portable(extra, known), "source_sha256": ckpt.sha256,
-                                   "half": half},
-                            parents=portable(parents, known))  # fmt: skip
+            save_checkpoint(
+                tmp / name,
+                state,
+                stage=meta["stage"],
+                config=portable(config, known),
+                kind=meta.get("kind"),
+                step=meta.get("step", 0),
+                epoch=meta.get("epoch", 0),
+                metrics=meta.get("metrics"),
+                extra={**portable(extra, known), "source_sha256": ckpt.sha256, "half": half},
+                parents=portable(parents, known),
+            )
             new_sha[name] = load_checkpoint(tmp / name).sha256
             entries[name] = {"path": name, "sha256": new_sha[name], "source_sha256": ckpt.sha256}
         if dataset_card is not None:
             copy_dataset_card(dataset_card, tmp / "dataset")
-        spec = {"format": PIPELINE_FORMAT, "half": half, "sampling_steps": sampling_steps,
-                "sampling_guidance": sampling_guidance, "output_smoothing": output_smoothing,
-                "stages": {name: entries[name] for name in STAGE_ORDER if name in entries}}
+        spec = {
+            "format": PIPELINE_FORMAT,
+            "half": half,
+            "sampling_steps": sampling_steps,
+            "sampling_guidance": sampling_guidance,
+            "output_smoothing": output_smoothing,
+            "stages": {name: entries[name] for name in STAGE_ORDER if name in entries},
+        }
         (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")
         (tmp / CARD_FILE).write_text(model_card(tmp, evaluations) + "\n", encoding="utf-8")
     return out

@@ -111,8 +111,15 @@ class TextToMotion:
         length_estimator: used when no lengths are given (None: lengths are required).
     """
 
-    def __init__(self, tokenizer, text_encoder, generator=None, diffusion=None,
-                 length_estimator=None, device: str | torch.device = "cpu") -> None:  # fmt: skip
+    def __init__(
+        self,
+        tokenizer,
+        text_encoder,
+        generator=None,
+        diffusion=None,
+        length_estimator=None,
+        device: str | torch.device = "cpu",
+    ) -> None:
         self.tokenizer = tokenizer.eval()
         self.text_encoder = text_encoder
         self.generator = None if generator is None else generator.eval()
@@ -121,13 +128,17 @@ class TextToMotion:
         if self.diffusion is not None:
             target = self.diffusion.config.target
             if target == "residual" and self.tokenizer.kind not in RESIDUAL_KINDS:
-                raise PipelineError(f"residual diffusion needs a tokenizer of kind "
-                                    f"{' or '.join(RESIDUAL_KINDS)}, got "
-                                    f"{self.tokenizer.kind!r}")  # fmt: skip
+                raise PipelineError(
+                    f"residual diffusion needs a tokenizer of kind "
+                    f"{' or '.join(RESIDUAL_KINDS)}, got "
+                    f"{self.tokenizer.kind!r}"
+                )
             if self.diffusion.config.uses_structure and self.generator is None:
-                raise PipelineError(f"the diffusion model is conditioned on structure "
-                                    f"(condition {self.diffusion.config.condition!r}) but no "
-                                    "generator was given")  # fmt: skip
+                raise PipelineError(
+                    f"the diffusion model is conditioned on structure "
+                    f"(condition {self.diffusion.config.condition!r}) but no "
+                    "generator was given"
+                )
         elif self.generator is None:
             raise PipelineError("a pipeline needs a token generator, a diffusion model, or both")
         self.device = torch.device(device)
@@ -146,9 +157,15 @@ class TextToMotion:
         return cls.from_checkpoints(**paths, device=device, root=root)
 
     @classmethod
-    def from_checkpoints(cls, tokenizer, generator=None, diffusion=None, length=None,
-                         device: str | torch.device = "cpu",
-                         root: str | Path | None = None) -> TextToMotion:  # fmt: skip
+    def from_checkpoints(
+        cls,
+        tokenizer,
+        generator=None,
+        diffusion=None,
+        length=None,
+        device: str | torch.device = "cpu",
+        root: str | Path | None = None,
+    ) -> TextToMotion:
         """Load each stage from its checkpoint (or run) folder; parents are checked (a stage
         trained with another tokenizer or text encoder is refused). `root`: the pipeline
         folder the stages come from; a text-encoder path they record must lie inside it."""
@@ -174,8 +191,10 @@ class TextToMotion:
         if generator is not None:
             gen = load_generator(generator, tokenizer=tok, text_encoder=encoder)
             if gen.checkpoint.stage not in ("generator", "ar"):
-                raise PipelineError(f"{generator}: a {gen.checkpoint.stage!r} checkpoint, expected "
-                                    "a token generator ('generator' or 'ar')")  # fmt: skip
+                raise PipelineError(
+                    f"{generator}: a {gen.checkpoint.stage!r} checkpoint, expected "
+                    "a token generator ('generator' or 'ar')"
+                )
         diff = None
         if diffusion is not None:
             diff = load_diffusion(diffusion, tokenizer=tok, text_encoder=encoder)
@@ -183,12 +202,12 @@ class TextToMotion:
         if length is not None:
             est = load_generator(length, text_encoder=encoder)
             if est.checkpoint.stage != "length":
-                raise PipelineError(f"{length}: a {est.checkpoint.stage!r} checkpoint, expected a "
-                                    "length estimator")  # fmt: skip
+                raise PipelineError(
+                    f"{length}: a {est.checkpoint.stage!r} checkpoint, expected a length estimator"
+                )
         return cls(tok, encoder, gen, diff, est, device=device)
 
-    def save_pretrained(self, path: str | Path, *, half: bool = False, force: bool = False
-                        ) -> Path:  # fmt: skip
+    def save_pretrained(self, path: str | Path, *, half: bool = False, force: bool = False) -> Path:
         """Write this pipeline as a pipeline folder that `from_pretrained(path)` loads: the
         loaded modules' current weights (float16 with `half`), each with the config and
         provenance of the checkpoint it was loaded from, and `pipeline.json` with the hashes.
@@ -201,15 +220,21 @@ class TextToMotion:
         for name, module in self._stages().items():
             ckpt = getattr(module, "checkpoint", None)
             if ckpt is None:
-                raise PipelineError(f"save_pretrained: the {name} was not loaded from a checkpoint, "
-                                    "so its training config is unknown")  # fmt: skip
+                raise PipelineError(
+                    f"save_pretrained: the {name} was not loaded from a checkpoint, "
+                    "so its training config is unknown"
+                )
             stages[name] = (module.state_dict(), ckpt)
         return write_pipeline_folder(path, stages, half=half, force=force)
 
     def _stages(self) -> dict[str, torch.nn.Module]:
         """Stage name (as in a pipeline folder) -> loaded module, for the stages present."""
-        modules = {"tokenizer": self.tokenizer, "generator": self.generator,
-                   "diffusion": self.diffusion, "length": self.length_estimator}  # fmt: skip
+        modules = {
+            "tokenizer": self.tokenizer,
+            "generator": self.generator,
+            "diffusion": self.diffusion,
+            "length": self.length_estimator,
+        }
         return {name: module for name, module in modules.items() if module is not None}
 
     def hashes(self) -> dict[str, str]:
@@ -254,8 +279,14 @@ class TextToMotion:
         return lo, hi
 
     # -- generation -----------------------------------------------------------------------------
-    def __call__(self, texts: str | list[str], lengths: int | list[int] | None = None, *,
-                 precision: Literal["float32", "bfloat16"] = "float32", **settings) -> MotionBatch:
+    def __call__(
+        self,
+        texts: str | list[str],
+        lengths: int | list[int] | None = None,
+        *,
+        precision: Literal["float32", "bfloat16"] = "float32",
+        **settings,
+    ) -> MotionBatch:
         """Generate one motion per text (`generate` has the arguments and settings).
 
         precision: "float32", or "bfloat16" to run the networks under `torch.autocast` in
@@ -264,20 +295,30 @@ class TextToMotion:
         """
         if precision not in PRECISIONS:
             raise PipelineError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
-        with torch.autocast(self.device.type, dtype=torch.bfloat16,
-                            enabled=precision == "bfloat16"):  # fmt: skip
+        with torch.autocast(
+            self.device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16"
+        ):
             out = self.generate(texts, lengths, **settings)
         out.settings["precision"] = precision
         return out
 
     @torch.no_grad()
     def generate(
-        self, texts: str | list[str], lengths: int | list[int] | None = None, *, seed: int = 0,
-        guidance: float = 4.0, steps: int = 10, temperature: float = 1.0, topk: int | None = None,
-        diffusion_steps: int | None = None, diffusion_guidance: float | None = None,
-        length_mode: Literal["sample", "argmax"] = "sample", foot_cleanup: bool = False,
+        self,
+        texts: str | list[str],
+        lengths: int | list[int] | None = None,
+        *,
+        seed: int = 0,
+        guidance: float = 4.0,
+        steps: int = 10,
+        temperature: float = 1.0,
+        topk: int | None = None,
+        diffusion_steps: int | None = None,
+        diffusion_guidance: float | None = None,
+        length_mode: Literal["sample", "argmax"] = "sample",
+        foot_cleanup: bool = False,
         samples: int | list[int] | None = None,
-    ) -> MotionBatch:  # fmt: skip
+    ) -> MotionBatch:
         """Generate one motion per text.
 
         Args:
@@ -326,8 +367,9 @@ class TextToMotion:
             cond = text.pooled.to(dev)
             # per-word features for a generator with cross-attention
             words = {}
-            if self.generator is not None and getattr(self.generator.config, "cross_attention",
-                                                      False):  # fmt: skip
+            if self.generator is not None and getattr(
+                self.generator.config, "cross_attention", False
+            ):
                 words = {"words": text.tokens.to(dev), "word_mask": text.mask.to(dev)}
         lo, hi = self.length_range
         with timer("length"):
@@ -346,22 +388,28 @@ class TextToMotion:
                     raise PipelineError(f"lengths must be integer frames, got {lengths!r}")
                 bad = (frames < lo) | (frames > hi)
                 if bad.any():
-                    raise PipelineError(f"length {int(frames[bad][0])} frames is outside the "
-                                        f"model's range [{lo}, {hi}] frames")  # fmt: skip
+                    raise PipelineError(
+                        f"length {int(frames[bad][0])} frames is outside the "
+                        f"model's range [{lo}, {hi}] frames"
+                    )
         frames_dev = frames.to(dev)
 
         if self.diffusion is not None and diffusion_guidance is None:  # the model's default
             diffusion_guidance = self.diffusion.config.noise.sampling_guidance
         tokens = prototype = None
         # a diffusion of z or x without structure needs no tokens (full-latent / raw-motion)
-        needs_tokens = self.diffusion is None or self.diffusion.config.uses_structure or (
-            self.diffusion.config.target == "residual")  # fmt: skip
+        needs_tokens = (
+            self.diffusion is None
+            or self.diffusion.config.uses_structure
+            or (self.diffusion.config.target == "residual")
+        )
         if self.generator is not None and needs_tokens:
             with timer("tokens"):
                 from dcmotion.generators.masked import MaskedStructuralGenerator
 
-                kwargs = dict(guidance=guidance, temperature=temperature, topk=topk, generator=rng,
-                              **words)  # fmt: skip
+                kwargs = dict(
+                    guidance=guidance, temperature=temperature, topk=topk, generator=rng, **words
+                )
                 if isinstance(self.generator, MaskedStructuralGenerator):  # AR has no steps
                     kwargs["steps"] = steps
                 tokens = self.generator.generate(cond, frames_dev, **kwargs)
@@ -389,11 +437,22 @@ class TextToMotion:
                         start_noise[i, :n] = randn((n, c.in_dim), rng[i])
 
                 def eps_fn(x_t, t):
-                    return d.guided_eps(x_t, t, cond, structure, units, frame_mask,
-                                        diffusion_guidance)  # fmt: skip
+                    return d.guided_eps(
+                        x_t, t, cond, structure, units, frame_mask, diffusion_guidance
+                    )
 
-                sample = ddim_sample(eps_fn, shape, c.noise, steps=diffusion_steps, generator=rng,
-                                     device=dev, noise=start_noise) * d.target_std  # fmt: skip
+                sample = (
+                    ddim_sample(
+                        eps_fn,
+                        shape,
+                        c.noise,
+                        steps=diffusion_steps,
+                        generator=rng,
+                        device=dev,
+                        noise=start_noise,
+                    )
+                    * d.target_std
+                )
                 if c.target == "residual":
                     residual = sample
                 elif c.target == "latent":
@@ -411,29 +470,45 @@ class TextToMotion:
             from dcmotion.motion.contact import remove_foot_sliding
 
             with timer("feet"):
-                feats = [remove_foot_sliding(feats[i, :n], self.skeleton)
-                         for i, n in enumerate(frames.tolist())]  # fmt: skip
+                feats = [
+                    remove_foot_sliding(feats[i, :n], self.skeleton)
+                    for i, n in enumerate(frames.tolist())
+                ]
         with timer("joints"):
             out_feats, out_joints = [], []
             for i, n in enumerate(frames.tolist()):
                 f = feats[i][:n]
                 out_feats.append(f.numpy().astype(np.float32))
                 out_joints.append(features_to_joints(f, self.skeleton).numpy().astype(np.float32))
-        settings = dict(seed=seed, samples=samples, guidance=guidance, steps=steps, temperature=temperature,
-                        topk=topk, diffusion_steps=diffusion_steps or (
-                            self.diffusion.config.noise.sampling_steps if self.diffusion else None),
-                        diffusion_guidance=diffusion_guidance if self.diffusion else None,
-                        length_mode=length_mode if lengths is None else "given",
-                        foot_cleanup=bool(foot_cleanup))  # fmt: skip
+        settings = dict(
+            seed=seed,
+            samples=samples,
+            guidance=guidance,
+            steps=steps,
+            temperature=temperature,
+            topk=topk,
+            diffusion_steps=diffusion_steps
+            or (self.diffusion.config.noise.sampling_steps if self.diffusion else None),
+            diffusion_guidance=diffusion_guidance if self.diffusion else None,
+            length_mode=length_mode if lengths is None else "given",
+            foot_cleanup=bool(foot_cleanup),
+        )
         return MotionBatch(
-            texts=texts, lengths=frames.tolist(), features=out_feats, joints=out_joints,
-            tokens=None if tokens is None else tokens.cpu().numpy(), timings=timer.times,
-            settings=settings, skeleton=self.skeleton, fps=self.fps,
-        )  # fmt: skip
+            texts=texts,
+            lengths=frames.tolist(),
+            features=out_feats,
+            joints=out_joints,
+            tokens=None if tokens is None else tokens.cpu().numpy(),
+            timings=timer.times,
+            settings=settings,
+            skeleton=self.skeleton,
+            fps=self.fps,
+        )
 
 
-def _check_sampling(guidance, steps, temperature, topk, diffusion_steps,
-                    diffusion_guidance) -> None:  # fmt: skip
+def _check_sampling(
+    guidance, steps, temperature, topk, diffusion_steps, diffusion_guidance
+) -> None:
     """PipelineError naming the first sampling setting that is not a usable number: NaN or an
     infinite guidance / temperature would give every token the same id without complaint."""
 
@@ -441,12 +516,14 @@ def _check_sampling(guidance, steps, temperature, topk, diffusion_steps,
         if isinstance(value, bool) or not isinstance(value, int | float | np.number):
             raise PipelineError(f"{name} {value!r}: expected a number in [{lo:g}, {hi:g}]")
         if not (math.isfinite(value) and lo <= value <= hi):
-            raise PipelineError(f"{name} {value!r}: expected a finite number in "
-                                f"[{lo:g}, {hi:g}]")  # fmt: skip
+            raise PipelineError(f"{name} {value!r}: expected a finite number in [{lo:g}, {hi:g}]")
 
     def integer(name, value, lo, hi):
-        if isinstance(value, bool) or not isinstance(value, int | np.integer) or not (
-                lo <= value <= hi):  # fmt: skip
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | np.integer)
+            or not (lo <= value <= hi)
+        ):
             raise PipelineError(f"{name} {value!r}: expected an integer in [{lo}, {hi}]")
 
     number("guidance", guidance, 0.0)

@@ -93,7 +93,7 @@ def _labels(part: Path, kind: str) -> list[str]:
     path = part / "cfg" / f"{kind}_label.txt"
     prefix = part.name.replace("Bandai-Namco-Research-Motiondataset-", "dataset-") + "_"
     labels = [line.strip() for line in path.read_text().splitlines() if line.strip()]
-    return [label[len(prefix):] if label.startswith(prefix) else label for label in labels]
+    return [label[len(prefix) :] if label.startswith(prefix) else label for label in labels]
 
 
 def list_clips(parts: list[Path]) -> tuple[list[BandaiClip], list[tuple[str, str]]]:
@@ -120,22 +120,26 @@ def list_clips(parts: list[Path]) -> tuple[list[BandaiClip], list[tuple[str, str
     return clips, missing
 
 
-def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits, unseen,
-                map_path: Path) -> None:  # fmt: skip
+def _write_card(
+    out: Path, clips: list[BandaiClip], report: BuildReport, splits, unseen, map_path: Path
+) -> None:
     converted = {r.name: r for r in report.results if r.status != "failed"}
     kept = [c for c in clips if c.name in converted]
     import numpy as np
 
     written = {c.name: converted[c.name].clips or (c.name,) for c in kept}
     # rows in the folder (the pieces of a long clip overlap a little: builder module docstring)
-    total = sum(int(np.load(out / "new_joint_vecs" / f"{n}.npy", mmap_mode="r").shape[0])
-                for names in written.values() for n in names)
+    total = sum(
+        int(np.load(out / "new_joint_vecs" / f"{n}.npy", mmap_mode="r").shape[0])
+        for names in written.values()
+        for n in names
+    )
     card = {
         "name": "bandai-namco (HumanML3D format)",
         "source": ATTRIBUTION,
         "license": LICENSE,
         "license_note": "Non-commercial use with attribution; models trained on it carry the "
-                        "same terms.",
+        "same terms.",
         "skeleton": "t2m",
         "fps": 20,
         "clips": len(kept),
@@ -154,17 +158,18 @@ def _write_card(out: Path, clips: list[BandaiClip], report: BuildReport, splits,
         "conversion": {
             "joint_map": map_path.name,
             "features": "HumanML3D process_file with fix_heading_wrap=True (see "
-                        "docs/representation.md, quirk Q5)",
+            "docs/representation.md, quirk Q5)",
             "long_clips": "clips of 10 s or more written as 9-second pieces NAME_00, NAME_01, ... "
-                          "(the T2M loaders drop clips of 200 rows or more)",
+            "(the T2M loaders drop clips of 200 rows or more)",
         },
         "failed": [[r.name, r.reason] for r in report.of("failed")],
         "missing": [list(m) for m in report.missing],
     }
     atomic_write_text(out / "dataset.json", json.dumps(card, indent=2) + "\n")
     # the content label of every clip, for repeat-factor sampling (`data.repeat_threshold`)
-    atomic_write_text(out / "labels.txt", "".join(
-        f"{n} {c.content}\n" for c in kept for n in written[c.name]))
+    atomic_write_text(
+        out / "labels.txt", "".join(f"{n} {c.content}\n" for c in kept for n in written[c.name])
+    )
     lines = [
         "# Bandai-Namco motion dataset, HumanML3D format",
         "",
@@ -230,7 +235,9 @@ def prepare_bandai_namco(
     tokens = iter(tag_captions(flat))
     jobs = [
         ClipJob(
-            c.name, c.bvh, tuple((t, tuple(next(tokens)), 0.0, 0.0) for t in group),
+            c.name,
+            c.bvh,
+            tuple((t, tuple(next(tokens)), 0.0, 0.0) for t in group),
             (("content", c.content), ("style", c.style), ("part", c.part)),
         )
         for c, group in zip(clips, texts)
@@ -241,12 +248,15 @@ def prepare_bandai_namco(
     except ValueError as exc:
         if "can be held out" not in str(exc):
             raise
-        raise ValueError(f"{src}: {exc}; pass a smaller --unseen (the held-out test_unseen "
-                         "combinations; --unseen 0 holds none out)") from None  # fmt: skip
+        raise ValueError(
+            f"{src}: {exc}; pass a smaller --unseen (the held-out test_unseen "
+            "combinations; --unseen 0 holds none out)"
+        ) from None
     held = sorted({(c.content, c.style) for c in clips if c.name in set(splits["test_unseen"])})
     splits["train_val"] = sorted(splits["train"] + splits["val"])
-    report = build_dataset(jobs, out, loader, splits=splits, workers=workers, force=force,
-                           progress=progress)  # fmt: skip
+    report = build_dataset(
+        jobs, out, loader, splits=splits, workers=workers, force=force, progress=progress
+    )
     report.missing.extend(missing)
     _write_card(Path(out), clips, report, splits, held, map_path)
     return report

@@ -35,14 +35,26 @@ import numpy as np
 
 from dcmotion.data.captions import Caption
 from dcmotion.data.folder import (
-    JOINTS_DIR, MOTION_DIR, TEXT_DIR, write_clip, write_split, write_statistics,
-)  # fmt: skip
+    JOINTS_DIR,
+    MOTION_DIR,
+    TEXT_DIR,
+    write_clip,
+    write_split,
+    write_statistics,
+)
 from dcmotion.motion import T2M, compute_statistics, features_to_joints, joints_to_features
 
 __all__ = [
-    "ClipJob", "ClipResult", "BuildReport", "BvhToT2MJoints", "segment_windows", "convert_clip",
-    "build_dataset", "MAX_SEGMENT_SECONDS", "MAX_CLIP_FRAMES",
-]  # fmt: skip
+    "ClipJob",
+    "ClipResult",
+    "BuildReport",
+    "BvhToT2MJoints",
+    "segment_windows",
+    "convert_clip",
+    "build_dataset",
+    "MAX_SEGMENT_SECONDS",
+    "MAX_CLIP_FRAMES",
+]
 
 #: Source clips of this many rows or more are written as pieces (the T2M loaders drop them).
 MAX_CLIP_FRAMES = 200
@@ -124,8 +136,10 @@ def segment_windows(num_frames: int, fps: float, max_seconds: float = MAX_SEGMEN
 
 
 def _clip_files(out: Path, name: str) -> list[Path]:
-    return [out / d / f"{name}{ext}"
-            for d, ext in ((MOTION_DIR, ".npy"), (JOINTS_DIR, ".npy"), (TEXT_DIR, ".txt"))]  # fmt: skip
+    return [
+        out / d / f"{name}{ext}"
+        for d, ext in ((MOTION_DIR, ".npy"), (JOINTS_DIR, ".npy"), (TEXT_DIR, ".txt"))
+    ]
 
 
 def _complete(out: Path, name: str) -> tuple[str, ...]:
@@ -163,17 +177,22 @@ def _pieces(job: ClipJob, features: np.ndarray, fps: float):
     if timed - placed:
         i = min(timed - placed)
         _, _, c0, c1 = job.captions[i]
-        raise ValueError(f"caption {job.captions[i][0]!r} spans {c0:g}-{c1:g} s, which no "
-                         f"{MAX_SEGMENT_SECONDS:g}-second piece of this "
-                         f"{features.shape[0] / fps:.1f}-second clip holds (pieces start at "
-                         f"{', '.join(f'{w[0]:g}' for w in windows)} s)")
+        raise ValueError(
+            f"caption {job.captions[i][0]!r} spans {c0:g}-{c1:g} s, which no "
+            f"{MAX_SEGMENT_SECONDS:g}-second piece of this "
+            f"{features.shape[0] / fps:.1f}-second clip holds (pieces start at "
+            f"{', '.join(f'{w[0]:g}' for w in windows)} s)"
+        )
     return out
 
 
 def convert_clip(
-    job: ClipJob, out: Path, load_joints: Callable[[Path], np.ndarray], force: bool = False,
+    job: ClipJob,
+    out: Path,
+    load_joints: Callable[[Path], np.ndarray],
+    force: bool = False,
     min_seconds: float = MIN_SECONDS,
-) -> ClipResult:  # fmt: skip
+) -> ClipResult:
     """Convert one clip and write it; never raises for a bad clip (the reason is returned)."""
     written = () if force else _complete(out, job.name)
     if written:
@@ -189,13 +208,23 @@ def convert_clip(
         features = joints_to_features(joints.astype(np.float64), "t2m", fix_heading_wrap=True)
         pieces = _pieces(job, features, T2M.fps)
         for name, rows, captions in pieces:
-            write_clip(out, name, rows.astype(np.float32), captions,
-                       features_to_joints(rows, "t2m").astype(np.float32), skeleton="t2m")  # fmt: skip
+            write_clip(
+                out,
+                name,
+                rows.astype(np.float32),
+                captions,
+                features_to_joints(rows, "t2m").astype(np.float32),
+                skeleton="t2m",
+            )
         if len(pieces) > 1:  # a whole clip written before long clips were cut
             for stale in _clip_files(out, job.name):
                 stale.unlink(missing_ok=True)
-        return ClipResult(job.name, "converted", frames=int(features.shape[0]),
-                          clips=tuple(name for name, _, _ in pieces))
+        return ClipResult(
+            job.name,
+            "converted",
+            frames=int(features.shape[0]),
+            clips=tuple(name for name, _, _ in pieces),
+        )
     except KeyboardInterrupt:
         raise
     except Exception as exc:  # a bad clip is reported, the others proceed
@@ -241,8 +270,9 @@ def _init_worker(out: Path, load_joints, force: bool, min_seconds: float) -> Non
 
 
 def _work(job: ClipJob) -> ClipResult:
-    return convert_clip(job, _WORKER["out"], _WORKER["load_joints"], _WORKER["force"],
-                        _WORKER["min_seconds"])  # fmt: skip
+    return convert_clip(
+        job, _WORKER["out"], _WORKER["load_joints"], _WORKER["force"], _WORKER["min_seconds"]
+    )
 
 
 def build_dataset(

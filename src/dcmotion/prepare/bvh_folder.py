@@ -27,8 +27,12 @@ from typing import NamedTuple
 
 from dcmotion.io.files import MotionFileError
 from dcmotion.prepare.builder import (
-    BuildReport, BvhToT2MJoints, ClipJob, ClipResult, build_dataset,
-)  # fmt: skip
+    BuildReport,
+    BvhToT2MJoints,
+    ClipJob,
+    ClipResult,
+    build_dataset,
+)
 from dcmotion.prepare.captions import tag_captions
 from dcmotion.prepare.splits import LabelledClip, make_splits
 
@@ -86,7 +90,9 @@ def read_captions_table(path: str | os.PathLike) -> list[CaptionRow]:
         try:
             numbered = [(reader.line_num, r) for r in reader]
         except csv.Error as exc:
-            raise MotionFileError(f"{path}, line {reader.line_num}: not valid CSV ({exc})") from None
+            raise MotionFileError(
+                f"{path}, line {reader.line_num}: not valid CSV ({exc})"
+            ) from None
     out = []
     for number, row in numbered:
         where = f"{path}, row {number}"
@@ -98,16 +104,20 @@ def read_captions_table(path: str | os.PathLike) -> list[CaptionRow]:
         if not file or not caption:
             raise MotionFileError(f"{where}: 'file' and 'caption' must not be empty, got {row}")
         if Path(file).is_absolute() or ".." in Path(file).parts:
-            raise MotionFileError(f"{where}: file {file!r} points outside the BVH folder; expected "
-                                  "a path relative to it")  # fmt: skip
+            raise MotionFileError(
+                f"{where}: file {file!r} points outside the BVH folder; expected "
+                "a path relative to it"
+            )
         start = _seconds(row.get("start"), where, "start")
         end = _seconds(row.get("end"), where, "end")
         if end < start or (end == start and start != 0):
             raise MotionFileError(f"{where}: end {end} must be after start {start}")
         split = str(row.get("split") or "").strip() or None
         if split is not None and not _SPLIT_NAME.fullmatch(split):
-            raise MotionFileError(f"{where}: split {split!r} is not a split name; expected letters, "
-                                  "digits, '_' or '-' (it names the file <split>.txt)")  # fmt: skip
+            raise MotionFileError(
+                f"{where}: split {split!r} is not a split name; expected letters, "
+                "digits, '_' or '-' (it names the file <split>.txt)"
+            )
         out.append(CaptionRow(file, caption.lower(), start, end, split))
     if not out:
         raise MotionFileError(f"{path}: no captions")
@@ -143,8 +153,9 @@ def prepare_bvh_folder(
             failed.append(ClipResult(name, "failed", f"{bvh}: named in {captions}, no such file"))
             continue
         stem = name.replace("/", "__").replace(os.sep, "__")
-        jobs.append(ClipJob(stem, bvh, tuple((r.caption, tagged[id(r)], r.start, r.end)
-                                             for r in group)))  # fmt: skip
+        jobs.append(
+            ClipJob(stem, bvh, tuple((r.caption, tagged[id(r)], r.start, r.end) for r in group))
+        )
         chosen = {r.split for r in group if r.split}
         if len(chosen) > 1:
             missing.append((str(bvh), f"rows give several splits {sorted(chosen)}; using none"))
@@ -158,8 +169,9 @@ def prepare_bvh_folder(
     splits["all"] = sorted(j.name for j in jobs)
     splits["train_val"] = sorted(set(splits.get("train", [])) | set(splits.get("val", [])))
     splits = {k: v for k, v in splits.items() if v or k in ("train", "val", "test", "all")}
-    report = build_dataset(jobs, out, loader, splits=splits, workers=workers, force=force,
-                           progress=progress)  # fmt: skip
+    report = build_dataset(
+        jobs, out, loader, splits=splits, workers=workers, force=force, progress=progress
+    )
     report.missing.extend(missing)
     report.results = sorted(report.results + failed, key=lambda r: r.name)
     return report

@@ -39,7 +39,10 @@ def _rng(seed: int, key: str) -> random.Random:
 
 
 def choose_unseen_combinations(
-    clips: Sequence[LabelledClip], count: int, seed: int = 0, min_clips: int = 2,
+    clips: Sequence[LabelledClip],
+    count: int,
+    seed: int = 0,
+    min_clips: int = 2,
     min_partners: int = 3,
 ) -> list[tuple[str, str]]:
     """Pick `count` (content, style) pairs to hold out, deterministically.
@@ -108,9 +111,10 @@ def make_splits(
     if abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) < 0:
         raise ValueError(f"fractions must be non-negative and sum to 1, got {fractions}")
     held = (
-        choose_unseen_combinations(clips, unseen, seed) if isinstance(unseen, int) else
-        sorted(tuple(p) for p in unseen)
-    )  # fmt: skip
+        choose_unseen_combinations(clips, unseen, seed)
+        if isinstance(unseen, int)
+        else sorted(tuple(p) for p in unseen)
+    )
     held_set = set(held)
     out: dict[str, list[str]] = {s: [] for s in (*SPLITS, "test_unseen")}
     groups: dict[tuple[str, str], list[str]] = defaultdict(list)

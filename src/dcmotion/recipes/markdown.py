@@ -65,16 +65,24 @@ def _read_evaluation(path: Path) -> tuple[dict, dict | None, dict] | None:
         return None
 
 
-def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, command: str,
-                steps: dict[str, int], preset: str = "cpu", held_out: str | None = None,
-                subsets: bool = True) -> Path:  # fmt: skip
+def write_table(
+    name: str,
+    runs: str | os.PathLike,
+    dest: str | os.PathLike,
+    *,
+    command: str,
+    steps: dict[str, int],
+    preset: str = "cpu",
+    held_out: str | None = None,
+    subsets: bool = True,
+) -> Path:
     """Write TABLES[name] from RUNS/evaluations/*.json to `dest` (atomically); rows without an
     evaluation say "not run"."""
-    from dcmotion.evaluation.t2m import METRICS
-    from dcmotion.evaluation.protocol import format_mean_ci
-    from dcmotion.io.files import atomic_write_text
-
     import torch
+
+    from dcmotion.evaluation.protocol import format_mean_ci
+    from dcmotion.evaluation.t2m import METRICS
+    from dcmotion.io.files import atomic_write_text
 
     table, runs, dest = TABLES[name], Path(runs), Path(dest)
     results, real, proto, ddim = {}, None, None, set()
@@ -88,21 +96,44 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
     keys = list(METRICS)
     cols = [METRICS[k][0] for k in keys] + [EXTRA_COLUMNS[e] for e in table.extra]
     command = command.replace(str(Path.home()), "~")  # no user's home folder in the docs
-    lines = [f"# {table.title}", "", f"Command: `{command}`", "",
-             f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
-             f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job; "
-             f"written {time.strftime('%Y-%m-%d', time.gmtime())}. "
-             "Ground-truth lengths; mean ± 95% CI over the protocol's replications"
-             + (f" ({proto['replications']} replications, split `{proto['split']}`, "
-                f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"
-                if proto else "") + "."
-             + (" Diffusion rows sampled with " + " / ".join(
-                 f"{n} DDIM steps" + ("" if g is None else f", text guidance {g:g}")
-                 for n, g in sorted(ddim, key=str)) + "." if ddim else ""), ""]  # fmt: skip
+    lines = [
+        f"# {table.title}",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
+        f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job; "
+        f"written {time.strftime('%Y-%m-%d', time.gmtime())}. "
+        "Ground-truth lengths; mean ± 95% CI over the protocol's replications"
+        + (
+            f" ({proto['replications']} replications, split `{proto['split']}`, "
+            f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"
+            if proto
+            else ""
+        )
+        + "."
+        + (
+            " Diffusion rows sampled with "
+            + " / ".join(
+                f"{n} DDIM steps" + ("" if g is None else f", text guidance {g:g}")
+                for n, g in sorted(ddim, key=str)
+            )
+            + "."
+            if ddim
+            else ""
+        ),
+        "",
+    ]
 
     def cells(summary):
-        return [("-" if summary.get(k) is None else
-                 format_mean_ci(summary[k]["mean"], summary[k]["ci95"], 3)) for k in keys]  # fmt: skip
+        return [
+            (
+                "-"
+                if summary.get(k) is None
+                else format_mean_ci(summary[k]["mean"], summary[k]["ci95"], 3)
+            )
+            for k in keys
+        ]
 
     main = []
     if real:
@@ -122,8 +153,12 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
         main.append([row.name, *scores, *extra, row.note])
     lines += markdown_table(["Method", *cols, "note"], main)
     if held_out:
-        lines += ["", f"Held-out content-style combinations (split `{held_out}`, never trained on; "
-                  "Diversity and MultiModality over the smaller split):", ""]  # fmt: skip
+        lines += [
+            "",
+            f"Held-out content-style combinations (split `{held_out}`, never trained on; "
+            "Diversity and MultiModality over the smaller split):",
+            "",
+        ]
         real_h = None
         rows_h = []
         for row in table.rows:
@@ -138,8 +173,12 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
         lines += markdown_table(["Method", *(METRICS[k][0] for k in keys)], rows_h)
     if table.subsets and subsets:
         heads = ["overall"] + list(table.subsets)
-        lines += ["", "R@1 and FID on the subsets (ours: long = entries of at least 6 s, complex = "
-                  "entries whose caption has two or more verbs, only those captions):", ""]  # fmt: skip
+        lines += [
+            "",
+            "R@1 and FID on the subsets (ours: long = entries of at least 6 s, complex = "
+            "entries whose caption has two or more verbs, only those captions):",
+            "",
+        ]
         rows_s = []
         for row in table.rows:
             cells_s = []
@@ -148,18 +187,22 @@ def write_table(name: str, runs: str | os.PathLike, dest: str | os.PathLike, *, 
                 if found is None:
                     cells_s += ["not run", "not run"]
                     continue
-                cells_s += [format_mean_ci(found[0][k]["mean"], found[0][k]["ci95"], 3)
-                            for k in ("r_precision_top1", "fid")]  # fmt: skip
+                cells_s += [
+                    format_mean_ci(found[0][k]["mean"], found[0][k]["ci95"], 3)
+                    for k in ("r_precision_top1", "fid")
+                ]
             rows_s.append([row.name, *cells_s])
-        lines += markdown_table(["Method", *(f"{m} {h}" for h in heads for m in ("R@1", "FID"))],
-                                rows_s)  # fmt: skip
+        lines += markdown_table(
+            ["Method", *(f"{m} {h}" for h in heads for m in ("R@1", "FID"))], rows_s
+        )
     lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
     atomic_write_text(dest, "\n".join(lines))
     return dest
 
 
-_INCLUDE = re.compile(r"(<!-- include: (?P<file>[^ ]+\.md) -->\n)(?P<body>.*?)(<!-- end include -->)",
-                      re.DOTALL)  # fmt: skip
+_INCLUDE = re.compile(
+    r"(<!-- include: (?P<file>[^ ]+\.md) -->\n)(?P<body>.*?)(<!-- end include -->)", re.DOTALL
+)
 
 
 def include_tables(doc: str | os.PathLike) -> list[str]:
@@ -177,8 +220,10 @@ def include_tables(doc: str | os.PathLike) -> list[str]:
         if not source.is_file():
             raise FileNotFoundError(f"{doc}: included file {source} does not exist")
         names.append(match["file"])
-        lines = [("##" + line if line.startswith("#") else line)
-                 for line in source.read_text().strip("\n").splitlines()]  # fmt: skip
+        lines = [
+            ("##" + line if line.startswith("#") else line)
+            for line in source.read_text().strip("\n").splitlines()
+        ]
         return match[1] + "\n".join(lines) + "\n" + match[4]
 
     new = _INCLUDE.sub(body, text)

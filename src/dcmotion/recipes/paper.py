@@ -15,8 +15,20 @@ from pathlib import Path
 
 from dcmotion.recipes.tokenizer_ablation import CLASSIC_VQ
 
-__all__ = ["DEFAULT_STEPS", "JOBS", "TABLES", "EXTRA_COLUMNS", "Job", "Row", "Table", "plan",
-           "tokenizer_job", "ancestors", "eval_json", "recon_json"]  # fmt: skip
+__all__ = [
+    "DEFAULT_STEPS",
+    "JOBS",
+    "TABLES",
+    "EXTRA_COLUMNS",
+    "Job",
+    "Row",
+    "Table",
+    "plan",
+    "tokenizer_job",
+    "ancestors",
+    "eval_json",
+    "recon_json",
+]
 
 # steps per stage for every job of every table (the `cpu` presets' schedules, shortened so
 # that every table trains on a CPU in hours, not days)
@@ -58,80 +70,141 @@ class Table:
 
 
 _DIFF = dict(tokenizer="tok_dc", generator="gen_dc")
-JOBS: dict[str, Job] = {j.name: j for j in [
-    Job("tok_dc", "tokenizer"),
-    Job("tok_vq", "tokenizer", ("model.kind=vq",)),
-    Job("tok_rvq", "tokenizer", ("model.kind=rvq", "model.num_levels=6")),
-    Job("tok_cont", "tokenizer", ("model.kind=cont",)),
-    Job("tok_vq_classic", "tokenizer", CLASSIC_VQ),
-    Job("tok_ae", "tokenizer", ("model.kind=ae",)),
-    Job("gen_dc", "generator", tokenizer="tok_dc"),
-    Job("gen_vq", "generator", tokenizer="tok_vq"),
-    Job("gen_rvq", "generator", tokenizer="tok_rvq"),
-    Job("gen_vq_classic", "generator", tokenizer="tok_vq_classic"),
-    Job("gen_dc_words", "generator", ("model.cross_attention=true",), tokenizer="tok_dc"),
-    Job("ar_dc", "ar", tokenizer="tok_dc"),
-    Job("ar_vq", "ar", tokenizer="tok_vq"),
-    Job("diff_residual", "diffusion", (), **_DIFF),
-    Job("diff_latent", "diffusion", ("model.target=latent",), **_DIFF),
-    Job("diff_motion", "diffusion", ("model.target=motion",), **_DIFF),
-    Job("diff_text", "diffusion", ("model.condition=text",), **_DIFF),
-    Job("diff_structure", "diffusion", ("model.condition=structure",), **_DIFF),
-    Job("diff_rvq", "diffusion", (), tokenizer="tok_rvq", generator="gen_rvq"),  # residual levels
-    Job("diff_cont", "diffusion", ("model.target=latent", "model.condition=text"),
-        tokenizer="tok_cont"),
-    Job("diff_ae", "diffusion", ("model.target=latent", "model.condition=text"),
-        tokenizer="tok_ae"),
-]}  # fmt: skip
+JOBS: dict[str, Job] = {
+    j.name: j
+    for j in [
+        Job("tok_dc", "tokenizer"),
+        Job("tok_vq", "tokenizer", ("model.kind=vq",)),
+        Job("tok_rvq", "tokenizer", ("model.kind=rvq", "model.num_levels=6")),
+        Job("tok_cont", "tokenizer", ("model.kind=cont",)),
+        Job("tok_vq_classic", "tokenizer", CLASSIC_VQ),
+        Job("tok_ae", "tokenizer", ("model.kind=ae",)),
+        Job("gen_dc", "generator", tokenizer="tok_dc"),
+        Job("gen_vq", "generator", tokenizer="tok_vq"),
+        Job("gen_rvq", "generator", tokenizer="tok_rvq"),
+        Job("gen_vq_classic", "generator", tokenizer="tok_vq_classic"),
+        Job("gen_dc_words", "generator", ("model.cross_attention=true",), tokenizer="tok_dc"),
+        Job("ar_dc", "ar", tokenizer="tok_dc"),
+        Job("ar_vq", "ar", tokenizer="tok_vq"),
+        Job("diff_residual", "diffusion", (), **_DIFF),
+        Job("diff_latent", "diffusion", ("model.target=latent",), **_DIFF),
+        Job("diff_motion", "diffusion", ("model.target=motion",), **_DIFF),
+        Job("diff_text", "diffusion", ("model.condition=text",), **_DIFF),
+        Job("diff_structure", "diffusion", ("model.condition=structure",), **_DIFF),
+        Job(
+            "diff_rvq", "diffusion", (), tokenizer="tok_rvq", generator="gen_rvq"
+        ),  # residual levels
+        Job(
+            "diff_cont",
+            "diffusion",
+            ("model.target=latent", "model.condition=text"),
+            tokenizer="tok_cont",
+        ),
+        Job(
+            "diff_ae",
+            "diffusion",
+            ("model.target=latent", "model.condition=text"),
+            tokenizer="tok_ae",
+        ),
+    ]
+}
 
-TABLES: dict[str, Table] = {t.name: t for t in [
-    Table("comparison", "DC-Motion against in-framework stand-ins for the paper's baselines (Table I)", (
-        Row("MLD-like (VAE + latent diffusion)", "diff_cont", "kind=cont, diffusion of z, text"),
-        Row("T2M-GPT-like (VQ + autoregressive)", "ar_vq", "kind=vq, AR generator, z_q"),
-        Row("MMM-like (VQ + masked)", "gen_vq", "kind=vq, masked generator, z_q"),
-        Row("MoMask-like (RVQ + masked + residual)", "diff_rvq",
-            "RVQ 6 levels, masked base level, diffusion of the upper levels | text, base z_q"),
-        Row("DC-Motion", "diff_residual", "DC-VAE, masked generator, residual diffusion"),
-    ), "HumanML3D FID: MLD 0.473, T2M-GPT 0.141, MMM 0.080, MoMask 0.045, DC-Motion 0.041; "
-       "R@1 0.481, 0.492, 0.504, 0.521, 0.528"),
-    Table("target", "Diffusion target space (Table IV)", (
-        Row("Raw motion x", "diff_motion", "one token per frame, N prototypes as prefix"),
-        Row("Full latent z", "diff_latent", "z | text, z_q"),
-        Row("Residual r", "diff_residual", "r | text, z_q (DC-Motion)"),
-    ), "HumanML3D FID 0.121 / 0.081 / 0.041, MM-Dist 3.25 / 3.089 / 2.945, time 2.87x / 1x / 1x",
-        ("train_s_per_step", "params")),
-    Table("conditioning", "Residual diffusion conditioning (Table V)", (
-        Row("Text only", "diff_text"),
-        Row("Structure only", "diff_structure"),
-        Row("Text + Structure", "diff_residual", "DC-Motion"),
-    ), "HumanML3D FID 0.062 / 0.058 / 0.041, MM-Dist 3.06 / 3.03 / 2.945, R@1 0.492 / 0.309 / 0.528"),
-    Table("generator", "Structural token generation (Table VI), decoded from z_q alone", (
-        Row("Autoregressive", "ar_dc", "left-to-right, T2M-GPT style"),
-        Row("Masked", "gen_dc", "DC-Motion's generator"),
-        Row("Masked + cross-attention to words", "gen_dc_words",
-            "not in the paper: every layer also attends to the per-word features"),
-    ), "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 overall, 0.574 / 0.623 long, "
-       "0.552 / 0.601 complex; the cross-attention row is ours (does attending to the words "
-       "help?)", subsets=("long", "complex")),
-    Table("tokenizer", "Tokenizers: reconstruction and generation (Table III)", (
-        Row("VQ-VAE", "gen_vq_classic", "classic VQ objective; masked generator, z_q"),
-        Row("RVQ", "diff_rvq", "6 levels; the MoMask-like row of the comparison"),
-        Row("Cont. VAE", "diff_cont", "MLD VAE; diffusion of z | text (MLD-like)"),
-        Row("w/o Discrete", "diff_ae", "no codebook, no KL; diffusion of z | text"),
-        Row("w/o Residual", "gen_vq", "EMA codebook, z_q only; masked generator (MMM-like)"),
-        Row("DC-VAE", "diff_residual", "masked generator + residual diffusion (DC-Motion)"),
-    ), "HumanML3D recon FID / MPJPE mm / generation FID / MM-Dist: VQ-VAE 0.141 / 58.0 / 0.151 / "
-       "3.121, RVQ 0.051 / 29.5 / 0.059 / 2.957, Cont. VAE 0.083 / 22.3 / 0.083 / 3.102, "
-       "w/o Discrete 0.012 / 23.1 / 0.081 / 3.089, w/o Residual 0.041 / 41.7 / 0.072 / 2.991, "
-       "DC-VAE 0.014 / 25.8 / 0.041 / 2.945. The internal variants (w/o Skip, D, K) are "
-       "reconstruction rows here: `dcmotion ablate tokenizer` (docs/results/tokenizer_ablation.md)",
-        ("recon_mpjpe", "recon_fid")),
-]}  # fmt: skip
+TABLES: dict[str, Table] = {
+    t.name: t
+    for t in [
+        Table(
+            "comparison",
+            "DC-Motion against in-framework stand-ins for the paper's baselines (Table I)",
+            (
+                Row(
+                    "MLD-like (VAE + latent diffusion)",
+                    "diff_cont",
+                    "kind=cont, diffusion of z, text",
+                ),
+                Row("T2M-GPT-like (VQ + autoregressive)", "ar_vq", "kind=vq, AR generator, z_q"),
+                Row("MMM-like (VQ + masked)", "gen_vq", "kind=vq, masked generator, z_q"),
+                Row(
+                    "MoMask-like (RVQ + masked + residual)",
+                    "diff_rvq",
+                    "RVQ 6 levels, masked base level, diffusion of the upper levels "
+                    "| text, base z_q",
+                ),
+                Row("DC-Motion", "diff_residual", "DC-VAE, masked generator, residual diffusion"),
+            ),
+            "HumanML3D FID: MLD 0.473, T2M-GPT 0.141, MMM 0.080, MoMask 0.045, DC-Motion 0.041; "
+            "R@1 0.481, 0.492, 0.504, 0.521, 0.528",
+        ),
+        Table(
+            "target",
+            "Diffusion target space (Table IV)",
+            (
+                Row("Raw motion x", "diff_motion", "one token per frame, N prototypes as prefix"),
+                Row("Full latent z", "diff_latent", "z | text, z_q"),
+                Row("Residual r", "diff_residual", "r | text, z_q (DC-Motion)"),
+            ),
+            "HumanML3D FID 0.121 / 0.081 / 0.041, MM-Dist 3.25 / 3.089 / 2.945, "
+            "time 2.87x / 1x / 1x",
+            ("train_s_per_step", "params"),
+        ),
+        Table(
+            "conditioning",
+            "Residual diffusion conditioning (Table V)",
+            (
+                Row("Text only", "diff_text"),
+                Row("Structure only", "diff_structure"),
+                Row("Text + Structure", "diff_residual", "DC-Motion"),
+            ),
+            "HumanML3D FID 0.062 / 0.058 / 0.041, MM-Dist 3.06 / 3.03 / 2.945, "
+            "R@1 0.492 / 0.309 / 0.528",
+        ),
+        Table(
+            "generator",
+            "Structural token generation (Table VI), decoded from z_q alone",
+            (
+                Row("Autoregressive", "ar_dc", "left-to-right, T2M-GPT style"),
+                Row("Masked", "gen_dc", "DC-Motion's generator"),
+                Row(
+                    "Masked + cross-attention to words",
+                    "gen_dc_words",
+                    "not in the paper: every layer also attends to the per-word features",
+                ),
+            ),
+            "HumanML3D FID 0.213 / 0.182, R@1 0.611 / 0.642 overall, 0.574 / 0.623 long, "
+            "0.552 / 0.601 complex; the cross-attention row is ours (does attending to the words "
+            "help?)",
+            subsets=("long", "complex"),
+        ),
+        Table(
+            "tokenizer",
+            "Tokenizers: reconstruction and generation (Table III)",
+            (
+                Row("VQ-VAE", "gen_vq_classic", "classic VQ objective; masked generator, z_q"),
+                Row("RVQ", "diff_rvq", "6 levels; the MoMask-like row of the comparison"),
+                Row("Cont. VAE", "diff_cont", "MLD VAE; diffusion of z | text (MLD-like)"),
+                Row("w/o Discrete", "diff_ae", "no codebook, no KL; diffusion of z | text"),
+                Row(
+                    "w/o Residual", "gen_vq", "EMA codebook, z_q only; masked generator (MMM-like)"
+                ),
+                Row("DC-VAE", "diff_residual", "masked generator + residual diffusion (DC-Motion)"),
+            ),
+            "HumanML3D recon FID / MPJPE mm / generation FID / MM-Dist: "
+            "VQ-VAE 0.141 / 58.0 / 0.151 / 3.121, RVQ 0.051 / 29.5 / 0.059 / 2.957, "
+            "Cont. VAE 0.083 / 22.3 / 0.083 / 3.102, w/o Discrete 0.012 / 23.1 / 0.081 / 3.089, "
+            "w/o Residual 0.041 / 41.7 / 0.072 / 2.991, DC-VAE 0.014 / 25.8 / 0.041 / 2.945. "
+            "The internal variants (w/o Skip, D, K) are reconstruction rows here: "
+            "`dcmotion ablate tokenizer` (docs/results/tokenizer_ablation.md)",
+            ("recon_mpjpe", "recon_fid"),
+        ),
+    ]
+}
 
 # Table.extra columns: heading of each
-EXTRA_COLUMNS = {"train_s_per_step": "train s/step", "params": "params (M)",
-          "recon_mpjpe": "recon MPJPE mm", "recon_fid": "recon FID"}  # fmt: skip
-
+EXTRA_COLUMNS = {
+    "train_s_per_step": "train s/step",
+    "params": "params (M)",
+    "recon_mpjpe": "recon MPJPE mm",
+    "recon_fid": "recon FID",
+}
 
 
 # -- the job graph ----------------------------------------------------------------------------
@@ -169,8 +242,7 @@ def ancestors(name: str) -> set[str]:
     return out
 
 
-def eval_json(runs: Path, job: str, split: str | None = None, subset: str | None = None
-               ) -> Path:  # fmt: skip
+def eval_json(runs: Path, job: str, split: str | None = None, subset: str | None = None) -> Path:
     """RUNS/evaluations/JOB.json (the table's split), JOB@SPLIT.json (the held-out split) or
     JOB#SUBSET.json (a Table VI subset of the table's split)."""
     name = job + (f"@{split}" if split else "") + (f"#{subset}" if subset else "")

@@ -44,8 +44,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dcmotion.recipes.markdown import write_table
-from dcmotion.recipes.paper import (DEFAULT_STEPS, JOBS, TABLES, Job, ancestors, eval_json, plan,
-                                    recon_json, tokenizer_job)  # fmt: skip
+from dcmotion.recipes.paper import (
+    DEFAULT_STEPS,
+    JOBS,
+    TABLES,
+    Job,
+    ancestors,
+    eval_json,
+    plan,
+    recon_json,
+    tokenizer_job,
+)
 
 __all__ = ["parse_steps", "parse_overrides", "run_tables"]
 
@@ -60,8 +69,10 @@ def parse_steps(items: list[str]) -> dict[str, int]:
     for item in items:
         stage, _, value = item.partition("=")
         if stage not in steps or not value.isdigit() or int(value) < 1:
-            raise ValueError(f"--steps {item!r}: expected STAGE=N with STAGE one of "
-                             f"{sorted(steps)} and N a positive integer")  # fmt: skip
+            raise ValueError(
+                f"--steps {item!r}: expected STAGE=N with STAGE one of "
+                f"{sorted(steps)} and N a positive integer"
+            )
         steps[stage] = int(value)
     return steps
 
@@ -73,8 +84,10 @@ def parse_overrides(items: list[str]) -> dict[str, list[str]]:
         head, sep, rest = item.partition(":")
         stage, kv = (head, rest) if sep and "=" not in head else ("*", item)
         if "=" not in kv or (stage != "*" and stage not in DEFAULT_STEPS):
-            raise ValueError(f"override {item!r}: expected [STAGE:]key=value with STAGE one of "
-                             f"{sorted(DEFAULT_STEPS)}")  # fmt: skip
+            raise ValueError(
+                f"override {item!r}: expected [STAGE:]key=value with STAGE one of "
+                f"{sorted(DEFAULT_STEPS)}"
+            )
         out.setdefault(stage, []).append(kv)
     return out
 
@@ -116,33 +129,63 @@ def _job_overrides(job: Job, overrides: dict[str, list[str]]) -> list[str]:
     return [*job.overrides, *overrides.get("*", []), *overrides.get(job.stage, [])]
 
 
-def _train_command(job: Job, runs: Path, data: Path, steps: int, preset: str,
-                   overrides: dict[str, list[str]]) -> list[str]:  # fmt: skip
-    cmd = [sys.executable, "-m", "dcmotion", "train", job.stage, "--config", preset,
-           "--data", str(data), "--out", str(runs / job.name)]  # fmt: skip
+def _train_command(
+    job: Job, runs: Path, data: Path, steps: int, preset: str, overrides: dict[str, list[str]]
+) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "dcmotion",
+        "train",
+        job.stage,
+        "--config",
+        preset,
+        "--data",
+        str(data),
+        "--out",
+        str(runs / job.name),
+    ]
     if job.tokenizer:
         cmd += ["--tokenizer", str(runs / job.tokenizer)]
     if job.generator:
         cmd += ["--generator", str(runs / job.generator)]
     if (runs / job.name / "last").exists():
         cmd.append("--resume")
-    own, shared = list(job.overrides), _job_overrides(job, overrides)[len(job.overrides):]
+    own, shared = list(job.overrides), _job_overrides(job, overrides)[len(job.overrides) :]
     return cmd + [*own, f"train.max_steps={steps}", "train.progress=false", *shared]
 
 
 def _recon_done(path: Path, split: str) -> bool:
     try:
-        return json.loads(path.read_text())["protocol"] == {"kind": "reconstruction",
-                                                            "split": split}  # fmt: skip
+        return json.loads(path.read_text())["protocol"] == {
+            "kind": "reconstruction",
+            "split": split,
+        }
     except (OSError, ValueError, KeyError, TypeError):
         return False
 
 
-def _recon_command(tokenizer: str, runs: Path, data: Path, split: str, evaluator: str | None
-                   ) -> list[str]:  # fmt: skip
-    cmd = [sys.executable, "-m", "dcmotion", "evaluate", "--reconstruction",
-           "--model", str(runs / tokenizer), "--data", str(data), "--split", split,
-           "--json", str(recon_json(runs, tokenizer)), "--threads", "1", "--force"]  # fmt: skip
+def _recon_command(
+    tokenizer: str, runs: Path, data: Path, split: str, evaluator: str | None
+) -> list[str]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "dcmotion",
+        "evaluate",
+        "--reconstruction",
+        "--model",
+        str(runs / tokenizer),
+        "--data",
+        str(data),
+        "--split",
+        split,
+        "--json",
+        str(recon_json(runs, tokenizer)),
+        "--threads",
+        "1",
+        "--force",
+    ]
     return cmd + (["--evaluator", evaluator] if evaluator else [])
 
 
@@ -151,8 +194,9 @@ def _eval_done(path: Path, protocol: dict) -> bool:
     other setting it names (DDIM steps, MultiModality counts, ...) as recorded."""
     try:
         recorded = json.loads(path.read_text())["protocol"]
-        return (recorded["replications"] >= protocol.get("replications", 20)
-                and all(recorded.get(k) == v for k, v in protocol.items() if k != "replications"))
+        return recorded["replications"] >= protocol.get("replications", 20) and all(
+            recorded.get(k) == v for k, v in protocol.items() if k != "replications"
+        )
     except (OSError, ValueError, KeyError, TypeError):
         return False
 
@@ -165,13 +209,38 @@ def _row_protocol(job: str, protocol: dict) -> dict:
     return {k: v for k, v in protocol.items() if k != "diffusion_steps"}
 
 
-def _eval_command(job: str, runs: Path, data: Path, split: str, protocol: dict,
-                  evaluator: str | None, held_out: bool = False, subset: str | None = None
-                  ) -> list[str]:  # fmt: skip
+def _eval_command(
+    job: str,
+    runs: Path,
+    data: Path,
+    split: str,
+    protocol: dict,
+    evaluator: str | None,
+    held_out: bool = False,
+    subset: str | None = None,
+) -> list[str]:
     dest = eval_json(runs, job, split if held_out else None, subset)
-    cmd = [sys.executable, "-m", "dcmotion", "evaluate", "--model", str(runs / job),
-           "--data", str(data), "--split", split, "--lengths", "gt", "--json", str(dest),
-           "--name", job, "--threads", "1", "--force"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "dcmotion",
+        "evaluate",
+        "--model",
+        str(runs / job),
+        "--data",
+        str(data),
+        "--split",
+        split,
+        "--lengths",
+        "gt",
+        "--json",
+        str(dest),
+        "--name",
+        job,
+        "--threads",
+        "1",
+        "--force",
+    ]
     for key, value in protocol.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     if evaluator:
@@ -193,12 +262,25 @@ class _Task:
 
 
 def run_tables(
-    tables: list[str], *, data: str | os.PathLike, runs: str | os.PathLike, out_dir: str | os.PathLike,
-    command: str, workers: int = 2, steps: dict[str, int] | None = None, preset: str = "cpu",
-    overrides: dict[str, list[str]] | None = None, protocol: dict | None = None,
-    evaluator: str | None = None, split: str = "test", held_out: str | None = None,
-    subsets: bool = True, dry_run: bool = False, log=print, poll: float = 5.0,
-) -> dict[str, Path]:  # fmt: skip
+    tables: list[str],
+    *,
+    data: str | os.PathLike,
+    runs: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    command: str,
+    workers: int = 2,
+    steps: dict[str, int] | None = None,
+    preset: str = "cpu",
+    overrides: dict[str, list[str]] | None = None,
+    protocol: dict | None = None,
+    evaluator: str | None = None,
+    split: str = "test",
+    held_out: str | None = None,
+    subsets: bool = True,
+    dry_run: bool = False,
+    log=print,
+    poll: float = 5.0,
+) -> dict[str, Path]:
     """Train what the tables need, evaluate every row, write one Markdown file per table.
 
     Returns {table name: path written}. A failed job fails its dependents; the tables are still
@@ -221,27 +303,49 @@ def run_tables(
         job = JOBS[name]
         done = _run_step(runs / name) >= steps[job.stage]
         if done:  # a finished run trained under an older preset must not stand in for this row
-            changed = _model_mismatch(runs / name, job.stage, preset,
-                                      _job_overrides(job, overrides))
+            changed = _model_mismatch(
+                runs / name, job.stage, preset, _job_overrides(job, overrides)
+            )
             if changed:
-                raise ValueError(f"{runs / name}: finished with another configuration than the "
-                                 f"{preset!r} preset gives now ({'; '.join(changed)}); move it "
-                                 "away or give another --runs folder")  # fmt: skip
-        tasks[name] = _Task(name, _train_command(job, runs, data, steps[job.stage], preset, overrides),
-                            job.parents, logs / f"{name}.log", status="done" if done else "waiting")  # fmt: skip
+                raise ValueError(
+                    f"{runs / name}: finished with another configuration than the "
+                    f"{preset!r} preset gives now ({'; '.join(changed)}); move it "
+                    "away or give another --runs folder"
+                )
+        tasks[name] = _Task(
+            name,
+            _train_command(job, runs, data, steps[job.stage], preset, overrides),
+            job.parents,
+            logs / f"{name}.log",
+            status="done" if done else "waiting",
+        )
     for name in evals:
         key = f"eval:{name}"
         row = _row_protocol(name, protocol)
         done = _eval_done(eval_json(runs, name), row) and tasks[name].status == "done"
-        tasks[key] = _Task(key, _eval_command(name, runs, data, split, row, evaluator), (name,),
-                           logs / f"eval_{name}.log", status="done" if done else "waiting")  # fmt: skip
+        tasks[key] = _Task(
+            key,
+            _eval_command(name, runs, data, split, row, evaluator),
+            (name,),
+            logs / f"eval_{name}.log",
+            status="done" if done else "waiting",
+        )
     # Table III: the reconstruction of each row's tokenizer
-    for name in dict.fromkeys(tokenizer_job(row.model) for t in tables for row in TABLES[t].rows
-                              if {"recon_mpjpe", "recon_fid"} & set(TABLES[t].extra)):
+    for name in dict.fromkeys(
+        tokenizer_job(row.model)
+        for t in tables
+        for row in TABLES[t].rows
+        if {"recon_mpjpe", "recon_fid"} & set(TABLES[t].extra)
+    ):
         key = f"recon:{name}"
         done = _recon_done(recon_json(runs, name), split) and tasks[name].status == "done"
-        tasks[key] = _Task(key, _recon_command(name, runs, data, split, evaluator), (name,),
-                           logs / f"recon_{name}.log", status="done" if done else "waiting")  # fmt: skip
+        tasks[key] = _Task(
+            key,
+            _recon_command(name, runs, data, split, evaluator),
+            (name,),
+            logs / f"recon_{name}.log",
+            status="done" if done else "waiting",
+        )
     # Table VI's subsets (smaller: Diversity over at most 64 pairs)
     sub_protocol = {**protocol, "diversity_pairs": min(protocol.get("diversity_pairs", 300), 64)}
     for t in tables if subsets else []:
@@ -249,29 +353,41 @@ def run_tables(
             for row in TABLES[t].rows:
                 key = f"eval:{row.model}#{subset}"
                 sub = _row_protocol(row.model, sub_protocol)
-                done = (_eval_done(eval_json(runs, row.model, subset=subset), sub)
-                        and tasks[row.model].status == "done")  # fmt: skip
-                tasks[key] = _Task(key, _eval_command(row.model, runs, data, split, sub,
-                                                      evaluator, subset=subset), (row.model,),
-                                   logs / f"eval_{row.model}#{subset}.log",
-                                   status="done" if done else "waiting")  # fmt: skip
+                done = (
+                    _eval_done(eval_json(runs, row.model, subset=subset), sub)
+                    and tasks[row.model].status == "done"
+                )
+                tasks[key] = _Task(
+                    key,
+                    _eval_command(row.model, runs, data, split, sub, evaluator, subset=subset),
+                    (row.model,),
+                    logs / f"eval_{row.model}#{subset}.log",
+                    status="done" if done else "waiting",
+                )
     if held_out:  # the same rows on the held-out content-style combinations
         clips = len((data / f"{held_out}.txt").read_text().split())
         usable = clips // 32 * 32
         if usable < 32:
-            raise ValueError(f"{data}: split {held_out!r} has {clips} clips; the protocol needs "
-                             "at least 32 (one R-precision batch)")  # fmt: skip
-        small = {**protocol, "diversity_pairs": min(protocol.get("diversity_pairs", 300), usable),
-                 "mm_prompts": min(protocol.get("mm_prompts", 32), clips)}  # fmt: skip
+            raise ValueError(
+                f"{data}: split {held_out!r} has {clips} clips; the protocol needs "
+                "at least 32 (one R-precision batch)"
+            )
+        small = {
+            **protocol,
+            "diversity_pairs": min(protocol.get("diversity_pairs", 300), usable),
+            "mm_prompts": min(protocol.get("mm_prompts", 32), clips),
+        }
         for name in evals:
             key = f"eval:{name}@{held_out}"
             row = _row_protocol(name, small)
-            done = (_eval_done(eval_json(runs, name, held_out), row)
-                    and tasks[name].status == "done")  # fmt: skip
-            tasks[key] = _Task(key, _eval_command(name, runs, data, held_out, row, evaluator,
-                                                  held_out=True), (name,),
-                               logs / f"eval_{name}@{held_out}.log",
-                               status="done" if done else "waiting")  # fmt: skip
+            done = _eval_done(eval_json(runs, name, held_out), row) and tasks[name].status == "done"
+            tasks[key] = _Task(
+                key,
+                _eval_command(name, runs, data, held_out, row, evaluator, held_out=True),
+                (name,),
+                logs / f"eval_{name}@{held_out}.log",
+                status="done" if done else "waiting",
+            )
     # evaluations first (a row's numbers as soon as they can exist), then the jobs most rows
     # wait for (DC-Motion's tokenizer and generator), then the plan's order
     needed_by = {n: sum(n in ancestors(r) for r in evals) for n in order}
@@ -283,8 +399,10 @@ def run_tables(
         return (1, -needed_by[t.name], rank[t.name])
 
     for t in tasks.values():
-        log(f"{t.status:8s} {t.name}" + ("" if t.status == "done" else
-                                          "  $ " + shlex.join(t.command[1:])))  # fmt: skip
+        log(
+            f"{t.status:8s} {t.name}"
+            + ("" if t.status == "done" else "  $ " + shlex.join(t.command[1:]))
+        )
     if dry_run:
         return {}
     logs.mkdir(parents=True, exist_ok=True)
@@ -292,21 +410,35 @@ def run_tables(
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
     def write_all() -> dict[str, Path]:
-        return {t: write_table(t, runs, out_dir / f"{t}.md", command=command, steps=steps,
-                               preset=preset, held_out=held_out, subsets=subsets)
-                for t in tables}  # fmt: skip
+        return {
+            t: write_table(
+                t,
+                runs,
+                out_dir / f"{t}.md",
+                command=command,
+                steps=steps,
+                preset=preset,
+                held_out=held_out,
+                subsets=subsets,
+            )
+            for t in tables
+        }
 
     while True:
         for t in tasks.values():
             if t.proc is not None and t.proc.poll() is not None:
                 ok = t.proc.returncode == 0
                 t.status, t.proc = ("done" if ok else "failed"), None
-                log(f"{t.status} {t.name} ({time.time() - t.started:.0f} s)"
-                    + ("" if ok else f"; see {t.log}"))  # fmt: skip
+                log(
+                    f"{t.status} {t.name} ({time.time() - t.started:.0f} s)"
+                    + ("" if ok else f"; see {t.log}")
+                )
                 if ok and _is_evaluation(t.name):  # the tables grow row by row
                     write_all()
         for t in tasks.values():
-            if t.status == "waiting" and any(tasks[n].status in ("failed", "skipped") for n in t.needs):
+            if t.status == "waiting" and any(
+                tasks[n].status in ("failed", "skipped") for n in t.needs
+            ):
                 t.status = "skipped"
                 log(f"skipped {t.name}: a job it needs failed")
         running = sum(t.status == "running" for t in tasks.values())
@@ -315,12 +447,15 @@ def run_tables(
                 break
             if t.status == "waiting" and all(tasks[n].status == "done" for n in t.needs):
                 if not _is_evaluation(t.name):  # a parent may have just finished: resume flag
-                    t.command = _train_command(JOBS[t.name], runs, data, steps[JOBS[t.name].stage],
-                                               preset, overrides)  # fmt: skip
+                    t.command = _train_command(
+                        JOBS[t.name], runs, data, steps[JOBS[t.name].stage], preset, overrides
+                    )
                 with open(t.log, "a") as fh:
                     fh.write(f"$ {shlex.join(t.command)}\n")
                     fh.flush()
-                    t.proc = subprocess.Popen(t.command, stdout=fh, stderr=subprocess.STDOUT, env=env)
+                    t.proc = subprocess.Popen(
+                        t.command, stdout=fh, stderr=subprocess.STDOUT, env=env
+                    )
                 t.status, t.started = "running", time.time()
                 running += 1
                 log(f"started {t.name} (log {t.log})")

@@ -44,8 +44,13 @@ __all__ = ["AblationRow", "CLASSIC_VQ", "ablation_rows", "run_tokenizer_ablation
 # The classic VQ-VAE objective (van den Oord et al. 2017): the codebook learned by its own loss
 # (no EMA, no dead-code reset), commitment weight 0.25. Table III's VQ-VAE row here and in
 # `dcmotion tables tokenizer`.
-CLASSIC_VQ = ("model.kind=vq", "model.ema=false", "model.dead_code_threshold=0",
-              "model.commitment_weight=0.25", "model.codebook_weight=1.0")  # fmt: skip
+CLASSIC_VQ = (
+    "model.kind=vq",
+    "model.ema=false",
+    "model.dead_code_threshold=0",
+    "model.commitment_weight=0.25",
+    "model.codebook_weight=1.0",
+)
 
 
 @dataclass(frozen=True)
@@ -59,12 +64,17 @@ def ablation_rows(dim: int, codes: int, token_mode: str = "global") -> list[Abla
     """Table III's rows relative to a preset with latent size `dim`, `codes` codes and tokens
     laid out as `token_mode`; the last row is the other layout (docs/tokenizer.md)."""
     if token_mode == "temporal":  # the `cpu` preset: the paper's 16 global tokens as the extra row
-        layout = AblationRow("DC-VAE, global tokens", (
-            "model.token_mode=global", "model.num_tokens=16", "model.decoder_reach=null"),
-            "the paper's N=16 tokens that each read the whole clip")  # fmt: skip
+        layout = AblationRow(
+            "DC-VAE, global tokens",
+            ("model.token_mode=global", "model.num_tokens=16", "model.decoder_reach=null"),
+            "the paper's N=16 tokens that each read the whole clip",
+        )
     else:
-        layout = AblationRow("DC-VAE, temporal tokens", ("model.token_mode=temporal",),
-                             "token i reads its own window of frames")  # fmt: skip
+        layout = AblationRow(
+            "DC-VAE, temporal tokens",
+            ("model.token_mode=temporal",),
+            "token i reads its own window of frames",
+        )
     return [
         AblationRow("VQ-VAE", CLASSIC_VQ, "classic VQ-VAE objective, same backbone"),
         AblationRow("RVQ", ("model.kind=rvq", "model.num_levels=6"), "6 levels"),
@@ -93,10 +103,16 @@ def _finished(run_dir: Path, steps: int) -> bool:
 
 
 def run_tokenizer_ablation(
-    data: str, runs: str | Path, *, preset: str = "cpu", steps: int | None = None,
-    split: str = "test", only: list[str] | None = None, extra: tuple[str, ...] = (),
+    data: str,
+    runs: str | Path,
+    *,
+    preset: str = "cpu",
+    steps: int | None = None,
+    split: str = "test",
+    only: list[str] | None = None,
+    extra: tuple[str, ...] = (),
     evaluator=None,
-) -> list[tuple[AblationRow, dict]]:  # fmt: skip
+) -> list[tuple[AblationRow, dict]]:
     """Train (or reuse) every row and evaluate it; returns (row, metrics) pairs. With an
     `Evaluator` each row also gets its reconstruction FID."""
     from dcmotion.tokenizer.stage import TokenizerConfig, TokenizerStage
@@ -141,20 +157,41 @@ def format_table(results, command: str, split: str, steps: int | None, preset: s
         f"machine: {platform.machine()} CPU, torch {torch.__version__}. MPJPE in mm "
         "(root-aligned, joints recovered from features), best validation checkpoint of each row. "
         "DC-VAE rows also decode from z_q alone and from z_q + (r + 0.5 noise) / s. Reconstruction "
-        "FID: the evaluator's embeddings of the reconstructed against the real test crops (MoMask's).",
+        "FID: the evaluator's embeddings of the reconstructed against the real test crops "
+        "(MoMask's).",
         "",
     ]
 
     def fmt(m, k, spec=".1f"):
         return format(m[k], spec) if k in m else "-"
 
-    header = ["row", "note", "MPJPE mm", "MPJPE z_q only", "MPJPE noisy r", "recon FID",
-              "feature L1", "usage", "perplexity", "params (M)"]  # fmt: skip
-    rows = [[row.name, row.note, fmt(m, "val/mpjpe_mm"), fmt(m, "val/mpjpe_mm_prototype"),
-             fmt(m, "val/mpjpe_mm_noisy_residual"), fmt(m, "recon_fid", ".3f"),
-             fmt(m, "val/feature_l1", ".3f"), fmt(m, "val/codebook_usage", ".2f"),
-             fmt(m, "val/perplexity", ".0f"), fmt(m, "params_m", ".2f")]
-            for row, m in results]  # fmt: skip
+    header = [
+        "row",
+        "note",
+        "MPJPE mm",
+        "MPJPE z_q only",
+        "MPJPE noisy r",
+        "recon FID",
+        "feature L1",
+        "usage",
+        "perplexity",
+        "params (M)",
+    ]
+    rows = [
+        [
+            row.name,
+            row.note,
+            fmt(m, "val/mpjpe_mm"),
+            fmt(m, "val/mpjpe_mm_prototype"),
+            fmt(m, "val/mpjpe_mm_noisy_residual"),
+            fmt(m, "recon_fid", ".3f"),
+            fmt(m, "val/feature_l1", ".3f"),
+            fmt(m, "val/codebook_usage", ".2f"),
+            fmt(m, "val/perplexity", ".0f"),
+            fmt(m, "params_m", ".2f"),
+        ]
+        for row, m in results
+    ]
     lines += markdown_table(header, rows)
     lines.append("")
     return "\n".join(lines)

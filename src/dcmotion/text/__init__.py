@@ -22,7 +22,17 @@ from dcmotion.text.encoders import (
 )
 
 __all__ = [
-    "TextEncoder", "TextFeatures", "MiniLMEncoder", "CLIPEncoder", "load_text_encoder",
-    "TEXT_ENCODERS", "DEFAULT_CLIP", "TextFeatureCache", "TextCacheError", "TextEncoderMismatch",
-    "TextTruncatedWarning", "check_texts", "identity_hash",
-]  # fmt: skip
+    "TextEncoder",
+    "TextFeatures",
+    "MiniLMEncoder",
+    "CLIPEncoder",
+    "load_text_encoder",
+    "TEXT_ENCODERS",
+    "DEFAULT_CLIP",
+    "TextFeatureCache",
+    "TextCacheError",
+    "TextEncoderMismatch",
+    "TextTruncatedWarning",
+    "check_texts",
+    "identity_hash",
+]

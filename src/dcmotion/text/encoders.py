@@ -64,10 +64,18 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
-    "TextFeatures", "TextEncoder", "MiniLMEncoder", "CLIPEncoder", "TextTruncatedWarning",
-    "TextEncoderMismatch", "check_texts", "identity_hash", "load_text_encoder", "TEXT_ENCODERS",
+    "TextFeatures",
+    "TextEncoder",
+    "MiniLMEncoder",
+    "CLIPEncoder",
+    "TextTruncatedWarning",
+    "TextEncoderMismatch",
+    "check_texts",
+    "identity_hash",
+    "load_text_encoder",
+    "TEXT_ENCODERS",
     "DEFAULT_CLIP",
-]  # fmt: skip
+]
 
 # The hub id MoMask and T2M-GPT's CLIP corresponds to; used only when the user's HF cache holds it.
 DEFAULT_CLIP = "openai/clip-vit-base-patch32"
@@ -512,6 +520,8 @@ def load_text_encoder(
     except pickle.UnpicklingError:
         # transformers loads .bin weights with torch.load(weights_only=True), which refuses a
         # pickle of Python objects (it could run code); say so in one line
-        raise ValueError(f"{path}: the {name} text encoder's weights (pytorch_model.bin) are a "
-                         "pickle of Python objects, not plain tensors, and were refused (loading "
-                         "them could run code); save the model as model.safetensors") from None  # fmt: skip
+        raise ValueError(
+            f"{path}: the {name} text encoder's weights (pytorch_model.bin) are a "
+            "pickle of Python objects, not plain tensors, and were refused (loading "
+            "them could run code); save the model as model.safetensors"
+        ) from None

@@ -6,13 +6,25 @@ behind one interface (the residual r = s (z - z_q) is computed in `Tokenizer.enc
 trains it on the shared loop; `ablation` is the paper's Table III as configuration.
 """
 
-from dcmotion.tokenizer.model import KINDS, Encoding, Tokenizer, TokenizerModelConfig, TokenizerOutput
+from dcmotion.tokenizer.model import (
+    KINDS,
+    Encoding,
+    Tokenizer,
+    TokenizerModelConfig,
+    TokenizerOutput,
+)
 from dcmotion.tokenizer.quantizer import ResidualVectorQuantizer, VectorQuantizer
 
 __all__ = [
-    "KINDS", "Encoding", "ResidualVectorQuantizer", "Tokenizer", "TokenizerModelConfig",
-    "TokenizerOutput", "VectorQuantizer", "load_tokenizer",
-]  # fmt: skip
+    "KINDS",
+    "Encoding",
+    "ResidualVectorQuantizer",
+    "Tokenizer",
+    "TokenizerModelConfig",
+    "TokenizerOutput",
+    "VectorQuantizer",
+    "load_tokenizer",
+]
 
 
 def load_tokenizer(path, map_location: str = "cpu") -> Tokenizer:

@@ -32,10 +32,18 @@ import torch
 from torch import Tensor, nn
 
 __all__ = [
-    "TOKEN_MODES", "MotionDecoder", "MotionEncoder", "SkipTransformerDecoder",
-    "SkipTransformerEncoder", "TokenMode", "relative_time_embedding",
-    "smooth_in_time", "temporal_attention_allowed", "temporal_memory_allowed", "temporal_windows",
-]  # fmt: skip
+    "TOKEN_MODES",
+    "MotionDecoder",
+    "MotionEncoder",
+    "SkipTransformerDecoder",
+    "SkipTransformerEncoder",
+    "TokenMode",
+    "relative_time_embedding",
+    "smooth_in_time",
+    "temporal_attention_allowed",
+    "temporal_memory_allowed",
+    "temporal_windows",
+]
 
 TokenMode = Literal["global", "temporal"]
 TOKEN_MODES: tuple[str, ...] = ("global", "temporal")
@@ -49,11 +57,20 @@ Activation = str | Callable[[Tensor], Tensor]
 
 
 def _check_transformer_sizes(
-    d_model: int, num_layers: int, num_heads: int, ff_size: int, dropout: float, skip: bool,
+    d_model: int,
+    num_layers: int,
+    num_heads: int,
+    ff_size: int,
+    dropout: float,
+    skip: bool,
     activation: Activation,
-) -> None:  # fmt: skip
-    for name, value in (("d_model", d_model), ("num_layers", num_layers),
-                        ("num_heads", num_heads), ("ff_size", ff_size)):  # fmt: skip
+) -> None:
+    for name, value in (
+        ("d_model", d_model),
+        ("num_layers", num_layers),
+        ("num_heads", num_heads),
+        ("ff_size", ff_size),
+    ):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     if d_model % num_heads:
@@ -132,14 +149,14 @@ class _SkipStack(nn.Module):
         activation: Activation = "gelu",
         skip: bool = True,
     ) -> None:
-        _check_transformer_sizes(d_model, num_layers, num_heads, ff_size, dropout, skip,
-                                 activation)  # fmt: skip
+        _check_transformer_sizes(d_model, num_layers, num_heads, ff_size, dropout, skip, activation)
         super().__init__()
         self.num_heads = num_heads
         self.skip = skip
         self.layers = nn.ModuleList(
-            self.layer_type(d_model, num_heads, ff_size, dropout, activation, batch_first=True,
-                            norm_first=False)  # fmt: skip
+            self.layer_type(
+                d_model, num_heads, ff_size, dropout, activation, batch_first=True, norm_first=False
+            )
             for _ in range(num_layers)
         )
         half = (num_layers - 1) // 2 if skip else 0
@@ -243,11 +260,15 @@ class SkipTransformerDecoder(_SkipStack):
         _check_padding_mask(tgt_key_padding_mask, batch, length, "tgt_key_padding_mask")
         _check_padding_mask(memory_key_padding_mask, batch, keys, "memory_key_padding_mask")
         tgt_mask = _per_head_mask(tgt_mask, batch, self.num_heads, length, length, "tgt_mask")
-        memory_mask = _per_head_mask(memory_mask, batch, self.num_heads, length, keys,
-                                     "memory_mask")  # fmt: skip
-        given = {"tgt_mask": tgt_mask, "memory_mask": memory_mask,
-                 "tgt_key_padding_mask": tgt_key_padding_mask,
-                 "memory_key_padding_mask": memory_key_padding_mask}  # fmt: skip
+        memory_mask = _per_head_mask(
+            memory_mask, batch, self.num_heads, length, keys, "memory_mask"
+        )
+        given = {
+            "tgt_mask": tgt_mask,
+            "memory_mask": memory_mask,
+            "tgt_key_padding_mask": tgt_key_padding_mask,
+            "memory_key_padding_mask": memory_key_padding_mask,
+        }
         masks = {name: _additive_mask(m, tgt.dtype, name) for name, m in given.items()}
         return self._run(tgt, lambda layer, x: layer(x, memory, **masks))
 
@@ -316,8 +337,9 @@ def temporal_attention_allowed(lengths: Tensor, num_tokens: int, num_frames: int
     return allowed
 
 
-def temporal_memory_allowed(lengths: Tensor, num_tokens: int, num_frames: int, reach: int
-                            ) -> Tensor:
+def temporal_memory_allowed(
+    lengths: Tensor, num_tokens: int, num_frames: int, reach: int
+) -> Tensor:
     """The decoder's local read in temporal mode: which tokens output frame t may attend to.
 
     Frame t of a clip with L valid frames reads token i when t lies in the windows of tokens
@@ -377,8 +399,7 @@ def smooth_in_time(x: Tensor, mask: Tensor, sigma: float) -> Tensor:
     m = mask.to(x.dtype)[:, None, :]  # (B, 1, T)
     channels = x.shape[-1]
     xm = (x * mask[..., None].to(x.dtype)).transpose(1, 2)  # (B, F, T)
-    num = nn.functional.conv1d(xm, kernel.expand(channels, 1, -1), padding=radius,
-                               groups=channels)  # fmt: skip
+    num = nn.functional.conv1d(xm, kernel.expand(channels, 1, -1), padding=radius, groups=channels)
     den = nn.functional.conv1d(m, kernel.view(1, 1, -1), padding=radius)
     out = (num / den.clamp_min(torch.finfo(x.dtype).tiny)).transpose(1, 2)
     return torch.where(mask[..., None], out, 0.0)
@@ -393,8 +414,8 @@ def frame_sinusoids(frames: int, dim: int) -> Tensor:
     i = torch.arange(0, dim - dim % 2, 2, dtype=torch.float32)
     angles = t / torch.pow(10000.0, i / max(dim, 1))
     out = torch.zeros(frames, dim)
-    out[:, 0: dim - dim % 2: 2] = angles.sin()
-    out[:, 1: dim - dim % 2: 2] = angles.cos()
+    out[:, 0 : dim - dim % 2 : 2] = angles.sin()
+    out[:, 1 : dim - dim % 2 : 2] = angles.cos()
     return out
 
 
@@ -414,8 +435,13 @@ def relative_time_embedding(u: Tensor, dim: int, num_tokens: int) -> Tensor:
         return torch.zeros(*u.shape, dim, dtype=u.dtype, device=u.device)
     dtype = u.dtype if u.is_floating_point() else torch.get_default_dtype()
     freqs = torch.exp(
-        torch.linspace(math.log(math.pi / 2), math.log(math.pi * max(num_tokens, 1)), half,
-                       dtype=dtype, device=u.device)  # fmt: skip
+        torch.linspace(
+            math.log(math.pi / 2),
+            math.log(math.pi * max(num_tokens, 1)),
+            half,
+            dtype=dtype,
+            device=u.device,
+        )
     )
     angles = u.to(dtype)[..., None] * freqs
     parts = [angles.sin(), angles.cos()]
@@ -437,10 +463,12 @@ def _check_position(position: str) -> None:
         raise ValueError(f"position must be 'learned' or 'sine', got {position!r}")
 
 
-def _check_motion_sizes(num_features: int, num_tokens: int, max_len: int, token_mode: str
-                        ) -> None:  # fmt: skip
-    for name, value in (("num_features", num_features), ("num_tokens", num_tokens),
-                        ("max_len", max_len)):  # fmt: skip
+def _check_motion_sizes(num_features: int, num_tokens: int, max_len: int, token_mode: str) -> None:
+    for name, value in (
+        ("num_features", num_features),
+        ("num_tokens", num_tokens),
+        ("max_len", max_len),
+    ):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise ValueError(f"{name} must be a positive integer, got {value!r}")
     if token_mode not in TOKEN_MODES:
@@ -463,8 +491,9 @@ def _lengths_and_mask(
         raise ValueError("give exactly one of lengths (B,) or mask (B, T)")
     if mask is not None:
         if mask.dtype != torch.bool or mask.dim() != 2 or mask.shape[0] != batch:
-            raise ValueError(f"mask must be a ({batch}, T) bool tensor, got {mask.dtype} "
-                             f"{tuple(mask.shape)}")  # fmt: skip
+            raise ValueError(
+                f"mask must be a ({batch}, T) bool tensor, got {mask.dtype} {tuple(mask.shape)}"
+            )
         if num_frames is not None and mask.shape[1] != num_frames:
             raise ValueError(f"mask has {mask.shape[1]} frames, the input has {num_frames}")
         lengths = mask.sum(dim=1)
@@ -531,8 +560,9 @@ class MotionEncoder(nn.Module):
         _check_position(position)
         self.num_features, self.num_tokens, self.d_model = num_features, num_tokens, d_model
         self.token_mode, self.max_len, self.position_mode = token_mode, max_len, position
-        self.transformer = SkipTransformerEncoder(d_model, num_layers, num_heads, ff_size,
-                                                  dropout, activation, skip)  # fmt: skip
+        self.transformer = SkipTransformerEncoder(
+            d_model, num_layers, num_heads, ff_size, dropout, activation, skip
+        )
         self.frame_embedding = nn.Linear(num_features, d_model)  # MLD's skel_embedding
         # MLD's global_motion_token is randn-initialised; its learned position table is
         # uniform in [0, 1) (PositionEmbeddingLearned1D).
@@ -542,8 +572,11 @@ class MotionEncoder(nn.Module):
         if position == "sine":
             table[num_tokens:] = 0.0
         self.position = nn.Parameter(table)
-        self.register_buffer("frame_sine", frame_sinusoids(max_len, d_model) if position == "sine"
-                             else torch.zeros(0), persistent=False)  # fmt: skip
+        self.register_buffer(
+            "frame_sine",
+            frame_sinusoids(max_len, d_model) if position == "sine" else torch.zeros(0),
+            persistent=False,
+        )
 
     def forward(
         self,
@@ -556,8 +589,9 @@ class MotionEncoder(nn.Module):
         Returns z, (B, N, D). What lies in padded frames never matters (it is zeroed first).
         """
         if features.dim() != 3 or features.shape[-1] != self.num_features:
-            raise ValueError(f"features must be (B, T, {self.num_features}), got "
-                             f"{tuple(features.shape)}")  # fmt: skip
+            raise ValueError(
+                f"features must be (B, T, {self.num_features}), got {tuple(features.shape)}"
+            )
         batch, frames, _ = features.shape
         if lengths is None and mask is None:
             lengths = torch.full((batch,), frames, dtype=torch.int64, device=features.device)
@@ -614,27 +648,35 @@ class MotionDecoder(nn.Module):
         _check_motion_sizes(num_features, num_tokens, max_len, token_mode)
         _check_position(position)
         if reach is not None and (token_mode != "temporal" or reach < 0):
-            raise ValueError(f"reach (the decoder's local read) needs token_mode 'temporal' and "
-                             f"reach >= 0, got reach={reach} with token_mode {token_mode!r}")
+            raise ValueError(
+                f"reach (the decoder's local read) needs token_mode 'temporal' and "
+                f"reach >= 0, got reach={reach} with token_mode {token_mode!r}"
+            )
         self.reach = reach
         if smoothing < 0:
             raise ValueError(f"smoothing (sigma in frames) must be >= 0, got {smoothing}")
         self.smoothing = smoothing
         self.num_features, self.num_tokens, self.d_model = num_features, num_tokens, d_model
         self.token_mode, self.max_len, self.position_mode = token_mode, max_len, position
-        self.transformer = SkipTransformerDecoder(d_model, num_layers, num_heads, ff_size,
-                                                  dropout, activation, skip)  # fmt: skip
+        self.transformer = SkipTransformerDecoder(
+            d_model, num_layers, num_heads, ff_size, dropout, activation, skip
+        )
         # "learned": as MLD, U[0, 1); "sine": fixed sinusoids plus a learned table from zero
-        self.frame_position = nn.Parameter(torch.rand(max_len, d_model) if position == "learned"
-                                           else torch.zeros(max_len, d_model))  # fmt: skip
-        self.register_buffer("frame_sine", frame_sinusoids(max_len, d_model) if position == "sine"
-                             else torch.zeros(0), persistent=False)  # fmt: skip
+        self.frame_position = nn.Parameter(
+            torch.rand(max_len, d_model) if position == "learned" else torch.zeros(max_len, d_model)
+        )
+        self.register_buffer(
+            "frame_sine",
+            frame_sinusoids(max_len, d_model) if position == "sine" else torch.zeros(0),
+            persistent=False,
+        )
         self.token_position = nn.Parameter(torch.rand(num_tokens, d_model))
         self.final_layer = nn.Linear(d_model, num_features)
         centres = (torch.arange(num_tokens, dtype=torch.float32) + 0.5) / num_tokens
         # A fixed function of N: a buffer, so it follows .to(device) but is not saved.
-        self.register_buffer("token_time", relative_time_embedding(centres, d_model, num_tokens),
-                             persistent=False)  # fmt: skip
+        self.register_buffer(
+            "token_time", relative_time_embedding(centres, d_model, num_tokens), persistent=False
+        )
 
     def forward(
         self,
@@ -648,8 +690,9 @@ class MotionDecoder(nn.Module):
         not depend on T). Frames at or after a sample's length are exactly 0.
         """
         if latent.dim() != 3 or latent.shape[1:] != (self.num_tokens, self.d_model):
-            raise ValueError(f"latent must be (B, {self.num_tokens}, {self.d_model}), got "
-                             f"{tuple(latent.shape)}")  # fmt: skip
+            raise ValueError(
+                f"latent must be (B, {self.num_tokens}, {self.d_model}), got {tuple(latent.shape)}"
+            )
         batch = latent.shape[0]
         lengths, mask = _lengths_and_mask(lengths, mask, batch, self.max_len)
         lengths, mask = lengths.to(latent.device), mask.to(latent.device)
@@ -666,8 +709,9 @@ class MotionDecoder(nn.Module):
         blocked = None
         if self.reach is not None:
             blocked = ~temporal_memory_allowed(lengths, self.num_tokens, frames, self.reach)
-        out = self.final_layer(self.transformer(queries, memory, tgt_key_padding_mask=~mask,
-                                                memory_mask=blocked))
+        out = self.final_layer(
+            self.transformer(queries, memory, tgt_key_padding_mask=~mask, memory_mask=blocked)
+        )
         if self.smoothing:  # the local read's token-boundary steps, filtered (docs/tokenizer.md)
             return smooth_in_time(out, mask, self.smoothing)
         return torch.where(mask[..., None], out, 0.0)

@@ -46,8 +46,13 @@ from dcmotion.tokenizer.backbone import MotionDecoder, MotionEncoder
 from dcmotion.tokenizer.quantizer import ResidualVectorQuantizer, VectorQuantizer
 
 __all__ = [
-    "TokenizerModelConfig", "Tokenizer", "Encoding", "TokenizerOutput", "KINDS", "RESIDUAL_KINDS",
-]  # fmt: skip
+    "TokenizerModelConfig",
+    "Tokenizer",
+    "Encoding",
+    "TokenizerOutput",
+    "KINDS",
+    "RESIDUAL_KINDS",
+]
 
 KINDS = ("dc", "vq", "rvq", "ae", "cont")
 Kind = Literal["dc", "vq", "rvq", "ae", "cont"]
@@ -111,8 +116,9 @@ class TokenizerModelConfig:
         if self.num_codes < 2:
             raise ValueError(f"num_codes (K) must be at least 2, got {self.num_codes}")
         if self.dim < 1 or self.dim % self.num_heads:
-            raise ValueError(f"dim (D = {self.dim}) must be a positive multiple of num_heads "
-                             f"({self.num_heads})")  # fmt: skip
+            raise ValueError(
+                f"dim (D = {self.dim}) must be a positive multiple of num_heads ({self.num_heads})"
+            )
         if self.num_layers < 1 or self.num_layers % 2 == 0:
             raise ValueError(f"num_layers must be odd (skip transformer), got {self.num_layers}")
         if self.num_levels < 1:
@@ -120,10 +126,13 @@ class TokenizerModelConfig:
         for name in ("residual_dropout", "dropout", "quantize_dropout_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        if self.decoder_reach is not None and (self.token_mode != "temporal"
-                                               or self.decoder_reach < 0):
-            raise ValueError(f"decoder_reach needs token_mode 'temporal' and a value >= 0, got "
-                             f"{self.decoder_reach} with token_mode {self.token_mode!r}")
+        if self.decoder_reach is not None and (
+            self.token_mode != "temporal" or self.decoder_reach < 0
+        ):
+            raise ValueError(
+                f"decoder_reach needs token_mode 'temporal' and a value >= 0, got "
+                f"{self.decoder_reach} with token_mode {self.token_mode!r}"
+            )
         if self.output_smoothing < 0:
             raise ValueError(f"output_smoothing must be >= 0 (frames), got {self.output_smoothing}")
         if self.residual_noise < 0:
@@ -184,23 +193,39 @@ class Tokenizer(nn.Module):
         self.skeleton = normalizer.skeleton
         num_features = feature_layout(normalizer.skeleton).dim
         self.num_features = num_features
-        backbone = dict(num_tokens=config.num_tokens, d_model=config.dim,
-                        num_layers=config.num_layers, num_heads=config.num_heads,
-                        ff_size=config.ff_size, dropout=config.dropout, skip=config.skip,
-                        token_mode=config.token_mode, max_len=config.max_len,
-                        position=config.position)  # fmt: skip
+        backbone = dict(
+            num_tokens=config.num_tokens,
+            d_model=config.dim,
+            num_layers=config.num_layers,
+            num_heads=config.num_heads,
+            ff_size=config.ff_size,
+            dropout=config.dropout,
+            skip=config.skip,
+            token_mode=config.token_mode,
+            max_len=config.max_len,
+            position=config.position,
+        )
         self.encoder = MotionEncoder(num_features, **backbone)
-        self.decoder = MotionDecoder(num_features, reach=config.decoder_reach,
-                                     smoothing=config.output_smoothing, **backbone)
-        vq = dict(decay=config.decay, ema=config.ema, dead_code_threshold=config.dead_code_threshold,
-                  commitment_weight=config.commitment_weight,
-                  codebook_weight=config.codebook_weight)  # fmt: skip
+        self.decoder = MotionDecoder(
+            num_features, reach=config.decoder_reach, smoothing=config.output_smoothing, **backbone
+        )
+        vq = dict(
+            decay=config.decay,
+            ema=config.ema,
+            dead_code_threshold=config.dead_code_threshold,
+            commitment_weight=config.commitment_weight,
+            codebook_weight=config.codebook_weight,
+        )
         if config.kind in ("dc", "vq"):
             self.quantizer = VectorQuantizer(config.num_codes, config.dim, **vq)
         elif config.kind == "rvq":
             self.quantizer = ResidualVectorQuantizer(
-                config.num_levels, config.num_codes, config.dim,
-                quantize_dropout_prob=config.quantize_dropout_prob, **vq)  # fmt: skip
+                config.num_levels,
+                config.num_codes,
+                config.dim,
+                quantize_dropout_prob=config.quantize_dropout_prob,
+                **vq,
+            )
         else:
             self.quantizer = None
         if config.kind == "cont":
@@ -229,8 +254,10 @@ class Tokenizer(nn.Module):
         skel = get_skeleton(self.skeleton)
         feet = list(skel.foot_joints)
         contact_slice = feature_layout(skel)["foot_contact"]
-        raw = features[..., contact_slice] * self.norm_std[contact_slice] + self.norm_mean[
-            contact_slice]  # fmt: skip
+        raw = (
+            features[..., contact_slice] * self.norm_std[contact_slice]
+            + self.norm_mean[contact_slice]
+        )
         planted = (raw[:, :-1] > 0.5) & mask[:, :-1, None] & mask[:, 1:, None]  # (B, T-1, 4)
         speed = (joints[:, 1:, feet] - joints[:, :-1, feet]) * (skel.fps * skel.unit_scale)
         count = planted.sum() * 3
@@ -272,8 +299,9 @@ class Tokenizer(nn.Module):
             return encoding.residual
         if self.kind == "rvq":
             return encoding.prototype - self.structure(encoding)
-        raise ValueError(f"a {self.kind!r} tokenizer has no residual; the kinds with one are "
-                         f"{RESIDUAL_KINDS}")  # fmt: skip
+        raise ValueError(
+            f"a {self.kind!r} tokenizer has no residual; the kinds with one are {RESIDUAL_KINDS}"
+        )
 
     @torch.no_grad()
     def estimate_residual_scale(self, batches) -> float:
@@ -313,8 +341,9 @@ class Tokenizer(nn.Module):
         """Decoder input z~ (B, N, D), lengths (B,) -> features (B, T, F), T = max(lengths)."""
         return self.decoder(latent, lengths)
 
-    def decode_tokens(self, tokens: Tensor, lengths: Tensor, residual: Tensor | None = None
-                      ) -> Tensor:  # fmt: skip
+    def decode_tokens(
+        self, tokens: Tensor, lengths: Tensor, residual: Tensor | None = None
+    ) -> Tensor:
         """Decode from structural tokens alone (z~ = z_q) or with a residual (z~ = z_q + r / s,
         `residual`); an RVQ residual completes the base level, so it goes with (B, N) tokens."""
         latent = self.prototype(tokens)
@@ -322,8 +351,10 @@ class Tokenizer(nn.Module):
             if self.kind not in RESIDUAL_KINDS:
                 raise ValueError(f"a {self.kind!r} tokenizer takes no residual")
             if self.kind == "rvq" and tokens.dim() == 3:
-                raise ValueError(f"an RVQ residual completes the base level: give (B, N) base "
-                                 f"tokens, got all levels {tuple(tokens.shape)}")  # fmt: skip
+                raise ValueError(
+                    f"an RVQ residual completes the base level: give (B, N) base "
+                    f"tokens, got all levels {tuple(tokens.shape)}"
+                )
             latent = latent + residual / self.residual_scale
         return self.decode(latent, lengths)
 

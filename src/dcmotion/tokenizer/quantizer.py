@@ -47,9 +47,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 __all__ = [
-    "INITS", "CodeUsage", "QuantizerOutput", "ResidualQuantizerOutput", "ResidualVectorQuantizer",
-    "VectorQuantizer", "perplexity", "squared_distances",
-]  # fmt: skip
+    "INITS",
+    "CodeUsage",
+    "QuantizerOutput",
+    "ResidualQuantizerOutput",
+    "ResidualVectorQuantizer",
+    "VectorQuantizer",
+    "perplexity",
+    "squared_distances",
+]
 
 INITS = ("data", "random")
 
@@ -241,10 +247,16 @@ class VectorQuantizer(nn.Module):
         _check_int("num_codes", num_codes, 2)
         _check_int("dim", dim, 1)
         _check_number("decay", decay, 0.0 < decay < 1.0, "a number in the open interval (0, 1)")
-        _check_number("dead_code_threshold", dead_code_threshold, dead_code_threshold >= 0,
-                      "a number >= 0 (0 disables dead-code reset)")  # fmt: skip
-        for name, weight in (("commitment_weight", commitment_weight),
-                             ("codebook_weight", codebook_weight)):  # fmt: skip
+        _check_number(
+            "dead_code_threshold",
+            dead_code_threshold,
+            dead_code_threshold >= 0,
+            "a number >= 0 (0 disables dead-code reset)",
+        )
+        for name, weight in (
+            ("commitment_weight", commitment_weight),
+            ("codebook_weight", codebook_weight),
+        ):
             _check_number(name, weight, weight >= 0, "a number >= 0")
         _check_number("eps", eps, eps > 0, "a number > 0")
         if init not in INITS:
@@ -268,8 +280,10 @@ class VectorQuantizer(nn.Module):
         self.register_buffer("initialized", torch.tensor(init == "random"))
 
     def extra_repr(self) -> str:
-        return (f"num_codes={self.num_codes}, dim={self.dim}, ema={self.ema}, decay={self.decay}, "
-                f"dead_code_threshold={self.dead_code_threshold}, init={self.init!r}")  # fmt: skip
+        return (
+            f"num_codes={self.num_codes}, dim={self.dim}, ema={self.ema}, decay={self.decay}, "
+            f"dead_code_threshold={self.dead_code_threshold}, init={self.init!r}"
+        )
 
     @property
     def codebook(self) -> Tensor:
@@ -312,8 +326,11 @@ class VectorQuantizer(nn.Module):
             with torch.no_grad():
                 self._init_from_data(z.detach()[valid])
         elif not self.training and not initialized:
-            warnings.warn("VectorQuantizer(init='data') used in eval mode before any training "
-                          "forward: the codebook is still all zeros", stacklevel=2)  # fmt: skip
+            warnings.warn(
+                "VectorQuantizer(init='data') used in eval mode before any training "
+                "forward: the codebook is still all zeros",
+                stacklevel=2,
+            )
 
         with torch.no_grad():
             indices = self.distances(z).argmin(-1).masked_fill(~valid, -1)
@@ -336,10 +353,15 @@ class VectorQuantizer(nn.Module):
             with torch.no_grad():
                 self._learn(z.detach(), valid, flat, counts)
         return QuantizerOutput(
-            prototype=prototype, straight_through=straight_through, indices=indices,
-            commitment_loss=commitment, codebook_loss=codebook, loss=loss,
-            perplexity=perplexity(counts), usage=(counts > 0).float().mean(),
-        )  # fmt: skip
+            prototype=prototype,
+            straight_through=straight_through,
+            indices=indices,
+            commitment_loss=commitment,
+            codebook_loss=codebook,
+            loss=loss,
+            perplexity=perplexity(counts),
+            usage=(counts > 0).float().mean(),
+        )
 
     # --- training-time updates (no grad) ---
 
@@ -349,8 +371,10 @@ class VectorQuantizer(nn.Module):
         if mask is None:
             return torch.ones(z.shape[:2], dtype=torch.bool, device=z.device)
         if mask.dtype != torch.bool or mask.shape != z.shape[:2]:
-            raise ValueError(f"expected a bool mask of shape {tuple(z.shape[:2])}, "
-                             f"got {mask.dtype} {tuple(mask.shape)}")  # fmt: skip
+            raise ValueError(
+                f"expected a bool mask of shape {tuple(z.shape[:2])}, "
+                f"got {mask.dtype} {tuple(mask.shape)}"
+            )
         return mask
 
     def _init_from_data(self, candidates: Tensor) -> None:
@@ -472,7 +496,7 @@ class ResidualVectorQuantizer(nn.Module):
         n = 1 if shared_codebook else num_levels
         self.quantizers = nn.ModuleList(
             VectorQuantizer(num_codes, dim, **vq_kwargs) for _ in range(n)
-        )  # fmt: skip
+        )
 
     def level(self, q: int) -> VectorQuantizer:
         """The quantiser of level q (the same one for every level with a shared codebook)."""
@@ -491,8 +515,9 @@ class ResidualVectorQuantizer(nn.Module):
             levels: decode from the first `levels` levels only (1..Q); None means all.
         """
         if indices.shape[-1] != self.num_levels:
-            raise ValueError(f"expected indices of shape (B, N, {self.num_levels}), "
-                             f"got {tuple(indices.shape)}")  # fmt: skip
+            raise ValueError(
+                f"expected indices of shape (B, N, {self.num_levels}), got {tuple(indices.shape)}"
+            )
         levels = self.num_levels if levels is None else levels
         ok = not isinstance(levels, bool) and isinstance(levels, int)
         if not ok or not 1 <= levels <= self.num_levels:
@@ -540,12 +565,19 @@ class ResidualVectorQuantizer(nn.Module):
         straight_through = z + (prototype - z).detach()
         commit_t, codebook_t, loss_t = torch.stack(commit), torch.stack(codebook), torch.stack(loss)
         return ResidualQuantizerOutput(
-            prototype=prototype, straight_through=straight_through, indices=indices,
-            level_commitment_loss=commit_t, level_codebook_loss=codebook_t, level_loss=loss_t,
-            commitment_loss=commit_t.sum() / active, codebook_loss=codebook_t.sum() / active,
-            loss=loss_t.sum() / active, perplexity=torch.stack(ppl), usage=torch.stack(usage),
+            prototype=prototype,
+            straight_through=straight_through,
+            indices=indices,
+            level_commitment_loss=commit_t,
+            level_codebook_loss=codebook_t,
+            level_loss=loss_t,
+            commitment_loss=commit_t.sum() / active,
+            codebook_loss=codebook_t.sum() / active,
+            loss=loss_t.sum() / active,
+            perplexity=torch.stack(ppl),
+            usage=torch.stack(usage),
             num_active_levels=active,
-        )  # fmt: skip
+        )
 
 
 # --- long-running usage statistics ------------------------------------------------------------
@@ -575,8 +607,9 @@ class CodeUsage:
         flat = indices.detach().reshape(-1).to(self.counts.device)
         hist = torch.bincount(flat[flat >= 0], minlength=self.num_codes)
         if hist.numel() > self.num_codes:
-            raise ValueError(f"indices must lie in [-1, {self.num_codes - 1}], "
-                             f"got {int(flat.max())}")  # fmt: skip
+            raise ValueError(
+                f"indices must lie in [-1, {self.num_codes - 1}], got {int(flat.max())}"
+            )
         self.counts += hist
 
     def all_reduce(self) -> None:

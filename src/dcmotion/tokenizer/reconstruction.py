@@ -16,16 +16,22 @@ import torch
 from dcmotion.data import collate
 from dcmotion.training.checkpoint import load_checkpoint
 
-__all__ = ["RECONSTRUCTION_COLUMNS", "reconstruction_fid", "reconstruction_metrics",
-           "evaluate_reconstruction"]  # fmt: skip
+__all__ = [
+    "RECONSTRUCTION_COLUMNS",
+    "reconstruction_fid",
+    "reconstruction_metrics",
+    "evaluate_reconstruction",
+]
 
 # Table III's reconstruction columns: (metric key, column heading, format)
-RECONSTRUCTION_COLUMNS = (("val/mpjpe_mm", "MPJPE mm", ".1f"), ("recon_fid", "recon FID", ".3f"),
-                          ("val/mpjpe_mm_prototype", "MPJPE z_q only", ".1f"),
-                          ("val/feature_l1", "feature L1", ".3f"),
-                          ("val/codebook_usage", "usage", ".2f"),
-                          ("val/perplexity", "perplexity", ".0f"))  # fmt: skip
-
+RECONSTRUCTION_COLUMNS = (
+    ("val/mpjpe_mm", "MPJPE mm", ".1f"),
+    ("recon_fid", "recon FID", ".3f"),
+    ("val/mpjpe_mm_prototype", "MPJPE z_q only", ".1f"),
+    ("val/feature_l1", "feature L1", ".3f"),
+    ("val/codebook_usage", "usage", ".2f"),
+    ("val/perplexity", "perplexity", ".0f"),
+)
 
 
 def reconstruction_fid(model, loader, evaluator) -> float:
@@ -44,9 +50,12 @@ def reconstruction_fid(model, loader, evaluator) -> float:
             for i, n in enumerate(lengths.tolist()):
                 real.append(norm.denormalize(x[i, :n]).numpy())
                 recon.append(norm.denormalize(out[i, :n]).numpy())
+
     def embed(clips):
-        return torch.cat([embed_motions(evaluator, clips[k: k + 64], "cpu")
-                          for k in range(0, len(clips), 64)]).numpy()  # fmt: skip
+        return torch.cat(
+            [embed_motions(evaluator, clips[k : k + 64], "cpu") for k in range(0, len(clips), 64)]
+        ).numpy()
+
     return fid_from_embeddings(embed(recon), embed(real))
 
 
@@ -58,8 +67,9 @@ def reconstruction_metrics(stage, run_dir: Path, split: str, evaluator=None) -> 
     model = load_tokenizer(run_dir)
     ds = stage._dataset(split, seed=777)
     ds.set_epoch(0)
-    loader = torch.utils.data.DataLoader(ds, batch_size=32, shuffle=False,
-                                         collate_fn=lambda items: collate(items, trim=True))  # fmt: skip
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=32, shuffle=False, collate_fn=lambda items: collate(items, trim=True)
+    )
     with torch.no_grad():
         metrics = stage.validate(model, loader)
     metrics["params_m"] = sum(p.numel() for p in model.parameters()) / 1e6
@@ -68,8 +78,9 @@ def reconstruction_metrics(stage, run_dir: Path, split: str, evaluator=None) -> 
     return metrics
 
 
-def evaluate_reconstruction(run: str | Path, data: str | Path, split: str = "test",
-                            evaluator=None) -> dict:  # fmt: skip
+def evaluate_reconstruction(
+    run: str | Path, data: str | Path, split: str = "test", evaluator=None
+) -> dict:
     """Reconstruction metrics of a trained tokenizer run (its best checkpoint) on `split` of the
     HumanML3D-format folder `data`: {"val/mpjpe_mm", "val/feature_l1", ... , "params_m"} as in
     Table III, and with an `Evaluator` "recon_fid". The crops are fixed (seed 777), so two calls
@@ -79,8 +90,9 @@ def evaluate_reconstruction(run: str | Path, data: str | Path, split: str = "tes
     from dcmotion.training.config import from_dict
 
     run = Path(run)
-    ckpt = load_checkpoint(run / "best" if (run / "best").is_dir() else run, stage="tokenizer",
-                           weights=False)  # fmt: skip
+    ckpt = load_checkpoint(
+        run / "best" if (run / "best").is_dir() else run, stage="tokenizer", weights=False
+    )
     config = from_dict(TokenizerConfig, ckpt.config, where=f"{ckpt.path} config")
     config.data.dir = str(data)
     if not HumanML3DFolder(data).split_path(split).is_file():

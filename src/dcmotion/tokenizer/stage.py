@@ -66,16 +66,21 @@ def load_tokenizer(path: str | Path, map_location: str = "cpu") -> Tokenizer:
     ckpt: Checkpoint = load_checkpoint(path, stage="tokenizer", map_location=map_location)
     config = from_dict(TokenizerModelConfig, ckpt.config["model"], where=f"{ckpt.path} model")
     state = ckpt.extra["normalizer"]
-    normalizer = Normalizer(np.asarray(state["mean"], dtype=np.float32),
-                            np.asarray(state["std"], dtype=np.float32),
-                            skeleton=state["skeleton"], feat_bias=state["feat_bias"])  # fmt: skip
+    normalizer = Normalizer(
+        np.asarray(state["mean"], dtype=np.float32),
+        np.asarray(state["std"], dtype=np.float32),
+        skeleton=state["skeleton"],
+        feat_bias=state["feat_bias"],
+    )
     model = Tokenizer(config, normalizer)
     missing, unexpected = model.load_state_dict(ckpt.state_dict, strict=False)
     if missing or unexpected:
         from dcmotion.training.checkpoint import CheckpointError
 
-        raise CheckpointError(f"{ckpt.path}: weights do not fit a {config.kind!r} tokenizer "
-                              f"(missing {missing[:4]}, unexpected {unexpected[:4]})")  # fmt: skip
+        raise CheckpointError(
+            f"{ckpt.path}: weights do not fit a {config.kind!r} tokenizer "
+            f"(missing {missing[:4]}, unexpected {unexpected[:4]})"
+        )
     model.checkpoint = ckpt  # where it came from (path, hash) for the stages built on it
     return model.eval()
 
@@ -101,9 +106,14 @@ class TokenizerStage:
     # -- data -------------------------------------------------------------------------------------
     def _dataset(self, split: str, seed: int) -> Text2MotionDataset:
         d = self.config.data
-        return Text2MotionDataset(self.folder, split, self.normalizer,
-                                  min_motion_len=d.min_motion_len,
-                                  max_motion_length=d.max_motion_length, seed=seed)  # fmt: skip
+        return Text2MotionDataset(
+            self.folder,
+            split,
+            self.normalizer,
+            min_motion_len=d.min_motion_len,
+            max_motion_length=d.max_motion_length,
+            seed=seed,
+        )
 
     def train_dataset(self):
         data = self.config.data
@@ -150,8 +160,12 @@ class TokenizerStage:
         model.estimate_residual_scale(self._scale_batches(model))
         norm = self.normalizer.state_dict()
         return {
-            "normalizer": {"mean": norm["mean"].tolist(), "std": norm["std"].tolist(),
-                           "skeleton": norm["skeleton"], "feat_bias": norm["feat_bias"]},
+            "normalizer": {
+                "mean": norm["mean"].tolist(),
+                "std": norm["std"].tolist(),
+                "skeleton": norm["skeleton"],
+                "feat_bias": norm["feat_bias"],
+            },
             "residual_scale": float(model.residual_scale),
             "kind": model.kind,
             "dataset": str(self.folder.root),
@@ -184,10 +198,19 @@ class TokenizerStage:
             variants = {"": model.decode(reconstruction_latent(enc), lengths)}
             if enc.tokens is not None:
                 tokens = enc.tokens
-                flat = tokens.reshape(-1, tokens.shape[-1]) if tokens.dim() == 3 else tokens.reshape(-1, 1)
-                counts = torch.stack([torch.bincount(flat[:, q][flat[:, q] >= 0],
-                                                     minlength=model.config.num_codes)
-                                      for q in range(flat.shape[1])])  # fmt: skip
+                flat = (
+                    tokens.reshape(-1, tokens.shape[-1])
+                    if tokens.dim() == 3
+                    else tokens.reshape(-1, 1)
+                )
+                counts = torch.stack(
+                    [
+                        torch.bincount(
+                            flat[:, q][flat[:, q] >= 0], minlength=model.config.num_codes
+                        )
+                        for q in range(flat.shape[1])
+                    ]
+                )
                 histogram = counts if histogram is None else histogram + counts
             if model.kind == "dc":
                 r = enc.residual

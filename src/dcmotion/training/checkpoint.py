@@ -35,10 +35,19 @@ from dcmotion import __version__
 from dcmotion.io.files import atomic_dir
 
 __all__ = [
-    "CheckpointError", "Checkpoint", "save_checkpoint", "load_checkpoint", "file_sha256",
-    "save_train_state", "load_train_state", "restore_optimizer", "rng_state", "set_rng_state",
-    "FORMAT", "recover_partial_writes",
-]  # fmt: skip
+    "CheckpointError",
+    "Checkpoint",
+    "save_checkpoint",
+    "load_checkpoint",
+    "file_sha256",
+    "save_train_state",
+    "load_train_state",
+    "restore_optimizer",
+    "rng_state",
+    "set_rng_state",
+    "FORMAT",
+    "recover_partial_writes",
+]
 
 FORMAT = "dcmotion-checkpoint"
 FORMAT_VERSION = 1
@@ -89,8 +98,10 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
-def recover_partial_writes(run_dir: str | os.PathLike, names: tuple[str, ...] = ("last", "best"),
-                           ) -> list[Path]:  # fmt: skip
+def recover_partial_writes(
+    run_dir: str | os.PathLike,
+    names: tuple[str, ...] = ("last", "best"),
+) -> list[Path]:
     """Tidy what a run killed while writing a checkpoint leaves in `run_dir`: the hidden
     `.NAME.tmp-*` folders (an unfinished new checkpoint) are removed, and `.NAME.old-*` (the
     previous checkpoint, moved aside by `dcmotion.io.files.atomic_dir`) is moved back to NAME
@@ -177,14 +188,20 @@ def _json_default(value):
 
 
 def _restore_hint(path: Path) -> str:
-    return (f"restore {path} from its source (re-run training with --resume, or reinstall the "
-            "package for a bundled model)")  # fmt: skip
+    return (
+        f"restore {path} from its source (re-run training with --resume, or reinstall the "
+        "package for a bundled model)"
+    )
 
 
 def load_checkpoint(
-    path: str | os.PathLike, *, stage: str | None = None, map_location: str = "cpu",
-    verify: bool = True, weights: bool = True,
-) -> Checkpoint:  # fmt: skip
+    path: str | os.PathLike,
+    *,
+    stage: str | None = None,
+    map_location: str = "cpu",
+    verify: bool = True,
+    weights: bool = True,
+) -> Checkpoint:
     """Read a checkpoint folder (or a run folder: its `best/`, else `last/`).
 
     `weights=False` reads the JSON alone (stage, config, parents, recorded hash): no hashing and
@@ -208,13 +225,16 @@ def load_checkpoint(
     try:
         meta = json.loads(meta_path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{meta_path}: damaged checkpoint metadata ({exc}); "
-                              f"{_restore_hint(path)}") from None  # fmt: skip
+        raise CheckpointError(
+            f"{meta_path}: damaged checkpoint metadata ({exc}); {_restore_hint(path)}"
+        ) from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(f"{meta_path}: not a {FORMAT} file")
     if meta.get("format_version", 0) > FORMAT_VERSION:
-        raise CheckpointError(f"{meta_path}: format version {meta.get('format_version')} is "
-                              f"newer than this dcmotion ({__version__}) reads; upgrade dcmotion")  # fmt: skip
+        raise CheckpointError(
+            f"{meta_path}: format version {meta.get('format_version')} is "
+            f"newer than this dcmotion ({__version__}) reads; upgrade dcmotion"
+        )
     if stage is not None and meta.get("stage") != stage:
         raise CheckpointError(
             f"{path}: a {meta.get('stage')!r} checkpoint, expected a {stage!r} checkpoint"
@@ -231,8 +251,9 @@ def load_checkpoint(
     try:
         state = load_file(str(weights_path), device=map_location)
     except Exception as exc:  # safetensors raises its own error types
-        raise CheckpointError(f"{weights_path}: unreadable weights ({exc}); "
-                              f"{_restore_hint(path)}") from None  # fmt: skip
+        raise CheckpointError(
+            f"{weights_path}: unreadable weights ({exc}); {_restore_hint(path)}"
+        ) from None
     return Checkpoint(path=path, state_dict=state, meta=meta)
 
 
@@ -259,14 +280,16 @@ def set_rng_state(tensors: dict[str, torch.Tensor], meta: dict) -> None:
         if len(states) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(states)
     name, pos, has_gauss, cached = meta["numpy"]
-    np.random.set_state((name, tensors["rng.numpy"].numpy().astype(np.uint32), pos, has_gauss,
-                         cached))  # fmt: skip
+    np.random.set_state(
+        (name, tensors["rng.numpy"].numpy().astype(np.uint32), pos, has_gauss, cached)
+    )
     version, internal, gauss = meta["python"]
     random.setstate((version, tuple(internal), gauss))
 
 
-def save_train_state(optimizer: torch.optim.Optimizer, scheduler, info: dict
-                     ) -> tuple[dict[str, torch.Tensor], dict]:  # fmt: skip
+def save_train_state(
+    optimizer: torch.optim.Optimizer, scheduler, info: dict
+) -> tuple[dict[str, torch.Tensor], dict]:
     """Optimizer (+ scheduler) state and RNG states as (tensors, json) for `save_checkpoint`."""
     opt = optimizer.state_dict()
     tensors: dict[str, torch.Tensor] = {}
@@ -293,8 +316,9 @@ def load_train_state(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], 
     path = Path(path)
     t_path, m_path = path / TRAIN_TENSORS, path / TRAIN_META
     if not t_path.is_file() or not m_path.is_file():
-        raise CheckpointError(f"{path}: no training state to resume from (expected "
-                              f"{TRAIN_TENSORS} and {TRAIN_META})")  # fmt: skip
+        raise CheckpointError(
+            f"{path}: no training state to resume from (expected {TRAIN_TENSORS} and {TRAIN_META})"
+        )
     try:
         meta = json.loads(m_path.read_text())
     except json.JSONDecodeError as exc:
@@ -313,10 +337,9 @@ def restore_optimizer(optimizer: torch.optim.Optimizer, scheduler, tensors, meta
         prefix = f"optim.{pid}."
         for key, value in tensors.items():
             if key.startswith(prefix):
-                entry[key[len(prefix):]] = value
+                entry[key[len(prefix) :]] = value
         state[int(pid)] = entry
     optimizer.load_state_dict({"state": state, "param_groups": opt_meta["param_groups"]})
     if scheduler is not None and meta.get("scheduler") is not None:
         scheduler.load_state_dict(meta["scheduler"])
     set_rng_state(tensors, meta["rng"])
-

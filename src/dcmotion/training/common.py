@@ -105,8 +105,9 @@ class FrozenTokenizerStage:
         if self._cache is None:
             from dcmotion.text import TextFeatureCache
 
-            self._cache = TextFeatureCache(text_cache_root(self.config.text), self.text_encoder,
-                                           tokens=self._uses_words)  # fmt: skip
+            self._cache = TextFeatureCache(
+                text_cache_root(self.config.text), self.text_encoder, tokens=self._uses_words
+            )
         return self._cache.encode(captions)
 
     def _texts(self, captions: list[str]) -> torch.Tensor:
@@ -118,12 +119,18 @@ class FrozenTokenizerStage:
         if dist.is_main:  # encode every caption once, before the other ranks read the cache
             from dcmotion.text import TextFeatureCache
 
-            captions = sorted({c.caption for split in (self.config.data.train_split,
-                                                       self.config.data.val_split)
-                               if self._has_split(split)
-                               for e in self._dataset(split, 0).entries for c in e.captions})  # fmt: skip
-            with TextFeatureCache(text_cache_root(self.config.text), self.text_encoder,
-                                  tokens=self._uses_words) as cache:  # fmt: skip
+            captions = sorted(
+                {
+                    c.caption
+                    for split in (self.config.data.train_split, self.config.data.val_split)
+                    if self._has_split(split)
+                    for e in self._dataset(split, 0).entries
+                    for c in e.captions
+                }
+            )
+            with TextFeatureCache(
+                text_cache_root(self.config.text), self.text_encoder, tokens=self._uses_words
+            ) as cache:
                 cache.build(captions)
         barrier()
 
@@ -139,9 +146,14 @@ class FrozenTokenizerStage:
 
     def _dataset(self, split: str, seed: int) -> Text2MotionDataset:
         d = self.config.data
-        return Text2MotionDataset(self.config.data.dir, split, self.normalizer,
-                                  min_motion_len=d.min_motion_len,
-                                  max_motion_length=d.max_motion_length, seed=seed)  # fmt: skip
+        return Text2MotionDataset(
+            self.config.data.dir,
+            split,
+            self.normalizer,
+            min_motion_len=d.min_motion_len,
+            max_motion_length=d.max_motion_length,
+            seed=seed,
+        )
 
     def train_dataset(self):
         data = self.config.data

@@ -22,9 +22,15 @@ from typing import Any, Literal, TypeVar, get_args, get_origin, get_type_hints
 import yaml
 
 __all__ = [
-    "ConfigError", "from_dict", "to_dict", "load_config", "apply_overrides", "preset_path",
-    "config_hash", "available_presets",
-]  # fmt: skip
+    "ConfigError",
+    "from_dict",
+    "to_dict",
+    "load_config",
+    "apply_overrides",
+    "preset_path",
+    "config_hash",
+    "available_presets",
+]
 
 C = TypeVar("C")
 
@@ -222,19 +228,25 @@ def _blame_override(exc: ConfigError, where: str, overrides: list[str]) -> Confi
     message = str(exc)
     if not message.startswith(where + "."):
         return exc
-    located = message[len(where) + 1:]  # "train.lr: expected a number, got 'abc'"
+    located = message[len(where) + 1 :]  # "train.lr: expected a number, got 'abc'"
     spot = located.split(":", 1)[0]
     for item in overrides:
         key = item.split("=", 1)[0].strip()
         section = key.rsplit(".", 1)[0] if "." in key else ""
         leaf = key.rsplit(".", 1)[-1]
-        if (spot == key or spot.startswith(key + "[") or spot.startswith(key + ".")
-                or (spot == section and repr(leaf) in located)):  # fmt: skip
+        if (
+            spot == key
+            or spot.startswith(key + "[")
+            or spot.startswith(key + ".")
+            or (spot == section and repr(leaf) in located)
+        ):
             return ConfigError(f"override {item!r}: {located}")
     touched = [o for o in overrides if o.split("=", 1)[0].strip().startswith(spot + ".")]
     if touched:
-        return ConfigError(f"{message} (after the override{'s' if len(touched) > 1 else ''} "
-                           f"{', '.join(map(repr, touched))})")  # fmt: skip
+        return ConfigError(
+            f"{message} (after the override{'s' if len(touched) > 1 else ''} "
+            f"{', '.join(map(repr, touched))})"
+        )
     return exc
 
 

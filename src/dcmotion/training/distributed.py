@@ -15,8 +15,15 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-__all__ = ["DistInfo", "init_distributed", "shutdown_distributed", "epoch_indices", "barrier",
-           "broadcast_object", "resolve_device"]  # fmt: skip
+__all__ = [
+    "DistInfo",
+    "init_distributed",
+    "shutdown_distributed",
+    "epoch_indices",
+    "barrier",
+    "broadcast_object",
+    "resolve_device",
+]
 
 
 @dataclass(frozen=True)
@@ -38,7 +45,9 @@ class DistInfo:
 def resolve_device(preference: str, local_rank: int = 0) -> torch.device:
     """'auto' -> the local GPU when there is one, else the CPU; 'cpu', 'cuda', 'cuda:1' as given."""
     if preference == "auto":
-        return torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+        return (
+            torch.device(f"cuda:{local_rank}") if torch.cuda.is_available() else torch.device("cpu")
+        )
     device = torch.device(preference)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {preference!r} requested but CUDA is not available")
@@ -78,10 +87,16 @@ def broadcast_object(obj, src: int = 0):
 
 
 def epoch_indices(
-    num_items: int, epoch: int, seed: int, rank: int = 0, world_size: int = 1,
-    batch_size: int = 1, shuffle: bool = True, lengths: np.ndarray | None = None,
+    num_items: int,
+    epoch: int,
+    seed: int,
+    rank: int = 0,
+    world_size: int = 1,
+    batch_size: int = 1,
+    shuffle: bool = True,
+    lengths: np.ndarray | None = None,
     bucket_batches: int = 32,
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """This rank's item indices for an epoch; consecutive `batch_size` runs are its batches.
 
     A permutation fixed by (seed, epoch) is cut into global batches of batch_size x world_size

@@ -27,20 +27,34 @@ import yaml
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from dcmotion.training.checkpoint import (
-    CheckpointError, load_checkpoint, load_train_state, recover_partial_writes, restore_optimizer,
-    save_checkpoint, save_train_state,
-)  # fmt: skip
+    CheckpointError,
+    load_checkpoint,
+    load_train_state,
+    recover_partial_writes,
+    restore_optimizer,
+    save_checkpoint,
+    save_train_state,
+)
 from dcmotion.training.config import ConfigError, from_dict, to_dict
 from dcmotion.training.distributed import (
-    DistInfo, barrier, broadcast_object, epoch_indices, init_distributed,
-)  # fmt: skip
+    DistInfo,
+    barrier,
+    broadcast_object,
+    epoch_indices,
+    init_distributed,
+)
 
 __all__ = ["TrainConfig", "Stage", "fit", "RunResult", "RESUME_MAY_CHANGE"]
 
 #: Config keys that may differ when resuming (they do not change what is being trained).
 RESUME_MAY_CHANGE = {
-    "train.max_steps", "train.log_every", "train.val_every", "train.save_every",
-    "train.num_workers", "train.device", "train.progress",
+    "train.max_steps",
+    "train.log_every",
+    "train.val_every",
+    "train.save_every",
+    "train.num_workers",
+    "train.device",
+    "train.progress",
     "data.dir",  # the same data may have moved; its shape is checked when the weights load
 }
 
@@ -118,7 +132,9 @@ def _flatten(data: dict, prefix: str = "") -> dict:
 
 def _check_resume_config(saved: dict, current: dict, where: Path) -> None:
     a, b = _flatten(saved), _flatten(current)
-    differ = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUME_MAY_CHANGE)
+    differ = sorted(
+        k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in RESUME_MAY_CHANGE
+    )
     if differ:
         detail = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in differ[:6])
         raise CheckpointError(
@@ -215,8 +231,9 @@ def fit(
 
     _seed_all(cfg.seed)  # same initial weights on every rank
     model = stage.build_model().to(dist.device)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas),
-                                  weight_decay=cfg.weight_decay)  # fmt: skip
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay
+    )
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(cfg))
     step, epoch, batch_in_epoch, best = 0, 0, 0, None
     train_ds = stage.train_dataset()
@@ -257,8 +274,9 @@ def fit(
     if main and cfg.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=cfg.max_steps, initial=step, desc=stage.name, unit="step",
-                   dynamic_ncols=True)  # fmt: skip
+        bar = tqdm(
+            total=cfg.max_steps, initial=step, desc=stage.name, unit="step", dynamic_ncols=True
+        )
     frames_seen, clock = 0, time.perf_counter()
     steps_here = 0
     last_metrics: dict = {}
@@ -267,27 +285,46 @@ def fit(
         extra = stage.checkpoint_extra(core)
         train_state = None
         if with_state:
-            train_state = save_train_state(optimizer, scheduler, {
-                "step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch, "best": best})
-        save_checkpoint(run_dir / dest, core.state_dict(), stage=stage.name, config=config_data,
-                        kind=getattr(core, "kind", None), step=step, epoch=epoch,
-                        metrics=metrics, extra=extra, parents=stage.parents(),
-                        train_state=train_state)  # fmt: skip
+            train_state = save_train_state(
+                optimizer,
+                scheduler,
+                {"step": step, "epoch": epoch, "batch_in_epoch": batch_in_epoch, "best": best},
+            )
+        save_checkpoint(
+            run_dir / dest,
+            core.state_dict(),
+            stage=stage.name,
+            config=config_data,
+            kind=getattr(core, "kind", None),
+            step=step,
+            epoch=epoch,
+            metrics=metrics,
+            extra=extra,
+            parents=stage.parents(),
+            train_state=train_state,
+        )
 
     def run_validation() -> dict:
         nonlocal best
         metrics = {}
         if main and val_ds is not None and len(val_ds) > 0:
-            loader = DataLoader(val_ds, batch_size=cfg.batch_size, shuffle=False,
-                                collate_fn=stage.collate, num_workers=cfg.num_workers,
-                                generator=torch.Generator().manual_seed(cfg.seed))  # fmt: skip
+            loader = DataLoader(
+                val_ds,
+                batch_size=cfg.batch_size,
+                shuffle=False,
+                collate_fn=stage.collate,
+                num_workers=cfg.num_workers,
+                generator=torch.Generator().manual_seed(cfg.seed),
+            )
             core.eval()
             with torch.no_grad():
                 metrics = stage.validate(core, loader)
             core.train()
             value = metrics.get(stage.best_metric)
             if value is not None and math.isfinite(value):
-                better = best is None or (value < best if stage.best_mode == "min" else value > best)
+                better = best is None or (
+                    value < best if stage.best_mode == "min" else value > best
+                )
                 if better:
                     best = value
                     save("best", metrics, with_state=False)
@@ -300,20 +337,32 @@ def fit(
             if hasattr(train_ds, "set_epoch"):
                 train_ds.set_epoch(epoch)
             lengths = getattr(train_ds, "lengths", None) if cfg.bucket_by_length else None
-            indices = epoch_indices(len(train_ds), epoch, cfg.seed, dist.rank, dist.world_size,
-                                    cfg.batch_size, lengths=lengths)  # fmt: skip
+            indices = epoch_indices(
+                len(train_ds),
+                epoch,
+                cfg.seed,
+                dist.rank,
+                dist.world_size,
+                cfg.batch_size,
+                lengths=lengths,
+            )
             if len(indices) < cfg.batch_size:
                 raise ValueError(
                     f"{stage.name}: the training set has {len(train_ds)} items, fewer than one "
                     f"batch of {cfg.batch_size} per process ({dist.world_size} processes)"
                 )
-            indices = indices[batch_in_epoch * cfg.batch_size:]
+            indices = indices[batch_in_epoch * cfg.batch_size :]
             # its own generator: creating a loader must not draw from the global RNG, or a
             # resumed run (which creates one mid-epoch) would diverge from an unbroken one
-            loader = DataLoader(Subset(train_ds, indices.tolist()), batch_size=cfg.batch_size,
-                                shuffle=False, drop_last=True, collate_fn=stage.collate,
-                                num_workers=cfg.num_workers,
-                                generator=torch.Generator().manual_seed(cfg.seed + epoch))  # fmt: skip
+            loader = DataLoader(
+                Subset(train_ds, indices.tolist()),
+                batch_size=cfg.batch_size,
+                shuffle=False,
+                drop_last=True,
+                collate_fn=stage.collate,
+                num_workers=cfg.num_workers,
+                generator=torch.Generator().manual_seed(cfg.seed + epoch),
+            )
             for batch in loader:
                 loss, metrics = stage.loss(model, batch)
                 if not torch.isfinite(loss):
@@ -325,8 +374,9 @@ def fit(
                 loss.backward()
                 grad_norm = None
                 if cfg.grad_clip is not None:
-                    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(),
-                                                                     cfg.grad_clip))  # fmt: skip
+                    grad_norm = float(
+                        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                    )
                 optimizer.step()
                 scheduler.step()
                 step += 1
@@ -337,9 +387,12 @@ def fit(
                 if main and (step % cfg.log_every == 0 or step == cfg.max_steps):
                     elapsed = max(time.perf_counter() - clock, 1e-9)
                     fps = frames_seen * dist.world_size / elapsed
-                    record = {"train/loss": float(loss.detach()), "train/lr": scheduler.get_last_lr()[0],
-                              "train/frames_per_s": fps,
-                              **{f"train/{k}": float(v) for k, v in metrics.items()}}  # fmt: skip
+                    record = {
+                        "train/loss": float(loss.detach()),
+                        "train/lr": scheduler.get_last_lr()[0],
+                        "train/frames_per_s": fps,
+                        **{f"train/{k}": float(v) for k, v in metrics.items()},
+                    }
                     if grad_norm is not None:
                         record["train/grad_norm"] = grad_norm
                     logger.log(step, epoch, record)
