@@ -149,7 +149,7 @@ def test_edit_the_last_motion_and_refuse_an_upload_that_is_not_a_motion(page, tm
     page.locator("#upload input[type=file]").set_input_files(str(table))
     page.locator("#upload", has_text="table.npy").wait_for()
     page.locator("#edit").click()
-    page.get_by_text("table.npy: shape (4, 5); expected t2m features (T, 263)").wait_for()
+    page.get_by_text("table.npy: shape (4, 5) is not a motion", exact=False).wait_for()
 
 
 def _viewer(page):

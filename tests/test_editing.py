@@ -212,7 +212,9 @@ def test_bad_sources_are_refused(pipe, source, tmp_path):
     with pytest.raises(EditError, match="prompt is empty"):
         edit(pipe, source, "  ", regenerate=[(1.0, 2.0)])
     np.save(tmp_path / "kit.npy", np.zeros((50, 251), np.float32))
-    with pytest.raises(EditError, match="kit.npy: shape \\(50, 251\\); expected t2m features"):
+    with pytest.raises(
+        EditError, match="kit.npy: shape \\(50, 251\\) is a 'kit' motion, but skeleton 't2m'"
+    ):
         load_source(tmp_path / "kit.npy")
     (tmp_path / "notes.txt").write_text("hello")
     with pytest.raises(EditError, match="unknown motion file type '.txt'"):

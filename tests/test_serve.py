@@ -170,7 +170,9 @@ def test_edit_refuses_files_that_are_not_motions_and_ranges_outside_the_source(s
     c = client(server, tmp_path)
     not_motion = tmp_path / "table.npy"
     np.save(not_motion, np.zeros((5, 7), np.float32))
-    with pytest.raises(AppError, match=r"shape \(5, 7\); expected t2m features \(T, 263\)"):
+    with pytest.raises(
+        AppError, match=r"shape \(5, 7\) is not a motion, .* expects \(T, 263\) features"
+    ):
         c.predict(handle_file(str(not_motion)), 0.5, 1.0, "a person bows", 0, api_name="/edit")
     garbage = tmp_path / "broken.bvh"
     garbage.write_text("this is not a BVH file\n", encoding="utf-8")

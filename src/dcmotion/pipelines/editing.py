@@ -591,12 +591,12 @@ def compose(
 # -- sources ----------------------------------------------------------------------------------
 def load_source(path: str | os.PathLike, skeleton: str = "t2m") -> np.ndarray:
     """A motion file as (T, 22, 3) joint positions in metres: features `.npy` (T, 263, not
-    normalised), joints `.npy` (T, 22, 3), or a `.bvh` on the t2m skeleton at 20 fps (what
+    normalised) or joints `.npy` (T, 22, 3), read by the one motion loader
+    (`dcmotion.io.render.load_joints`), or a `.bvh` on the t2m skeleton at 20 fps (what
     `dcmotion generate` writes)."""
     from dcmotion.io import limits
-    from dcmotion.io.files import MotionFileError, load_npy
-    from dcmotion.motion import features_to_joints
-    from dcmotion.motion.layout import feature_layout
+    from dcmotion.io.files import MotionFileError
+    from dcmotion.io.render import load_joints
     from dcmotion.motion.skeleton import get_skeleton
 
     path = Path(path)
@@ -608,20 +608,10 @@ def load_source(path: str | os.PathLike, skeleton: str = "t2m") -> np.ndarray:
         limits.check_file_size(path, EditError)
     if suffix == ".npy":
         try:  # the header first: frames within limits, a real dtype, the bytes really there
-            arr = load_npy(path, max_frames=limits.max_frames(skel.fps))
+            joints, _ = load_joints(path, skel)
         except MotionFileError as exc:
             raise EditError(str(exc)) from None
-        dim = feature_layout(skel).dim
-        if arr.ndim == 2 and arr.shape[1] == dim:
-            if not np.isfinite(arr).all():
-                raise EditError(f"{path}: NaN or infinite values in the features")
-            arr = features_to_joints(arr.astype(np.float64), skel)
-        elif not (arr.ndim == 3 and arr.shape[1:] == (skel.num_joints, 3)):
-            raise EditError(
-                f"{path}: shape {arr.shape}; expected {skeleton} features (T, {dim}) "
-                f"or joints (T, {skel.num_joints}, 3)"
-            )
-        return _check_source(arr, skeleton, str(path))
+        return _check_source(joints, skeleton, str(path))
     if suffix == ".bvh":
         from dcmotion.io.bvh import read_bvh
         from dcmotion.io.retarget import resample_positions
