@@ -135,7 +135,7 @@ def test_edit_the_last_motion_and_refuse_an_upload_that_is_not_a_motion(page, tm
     page.locator("#status", has_text="a person walks forward.").wait_for()
 
     page.get_by_role("tab", name="Edit").click()
-    page.get_by_text("Editing the last motion of this session").wait_for()
+    page.get_by_text("Editing the last motion made in this browser tab").wait_for()
     page.locator("#edit-prompt textarea").fill("a person raises both hands.")
     page.locator("#edit").click()
     page.get_by_text(

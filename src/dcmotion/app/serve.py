@@ -93,7 +93,7 @@ class SessionMotion:
     def describe(self) -> str:
         frames = self.joints.shape[0]
         return (
-            f"the last motion of this session: \u201c{_escape(self.text)}\u201d, "
+            f"the last motion made in this browser tab: \u201c{_escape(self.text)}\u201d, "
             f"{frames} frames ({frames / self.fps:.1f} s at {self.fps:g} fps)"
         )
 
@@ -447,7 +447,7 @@ def build_app(
                 with gr.Column():
                     source_info = gr.Markdown(
                         "Upload a motion, or generate one in the Generate tab: the last motion "
-                        "of this session is edited when nothing is uploaded."
+                        "made in this browser tab is edited when nothing is uploaded."
                     )
                     upload = gr.File(
                         label="Motion to edit: .npy (features (T, 263) or joints "
