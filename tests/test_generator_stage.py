@@ -160,3 +160,36 @@ def test_generator_needs_a_tokenizer(tiny_folder, tmp_path):  # noqa: F811
         )
         == 2
     )
+
+
+@pytest.mark.parametrize("share", [0.0, 0.5, 1.0])
+def test_corrupted_structure_still_completes_to_the_clean_latent(tokenizer_run, share):
+    """C[y'] + r' / s = z whatever share of the tokens is redrawn; share 0 is teacher forcing
+    and share 1 redraws (almost) every token."""
+    from dcmotion.diffusion.stage import corrupt_structure
+
+    tok = load_tokenizer(tokenizer_run)
+    torch.manual_seed(0)
+    x = torch.randn(3, 32, int(tok.normalizer.mean.shape[0]))
+    lengths = torch.tensor([32, 28, 24])
+    enc = tok.encode(x, lengths)
+    s = float(tok.residual_scale)
+    std = 0.7  # an arbitrary target_std: x0 = r / std, one latent unit = s / std
+    x0 = tok.residual(enc) / std
+    structure, x0_new = corrupt_structure(
+        tok, enc, x0, s / std, share, torch.Generator().manual_seed(1)
+    )
+    torch.testing.assert_close(structure + x0_new * std / s, enc.latent, atol=1e-4, rtol=1e-4)
+    changed = (structure - tok.structure(enc)).abs().amax(-1) > 0
+    if share == 0.0:
+        assert not changed.any()
+    else:
+        assert 0.2 * share < changed.float().mean() <= share + 0.2
+
+
+def test_structure_noise_out_of_range_is_refused(tiny_folder, tokenizer_run, tmp_path, capsys):  # noqa: F811
+    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    args += ["--out", str(tmp_path / "d"), *SMALL, "structure_noise=1.5"]
+    assert main(args) != 0
+    assert "structure_noise must be in [0, 1], got 1.5" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

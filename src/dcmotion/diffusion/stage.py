@@ -58,7 +58,43 @@ class DiffusionStageConfig:
     generator: str | None = None  # the structural generator run it will be used with (--generator)
     length: str | None = None  # the length estimator run (--length)
     val_sampling_steps: int = 10  # DDIM steps of the sampled validation reconstruction
+    # training only: the share of structural tokens replaced by a uniformly drawn code
+    # (`corrupt_structure`), 0 = the paper's teacher forcing on the true z_q
+    structure_noise: float = 0.0
     train: TrainConfig = field(default_factory=TrainConfig)
+
+    def validate(self) -> None:
+        if not 0.0 <= self.structure_noise <= 1.0:
+            raise ValueError(f"structure_noise must be in [0, 1], got {self.structure_noise}")
+
+
+def corrupt_structure(
+    tokenizer, encoding, x0: torch.Tensor, scale: float, share: float, generator=None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Noise-conditioning augmentation of the structure (Ho et al. 2022, "Cascaded Diffusion
+    Models for High Fidelity Image Generation", Sec. 3.2: the conditioning a cascaded stage sees
+    at inference comes from an imperfect model, so it is trained on a corrupted one).
+
+    Each of the N structural tokens y is replaced, with probability `share`, by a code drawn
+    uniformly from the codebook, y'; the structure becomes C[y'] and the target the residual that
+    completes it to the same z: r' = r + s (C[y] - C[y']) (for RVQ, s = 1 and the base level),
+    so the decoder still reads z = C[y'] + r' / s and the denoiser learns to repair a wrong
+    token from the text and its neighbours, as it must on the generator's tokens.
+
+    Args:
+        encoding: the frozen tokenizer's `Encoding` of the batch.
+        x0: the target r / target_std (B, N, D).
+        scale: s / target_std (what one unit of latent is in x0's units).
+        share: probability in [0, 1] per token.
+    Returns:
+        (structure C[y'] (B, N, D), x0 for r' (B, N, D)).
+    """
+    structure = tokenizer.structure(encoding)
+    tokens = encoding.tokens if tokenizer.kind != "rvq" else encoding.tokens[..., 0]
+    flip = torch.rand(tokens.shape, generator=generator).to(tokens.device) < share
+    drawn = torch.randint(0, tokenizer.config.num_codes, tokens.shape, generator=generator)
+    noisy = tokenizer.prototype(torch.where(flip, drawn.to(tokens.device), tokens))
+    return noisy, x0 + (structure - noisy) * scale
 
 
 def diffusion_target(
@@ -150,6 +186,12 @@ class DiffusionStage(FrozenTokenizerStage):
             dropped = torch.rand(cond.shape[0], generator=generator).to(device) < c.cond_drop_prob
             cond = cond.masked_fill(dropped[:, None], 0.0)
         structure = self.tokenizer.structure(enc) if c.uses_structure else None
+        share = self.config.structure_noise
+        if drop and share > 0 and structure is not None and c.target == "residual":
+            s = float(self.tokenizer.residual_scale) if self.tokenizer.kind == "dc" else 1.0
+            structure, x0 = corrupt_structure(
+                self.tokenizer, enc, x0, s / float(base.target_std), share, generator
+            )
         units = lengths // c.unit_length
         frame_mask = mask if c.target == "motion" else None
         return x, lengths, enc, x0, cond, structure, units, frame_mask, mask
