@@ -152,3 +152,37 @@ def test_bad_motions_are_refused():
         fit_skeleton(joints[:0])
     with pytest.raises(ValueError, match="fps"):
         fit_skeleton(joints, fps=0)
+
+
+def test_written_generated_motions_keep_every_foot_they_call_planted_still(generated, tmp_path):
+    """The files `generate` writes: wherever the written features' contact channels call a foot
+    joint planted, the written joints move it less than 1 cm to the next frame; the labels the
+    fitted motion cannot honour (a generated foot gliding under "planted") are the ones dropped."""
+    import json
+
+    from dcmotion.io.outputs import StagedOutputs, write_motion
+
+    contact = feature_layout("t2m")["foot_contact"]
+    model_rows = written_rows = 0
+    with StagedOutputs(tmp_path / "out") as out:
+        for i, features in enumerate(generated):
+            joints = features_to_joints(features)
+            write_motion(out, f"m{i}", features, joints, "t2m", 20.0, "x", {}, video=None)
+    for i, features in enumerate(generated):
+        feats = np.load(tmp_path / "out" / f"m{i}.npy")
+        written = np.load(tmp_path / "out" / f"m{i}_joints.npy")
+        record = json.loads((tmp_path / "out" / f"m{i}.json").read_text())
+        planted = feats[:-1, contact] > 0.5
+        moves = np.linalg.norm(np.diff(written[:, FEET], axis=0), axis=-1)
+        if planted.any():
+            assert moves[planted].max() < 1 * CM
+        # every other channel is the model's, and only labels the model set survive
+        others = np.ones(feats.shape[1], bool)
+        others[contact] = False
+        np.testing.assert_allclose(feats[:, others], features[:, others], atol=1e-5)
+        assert not (planted & ~(features[:-1, contact] > 0.5)).any()
+        model_rows += record["foot_contacts"]["model_planted_steps"]
+        written_rows += record["foot_contacts"]["written_planted_steps"]
+        assert record["foot_contacts"]["written_planted_steps"] == planted.sum()
+    # the bundled model marks gliding feet as planted: measured 42 % of its labels kept
+    assert 0.2 * model_rows < written_rows < model_rows

@@ -10,7 +10,10 @@ half-written sample). The final moves are renames within one file system.
 `.json` record. For t2m, the joints, the animation, the BVH and the GLB all show one motion: the
 rigid skeleton fitted to the model's joints (`dcmotion.motion.fit.fit_skeleton`, planted feet
 from the features' contact channels); the features `.npy` stays what the model produced
-(evaluation reads features, as HumanML3D does).
+(evaluation reads features, as HumanML3D does) except for its four `foot_contact` channels,
+which say where the written feet stand (`RigidMotion.planted`: a foot they call planted moves
+less than 1 cm to the next frame; where a generated foot glides under a "planted" label, the
+label is dropped). The record counts both ("foot_contacts").
 
 Files off the hot path: with `StagedOutputs(..., workers=N)` the animation, the BVH and the GLB
 (the slow files: a 196-frame GIF takes a few tenths of a second) are written by N background
@@ -204,11 +207,12 @@ def write_motion(
 
     features (T, F) de-normalised, as the model produced them; joints (T, J, 3) in the
     skeleton's unit. For t2m the joints are replaced by the fitted rigid skeleton's (module
-    docstring) in every other file, and the record gets "skeleton_fit": how far the fitted
-    joints are from the model's (metres). `record` is written as `<stem>.json` together with
-    the file names; video "gif", "mp4" or None / "none" (no animation). The animation, the BVH
-    and the GLB go through `outputs.submit` (in the background when `outputs` has workers); the
-    arrays are copied first, so the caller may reuse its own.
+    docstring) in every other file and the features' contact channels by the fitted motion's;
+    the record gets "skeleton_fit" (how far the fitted joints are from the model's, metres)
+    and "foot_contacts". `record` is written as `<stem>.json` together with the file names;
+    video "gif", "mp4" or None / "none" (no animation). The animation, the BVH and the GLB go
+    through `outputs.submit` (in the background when `outputs` has workers); the arrays are
+    copied first, so the caller may reuse its own.
     """
     from dcmotion.io.bvh import write_bvh
     from dcmotion.io.files import save_npy
@@ -241,6 +245,15 @@ def write_motion(
             "mean_error_m": round(float(err.mean()), 5),
             "max_error_m": round(float(err.max()), 5),
         }
+        if rigid.planted is not None and len(contacts) == len(feats):
+            # the written contact labels: where the written feet stand still (RigidMotion.planted)
+            extra["foot_contacts"] = {
+                "model_planted_steps": int((contacts[:-1] > 0.5).sum()),
+                "written_planted_steps": int(rigid.planted.sum()),
+            }
+            feats = feats.copy()
+            feats[:, layout["foot_contact"]] = rigid.planted
+            features = feats
     features = np.array(features, dtype=np.float32)
     joints = np.array(joints, dtype=np.float32)
     save_npy(outputs.path(files["features"]), features)

@@ -83,6 +83,7 @@ from dcmotion.motion.skeleton import T2M, Skeleton, get_skeleton
 
 __all__ = [
     "RigidMotion",
+    "LOCK_TOLERANCE",
     "T2M_REST_DIRECTIONS",
     "as_joints_and_contacts",
     "fit_skeleton",
@@ -135,6 +136,8 @@ _END_EFFECTORS = (
     "right_foot",
 )
 _END_WEIGHT, _HEAD_WEIGHT, _PLANTED_WEIGHT = 10.0, 3.0, 200.0
+#: The most a foot joint labelled planted in `RigidMotion.planted` moves between frames, metres.
+LOCK_TOLERANCE = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,6 +153,12 @@ class RigidMotion:
         fps: frames per second.
         skeleton: joint names, parents and chains.
         contacts: (T, 4) the contact channels used for the feet, or None.
+        planted: (T, 4) in {0, 1}, or None without contacts: the contact labels of this motion
+            in HumanML3D's convention (row t: the step t -> t+1; the last row 0). 1 where the
+            channel calls the foot joint planted (> 0.5) and the fitted joint moves less than
+            `LOCK_TOLERANCE` to the next frame; 0 where a generated foot glides under a
+            "planted" label. The writers store these, so every foot a written motion calls
+            planted stands still.
     """
 
     joints: np.ndarray
@@ -159,6 +168,7 @@ class RigidMotion:
     fps: float
     skeleton: Skeleton = T2M
     contacts: np.ndarray | None = None
+    planted: np.ndarray | None = None
 
     @property
     def num_frames(self) -> int:
@@ -299,14 +309,16 @@ def foot_targets(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Targets with planted feet pinned, and which foot joints are pinned.
 
-    A foot joint is planted at frame t when its contact channel is above `threshold` and its
-    squared displacement t -> t+1 is below `step_limit` (HumanML3D's own definition of a
-    contact, `Skeleton.contact_threshold`, which generated labels do not always respect). Each
-    run of planted frames pins the joint's target to the run's mean position, so the foot stands
-    exactly still, unless the joint strays more than `max_spread` from that mean within the run
-    (a sliding foot the labels call planted): such a run is left as the model made it rather
-    than dragging the body metres away from the generated motion. Around a pinned run the
-    correction fades out linearly over `blend` frames, so the foot does not jump when it lifts.
+    A foot joint is planted in row t (the step from frame t to t+1, HumanML3D's convention)
+    when its contact channel is above `threshold` and its squared displacement t -> t+1 is
+    below `step_limit` (HumanML3D's own definition of a contact, `Skeleton.contact_threshold`,
+    which generated labels do not always respect). A run of planted rows start .. stop-1 pins
+    the joint's target at frames start .. stop to the mean position over those frames, so the
+    foot stands exactly still for every step the labels call planted, unless the joint strays
+    more than `max_spread` from that mean (a sliding foot the labels call planted): such a run
+    is left as the model made it rather than dragging the body metres away from the generated
+    motion. Around a pinned run the correction fades out linearly over `blend` frames, so the
+    foot does not jump when it lifts.
 
     Args:
         joints: (T, J, 3) metres.
@@ -317,7 +329,8 @@ def foot_targets(
         blend: frames.
     Returns:
         targets (T, J, 3) (a copy of `joints` with the pinned foot joints moved) and pinned
-        (T, 4) in {0, 1}.
+        (T, 4) in {0, 1}: the planted rows whose run is pinned (the last row is never planted:
+        it labels no step).
     """
     contacts = np.asarray(contacts, dtype=np.float64)
     if contacts.shape != (joints.shape[0], len(feet)):
@@ -329,6 +342,7 @@ def foot_targets(
     step[:-1] = (np.diff(joints[:, feet], axis=0) ** 2).sum(-1)
     step[-1] = step[-2] if len(step) > 1 else 0.0
     planted = (contacts > threshold) & (step < step_limit)
+    planted[-1] = False
     pinned = np.zeros_like(planted)
     targets = joints.copy()
     for k, j in enumerate(feet):
@@ -336,14 +350,16 @@ def foot_targets(
         edges = np.flatnonzero(flags[1:] != flags[:-1])
         offset = np.zeros((joints.shape[0], 3))
         strength = np.zeros(joints.shape[0])
-        for start, stop in zip(edges[::2], edges[1::2]):  # run = frames start .. stop-1
-            anchor = joints[start:stop, j].mean(axis=0)
-            if np.linalg.norm(joints[start:stop, j] - anchor, axis=-1).max() > max_spread:
+        for start, stop in zip(edges[::2], edges[1::2]):  # run = rows start .. stop-1
+            # row t labels the step t -> t+1, so the foot stands from frame start to frame stop
+            end = min(stop + 1, len(frames))
+            anchor = joints[start:end, j].mean(axis=0)
+            if np.linalg.norm(joints[start:end, j] - anchor, axis=-1).max() > max_spread:
                 continue
             pinned[start:stop, k] = True
             # fade: 1 inside the run, falling linearly to 0 `blend` frames outside it; outside,
             # the correction is the one at the nearest frame of the run
-            near = np.clip(frames, start, stop - 1)
+            near = np.clip(frames, start, end - 1)
             fade = np.clip(1.0 - np.abs(frames - near) / (blend + 1), 0.0, 1.0)
             take = fade > strength
             offset[take] = fade[take, None] * (anchor - joints[near[take], j])
@@ -473,7 +489,9 @@ def fit_skeleton(
             max_spread=max_spread,
             blend=blend,
         )
-        weights[:, feet] = np.where(planted > 0, _PLANTED_WEIGHT, weights[:, feet])
+        held = planted > 0  # rows; a planted row t holds the foot at frames t and t + 1
+        held[1:] |= planted[:-1] > 0
+        weights[:, feet] = np.where(held, _PLANTED_WEIGHT, weights[:, feet])
 
     offsets = _rest_offsets(joints, skel, lengths)
     local = _initial_rotations(targets, parents, offsets)
@@ -536,6 +554,11 @@ def fit_skeleton(
     local = u @ vt
     local[:, [j for j in range(num) if not children[j]]] = np.eye(3)  # leaves: no rotation
     pos, _ = _forward(parents, offsets, local, root)
+    standing = None
+    if contacts is not None:
+        standing = np.zeros_like(planted)
+        steps = np.linalg.norm(np.diff(pos[:, feet], axis=0), axis=-1)  # (T-1, 4) metres
+        standing[:-1] = (contacts[:-1] > 0.5) & (steps < LOCK_TOLERANCE)
     return RigidMotion(
         joints=pos,
         local_rotations=local,
@@ -544,4 +567,5 @@ def fit_skeleton(
         fps=fps,
         skeleton=skel,
         contacts=contacts,
+        planted=standing,
     )
