@@ -276,20 +276,46 @@ def test_debug_after_the_subcommand_shows_the_traceback(motions):
 
 
 # --- demo ----------------------------------------------------------------------------------------
-def test_demo_writes_its_files(tmp_path, capsys):
+def test_demo_generates_a_motion_with_the_bundled_model(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "-o", str(out), "--threads", "1"]) == 0
+    stem = "000_a_person_walks_forward_and_turns_left"
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [f"{stem}.gif", f"{stem}_joints.npy", f"{stem}_sheet.png"]
+    joints = np.load(out / f"{stem}_joints.npy")
+    assert joints.shape == (120, 22, 3)  # 6 s at 20 fps
+    assert gif_frames(out / f"{stem}.gif") == 120
+    # the rigid skeleton every written motion has, and it walks (the root travels > 1 m)
+    from dcmotion.motion import T2M
+
+    parents = [max(p, 0) for p in T2M.parents][1:]
+    bones = np.linalg.norm(joints[:, 1:] - joints[:, parents], axis=-1)
+    want = np.broadcast_to(T2M.target_bone_lengths[1:], bones.shape)
+    np.testing.assert_allclose(bones, want, atol=1e-3)
+    assert np.linalg.norm(joints[-1, 0, [0, 2]] - joints[0, 0, [0, 2]]) > 1.0
+    printed = capsys.readouterr().out
+    for name in names:
+        assert str(out / name) in printed
+    assert " s)" in printed  # how long each step took
+    # another sentence gets its own files; the same one again is refused without --force
+    before = (out / f"{stem}_joints.npy").read_bytes()
+    assert main(["demo", "-o", str(out), "--text", "a person jumps.", "--threads", "1"]) == 0
+    assert (out / "000_a_person_jumps_joints.npy").is_file()
+    assert main(["demo", "-o", str(out), "--threads", "1"]) != 0
+    assert "--force" in capsys.readouterr().err
+    assert (out / f"{stem}_joints.npy").read_bytes() == before
+
+
+def test_demo_renders_a_reference_clip_with_its_caption(tmp_path, capsys):
     reference = HUMANML3D_REF / "new_joint_vecs" / "000000.npy"
     if not reference.exists():
         pytest.skip(f"needs {reference} (the shared data folder beside the repository)")
-    assert main(["demo", "-o", str(tmp_path / "demo")]) == 0
+    assert main(["demo", "-o", str(tmp_path / "demo"), "--source", str(reference)]) == 0
     names = sorted(p.name for p in (tmp_path / "demo").iterdir())
     assert names == ["000000.gif", "000000_joints.npy", "000000_sheet.png"]
     assert gif_frames(tmp_path / "demo" / "000000.gif") == 116
     assert np.load(tmp_path / "demo" / "000000_joints.npy").shape == (116, 22, 3)
-    printed = capsys.readouterr().out
-    assert "left leg" in printed  # the caption from texts/000000.txt
-    for name in names:
-        assert str(tmp_path / "demo" / name) in printed
-    assert " s)" in printed  # how long each step took
+    assert "left leg" in capsys.readouterr().out  # the caption from texts/000000.txt
 
 
 def test_demo_with_another_source(motions, tmp_path):
@@ -304,13 +330,3 @@ def test_demo_missing_source_names_the_path_and_the_option(tmp_path, capsys):
     err = capsys.readouterr().err
     assert str(missing) in err and "--source" in err
     assert not (tmp_path / "demo").exists()
-
-
-def test_demo_missing_reference_says_where_it_looked(tmp_path, monkeypatch, capsys):
-    import dcmotion.app.cli as cli
-
-    missing = tmp_path / "shared" / "data" / "humanml3d-reference" / "new_joint_vecs" / "000000.npy"
-    monkeypatch.setattr(cli, "_reference_motion", lambda: missing)
-    assert main(["demo", "-o", str(tmp_path / "demo")]) == 2
-    err = capsys.readouterr().err
-    assert str(missing) in err and "reference" in err and "--source" in err

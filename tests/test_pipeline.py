@@ -9,6 +9,7 @@ import torch
 
 from dcmotion.app.cli import main
 from dcmotion.diffusion.stage import load_diffusion
+from dcmotion.motion import feature_layout
 from dcmotion.pipelines import PIPELINE_FILE, PipelineError, TextToMotion, resolve_stages
 from dcmotion.tokenizer.stage import load_tokenizer
 from dcmotion.training import CheckpointError, load_checkpoint
@@ -315,9 +316,14 @@ def test_generate_foot_cleanup_flag_is_applied_and_recorded(runs, tmp_path):
     assert record["settings"]["foot_cleanup"] is True and "feet" in record["timings_s"]
     pipe = TextToMotion.from_pretrained(runs["diffusion"])
     want = pipe("a person walks forward", 40, seed=0, steps=2, diffusion_steps=2, foot_cleanup=True)
-    np.testing.assert_allclose(
-        np.load(out / "000_a_person_walks_forward.npy"), want.features[0], atol=1e-5
-    )
+    # the written features are the pipeline's, but for the contact channels (where the written
+    # feet stand: never planted where the pipeline's were not)
+    written = np.load(out / "000_a_person_walks_forward.npy")
+    contact = feature_layout("t2m")["foot_contact"]
+    others = np.ones(written.shape[1], bool)
+    others[contact] = False
+    np.testing.assert_allclose(written[:, others], want.features[0][:, others], atol=1e-5)
+    assert not ((written[:, contact] > 0.5) & ~(want.features[0][:, contact] > 0.5)).any()
 
 
 def test_generate_never_overwrites_without_force(runs, tmp_path, capsys):

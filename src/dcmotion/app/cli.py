@@ -249,14 +249,17 @@ def render(args: argparse.Namespace) -> int:
 
 
 # --- demo ----------------------------------------------------------------------------------------
-def _reference_motion() -> Path:
-    """HumanML3D clip 000000 in the shared data folder beside the repository."""
-    import dcmotion
-
-    repo = Path(dcmotion.__file__).resolve().parents[2]
-    return (
-        repo / ".." / "shared" / "data" / "humanml3d-reference" / "new_joint_vecs" / "000000.npy"
-    ).resolve()
+#: --threads of demo, generate and edit
+THREADS_ARG = arg(
+    "--threads",
+    type=int,
+    metavar="N",
+    help="CPU threads for torch (default: the cores other programs leave free, "
+    "measured at start; docs/performance.md)",
+)
+#: What `dcmotion demo` generates without --source.
+DEMO_TEXT = "a person walks forward and turns left."
+DEMO_SECONDS = 6.0
 
 
 def _first_caption(source: Path) -> str | None:
@@ -271,58 +274,86 @@ def _first_caption(source: Path) -> str | None:
 
 @command(
     "demo",
-    "render the reference HumanML3D motion (or any --source) as GIF, joints and a contact sheet",
+    "generate one motion with the bundled model (or render --source) as GIF, joints and a "
+    "contact sheet",
     [
         arg("-o", "--output", type=Path, required=True, metavar="DIR", help="output folder"),
+        arg(
+            "--text",
+            default=DEMO_TEXT,
+            help=f"the sentence to generate (default {DEMO_TEXT!r}, {DEMO_SECONDS:g} s, seed 0)",
+        ),
         arg(
             "--source",
             type=Path,
             metavar="FILE.npy",
-            help="a motion to render instead of the reference clip (features or joints)",
+            help="render this motion (features or joints) instead of generating one",
         ),
-        arg("--caption", help="title (default: the first caption in texts/<id>.txt)"),
+        arg(
+            "--caption",
+            help="title (default: the sentence, or for --source the first caption in "
+            "texts/<id>.txt beside new_joint_vecs/<id>.npy)",
+        ),
+        THREADS_ARG,
+        arg("--force", action="store_true", help="overwrite existing outputs"),
     ],
 )
 def demo(args: argparse.Namespace) -> int:
-    """Write DIR/<id>.gif, DIR/<id>_joints.npy and DIR/<id>_sheet.png (replacing old ones)."""
-    source = args.source if args.source is not None else _reference_motion()
-    if not source.is_file():
-        hint = "" if args.source is not None else "the reference HumanML3D clip; "
+    """Write DIR/<stem>.gif, DIR/<stem>_joints.npy and DIR/<stem>_sheet.png, all or nothing."""
+    if args.source is not None and not args.source.is_file():
         raise CommandError(
-            f"{source}: no such file ({hint}looked for it there); pass --source FILE.npy to "
-            "render another motion"
+            f"{args.source}: no such file; pass --source FILE.npy (features or joints) or "
+            "leave it out to generate a motion"
         )
+    if not args.text.strip():
+        raise CommandError("--text is empty; give a sentence")
     if args.output.exists() and not args.output.is_dir():
         raise CommandError(f"{args.output}: is a file, expected an output folder")
 
     from dcmotion.io.files import save_npy
+    from dcmotion.io.outputs import StagedOutputs
     from dcmotion.io.render import load_joints, render_motion, save_contact_sheet
 
-    caption = args.caption if args.caption is not None else _first_caption(source)
     total = time.perf_counter()
-    joints, skel = load_joints(source)
+    if args.source is not None:
+        caption = args.caption if args.caption is not None else _first_caption(args.source)
+        joints, skel = load_joints(args.source)
+        stem, what = args.source.stem, str(args.source)
+    else:
+        import numpy as np
+
+        from dcmotion.io.outputs import motion_stem
+        from dcmotion.motion import get_skeleton
+        from dcmotion.motion.fit import fit_skeleton
+
+        set_threads(args.threads)
+        pipe = load_model(None)
+        result = pipe(args.text, pipe.round_frames(DEMO_SECONDS * pipe.fps), seed=0)
+        # the rigid skeleton every written motion shows (dcmotion.io.outputs)
+        joints = fit_skeleton(result.features[0], fps=pipe.fps).joints.astype(np.float32)
+        skel = get_skeleton(pipe.skeleton)
+        caption = args.caption if args.caption is not None else args.text
+        stem, what = motion_stem(0, args.text), f"generated from {args.text!r}, seed 0"
     print(
-        f"{'motion':<14} {source}: {len(joints)} frames, skeleton {skel.name}, "
+        f"{'motion':<14} {what}: {len(joints)} frames, skeleton {skel.name}, "
         f"caption {caption!r}  ({time.perf_counter() - total:.1f} s)"
     )
-    stem, out = source.stem, args.output
     steps = [
-        ("joints", out / f"{stem}_joints.npy", lambda p: save_npy(p, joints)),
-        (
-            "animation",
-            out / f"{stem}.gif",
-            lambda p: render_motion(p, joints, skel, caption=caption),
-        ),
+        ("joints", f"{stem}_joints.npy", lambda p: save_npy(p, joints)),
+        ("animation", f"{stem}.gif", lambda p: render_motion(p, joints, skel, caption=caption)),
         (
             "contact sheet",
-            out / f"{stem}_sheet.png",
+            f"{stem}_sheet.png",
             lambda p: save_contact_sheet(p, joints, skel, caption=caption),
         ),
     ]
-    for label, path, write in steps:
-        start = time.perf_counter()
-        write(path)
-        print(f"{label:<14} {path}  ({time.perf_counter() - start:.1f} s)")
+    outputs = StagedOutputs(args.output, force=args.force)
+    outputs.check([name for _, name, _ in steps])
+    with outputs:
+        for label, name, write in steps:
+            start = time.perf_counter()
+            write(outputs.path(name))
+            print(f"{label:<14} {args.output / name}  ({time.perf_counter() - start:.1f} s)")
     print(f"{'done':<14} {time.perf_counter() - total:.1f} s")
     return 0
 
@@ -885,14 +916,6 @@ FORMAT_ARG = arg(
     choices=["gif", "mp4", "none"],
     default="gif",
     help="animation format; none writes no animation (the fastest)",
-)
-#: --threads of generate and edit
-THREADS_ARG = arg(
-    "--threads",
-    type=int,
-    metavar="N",
-    help="CPU threads for torch (default: the cores other programs leave free, "
-    "measured at start; docs/performance.md)",
 )
 
 
