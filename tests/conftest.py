@@ -77,3 +77,16 @@ def synthetic_motion(
         torch.from_numpy(local), torch.from_numpy(root), skel, skel.target_offsets
     ).numpy()
     return joints
+
+
+def assert_written_features(written: np.ndarray, model: np.ndarray, atol: float = 0.0) -> None:
+    """A written features file (T, 263) against the model's features: every channel equal but
+    the four contact channels, which may only drop a "planted" label (they say where the
+    written feet stand, `dcmotion.io.outputs`)."""
+    from dcmotion.motion import feature_layout
+
+    contact = feature_layout("t2m")["foot_contact"]
+    others = np.ones(written.shape[1], bool)
+    others[contact] = False
+    np.testing.assert_allclose(written[:, others], model[:, others], rtol=0, atol=atol)
+    assert not ((written[:, contact] > 0.5) & ~(model[:, contact] > 0.5)).any()

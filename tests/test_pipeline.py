@@ -9,10 +9,10 @@ import torch
 
 from dcmotion.app.cli import main
 from dcmotion.diffusion.stage import load_diffusion
-from dcmotion.motion import feature_layout
 from dcmotion.pipelines import PIPELINE_FILE, PipelineError, TextToMotion, resolve_stages
 from dcmotion.tokenizer.stage import load_tokenizer
 from dcmotion.training import CheckpointError, load_checkpoint
+from tests.conftest import assert_written_features
 from tests.test_generator_stage import SMALL, _tokenizer
 from tests.test_tokenizer import tiny_folder  # noqa: F401  (module-scoped fixture)
 
@@ -319,11 +319,7 @@ def test_generate_foot_cleanup_flag_is_applied_and_recorded(runs, tmp_path):
     # the written features are the pipeline's, but for the contact channels (where the written
     # feet stand: never planted where the pipeline's were not)
     written = np.load(out / "000_a_person_walks_forward.npy")
-    contact = feature_layout("t2m")["foot_contact"]
-    others = np.ones(written.shape[1], bool)
-    others[contact] = False
-    np.testing.assert_allclose(written[:, others], want.features[0][:, others], atol=1e-5)
-    assert not ((written[:, contact] > 0.5) & ~(want.features[0][:, contact] > 0.5)).any()
+    assert_written_features(written, want.features[0], atol=1e-5)
 
 
 def test_generate_never_overwrites_without_force(runs, tmp_path, capsys):

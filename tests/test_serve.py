@@ -21,7 +21,7 @@ from gradio_client.exceptions import AppError  # noqa: E402
 
 from dcmotion.io.bvh import read_bvh  # noqa: E402
 from dcmotion.io.outputs import motion_files, motion_stem  # noqa: E402
-from tests.conftest import free_port, synthetic_motion  # noqa: E402
+from tests.conftest import assert_written_features, free_port, synthetic_motion  # noqa: E402
 from tests.test_bvh import synthetic_t2m_joints  # noqa: E402
 
 # gradio's queue statistics use pandas options that pandas 3 deprecates (not ours to fix)
@@ -88,7 +88,7 @@ def test_a_generation_returns_the_files_dcmotion_generate_writes(server, pipe, t
 
     # the same motion the pipeline gives for these settings, as `dcmotion generate` would write
     direct = pipe("a person walks forward", 40, seed=3, **FAST)
-    np.testing.assert_array_equal(features, direct.features[0])
+    assert_written_features(features, direct.features[0])
     record = json.loads(open(got["json"], encoding="utf-8").read())
     assert record["text"] == "a person walks forward" and record["frames"] == 40
     assert record["settings"]["seed"] == 3 and record["settings"]["steps"] == 4
@@ -113,7 +113,7 @@ def test_two_sessions_at_once_each_get_their_own_motion(server, pipe, tmp_path):
     features = [np.load(by_suffix(r[1])["npy"]) for r in results]
     assert not np.array_equal(features[0], features[1])
     for (prompt, seed), feats, (_, _, status, _) in zip(requests, features, results):
-        np.testing.assert_array_equal(feats, pipe(prompt, 40, seed=seed, **FAST).features[0])
+        assert_written_features(feats, pipe(prompt, 40, seed=seed, **FAST).features[0])
         assert prompt in status
 
     # each session's "last motion" (gr.State) is its own: editing with no upload starts from it
