@@ -270,6 +270,22 @@ def test_version(capsys):
     assert capsys.readouterr().out.strip() == f"dcmotion {__version__}"
 
 
+def test_tables_help_lists_every_table_and_no_ablate_command(capsys, monkeypatch):
+    from dcmotion.recipes.paper import TABLES
+
+    monkeypatch.setenv("COLUMNS", "2000")  # argparse wraps the help to the terminal's width
+    with pytest.raises(SystemExit) as exit_info:
+        main(["tables", "--help"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    for name, table in TABLES.items():
+        assert f"{name}: {table.title}" in text
+    assert "tokenizer_ablation: Tokenizer ablation: reconstruction" in text
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "ablate" not in capsys.readouterr().out
+
+
 def test_debug_after_the_subcommand_shows_the_traceback(motions):
     with pytest.raises(ValueError, match="'kit'"):
         main(["render", str(motions["t2m_joints"]), "-o", "x.gif", "--skeleton", "kit", "--debug"])

@@ -91,12 +91,12 @@ def test_generator_table_scores_the_subsets_too(toy_folder, tmp_path, capsys):  
 def test_tokenizer_table_adds_each_row_s_reconstruction(toy_folder, tmp_path, capsys):  # noqa: F811
     """Table III: one reconstruction evaluation per tokenizer (shared by the rows on it), its
     MPJPE and FID in the row beside the generation scores; the classic VQ-VAE row trains the
-    ablation's VQ-VAE overrides."""
+    ablation's VQ-VAE job."""
     from dcmotion.recipes.markdown import write_table
-    from dcmotion.recipes.tokenizer_ablation import CLASSIC_VQ, ablation_rows
+    from dcmotion.recipes.paper import CLASSIC_VQ
 
-    assert CLASSIC_VQ == next(r.overrides for r in ablation_rows(8, 8) if r.name == "VQ-VAE")
-    assert JOBS["tok_vq_classic"].overrides == CLASSIC_VQ
+    vq = next(r for r in TABLES["tokenizer_ablation"].rows if r.name == "VQ-VAE")
+    assert vq.model == "tok_vq_classic" and JOBS["tok_vq_classic"].overrides == CLASSIC_VQ
     assert (
         main(
             ["tables", "tokenizer", "--data", str(toy_folder), "--runs", str(tmp_path), "--dry-run"]
@@ -147,6 +147,11 @@ def test_bad_arguments_are_refused(toy_folder, tmp_path, capsys):  # noqa: F811
     assert main(["tables", "nope", "--data", str(toy_folder), "--runs", str(tmp_path)]) == 2
     assert "unknown table 'nope'" in capsys.readouterr().err
     assert main(["tables", "target", "--data", str(toy_folder), "--steps", "x=1"]) == 2
+    ablation = ["tables", "tokenizer_ablation", "--data", str(toy_folder), "--runs", str(tmp_path)]
+    capsys.readouterr()
+    assert main([*ablation, "--preset", "paper", "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert "'tokenizer_ablation'" in err and "got --preset 'paper'" in err
     assert not (tmp_path / "logs").exists()
 
 

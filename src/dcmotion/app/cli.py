@@ -31,11 +31,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from dcmotion import __version__
-from dcmotion.app.assets import default_evaluator, load_model, model_or_default
+from dcmotion.app.assets import load_model, model_or_default
 from dcmotion.app.runtime import UsageError, resolve_precision, set_threads
 from dcmotion.app.stages import TRAIN_STAGES
 from dcmotion.extras import MissingExtraError
 from dcmotion.io.files import OutputExistsError
+from dcmotion.recipes.paper import TABLES  # data only: `dcmotion --help` lists the tables
 
 __all__ = ["main", "build_parser", "command", "arg", "CommandError"]
 
@@ -630,102 +631,18 @@ def train(args: argparse.Namespace) -> int:
     return 0
 
 
-# --- ablate --------------------------------------------------------------------------------------
-@command(
-    "ablate",
-    "train and evaluate the paper's ablation rows (tokenizer: Table III) and write the table",
-    [
-        arg("what", choices=["tokenizer"], help="which table"),
-        arg("--data", required=True, metavar="DIR", help="HumanML3D-format dataset folder"),
-        arg(
-            "--runs",
-            type=Path,
-            default=Path("runs/ablate_tokenizer"),
-            metavar="DIR",
-            help="one run folder per row (finished rows are reused)",
-        ),
-        arg(
-            "--table",
-            type=Path,
-            default=Path("docs/results/tokenizer_ablation.md"),
-            metavar="FILE.md",
-            help="where the Markdown table goes",
-        ),
-        arg("--preset", default="cpu", help="preset every row starts from (default cpu)"),
-        arg("--steps", type=int, default=None, help="training steps per row (default: preset)"),
-        arg("--split", default="test", help="split to evaluate on (default test)"),
-        arg(
-            "--only", nargs="+", metavar="ROW", help="train only these rows (names as in the table)"
-        ),
-        arg(
-            "--evaluator",
-            default=None,
-            metavar="RUN",
-            help="evaluator for the reconstruction FID (default: the bundled one; 'none' skips)",
-        ),
-        arg("overrides", nargs="*", metavar="key=value", help="overrides applied to every row"),
-    ],
-)
-def ablate(args: argparse.Namespace) -> int:
-    """Every row is trained with the same preset and budget
-    (dcmotion.recipes.tokenizer_ablation)."""
-    from dcmotion.io.files import atomic_write_text
-    from dcmotion.recipes.tokenizer_ablation import format_table, run_tokenizer_ablation
-
-    if args.steps is not None and args.steps < 1:
-        raise CommandError(f"--steps {args.steps}: expected at least 1")
-
-    # `--only` is greedy: overrides (section.key=value) written after it belong to the overrides
-    def is_override(item: str) -> bool:
-        return "=" in item and "." in item.split("=", 1)[0]
-
-    if args.only:
-        args.overrides = list(args.overrides) + [o for o in args.only if is_override(o)]
-        args.only = [o for o in args.only if not is_override(o)]
-    if not Path(args.data).is_dir():
-        raise CommandError(f"{args.data}: no such dataset folder")
-    evaluator = None
-    source = args.evaluator if args.evaluator is not None else default_evaluator()
-    if source is not None and str(source) != "none":
-        from dcmotion.evaluation.stage import load_evaluator
-
-        evaluator = load_evaluator(source)
-    results = run_tokenizer_ablation(
-        args.data,
-        args.runs,
-        preset=args.preset,
-        steps=args.steps,
-        split=args.split,
-        only=args.only,
-        extra=tuple(args.overrides),
-        evaluator=evaluator,
-    )
-    parts = ["dcmotion ablate tokenizer", f"--data {args.data}", f"--preset {args.preset}"]
-    if args.steps:
-        parts.append(f"--steps {args.steps}")
-    if args.split != "test":
-        parts.append(f"--split {args.split}")
-    if args.only:
-        parts.append("--only " + " ".join(repr(r) for r in args.only))
-    command = " ".join(parts + list(args.overrides))
-    table = format_table(results, command, args.split, args.steps, args.preset)
-    atomic_write_text(args.table, table)
-    print(table)
-    print(f"table written to {args.table}")
-    return 0
-
-
 # --- tables --------------------------------------------------------------------------------------
 @command(
     "tables",
-    "train and evaluate every row of the paper's comparison and ablation tables (I, III-VI)",
+    "train and evaluate every row of the paper's comparison and ablation tables (I, III-VI) "
+    "and write each as Markdown",
     [
         arg(
             "names",
             nargs="+",
             metavar="TABLE",
-            help="comparison (Table I stand-ins), tokenizer (III: reconstruction and generation), "
-            "target (IV), conditioning (V), generator (VI)",
+            help="one or more of: "
+            + "; ".join(f"{name}: {table.title}" for name, table in TABLES.items()),
         ),
         arg("--data", required=True, metavar="DIR", help="HumanML3D-format dataset folder"),
         arg(
@@ -787,7 +704,9 @@ def ablate(args: argparse.Namespace) -> int:
     ],
 )
 def tables(args: argparse.Namespace) -> int:
-    """See dcmotion.recipes.tables: the rows, the stand-ins and the shared budget."""
+    """See dcmotion.recipes.tables: the rows, the stand-ins and the shared budget. A
+    reconstruction table (tokenizer_ablation) trains tokenizers only and scores each with
+    `dcmotion evaluate --reconstruction`; the protocol options do not apply to it."""
     from dcmotion.recipes.tables import parse_overrides, parse_steps, run_tables
 
     try:
@@ -813,18 +732,24 @@ def tables(args: argparse.Namespace) -> int:
     if args.held_out != "none" and (Path(args.data) / f"{args.held_out}.txt").is_file():
         held_out = args.held_out
     parts = ["dcmotion tables", *args.names, f"--data {args.data}", f"--runs {args.runs}"]
+    if args.preset != "cpu":
+        parts.append(f"--preset {args.preset}")
     if args.split != "test":
         parts.append(f"--split {args.split}")
     if args.steps:
         parts.append("--steps " + " ".join(args.steps))
-    parts += [
-        f"--replications {args.replications}",
-        f"--mm-prompts {args.mm_prompts}",
-        f"--mm-repeats {args.mm_repeats}",
-        f"--mm-pairs {args.mm_pairs}",
-        f"--diffusion-steps {args.diffusion_steps}",
-        *args.overrides,
-    ]
+    if args.evaluator is not None:
+        parts.append(f"--evaluator {args.evaluator}")
+    # the T2M protocol's settings, unless every table is scored by reconstruction alone
+    if any(TABLES[n].kind == "generation" for n in args.names if n in TABLES):
+        parts += [
+            f"--replications {args.replications}",
+            f"--mm-prompts {args.mm_prompts}",
+            f"--mm-repeats {args.mm_repeats}",
+            f"--mm-pairs {args.mm_pairs}",
+            f"--diffusion-steps {args.diffusion_steps}",
+        ]
+    parts += args.overrides
     try:
         written = run_tables(
             args.names,

@@ -1,7 +1,7 @@
-"""The paper's experiments as recipes: every comparison and ablation table as one job graph
-(`paper`: jobs, rows, the paper's numbers), the runner that trains and evaluates it (`tables`),
-the tables' Markdown (`markdown`) and the tokenizer ablation's rows (`tokenizer_ablation`).
+"""The paper's experiments as recipes: every comparison and ablation table, the tokenizer
+ablation included, as one job graph (`paper`: jobs, rows, the paper's numbers), the runner that
+trains and evaluates it (`tables`) and the tables' Markdown (`markdown`).
 
 Built from the library like any user script; nothing in the library imports it (the
-`dcmotion tables` and `dcmotion ablate` commands do).
+`dcmotion tables` command does).
 """

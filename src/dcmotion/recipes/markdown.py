@@ -1,5 +1,7 @@
-"""The Markdown of the paper's tables: one file per table from the evaluation JSONs of its rows,
-and `include_tables`, which copies the written tables into one document."""
+"""The Markdown of the paper's tables: one file per table from the evaluation JSONs of its rows
+(`dcmotion evaluate --json` for a generation table, `dcmotion evaluate --reconstruction --json`
+for a reconstruction table), and `include_tables`, which copies the written tables into one
+document."""
 
 from __future__ import annotations
 
@@ -11,10 +13,29 @@ import time
 from pathlib import Path
 
 from dcmotion.io.markdown import markdown_table
-from dcmotion.recipes.paper import EXTRA_COLUMNS, TABLES, eval_json, recon_json, tokenizer_job
+from dcmotion.recipes.paper import (
+    EXTRA_COLUMNS,
+    JOBS,
+    TABLES,
+    Table,
+    eval_json,
+    plan,
+    recon_json,
+    tokenizer_job,
+)
 from dcmotion.tokenizer.reconstruction import RECONSTRUCTION_COLUMNS
 
-__all__ = ["write_table", "include_tables"]
+__all__ = ["RECONSTRUCTION_TABLE_COLUMNS", "write_table", "include_tables"]
+
+# A reconstruction table's columns, (key of the `reconstruction` record, heading, format):
+# Table III's, the decoding from a perturbed residual beside the one from z_q alone, and the
+# tokenizer's size in millions of parameters.
+RECONSTRUCTION_TABLE_COLUMNS = (
+    *RECONSTRUCTION_COLUMNS[:3],
+    ("val/mpjpe_mm_noisy_residual", "MPJPE noisy r", ".1f"),
+    *RECONSTRUCTION_COLUMNS[3:],
+    ("params_m", "params (M)", ".2f"),
+)
 
 
 def _train_seconds_per_step(run: Path) -> float | None:
@@ -65,6 +86,62 @@ def _read_evaluation(path: Path) -> tuple[dict, dict | None, dict] | None:
         return None
 
 
+def _setup_line(preset: str, steps: dict[str, int]) -> str:
+    """The header sentence every table starts with: preset, steps, machine, date."""
+    import torch
+
+    return (
+        f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
+        f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job; "
+        f"written {time.strftime('%Y-%m-%d', time.gmtime())}."
+    )
+
+
+def _read_reconstruction(path: Path) -> tuple[dict, dict] | None:
+    """(reconstruction metrics, protocol) of a `dcmotion evaluate --reconstruction --json` file;
+    None when it is missing or unreadable."""
+    try:
+        res = json.loads(path.read_text())
+        if not isinstance(res["reconstruction"], dict) or not isinstance(res["protocol"], dict):
+            return None
+        return res["reconstruction"], res["protocol"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _reconstruction_lines(table: Table, runs: Path, steps: dict[str, int], preset: str) -> list:
+    """The setup and the table of a reconstruction table: one row per tokenizer job, the cells
+    of `RECONSTRUCTION_TABLE_COLUMNS` ("-" where the tokenizer has no such output, "not run"
+    for a row without its evaluation)."""
+    from dcmotion.tokenizer.stage import ROBUSTNESS_NOISE
+
+    split, body = None, []
+    for row in table.rows:
+        found = _read_reconstruction(recon_json(runs, tokenizer_job(row.model)))
+        if found is None:
+            cells = ["not run" for _ in RECONSTRUCTION_TABLE_COLUMNS]
+        else:
+            metrics, split = found[0], split or found[1].get("split")
+            cells = [
+                format(metrics[k], f) if isinstance(metrics.get(k), int | float) else "-"
+                for k, _, f in RECONSTRUCTION_TABLE_COLUMNS
+            ]
+        body.append([row.name, *cells, row.note])
+    used = {JOBS[j].stage for j in plan([table.name])}
+    setup = (
+        _setup_line(preset, {k: v for k, v in steps.items() if k in used})
+        + " Reconstruction (`dcmotion evaluate --reconstruction`) of each row's best validation "
+        + "checkpoint on fixed crops"
+        + (f" of split `{split}`" if split else "")
+        + ": MPJPE in mm (root-aligned, joints recovered from the features); DC-VAE rows also "
+        f"decode from z_q alone and from z_q + (r + {ROBUSTNESS_NOISE:g} noise) / s; "
+        "reconstruction FID: the evaluator's embeddings of the reconstructed against the real "
+        'crops (MoMask\'s); "-": not an output of that tokenizer (no codebook, no residual).'
+    )
+    heads = ["Method", *(h for _, h, _ in RECONSTRUCTION_TABLE_COLUMNS), "note"]
+    return [setup, "", *markdown_table(heads, body)]
+
+
 def write_table(
     name: str,
     runs: str | os.PathLike,
@@ -77,14 +154,22 @@ def write_table(
     subsets: bool = True,
 ) -> Path:
     """Write TABLES[name] from RUNS/evaluations/*.json to `dest` (atomically); rows without an
-    evaluation say "not run"."""
-    import torch
-
+    evaluation say "not run". A reconstruction table (`Table.kind`) has the reconstruction
+    columns (`RECONSTRUCTION_TABLE_COLUMNS`) and no held-out or subset tables."""
     from dcmotion.evaluation.protocol import format_mean_ci
     from dcmotion.evaluation.t2m import METRICS
     from dcmotion.io.files import atomic_write_text
 
+    if name not in TABLES:
+        raise ValueError(f"unknown table {name!r}; expected one of {sorted(TABLES)}")
     table, runs, dest = TABLES[name], Path(runs), Path(dest)
+    command = command.replace(str(Path.home()), "~")  # no user's home folder in the docs
+    if table.kind == "reconstruction":
+        lines = [f"# {table.title}", "", f"Command: `{command}`", ""]
+        lines += _reconstruction_lines(table, runs, steps, preset)
+        lines += ["", f"The paper (HumanML3D): {table.paper}.", ""]
+        atomic_write_text(dest, "\n".join(lines))
+        return dest
     results, real, proto, ddim = {}, None, None, set()
     for row in table.rows:
         found = _read_evaluation(eval_json(runs, row.model))
@@ -95,16 +180,13 @@ def write_table(
                 ddim.add((found[2]["diffusion_steps"], found[2].get("diffusion_guidance")))
     keys = list(METRICS)
     cols = [METRICS[k][0] for k in keys] + [EXTRA_COLUMNS[e] for e in table.extra]
-    command = command.replace(str(Path.home()), "~")  # no user's home folder in the docs
     lines = [
         f"# {table.title}",
         "",
         f"Command: `{command}`",
         "",
-        f"Preset `{preset}`, steps per stage {json.dumps(steps)} for every job; machine: "
-        f"{platform.machine()} CPU, torch {torch.__version__}, one torch thread per job; "
-        f"written {time.strftime('%Y-%m-%d', time.gmtime())}. "
-        "Ground-truth lengths; mean ± 95% CI over the protocol's replications"
+        _setup_line(preset, steps)
+        + " Ground-truth lengths; mean ± 95% CI over the protocol's replications"
         + (
             f" ({proto['replications']} replications, split `{proto['split']}`, "
             f"MultiModality {proto['mm_prompts']} prompts x {proto['mm_repeats']})"

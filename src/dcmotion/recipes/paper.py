@@ -1,11 +1,32 @@
 """The paper's comparison and ablation tables as data: the training jobs, the rows built on
 them, what the paper reports for each table, and where each job's results are written.
 
-A table is a list of rows; a row is one model, evaluated with the T2M protocol
-(`dcmotion evaluate`); a model is a chain of training jobs (tokenizer -> generator ->
-diffusion), each a preset plus overrides. Rows of different tables share jobs (DC-Motion's
-tokenizer, generator and residual diffusion appear in four tables): `JOBS` is one graph for
-every table, and `recipes.tables.run_tables` trains each job of it once.
+A table is a list of rows; a row is one model; a model is a chain of training jobs (tokenizer
+-> generator -> diffusion), each a preset plus overrides. A generation table evaluates each row
+with the T2M protocol (`dcmotion evaluate`); a reconstruction table (`Table.kind`) has tokenizer
+jobs as rows and scores each with `dcmotion evaluate --reconstruction` (MPJPE in mm,
+reconstruction FID, codebook usage). Rows of different tables share jobs (DC-Motion's
+tokenizer, generator and residual diffusion appear in four tables; the tokenizer ablation's
+VQ-VAE, RVQ, continuous VAE, w/o Discrete, w/o Residual and DC-VAE rows are the tokenizers of
+Table III's generation rows): `JOBS` is one graph for every table, and
+`recipes.tables.run_tables` trains each job of it once.
+
+What the tokenizer rows mean here (the paper, Table III, leaves them loosely defined):
+
+- DC-VAE: `kind=dc`, the preset as it is.
+- VQ-VAE: the classic VQ-VAE objective on the same backbone (`CLASSIC_VQ`). The paper's 58 mm
+  equals T2M-GPT's convolutional VQ-VAE, which is not built here.
+- w/o Residual: `kind=vq` with DC-VAE's codebook training (EMA, dead-code reset, commitment
+  0.02).
+- RVQ: `kind=rvq`, 6 levels (MoMask, Guo et al. 2024), quantize dropout 0.2.
+- Cont. VAE: `kind=cont`, MLD's VAE (Chen et al. 2023: Gaussian latent, KL weight 1e-4).
+- w/o Discrete: `kind=ae`, the same encoder and decoder with no codebook and no KL.
+- w/o Skip: DC-VAE with plain transformer stacks.
+- D and K: the paper halves and doubles its D = 256 and K = 2048; the rows here halve and double
+  the `cpu` preset's D = 128 and K = 512 (`CPU_TOKENIZER`; the row label gives the value).
+- DC-VAE, global tokens (not in the paper's table): the `cpu` preset lays its 49 tokens out in
+  time (token i reads its own span of frames); this row has the paper's 16 tokens that each read
+  the whole clip.
 """
 
 from __future__ import annotations
@@ -13,12 +34,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dcmotion.recipes.tokenizer_ablation import CLASSIC_VQ
-
 __all__ = [
+    "CLASSIC_VQ",
+    "CPU_TOKENIZER",
     "DEFAULT_STEPS",
     "JOBS",
     "TABLES",
+    "TABLE_KINDS",
     "EXTRA_COLUMNS",
     "Job",
     "Row",
@@ -33,6 +55,22 @@ __all__ = [
 # steps per stage for every job of every table (the `cpu` presets' schedules, shortened so
 # that every table trains on a CPU in hours, not days)
 DEFAULT_STEPS = {"tokenizer": 1000, "generator": 1000, "ar": 1000, "diffusion": 600}
+
+# The classic VQ-VAE objective (van den Oord et al. 2017, "Neural Discrete Representation
+# Learning"): the codebook learned by its own loss (no EMA, no dead-code reset), commitment
+# weight 0.25. Table III's VQ-VAE row, in the `tokenizer` and `tokenizer_ablation` tables.
+CLASSIC_VQ = (
+    "model.kind=vq",
+    "model.ema=false",
+    "model.dead_code_threshold=0",
+    "model.commitment_weight=0.25",
+    "model.codebook_weight=1.0",
+)
+
+# The `cpu` tokenizer preset's latent size D, codebook size K and token layout, which the
+# tokenizer ablation's D, K and layout rows vary (a test checks them against the preset).
+CPU_TOKENIZER = {"dim": 128, "num_codes": 512, "token_mode": "temporal"}
+_D, _K = CPU_TOKENIZER["dim"], CPU_TOKENIZER["num_codes"]
 
 
 @dataclass(frozen=True)
@@ -57,6 +95,9 @@ class Row:
     note: str = ""
 
 
+TABLE_KINDS = ("generation", "reconstruction")
+
+
 @dataclass(frozen=True)
 class Table:
     name: str
@@ -67,6 +108,16 @@ class Table:
     # tokenizer (`dcmotion evaluate --reconstruction`): "recon_mpjpe", "recon_fid"
     extra: tuple[str, ...] = field(default=())
     subsets: tuple[str, ...] = field(default=())  # Table VI: also score "long", "complex"
+    # "generation": every row a model scored with the T2M protocol; "reconstruction": every row
+    # a tokenizer job, scored by `dcmotion evaluate --reconstruction` alone
+    kind: str = "generation"
+    preset: str | None = None  # the one preset the rows are defined for (None: any)
+
+    def __post_init__(self) -> None:
+        if self.kind not in TABLE_KINDS:
+            raise ValueError(
+                f"table {self.name!r}: kind {self.kind!r}; expected one of {TABLE_KINDS}"
+            )
 
 
 _DIFF = dict(tokenizer="tok_dc", generator="gen_dc")
@@ -79,6 +130,17 @@ JOBS: dict[str, Job] = {
         Job("tok_cont", "tokenizer", ("model.kind=cont",)),
         Job("tok_vq_classic", "tokenizer", CLASSIC_VQ),
         Job("tok_ae", "tokenizer", ("model.kind=ae",)),
+        # the tokenizer ablation's internal variants of DC-VAE (reconstruction only)
+        Job("tok_dc_noskip", "tokenizer", ("model.skip=false",)),
+        Job(f"tok_dc_d{_D // 2}", "tokenizer", (f"model.dim={_D // 2}",)),
+        Job(f"tok_dc_d{_D * 2}", "tokenizer", (f"model.dim={_D * 2}",)),
+        Job(f"tok_dc_k{_K // 2}", "tokenizer", (f"model.num_codes={_K // 2}",)),
+        Job(f"tok_dc_k{_K * 2}", "tokenizer", (f"model.num_codes={_K * 2}",)),
+        Job(
+            "tok_dc_global",
+            "tokenizer",
+            ("model.token_mode=global", "model.num_tokens=16", "model.decoder_reach=null"),
+        ),
         Job("gen_dc", "generator", tokenizer="tok_dc"),
         Job("gen_vq", "generator", tokenizer="tok_vq"),
         Job("gen_rvq", "generator", tokenizer="tok_rvq"),
@@ -192,8 +254,38 @@ TABLES: dict[str, Table] = {
             "Cont. VAE 0.083 / 22.3 / 0.083 / 3.102, w/o Discrete 0.012 / 23.1 / 0.081 / 3.089, "
             "w/o Residual 0.041 / 41.7 / 0.072 / 2.991, DC-VAE 0.014 / 25.8 / 0.041 / 2.945. "
             "The internal variants (w/o Skip, D, K) are reconstruction rows here: "
-            "`dcmotion ablate tokenizer` (docs/results/tokenizer_ablation.md)",
+            "`dcmotion tables tokenizer_ablation` (docs/results/tokenizer_ablation.md)",
             ("recon_mpjpe", "recon_fid"),
+        ),
+        Table(
+            "tokenizer_ablation",
+            "Tokenizer ablation: reconstruction (Table III and its internal variants)",
+            (
+                Row("VQ-VAE", "tok_vq_classic", "classic VQ-VAE objective, same backbone"),
+                Row("RVQ", "tok_rvq", "6 levels"),
+                Row("Cont. VAE", "tok_cont", "MLD VAE, KL 1e-4"),
+                Row("w/o Discrete", "tok_ae", "no codebook, no KL"),
+                Row("w/o Residual", "tok_vq", "z_q only, EMA codebook"),
+                Row("w/o Skip", "tok_dc_noskip"),
+                Row(f"D={_D // 2}", f"tok_dc_d{_D // 2}", "paper: D=128"),
+                Row(f"D={_D * 2}", f"tok_dc_d{_D * 2}", "paper: D=512"),
+                Row(f"K={_K // 2}", f"tok_dc_k{_K // 2}", "paper: K=1024"),
+                Row(f"K={_K * 2}", f"tok_dc_k{_K * 2}", "paper: K=4096"),
+                Row("DC-VAE", "tok_dc", f"D={_D}, K={_K}"),
+                Row(
+                    "DC-VAE, global tokens",
+                    "tok_dc_global",
+                    "the paper's N=16 tokens that each read the whole clip",
+                ),
+            ),
+            "HumanML3D MPJPE mm / recon FID: VQ-VAE 58.0 / 0.141, RVQ 29.5 / 0.051, "
+            "Cont. VAE 22.3 / 0.083, w/o Discrete 23.1 / 0.012, w/o Residual 41.7 / 0.041, "
+            "w/o Skip 31.2 / 0.021, D=128 28.4 / 0.018, D=512 24.9 / 0.013, "
+            "K=1024 30.1 / 0.019, K=4096 25.2 / 0.013, DC-VAE 25.8 / 0.014 (the paper's "
+            "D = 256, K = 2048, 16 global tokens); the rows here halve and double the `cpu` "
+            f"preset's D = {_D} and K = {_K}; the global-tokens row is ours",
+            kind="reconstruction",
+            preset="cpu",
         ),
     ]
 }

@@ -1,13 +1,16 @@
 """The paper's comparison and ablation tables as recipes: `dcmotion tables NAME --data DIR`.
 
 A table is a list of rows; a row is one model, evaluated with the T2M protocol
-(`dcmotion evaluate`); a model is a chain of training jobs (tokenizer -> generator ->
-diffusion), each a preset plus overrides. Rows of different tables share jobs (DC-Motion's
-tokenizer, generator and residual diffusion appear in four tables), so the runner builds one
-graph of jobs, trains each once, in dependency order, `--workers` at a time, each in its own
-process (`python -m dcmotion train ...` with one torch thread), and skips every job whose run
-has already reached its step budget, resumes every one that stopped early: an interrupted
-`dcmotion tables` continues where it stopped.
+(`dcmotion evaluate`), or in a reconstruction table (`tokenizer_ablation`) one tokenizer, scored
+by its reconstruction alone (`dcmotion evaluate --reconstruction`); a model is a chain of
+training jobs (tokenizer -> generator -> diffusion), each a preset plus overrides. Rows of
+different tables share jobs (DC-Motion's tokenizer, generator and residual diffusion appear in
+four tables), so the runner builds one graph of jobs, trains each once, in dependency order,
+`--workers` at a time, each in its own process (`python -m dcmotion train ...` with one torch
+thread), and skips every job whose run has already reached its step budget, resumes every one
+that stopped early: an interrupted `dcmotion tables` continues where it stopped. (A run that
+reached a larger budget counts as done too: tables trained at other budgets need their own
+`--runs` folders.)
 
 Every job of every table is trained with the same budget (steps per stage, `DEFAULT_STEPS`,
 changed with `--steps stage=N`) from the same preset: the rows differ only in what the paper's
@@ -27,9 +30,11 @@ Table III (`tokenizer`) puts each tokenizer's reconstruction (`dcmotion evaluate
 --reconstruction`: MPJPE, reconstruction FID) beside the generation of a model built on it: the
 classic VQ-VAE (`CLASSIC_VQ`) + the masked generator, RVQ / continuous VAE / w/o Residual as the
 MoMask-, MLD- and MMM-like rows above, w/o Discrete (`kind=ae`) + latent diffusion of z given
-the text, DC-VAE = DC-Motion. The paper's internal variants (w/o Skip, D, K) are reconstruction
-rows of `dcmotion ablate tokenizer` (a generator and a diffusion each would double the table's
-cost).
+the text, DC-VAE = DC-Motion. The paper's internal variants (w/o Skip, D, K) and the other token
+layout are rows of the reconstruction table `tokenizer_ablation`, beside the same six
+tokenizers (a generator and a diffusion each would double the table's cost): a reconstruction
+table's rows are tokenizer jobs, each scored by `dcmotion evaluate --reconstruction` alone, with
+no T2M evaluation.
 """
 
 from __future__ import annotations
@@ -281,7 +286,8 @@ def run_tables(
     log=print,
     poll: float = 5.0,
 ) -> dict[str, Path]:
-    """Train what the tables need, evaluate every row, write one Markdown file per table.
+    """Train what the tables need, evaluate every row (the T2M protocol; a reconstruction
+    table's rows by their reconstruction alone), write one Markdown file per table.
 
     Returns {table name: path written}. A failed job fails its dependents; the tables are still
     written with the rows that exist (the missing ones say "not run") and the function raises
@@ -296,7 +302,25 @@ def run_tables(
     overrides = overrides or {}
     protocol = protocol or {}
     order = plan(tables)
-    evals = list(dict.fromkeys(row.model for t in tables for row in TABLES[t].rows))
+    for t in tables:
+        if TABLES[t].preset is not None and preset != TABLES[t].preset:
+            raise ValueError(
+                f"table {t!r}: its rows vary the sizes of the {TABLES[t].preset!r} preset, so "
+                f"it runs with --preset {TABLES[t].preset}; got --preset {preset!r}"
+            )
+    # the rows scored with the T2M protocol, and the tokenizers scored by their reconstruction
+    # (every row of a reconstruction table; Table III's tokenizer of each row)
+    generation = [t for t in tables if TABLES[t].kind == "generation"]
+    evals = list(dict.fromkeys(row.model for t in generation for row in TABLES[t].rows))
+    recons = list(
+        dict.fromkeys(
+            tokenizer_job(row.model)
+            for t in tables
+            for row in TABLES[t].rows
+            if TABLES[t].kind == "reconstruction"
+            or {"recon_mpjpe", "recon_fid"} & set(TABLES[t].extra)
+        )
+    )
     tasks: dict[str, _Task] = {}
     logs = runs / "logs"
     for name in order:
@@ -330,13 +354,7 @@ def run_tables(
             logs / f"eval_{name}.log",
             status="done" if done else "waiting",
         )
-    # Table III: the reconstruction of each row's tokenizer
-    for name in dict.fromkeys(
-        tokenizer_job(row.model)
-        for t in tables
-        for row in TABLES[t].rows
-        if {"recon_mpjpe", "recon_fid"} & set(TABLES[t].extra)
-    ):
+    for name in recons:
         key = f"recon:{name}"
         done = _recon_done(recon_json(runs, name), split) and tasks[name].status == "done"
         tasks[key] = _Task(
@@ -348,7 +366,7 @@ def run_tables(
         )
     # Table VI's subsets (smaller: Diversity over at most 64 pairs)
     sub_protocol = {**protocol, "diversity_pairs": min(protocol.get("diversity_pairs", 300), 64)}
-    for t in tables if subsets else []:
+    for t in generation if subsets else []:
         for subset in TABLES[t].subsets:
             for row in TABLES[t].rows:
                 key = f"eval:{row.model}#{subset}"
@@ -364,7 +382,7 @@ def run_tables(
                     logs / f"eval_{row.model}#{subset}.log",
                     status="done" if done else "waiting",
                 )
-    if held_out:  # the same rows on the held-out content-style combinations
+    if held_out and evals:  # the same rows on the held-out content-style combinations
         clips = len((data / f"{held_out}.txt").read_text().split())
         usable = clips // 32 * 32
         if usable < 32:
@@ -390,7 +408,7 @@ def run_tables(
             )
     # evaluations first (a row's numbers as soon as they can exist), then the jobs most rows
     # wait for (DC-Motion's tokenizer and generator), then the plan's order
-    needed_by = {n: sum(n in ancestors(r) for r in evals) for n in order}
+    needed_by = {n: sum(n in ancestors(r) for r in evals + recons) for n in order}
     rank = {n: i for i, n in enumerate(order)}
 
     def priority(t: _Task) -> tuple:
