@@ -3,7 +3,7 @@
     python tools/include_tables.py [docs/results.md]
 
 Each block between `<!-- include: results/NAME.md -->` and `<!-- end include -->` is replaced by
-that file as `dcmotion tables` / `dcmotion ablate` last wrote it (headings two levels down).
+that file as `dcmotion tables` last wrote it (headings two levels down).
 """
 
 import sys
