@@ -184,5 +184,5 @@ def test_written_generated_motions_keep_every_foot_they_call_planted_still(gener
         model_rows += record["foot_contacts"]["model_planted_steps"]
         written_rows += record["foot_contacts"]["written_planted_steps"]
         assert record["foot_contacts"]["written_planted_steps"] == planted.sum()
-    # the bundled model marks gliding feet as planted: measured 42 % of its labels kept
+    # the bundled model marks gliding feet as planted: measured 41 % of its labels kept
     assert 0.2 * model_rows < written_rows < model_rows

@@ -313,8 +313,8 @@ def foot_targets(
     when its contact channel is above `threshold` and its squared displacement t -> t+1 is
     below `step_limit` (HumanML3D's own definition of a contact, `Skeleton.contact_threshold`,
     which generated labels do not always respect). A run of planted rows start .. stop-1 pins
-    the joint's target at frames start .. stop to the mean position over those frames, so the
-    foot stands exactly still for every step the labels call planted, unless the joint strays
+    the joint's target at frames start .. stop-1 to the mean position over those frames, so the
+    foot stands exactly still while the labels call it planted, unless the joint strays
     more than `max_spread` from that mean (a sliding foot the labels call planted): such a run
     is left as the model made it rather than dragging the body metres away from the generated
     motion. Around a pinned run the correction fades out linearly over `blend` frames, so the
@@ -351,8 +351,7 @@ def foot_targets(
         offset = np.zeros((joints.shape[0], 3))
         strength = np.zeros(joints.shape[0])
         for start, stop in zip(edges[::2], edges[1::2]):  # run = rows start .. stop-1
-            # row t labels the step t -> t+1, so the foot stands from frame start to frame stop
-            end = min(stop + 1, len(frames))
+            end = stop  # frame `stop` ends the run's last step; it is the lift-off's to move
             anchor = joints[start:end, j].mean(axis=0)
             if np.linalg.norm(joints[start:end, j] - anchor, axis=-1).max() > max_spread:
                 continue
@@ -489,9 +488,7 @@ def fit_skeleton(
             max_spread=max_spread,
             blend=blend,
         )
-        held = planted > 0  # rows; a planted row t holds the foot at frames t and t + 1
-        held[1:] |= planted[:-1] > 0
-        weights[:, feet] = np.where(held, _PLANTED_WEIGHT, weights[:, feet])
+        weights[:, feet] = np.where(planted > 0, _PLANTED_WEIGHT, weights[:, feet])
 
     offsets = _rest_offsets(joints, skel, lengths)
     local = _initial_rotations(targets, parents, offsets)
