@@ -24,8 +24,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/dcmotion generate "$(DEMO_PROMPT)" --seconds $(DEMO_SECONDS) -o $(DEMO_OUT) --force
 
+# the suite in TEST_WORKERS processes (pytest-xdist; a test file stays in one process)
+TEST_WORKERS ?= auto
 test: $(STAMP) lint
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 # ruff: the code is formatted ([tool.ruff] in pyproject.toml) and lint-free
 lint: $(STAMP)

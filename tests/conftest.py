@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,14 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 HUMANML3D_REF = SHARED_DATA / "humanml3d-reference"
 BANDAI_NAMCO = SHARED_DATA / "bandai-namco"
+
+
+def pytest_configure(config) -> None:
+    """Under pytest-xdist (`make test` runs one worker per core) each worker computes on one
+    torch thread: workers of torch's default (a thread per core) would oversubscribe the cores,
+    which slows torch down many times over (docs/performance.md, "Threads on a busy machine")."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)
 
 
 def free_port() -> int:

@@ -193,3 +193,80 @@ def test_structure_noise_out_of_range_is_refused(tiny_folder, tokenizer_run, tmp
     assert main(args) != 0
     assert "structure_noise must be in [0, 1], got 1.5" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+@pytest.fixture(scope="module")
+def generator_run(tiny_folder, tokenizer_run, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("gen") / "run"
+    args = ["train", "generator", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    assert main([*args, "--out", str(out), *SMALL]) == 0
+    return out
+
+
+def test_generated_structure_redraws_masked_tokens_and_completes_to_the_clean_latent(
+    tokenizer_run, generator_run
+):
+    """The generator's tokens replace the true ones only where it masked them, and the
+    restructured target still decodes to z: C[y'] + r' / s = z."""
+    from dcmotion.diffusion.stage import generated_tokens, restructure
+
+    tok = load_tokenizer(tokenizer_run)
+    gen = load_generator(generator_run, tokenizer=tok, text_encoder=load_text_encoder("minilm"))
+    torch.manual_seed(0)
+    x = torch.randn(6, 32, int(tok.normalizer.mean.shape[0]))
+    lengths = torch.tensor([32, 28, 24, 32, 28, 24])
+    enc = tok.encode(x, lengths)
+    tokens = enc.tokens
+    cond = torch.randn(6, 384)
+    g = torch.Generator().manual_seed(3)
+    redrawn = generated_tokens(gen, tokens, cond, lengths, g)
+    inputs, masked = gen.mask_tokens(tokens, torch.Generator().manual_seed(3))
+    assert redrawn.shape == tokens.shape and redrawn.dtype == tokens.dtype
+    assert torch.equal(redrawn[~masked], tokens[~masked])  # unmasked positions are kept
+    assert (redrawn[masked] != tokens[masked]).any()  # a tiny generator gets some wrong
+    assert int(redrawn.max()) < tok.config.num_codes  # never [MASK]
+    s, std = float(tok.residual_scale), 0.7
+    structure, x0 = restructure(tok, enc, tok.residual(enc) / std, s / std, redrawn)
+    torch.testing.assert_close(structure + x0 * std / s, enc.latent, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(structure, tok.prototype(redrawn))
+
+
+def test_diffusion_trains_on_generated_structure(
+    tiny_folder, tokenizer_run, generator_run, tmp_path
+):  # noqa: F811
+    out = tmp_path / "d"
+    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    small = [o if o != "model.num_layers=2" else "model.num_layers=3" for o in SMALL]
+    args += ["--generator", str(generator_run), "--out", str(out), *small]
+    args += [f"text.cache_dir={tmp_path / 'cache'}", "generated_structure=0.5"]
+    assert main(args) == 0
+    ckpt = load_checkpoint(out / "last", stage="diffusion")
+    assert ckpt.config["generated_structure"] == 0.5
+    assert ckpt.meta["parents"]["generator"]["sha256"] == load_checkpoint(generator_run).sha256
+    assert torch.isfinite(torch.tensor(ckpt.meta["metrics"]["val/loss"]))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["generated_structure=0.5"], "needs the generator that re-predicts the tokens"),
+        (["generated_structure=-0.1"], "generated_structure must be in [0, 1], got -0.1"),
+        (
+            ["generated_structure=0.5", "structure_noise=0.2", "--generator", "G"],
+            "set one of them",
+        ),
+    ],
+)
+def test_generated_structure_bad_settings_are_refused(
+    tiny_folder,
+    tokenizer_run,
+    tmp_path,
+    capsys,
+    extra,
+    message,  # noqa: F811
+):
+    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    args += ["--out", str(tmp_path / "d"), *SMALL, *extra]
+    assert main(args) != 0
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()

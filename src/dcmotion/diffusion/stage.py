@@ -61,11 +61,21 @@ class DiffusionStageConfig:
     # training only: the share of structural tokens replaced by a uniformly drawn code
     # (`corrupt_structure`), 0 = the paper's teacher forcing on the true z_q
     structure_noise: float = 0.0
+    # training only: the share of clips whose structural tokens the frozen generator
+    # (`generator`) re-predicts after masking them (`generated_structure`), 0 = none
+    generated_structure: float = 0.0
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self) -> None:
-        if not 0.0 <= self.structure_noise <= 1.0:
-            raise ValueError(f"structure_noise must be in [0, 1], got {self.structure_noise}")
+        for name in ("structure_noise", "generated_structure"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if self.generated_structure > 0 and self.structure_noise > 0:
+            raise ValueError(
+                "structure_noise and generated_structure are two ways to corrupt the structure; "
+                "set one of them"
+            )
 
 
 def corrupt_structure(
@@ -89,12 +99,47 @@ def corrupt_structure(
     Returns:
         (structure C[y'] (B, N, D), x0 for r' (B, N, D)).
     """
-    structure = tokenizer.structure(encoding)
-    tokens = encoding.tokens if tokenizer.kind != "rvq" else encoding.tokens[..., 0]
+    tokens = base_tokens(tokenizer, encoding)
     flip = torch.rand(tokens.shape, generator=generator).to(tokens.device) < share
     drawn = torch.randint(0, tokenizer.config.num_codes, tokens.shape, generator=generator)
-    noisy = tokenizer.prototype(torch.where(flip, drawn.to(tokens.device), tokens))
-    return noisy, x0 + (structure - noisy) * scale
+    return restructure(
+        tokenizer, encoding, x0, scale, torch.where(flip, drawn.to(tokens.device), tokens)
+    )
+
+
+def base_tokens(tokenizer, encoding) -> torch.Tensor:
+    """The structural tokens y (B, N) of an `Encoding` (for RVQ its base level)."""
+    return encoding.tokens if tokenizer.kind != "rvq" else encoding.tokens[..., 0]
+
+
+def restructure(
+    tokenizer, encoding, x0: torch.Tensor, scale: float, tokens: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The structure C[y'] (B, N, D) of other tokens y' (B, N) and the x0 (B, N, D) of the
+    residual that completes it to the encoding's z: r' = r + s (C[y] - C[y'])."""
+    noisy = tokenizer.prototype(tokens)
+    return noisy, x0 + (tokenizer.structure(encoding) - noisy) * scale
+
+
+@torch.no_grad()
+def generated_tokens(
+    structural_generator,
+    tokens: torch.Tensor,
+    cond: torch.Tensor,
+    lengths: torch.Tensor,
+    generator=None,
+) -> torch.Tensor:
+    """Tokens y' (B, N) the frozen masked generator puts where it would: the true tokens y
+    (B, N) are masked as in its training (`MaskedStructuralGenerator.mask_tokens`: a cosine
+    share of positions, some of them a random code), and every masked position is drawn from
+    its predicted distribution given the text cond (B, C) and lengths (B,) frames. The errors
+    are the generator's own (plausible codes in context), unlike uniform `corrupt_structure`.
+    """
+    inputs, masked = structural_generator.mask_tokens(tokens, generator)
+    logits = structural_generator.logits(inputs, cond, lengths)  # (B, N, K)
+    probs = torch.softmax(logits.float(), dim=-1)
+    drawn = torch.multinomial(probs.flatten(0, 1), 1, generator=generator).view(tokens.shape)
+    return torch.where(masked, drawn, tokens)
 
 
 def diffusion_target(
@@ -118,6 +163,11 @@ class DiffusionStage(FrozenTokenizerStage):
     best_metric = "val/loss"
 
     def __init__(self, config: DiffusionStageConfig) -> None:
+        if config.generated_structure > 0 and config.generator is None:
+            raise ValueError(
+                f"generated_structure={config.generated_structure} needs the generator that "
+                "re-predicts the tokens (--generator RUN)"
+            )
         super().__init__(config, "diffusion")
         m, tk = config.model, self.tokenizer
         if m.target == "residual" and tk.kind not in RESIDUAL_KINDS:
@@ -138,6 +188,27 @@ class DiffusionStage(FrozenTokenizerStage):
         m.cond_dim = self.text_encoder.dim
         m.validate()
         self.scheduler = train_scheduler(m.noise)
+
+    def structural_generator(self, device):
+        """The frozen masked generator of `generated_structure`, loaded on first use."""
+        if getattr(self, "_structural_generator", None) is None:
+            from dcmotion.generators.stage import load_generator
+
+            model = load_generator(self.config.generator, self.tokenizer, self.text_encoder)
+            if getattr(model.config, "cross_attention", False):
+                raise ValueError(
+                    f"{self.config.generator}: generated_structure needs a generator conditioned "
+                    "on the sentence alone (this one cross-attends to words)"
+                )
+            if not hasattr(model, "mask_tokens"):
+                raise ValueError(
+                    f"{self.config.generator}: generated_structure needs a masked generator, "
+                    f"this one is {type(model).__name__}"
+                )
+            for p in model.parameters():
+                p.requires_grad_(False)
+            self._structural_generator = model.to(device)
+        return self._structural_generator
 
     def build_model(self) -> ResidualDenoiser:
         model = ResidualDenoiser(self.config.model)
@@ -181,17 +252,30 @@ class DiffusionStage(FrozenTokenizerStage):
         base = model.module if hasattr(model, "module") else model
         c = self.config.model
         x0 = target / base.target_std
-        cond = self._texts(list(batch.captions)).to(device) if c.uses_text else None
+        augment = drop and c.uses_structure and c.target == "residual"
+        generating = augment and self.config.generated_structure > 0
+        text = self._texts(list(batch.captions)).to(device) if c.uses_text or generating else None
+        cond = text if c.uses_text else None
         if cond is not None and drop and c.cond_drop_prob > 0:
             dropped = torch.rand(cond.shape[0], generator=generator).to(device) < c.cond_drop_prob
             cond = cond.masked_fill(dropped[:, None], 0.0)
         structure = self.tokenizer.structure(enc) if c.uses_structure else None
         share = self.config.structure_noise
-        if drop and share > 0 and structure is not None and c.target == "residual":
-            s = float(self.tokenizer.residual_scale) if self.tokenizer.kind == "dc" else 1.0
-            structure, x0 = corrupt_structure(
-                self.tokenizer, enc, x0, s / float(base.target_std), share, generator
+        s = float(self.tokenizer.residual_scale) if self.tokenizer.kind == "dc" else 1.0
+        scale = s / float(base.target_std)
+        if augment and share > 0:
+            structure, x0 = corrupt_structure(self.tokenizer, enc, x0, scale, share, generator)
+        if generating:
+            tokens = base_tokens(self.tokenizer, enc)
+            picked = (
+                torch.rand(tokens.shape[0], generator=generator).to(device)
+                < self.config.generated_structure
             )
+            redrawn = generated_tokens(
+                self.structural_generator(device), tokens, text, lengths, generator
+            )
+            redrawn = torch.where(picked[:, None], redrawn, tokens)
+            structure, x0 = restructure(self.tokenizer, enc, x0, scale, redrawn)
         units = lengths // c.unit_length
         frame_mask = mask if c.target == "motion" else None
         return x, lengths, enc, x0, cond, structure, units, frame_mask, mask

@@ -502,6 +502,8 @@ def fit_skeleton(
         while p >= 0:
             ancestor[j, rotating.index(p)] = 1.0
             p = parents[p]
+    parent_of = [max(parents[k], 0) for k in rotating]
+    has_parent = np.array([parents[k] >= 0 for k in rotating])
     w_rows = np.repeat(weights, 3, axis=1)  # (T, 3J)
     n_par = 3 * (1 + len(rotating))
     eye_par = np.eye(n_par)
@@ -532,11 +534,15 @@ def fit_skeleton(
         step = np.linalg.solve(normal, (np.swapaxes(jw, 1, 2) @ resid[..., None]))[..., 0]
         new_root = root + step[:, :3]
         axes = step[:, 3:].reshape(frames, len(rotating), 3)  # world axes
+        # a world axis w of joint k is the axis R_p^T w in its parent's frame (the root's parent
+        # frame is the world)
+        local_axes = np.where(
+            has_parent[None, :, None],
+            np.einsum("tiba,tib->tia", glob[:, parent_of], axes),
+            axes,
+        )
         new_local = local.copy()
-        for i, k in enumerate(rotating):
-            p = parents[k]
-            axis = axes[:, i] if p < 0 else np.einsum("tba,tb->ta", glob[:, p], axes[:, i])
-            new_local[:, k] = _rodrigues(axis) @ local[:, k]
+        new_local[:, rotating] = _rodrigues(local_axes) @ local[:, rotating]
         new_pos, new_glob = _forward(parents, offsets, new_local, new_root)
         new_cost = cost(new_pos)
         better = new_cost < current  # per frame: accept and trust the model more, or reject
