@@ -186,3 +186,14 @@ def test_written_generated_motions_keep_every_foot_they_call_planted_still(gener
         assert record["foot_contacts"]["written_planted_steps"] == planted.sum()
     # the bundled model marks gliding feet as planted: measured 41 % of its labels kept
     assert 0.2 * model_rows < written_rows < model_rows
+
+
+def test_many_iterations_on_generated_motions_stay_solvable_and_converged(generated):
+    """The damping has a floor: long runs of accepted steps on non-rigid joints (a twist the
+    joints do not constrain) once made the normal matrix singular (LinAlgError at 24 steps)."""
+    for features in generated[:4]:
+        target = features_to_joints(features)
+        six, many = fit_skeleton(features), fit_skeleton(features, iterations=40)
+        err = [np.linalg.norm(r.joints - target, axis=-1).mean() for r in (six, many)]
+        assert np.isfinite(many.joints).all()
+        assert err[1] <= err[0] + 0.5 * MM  # six steps are as close as forty, to 0.5 mm

@@ -208,6 +208,10 @@ class RigidMotion:
 
 
 # --- helpers -------------------------------------------------------------------------------------
+#: Bounds of the per-frame Levenberg-Marquardt damping (m^2) as steps are accepted or refused.
+MIN_DAMPING, MAX_DAMPING = 1e-9, 1e6
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
@@ -551,7 +555,9 @@ def fit_skeleton(
         pos = np.where(better[:, None, None], new_pos, pos)
         glob = np.where(better[:, None, None, None], new_glob, glob)
         current = np.where(better, new_cost, current)
-        mu = np.where(better, mu * 0.3, mu * 10.0)
+        # bounded below: a bone along its joint's rotation axis gives the normal matrix a null
+        # direction (its twist), which only the damping keeps solvable
+        mu = np.clip(np.where(better, mu * 0.3, mu * 10.0), MIN_DAMPING, MAX_DAMPING)
     # re-orthonormalise (products of many small rotations drift by ~1e-15 per step)
     u, _, vt = np.linalg.svd(local)
     local = u @ vt
