@@ -12,8 +12,8 @@ x_t = sqrt(abar_t) x_0 + sqrt(1 - abar_t) eps (diffusers' DDPMScheduler.add_nois
 target (with `noise.prediction` "sample" or "v_prediction" the network regresses x_0 or v
 instead of eps). The structure is the *ground-truth* z_q (teacher forcing, as the paper trains
 it); at inference it is the generator's (`structure_noise` and `generated_structure` train on a
-corrupted structure instead: `corrupt_structure`, `generated_tokens`). The text is replaced by the null condition (c = 0) with
-probability `cond_drop_prob` for classifier-free guidance.
+corrupted structure instead: `corrupt_structure`, `generated_tokens`). The text is replaced by
+the null condition (c = 0) with probability `cond_drop_prob` for classifier-free guidance.
 
 The structural generator and the length estimator are not needed to train this stage; give them
 (`--generator`, `--length`) so the checkpoint names the whole DC-Motion pipeline and
