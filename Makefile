@@ -10,7 +10,7 @@ DEMO_OUT ?= demo_output
 DEMO_PROMPT ?= a person walks forward and turns left.
 DEMO_SECONDS ?= 6
 
-.PHONY: demo test lint venv clean bench
+.PHONY: demo test test-slow lint venv clean bench
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,10 +24,15 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/dcmotion generate "$(DEMO_PROMPT)" --seconds $(DEMO_SECONDS) -o $(DEMO_OUT) --force
 
-# the suite in TEST_WORKERS processes (pytest-xdist; a test file stays in one process)
+# the suite in TEST_WORKERS processes (pytest-xdist; a test file stays in one process), without
+# the tests marked slow; test-slow runs those (the whole real dataset, Blender, multi-process
+# table runs); CI (.ci/run) runs both
 TEST_WORKERS ?= auto
 test: $(STAMP) lint
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m slow
 
 # ruff: the code is formatted ([tool.ruff] in pyproject.toml) and lint-free
 lint: $(STAMP)

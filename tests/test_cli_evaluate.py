@@ -165,7 +165,7 @@ def test_workers_share_the_replications_and_give_one_process_s_result(
         "--data",
         str(toy_folder),
         "--split",
-        "train",
+        "val",
         "--replications",
         "3",
         "--diversity-pairs",

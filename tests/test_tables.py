@@ -155,6 +155,7 @@ def test_bad_arguments_are_refused(toy_folder, tmp_path, capsys):  # noqa: F811
     assert not (tmp_path / "logs").exists()
 
 
+@pytest.mark.slow  # 22 jobs in subprocesses: about 5 min on 2 cores
 def test_conditioning_and_generator_tables_end_to_end(toy_folder, tmp_path, capsys):  # noqa: F811
     """Tiny jobs in subprocesses, two at a time: every row trained, evaluated and written;
     a second run reuses everything (no job starts)."""

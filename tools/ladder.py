@@ -10,6 +10,7 @@ numbers a user sees: foot-skate ratio, stride / root of walks and the bone-lengt
     true z_q + r~   C[y] + r~/s, r~ sampled given y and the text   the diffusion on true structure
     gen z_q         C[y~], y~ from the generator                   the generator
     gen z_q + r~    C[y~] + r~/s (the pipeline, Algorithm 1)       train/sample mismatch
+    RUNG (rigid)    RUNG's joints given the skeleton's bone lengths  non-rigid joints
 
 Stride / root is the root's path after `remove_foot_sliding` over its path before, averaged
 over the clips whose caption says "walk" (about 1 for real walks, lower when the body glides
@@ -30,7 +31,24 @@ from pathlib import Path
 import numpy as np
 import torch
 
-RUNGS = ("real", "recon z", "true z_q", "true z_q + r~", "gen z_q", "gen z_q + r~")
+BASE_RUNGS = ("real", "recon z", "true z_q", "true z_q + r~", "gen z_q", "gen z_q + r~")
+RIGID = " (rigid)"  # suffix: the rung's features projected onto the skeleton (rigid_features)
+RUNGS = BASE_RUNGS + tuple(r + RIGID for r in BASE_RUNGS if r != "real")
+
+
+def rigid_features(features: np.ndarray, skeleton) -> np.ndarray:
+    """(T, F) features -> (T, F) features of the same joints with the skeleton's bone lengths.
+
+    The joints recovered from the features (ric) keep every bone's direction and take its target
+    length (HumanML3D's `uniform_skeleton`, `set_bone_lengths` here) when `joints_to_features`
+    recomputes every feature group from them. That drops one frame, so the joints get one more,
+    extrapolated from the last two.
+    """
+    from dcmotion.motion import features_to_joints, joints_to_features
+
+    joints = np.asarray(features_to_joints(features, skeleton))
+    joints = np.concatenate([joints, 2 * joints[-1:] - joints[-2:-1]], axis=0)
+    return np.asarray(joints_to_features(joints, skeleton), dtype=np.float32)
 
 
 def bone_errors_mm(joints: np.ndarray, skeleton) -> np.ndarray:
@@ -162,10 +180,19 @@ def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | No
 
         return fn
 
+    def rigid(fn):
+        def wrapped(captions, lengths, seed, sources):
+            feats, _ = fn(captions, lengths, seed, sources)
+            out_f = [rigid_features(f, pipe.skeleton) for f in feats]
+            return out_f, [np.asarray(features_to_joints(f, pipe.skeleton)) for f in out_f]
+
+        return wrapped
+
     rungs = {"real": real, "recon z": recon, "true z_q": true_zq, "gen z_q": generated(tokens_only)}
     if pipe.diffusion is not None and pipe.diffusion.config.target == "residual":
         rungs["true z_q + r~"] = true_zq_r
         rungs["gen z_q + r~"] = generated(pipe)
+    rungs.update({name + RIGID: rigid(fn) for name, fn in rungs.items() if name != "real"})
     return {name: rungs[name] for name in RUNGS if name in rungs}
 
 
