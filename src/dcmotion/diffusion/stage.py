@@ -272,10 +272,15 @@ class DiffusionStage(FrozenTokenizerStage):
                 torch.rand(tokens.shape[0], generator=generator).to(device)
                 < self.config.generated_structure
             )
-            redrawn = generated_tokens(
-                self.structural_generator(device), tokens, text, lengths, generator
-            )
-            redrawn = torch.where(picked[:, None], redrawn, tokens)
+            redrawn = tokens.clone()
+            if picked.any():  # the generator sees only the picked clips
+                redrawn[picked] = generated_tokens(
+                    self.structural_generator(device),
+                    tokens[picked],
+                    text[picked],
+                    lengths[picked],
+                    generator,
+                )
             structure, x0 = restructure(self.tokenizer, enc, x0, scale, redrawn)
         units = lengths // c.unit_length
         frame_mask = mask if c.target == "motion" else None
