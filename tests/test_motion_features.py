@@ -77,6 +77,20 @@ def test_rot_recovery_agrees_with_ric_recovery():
     assert np.abs(ric - rot).max() < 1e-3
 
 
+def test_bone_length_error_is_zero_for_canonical_joints_and_measures_a_stretch():
+    """Canonical joints have the target bone lengths; scaling the whole body by 1.1 makes every
+    bone 10% too long, in `skeleton.bones` order."""
+    from dcmotion.motion.kinematics import bone_length_error
+
+    skel = get_skeleton("t2m")
+    canon = torch.from_numpy(canonicalize_joints(synthetic_motion("t2m", frames=30, seed=2)))
+    assert bone_length_error(canon, skel).abs().max() < 1e-9
+    err = bone_length_error(canon * 1.1, skel)
+    want = 0.1 * np.array([skel.target_bone_lengths[c] for _, c in skel.bones])
+    assert err.shape == (30, 21)
+    assert np.allclose(err.numpy(), np.broadcast_to(want, (30, 21)), atol=1e-9)
+
+
 def test_canonical_frame():
     """Retargeted bone lengths, on the floor, frame-0 root at the XZ origin, facing +Z."""
     skel = get_skeleton("t2m")

@@ -154,6 +154,7 @@ def test_residual_scale_gives_unit_variance():
         ({"decoder_reach": -1, "token_mode": "temporal"}, "decoder_reach"),
         ({"output_smoothing": -0.5}, "output_smoothing"),
         ({"foot_weight": -1.0}, "foot_weight"),
+        ({"bone_weight": -0.5}, "bone_weight"),
         ({"foot_space": "local"}, "foot_space"),
     ],
 )
@@ -406,6 +407,40 @@ def test_foot_contact_loss_known_answer():
         (out.terms["features"] + out.terms["joints"] + 2.0 * out.terms["foot"]).item(), rel=1e-5
     )
     assert "foot" not in _model("ae")(x * 0.1, lengths).terms
+
+
+def test_bone_length_loss_known_answer():
+    """The rigid-bones term: the rest pose at the target lengths costs 0; one bone 2 cm too long
+    on every frame costs 0.02 m / 21 bones; padded frames cost nothing; it enters the loss
+    with its weight, and its gradient shortens the stretched bone."""
+    from dcmotion.motion import get_skeleton
+
+    skel = get_skeleton("t2m")
+    rest = torch.tensor(skel.target_offsets)  # (J, 3), each bone at its target length
+    for chain in skel.kinematic_chains:  # offsets -> positions along every chain
+        for a, b in zip(chain[:-1], chain[1:]):
+            rest[b] = rest[a] + torch.tensor(skel.target_offsets[b])
+    model = _model("ae", bone_weight=3.0)
+    joints = rest.expand(1, 5, -1, -1).clone()
+    mask = torch.ones(1, 5, dtype=torch.bool)
+    assert float(model._bone_loss(joints, mask)) == pytest.approx(0.0, abs=1e-6)
+    hand = skel.index("left_wrist")
+    elbow = skel.parents[hand]
+    direction = (rest[hand] - rest[elbow]) / (rest[hand] - rest[elbow]).norm()
+    joints[0, :, hand] = joints[0, :, hand] + 0.02 * direction  # the forearm 2 cm longer
+    assert float(model._bone_loss(joints, mask)) == pytest.approx(0.02 / 21, rel=1e-4)
+    mask[0, 2:] = False
+    joints[0, 2:, hand] = 50.0  # padding: not charged
+    assert float(model._bone_loss(joints, mask)) == pytest.approx(0.02 / 21, rel=1e-4)
+    stretched = joints.clone().requires_grad_()
+    model._bone_loss(stretched, mask).backward()
+    assert float((stretched.grad[0, 0, hand] * direction).sum()) > 0  # descent pulls it in
+    x, lengths = _batch((30, 24))
+    out = model.eval()(x * 0.1, lengths)
+    assert out.loss.item() == pytest.approx(
+        (out.terms["features"] + out.terms["joints"] + 3.0 * out.terms["bones"]).item(), rel=1e-5
+    )
+    assert "bones" not in _model("ae")(x * 0.1, lengths).terms
 
 
 def test_foot_term_in_pose_space_leaves_the_root_trajectory_alone():

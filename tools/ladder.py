@@ -52,12 +52,11 @@ def rigid_features(features: np.ndarray, skeleton) -> np.ndarray:
 
 
 def bone_errors_mm(joints: np.ndarray, skeleton) -> np.ndarray:
-    """|bone length - the skeleton's| (T * (J - 1),) mm for joints (T, J, 3) metres."""
-    parents = np.asarray(skeleton.parents)
-    child = np.arange(len(parents))[parents >= 0]
-    bones = np.linalg.norm(joints[:, child] - joints[:, parents[child]], axis=-1)
-    target = np.asarray(skeleton.target_bone_lengths)[child] * skeleton.unit_scale
-    return (np.abs(bones - target) * 1000.0).ravel()
+    """|bone length - the skeleton's| (T * (J - 1),) mm for joints (T, J, 3) in its units."""
+    from dcmotion.motion.kinematics import bone_length_error
+
+    err = bone_length_error(torch.from_numpy(np.asarray(joints, dtype=np.float64)), skeleton)
+    return (err.abs() * (1000.0 * skeleton.unit_scale)).numpy().ravel()
 
 
 def path_length(joints: np.ndarray) -> float:

@@ -24,6 +24,7 @@ __all__ = [
     "inverse_kinematics",
     "forward_kinematics",
     "set_bone_lengths",
+    "bone_length_error",
 ]
 
 _EPS = 1e-12
@@ -185,6 +186,22 @@ def set_bone_lengths(joints: torch.Tensor, skeleton: Skeleton) -> torch.Tensor:
             direction = torch.where(norm > 1e-9, v / norm.clamp_min(_EPS), raw[b].expand_as(v))
             out[b] = out[a] + direction * lengths[b]
     return torch.stack(out, dim=-2)
+
+
+def bone_length_error(joints: torch.Tensor, skeleton: Skeleton) -> torch.Tensor:
+    """Signed error of every bone's length against the skeleton's target length.
+
+    The target lengths are those every prepared clip is retargeted to (`set_bone_lengths`), so a
+    real clip's joints give zeros and a decoder's non-rigid joints do not.
+
+    Args:
+        joints: (..., J, 3) positions in the skeleton's units.
+    Returns:
+        (..., B) with B = J - 1 bones in `skeleton.bones` order, in the skeleton's units.
+    """
+    parent, child = (list(index) for index in zip(*skeleton.bones))
+    lengths = (joints[..., child, :] - joints[..., parent, :]).norm(dim=-1)
+    return lengths - _const(skeleton.target_bone_lengths, joints)[child]
 
 
 def yaw_angle_of(forward: torch.Tensor) -> torch.Tensor:

@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcmotion.motion import Normalizer, feature_layout, features_to_joints, get_skeleton
+from dcmotion.motion.kinematics import bone_length_error
 from dcmotion.tokenizer.backbone import MotionDecoder, MotionEncoder
 from dcmotion.tokenizer.quantizer import ResidualVectorQuantizer, VectorQuantizer
 
@@ -108,6 +109,10 @@ class TokenizerModelConfig:
     # "world": MDM's form (the gradient reaches the root trajectory too); "pose": the root
     # channels are detached in this term, so only the pose can plant the foot
     foot_space: Literal["world", "pose"] = "world"
+    # rigid bones: L1 (metres) of the decoded joints' bone lengths against the skeleton's target
+    # lengths, the ones every prepared clip is retargeted to (HumanML3D's uniform_skeleton), so
+    # the decoder keeps limbs from stretching (docs/tokenizer.md, "Rigid bones"); 0 turns it off
+    bone_weight: float = 0.0
     kl_weight: float = 1e-4  # cont only (MLD's VAE)
 
     def validate(self) -> None:
@@ -139,6 +144,8 @@ class TokenizerModelConfig:
             raise ValueError(f"residual_noise must be >= 0, got {self.residual_noise}")
         if self.foot_weight < 0:
             raise ValueError(f"foot_weight must be >= 0, got {self.foot_weight}")
+        if self.bone_weight < 0:
+            raise ValueError(f"bone_weight must be >= 0, got {self.bone_weight}")
         if self.foot_space not in ("world", "pose"):
             raise ValueError(f"foot_space must be 'world' or 'pose', got {self.foot_space!r}")
 
@@ -265,6 +272,13 @@ class Tokenizer(nn.Module):
             return joints.new_zeros(())
         loss = F.smooth_l1_loss(speed, torch.zeros_like(speed), reduction="none")
         return (loss * planted[..., None]).sum() / count
+
+    def _bone_loss(self, joints: Tensor, mask: Tensor) -> Tensor:
+        """Mean |bone length - target| in metres over the valid frames and bones; joints
+        (B, T, J, 3) decoded, mask (B, T)."""
+        skel = get_skeleton(self.skeleton)
+        err = bone_length_error(joints, skel).abs().mean(-1) * skel.unit_scale  # (B, T)
+        return (err * mask).sum() / mask.sum().clamp_min(1)
 
     @staticmethod
     def mask_from_lengths(lengths: Tensor, frames: int) -> Tensor:
@@ -403,13 +417,17 @@ class Tokenizer(nn.Module):
         loss = terms["features"]
         # the decoded joints, recovered once for both terms that read them
         world_foot = cfg.foot_weight > 0 and cfg.foot_space == "world"
-        pred_world = self.joints(recon) if cfg.joints_weight > 0 or world_foot else None
+        wanted = cfg.joints_weight > 0 or world_foot or cfg.bone_weight > 0
+        pred_world = self.joints(recon) if wanted else None
         if cfg.joints_weight > 0:
             pred, true = pred_world, self.joints(features)
             if cfg.joints_space == "root":  # relative to the root joint, frame by frame
                 pred, true = pred - pred[..., :1, :], true - true[..., :1, :]
             terms["joints"] = _masked_smooth_l1(pred, true, mask)
             loss = loss + cfg.joints_weight * terms["joints"]
+        if cfg.bone_weight > 0:
+            terms["bones"] = self._bone_loss(pred_world, mask)
+            loss = loss + cfg.bone_weight * terms["bones"]
         if cfg.foot_weight > 0:
             if cfg.foot_space == "pose":
                 root = feature_layout(self.skeleton)["root"]

@@ -20,6 +20,7 @@ import torch
 from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
 from dcmotion.evaluation.metrics import mpjpe_sum
 from dcmotion.motion import Normalizer, get_skeleton
+from dcmotion.motion.kinematics import bone_length_error
 from dcmotion.tokenizer.model import Tokenizer, TokenizerModelConfig
 from dcmotion.training.checkpoint import Checkpoint, load_checkpoint
 from dcmotion.training.common import DataConfig
@@ -190,6 +191,7 @@ class TokenizerStage:
         skel = get_skeleton(model.skeleton)
         feet = list(skel.foot_joints_left) + list(skel.foot_joints_right)
         lift_rec, lift_real = 0.0, 0.0
+        bone_err = []  # |bone length - target| (m) of every valid frame and bone
         for batch in loader:
             x, lengths = batch.motion.to(device), batch.lengths.to(device)
             mask = model.mask_from_lengths(lengths, x.shape[1])
@@ -227,6 +229,8 @@ class TokenizerStage:
                 if suffix == "":
                     lift_rec += _foot_lift(joints, mask, feet)
                     lift_real += _foot_lift(target, mask, feet)
+                    err = bone_length_error(joints[mask], skel).abs() * skel.unit_scale
+                    bone_err.append(err.reshape(-1).double().cpu())
             frames += n
             err = (variants[""] - x).abs().mean(-1)
             feature_err += float(err[mask].sum())
@@ -237,6 +241,10 @@ class TokenizerStage:
         # how far the feet rise and fall compared with the data: ~1 for a model that steps,
         # near 0 for one whose feet glide at a constant height (the mean-pose failure)
         out["val/foot_lift_ratio"] = lift_rec / max(lift_real, 1e-9)
+        if bone_err:  # how rigid the decoded skeleton is (0 for real clips)
+            bones = torch.cat(bone_err).numpy() * 1000.0
+            out["val/bone_mean_mm"] = float(bones.mean())
+            out["val/bone_p95_mm"] = float(np.percentile(bones, 95))
         if histogram is not None:
             p = histogram.float() / histogram.sum(-1, keepdim=True).clamp_min(1)
             entropy = -(p * p.clamp_min(1e-12).log()).sum(-1)
