@@ -91,6 +91,37 @@ def test_bone_length_error_is_zero_for_canonical_joints_and_measures_a_stretch()
     assert np.allclose(err.numpy(), np.broadcast_to(want, (30, 21)), atol=1e-9)
 
 
+def test_rigid_features_keep_a_rigid_body_and_make_a_stretched_one_rigid():
+    """A real body's features come back unchanged; ric positions jittered by 2 cm (bones up to
+    9 cm off) come back with every bone at its target length, the root groups and the foot
+    contacts untouched, and the joints within the jitter of where they were."""
+    from dcmotion.motion import feature_layout, rigid_features
+    from dcmotion.motion.kinematics import bone_length_error
+
+    skel, layout = get_skeleton("t2m"), feature_layout("t2m")
+    feats = joints_to_features(
+        synthetic_motion("t2m", frames=60, seed=3, turn_degrees=120), fix_heading_wrap=True
+    )
+    assert np.abs(rigid_features(feats) - feats).max() < 1e-9
+    noisy = feats.copy()
+    ric = layout["ric"]
+    noisy[:, ric] += np.random.default_rng(0).normal(0.0, 0.02, noisy[:, ric].shape)
+
+    def worst_bone(f):
+        joints = torch.from_numpy(np.asarray(features_to_joints(f), dtype=np.float64))
+        return float(bone_length_error(joints, skel).abs().max())
+
+    assert worst_bone(noisy) > 0.05
+    rigid = rigid_features(noisy)
+    assert worst_bone(rigid) < 1e-9
+    for group in ("root_rot_velocity", "root_linear_velocity", "root_height", "foot_contact"):
+        assert np.array_equal(rigid[:, layout[group]], noisy[:, layout[group]]), group
+    moved = np.linalg.norm(features_to_joints(rigid) - features_to_joints(noisy), axis=-1)
+    assert moved.max() < 0.2 and np.median(moved) < 0.05
+    with pytest.raises(MotionShapeError, match="at least 2 frames"):
+        rigid_features(feats[:1])
+
+
 def test_canonical_frame():
     """Retargeted bone lengths, on the floor, frame-0 root at the XZ origin, facing +Z."""
     skel = get_skeleton("t2m")

@@ -10,7 +10,7 @@ numbers a user sees: foot-skate ratio, stride / root of walks and the bone-lengt
     true z_q + r~   C[y] + r~/s, r~ sampled given y and the text   the diffusion on true structure
     gen z_q         C[y~], y~ from the generator                   the generator
     gen z_q + r~    C[y~] + r~/s (the pipeline, Algorithm 1)       train/sample mismatch
-    RUNG (rigid)    RUNG's joints given the skeleton's bone lengths  non-rigid joints
+    RUNG (rigid)    RUNG's features made rigid, the root kept       non-rigid joints
 
 Stride / root is the root's path after `remove_foot_sliding` over its path before, averaged
 over the clips whose caption says "walk" (about 1 for real walks, lower when the body glides
@@ -32,23 +32,8 @@ import numpy as np
 import torch
 
 BASE_RUNGS = ("real", "recon z", "true z_q", "true z_q + r~", "gen z_q", "gen z_q + r~")
-RIGID = " (rigid)"  # suffix: the rung's features projected onto the skeleton (rigid_features)
+RIGID = " (rigid)"  # suffix: the rung's features made rigid (dcmotion.motion.rigid_features)
 RUNGS = BASE_RUNGS + tuple(r + RIGID for r in BASE_RUNGS if r != "real")
-
-
-def rigid_features(features: np.ndarray, skeleton) -> np.ndarray:
-    """(T, F) features -> (T, F) features of the same joints with the skeleton's bone lengths.
-
-    The joints recovered from the features (ric) keep every bone's direction and take its target
-    length (HumanML3D's `uniform_skeleton`, `set_bone_lengths` here) when `joints_to_features`
-    recomputes every feature group from them. That drops one frame, so the joints get one more,
-    extrapolated from the last two.
-    """
-    from dcmotion.motion import features_to_joints, joints_to_features
-
-    joints = np.asarray(features_to_joints(features, skeleton))
-    joints = np.concatenate([joints, 2 * joints[-1:] - joints[-2:-1]], axis=0)
-    return np.asarray(joints_to_features(joints, skeleton), dtype=np.float32)
 
 
 def bone_errors_mm(joints: np.ndarray, skeleton) -> np.ndarray:
@@ -103,7 +88,7 @@ class Recorder:
 def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | None):
     """{rung: generate(captions, lengths, seed, sources) -> (features, joints)}."""
     from dcmotion.diffusion.schedule import ddim_sample
-    from dcmotion.motion import features_to_joints
+    from dcmotion.motion import features_to_joints, rigid_features
     from dcmotion.pipelines import TextToMotion
 
     tok = pipe.tokenizer

@@ -11,6 +11,7 @@ from dcmotion.motion.features import (
     features_to_root,
     heading_wrap_frames,
     joints_to_features,
+    rigid_features,
 )
 from dcmotion.motion.layout import GROUPS, FeatureLayout, feature_layout
 from dcmotion.motion.normalizer import Normalizer, compute_statistics
@@ -34,4 +35,5 @@ __all__ = [
     "get_skeleton",
     "heading_wrap_frames",
     "joints_to_features",
+    "rigid_features",
 ]

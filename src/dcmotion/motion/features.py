@@ -45,6 +45,7 @@ __all__ = [
     "features_to_joints",
     "features_to_root",
     "heading_wrap_frames",
+    "rigid_features",
 ]
 
 #: Heading smoothing of HumanML3D's IK, in frames (gaussian sigma).
@@ -182,8 +183,6 @@ def joints_to_features(joints, skeleton: str | Skeleton = "t2m", *, fix_heading_
     contacts = (disp2 < skel.contact_threshold).to(g.dtype)  # (..., T-1, 4)
 
     r_rot = root_heading(g, skel, HEADING_SMOOTH_SIGMA)  # (..., T, 4)
-    local = inverse_kinematics(g, skel, r_rot)  # (..., T, J, 4)
-    rot6d = quat_to_cont6d(local[..., 1:, :])  # (..., T, J-1, 6)
 
     # root linear velocity in the facing frame of t+1 (Q4), keep (x, z)
     root_disp = g[..., 1:, 0, :] - g[..., :-1, 0, :]
@@ -205,30 +204,69 @@ def joints_to_features(joints, skeleton: str | Skeleton = "t2m", *, fix_heading_
     rot_vel = torch.asin(q_vel[..., 2].clamp(-1.0, 1.0))[..., None]
     root_y = g[..., :-1, 0, 1:2]
 
+    feats = torch.cat((rot_vel, lin_vel, root_y, _pose_features(g, r_rot, skel), contacts), dim=-1)
+    assert feats.shape[-1] == feature_layout(skel).dim
+    return restore(feats)
+
+
+def _pose_features(g: torch.Tensor, r_rot: torch.Tensor, skel: Skeleton) -> torch.Tensor:
+    """The ric, rotations and local-velocity groups, (..., T-1, F_pose), of global positions g
+    (..., T, J, 3) in the facing frames r_rot (..., T, 4)."""
     # ric: root-relative in x and z (y absolute), rotated into the facing frame of t
     rel = g.clone()
     rel[..., 0] = rel[..., 0] - g[..., 0:1, 0]
     rel[..., 2] = rel[..., 2] - g[..., 0:1, 2]
     ric = qrot(r_rot[..., None, :], rel)[..., :-1, 1:, :]
+    # swing-only local rotations, 6-D (the root's own rotation is not stored here)
+    rot6d = quat_to_cont6d(inverse_kinematics(g, skel, r_rot)[..., :-1, 1:, :])
     # local velocity of all joints in the facing frame of t (Q4: t, not t+1)
     local_vel = qrot(r_rot[..., :-1, None, :], g[..., 1:, :, :] - g[..., :-1, :, :])
-
-    lead = g.shape[:-3]
-    rows = g.shape[-3] - 1
-    feats = torch.cat(
+    lead, rows = g.shape[:-3], g.shape[-3] - 1
+    return torch.cat(
         (
-            rot_vel,
-            lin_vel,
-            root_y,
             ric.reshape(*lead, rows, -1),
-            rot6d[..., :-1, :, :].reshape(*lead, rows, -1),
+            rot6d.reshape(*lead, rows, -1),
             local_vel.reshape(*lead, rows, -1),
-            contacts,
         ),
         dim=-1,
     )
-    assert feats.shape[-1] == feature_layout(skel).dim
-    return restore(feats)
+
+
+def rigid_features(features, skeleton: str | Skeleton = "t2m"):
+    """Features whose joints have exactly the skeleton's bone lengths, the root kept.
+
+    A decoder's features need not describe a rigid body: the joints recovered from their ric
+    positions (`features_to_joints`) can have bones centimetres off the skeleton's. This keeps
+    the root (yaw velocity, linear velocity, height: the trajectory) and the foot contacts, gives
+    every bone of the recovered joints its target length along its own direction
+    (`set_bone_lengths` without scaling the root), and recomputes the ric positions, the 6-D
+    rotations and the local velocities from those joints in the features' own facing frames, as
+    `joints_to_features` does. The last row keeps its local velocities (they reach a frame the
+    features do not hold). Features of a rigid body (every prepared clip) come back unchanged up
+    to rounding.
+
+    Args:
+        features: (..., T, F) raw (not normalised) features, T >= 2.
+    Returns:
+        (..., T, F) features.
+    """
+    skel = get_skeleton(skeleton)
+    x, restore = _to_tensor(features, "features")
+    _check_features(x, skel)
+    if x.shape[-2] < 2:
+        raise MotionShapeError(
+            f"features: rigid_features needs at least 2 frames, got {x.shape[-2]}"
+        )
+    layout = feature_layout(skel)
+    r_rot, _ = _recover_root(x, skel)
+    joints = set_bone_lengths(features_to_joints(x, skel), skel, scale_root=False)
+    joints = torch.cat((joints, 2 * joints[..., -1:, :, :] - joints[..., -2:-1, :, :]), dim=-3)
+    r_rot = torch.cat((r_rot, r_rot[..., -1:, :]), dim=-2)
+    out = x.clone()
+    pose = slice(layout["ric"].start, layout["local_velocity"].stop)
+    out[..., pose] = _pose_features(joints, r_rot, skel)
+    out[..., -1, layout["local_velocity"]] = x[..., -1, layout["local_velocity"]]
+    return restore(out)
 
 
 # --- features -> joints --------------------------------------------------------------------------

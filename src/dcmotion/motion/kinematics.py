@@ -154,7 +154,9 @@ def forward_kinematics(
     return torch.stack(pos, dim=-2)
 
 
-def set_bone_lengths(joints: torch.Tensor, skeleton: Skeleton) -> torch.Tensor:
+def set_bone_lengths(
+    joints: torch.Tensor, skeleton: Skeleton, *, scale_root: bool = True
+) -> torch.Tensor:
     """Retarget to the skeleton's target bone lengths, HumanML3D's `uniform_skeleton`.
 
     The root trajectory is scaled by (target leg length) / (source leg length at frame 0), the
@@ -165,6 +167,8 @@ def set_bone_lengths(joints: torch.Tensor, skeleton: Skeleton) -> torch.Tensor:
 
     Args:
         joints: (..., T, J, 3).
+        scale_root: False keeps the root where it is (for a body already at the target size
+            whose bones are only slightly off, e.g. a decoder's output).
     Returns:
         (..., T, J, 3) with exactly the target bone lengths.
     """
@@ -177,6 +181,8 @@ def set_bone_lengths(joints: torch.Tensor, skeleton: Skeleton) -> torch.Tensor:
     )
     tgt_leg = sum(lengths[j] for j in skeleton.leg_joints)
     scale = (tgt_leg / src_leg.clamp_min(_EPS))[..., None, None]  # (..., 1, 1)
+    if not scale_root:
+        scale = torch.ones_like(scale)
     out = [None] * skeleton.num_joints
     out[skeleton.root] = joints[..., skeleton.root, :] * scale
     for chain in skeleton.kinematic_chains:
