@@ -16,7 +16,9 @@ from dcmotion.motion.rotation import (
     qfix,
     qinv,
     qmul,
+    qnormalize,
     qrot,
+    qrot_many,
     quat_to_axis_angle,
     quat_to_cont6d,
     quat_to_matrix,
@@ -136,3 +138,13 @@ def test_torch_dtype_and_device_preserved():
     out = quat_to_matrix(q)
     assert isinstance(out, torch.Tensor) and out.dtype == torch.float32
     assert isinstance(quat_to_matrix(q.numpy()), np.ndarray)
+
+
+def test_qrot_many_equals_qrot_broadcast_over_the_group():
+    """One quaternion per frame applied to every joint: the matrix form equals qrot."""
+    g = torch.Generator().manual_seed(5)
+    q = qnormalize(torch.randn(3, 7, 4, generator=g, dtype=torch.float64))
+    v = torch.randn(3, 7, 22, 3, generator=g, dtype=torch.float64)
+    assert torch.allclose(qrot_many(q, v), qrot(q[..., None, :], v), atol=1e-12)
+    one = q[:, :1]  # one quaternion for a whole clip, broadcast over its frames
+    assert torch.allclose(qrot_many(one, v), qrot(one[..., None, :], v), atol=1e-12)

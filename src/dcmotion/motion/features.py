@@ -32,6 +32,7 @@ from dcmotion.motion.rotation import (
     qinv,
     qmul,
     qrot,
+    qrot_many,
     quat_to_cont6d,
     yaw_quat,
 )
@@ -123,7 +124,7 @@ def _canonicalize(joints: torch.Tensor, skel: Skeleton) -> torch.Tensor:
     target = torch.zeros_like(forward)
     target[..., 2] = 1.0
     quat = qbetween(forward, target)  # (..., 4)
-    return qrot(quat[..., None, None, :], joints)
+    return qrot_many(quat[..., None, :], joints)
 
 
 def canonicalize_joints(joints, skeleton: str | Skeleton = "t2m"):
@@ -216,11 +217,11 @@ def _pose_features(g: torch.Tensor, r_rot: torch.Tensor, skel: Skeleton) -> torc
     rel = g.clone()
     rel[..., 0] = rel[..., 0] - g[..., 0:1, 0]
     rel[..., 2] = rel[..., 2] - g[..., 0:1, 2]
-    ric = qrot(r_rot[..., None, :], rel)[..., :-1, 1:, :]
+    ric = qrot_many(r_rot, rel)[..., :-1, 1:, :]
     # swing-only local rotations, 6-D (the root's own rotation is not stored here)
     rot6d = quat_to_cont6d(inverse_kinematics(g, skel, r_rot)[..., :-1, 1:, :])
     # local velocity of all joints in the facing frame of t (Q4: t, not t+1)
-    local_vel = qrot(r_rot[..., :-1, None, :], g[..., 1:, :, :] - g[..., :-1, :, :])
+    local_vel = qrot_many(r_rot[..., :-1, :], g[..., 1:, :, :] - g[..., :-1, :, :])
     lead, rows = g.shape[:-3], g.shape[-3] - 1
     return torch.cat(
         (
@@ -319,7 +320,7 @@ def features_to_joints(features, skeleton: str | Skeleton = "t2m", *, method: st
     r_rot, root = _recover_root(x, skel)
     if method == "ric":
         ric = x[..., layout["ric"]].reshape(*x.shape[:-1], skel.num_joints - 1, 3)
-        ric = qrot(qinv(r_rot)[..., None, :], ric)
+        ric = qrot_many(qinv(r_rot), ric)
         ric[..., 0] = ric[..., 0] + root[..., None, 0]
         ric[..., 2] = ric[..., 2] + root[..., None, 2]
         joints = torch.cat((root[..., None, :], ric), dim=-2)

@@ -117,18 +117,35 @@ def inverse_kinematics(
         (..., T, J, 4): index 0 is `root_quat`, index b > 0 is the local rotation of the bone
         ending at joint b.
     """
+    # Along a chain the accumulated rotation after bone a -> b is qmul(acc, qinv(acc) * swing_b)
+    # = swing_b, the bone's global swing, so every bone is expressed in its predecessor's swing
+    # (the root rotation for a chain's first bone), all at once instead of bone by bone.
+    children, before = _ik_order(skeleton)
     raw = _const(skeleton.raw_offsets, joints)
-    local = [None] * skeleton.num_joints
-    local[skeleton.root] = root_quat
+    parents = [skeleton.parents[b] for b in children]
+    v = joints[..., children, :] - joints[..., parents, :]  # (..., T, J-1, 3)
+    swing = qbetween(raw[children].expand_as(v), v)  # global swing of each bone
+    frames = torch.cat((root_quat[..., None, :], swing), dim=-2)[..., before, :]
+    local = qmul(qinv(frames), swing)
+    out = torch.cat((root_quat[..., None, :], local), dim=-2)  # root first, then `children`
+    order = [0] * skeleton.num_joints
+    for slot, joint in enumerate([skeleton.root, *children]):
+        order[joint] = slot
+    return out[..., order, :]
+
+
+def _ik_order(skeleton: Skeleton) -> tuple[list[int], list[int]]:
+    """The non-root joints in chain order, and for each the slot of the rotation its bone is
+    expressed in: 0 for the root rotation (a chain's first bone, arms included: quirk Q3),
+    1 + i for the swing of `children[i]`, the bone before it in its chain."""
+    children, before = [], []
     for chain in skeleton.kinematic_chains:
-        acc = root_quat
-        for a, b in zip(chain[:-1], chain[1:]):
-            v = joints[..., b, :] - joints[..., a, :]
-            swing = qbetween(raw[b].expand_as(v), v)
-            local_b = qmul(qinv(acc), swing)
-            local[b] = local_b
-            acc = qmul(acc, local_b)
-    return torch.stack(local, dim=-2)
+        for i, b in enumerate(chain[1:]):
+            before.append(0 if i == 0 else 1 + children.index(chain[i]))
+            children.append(b)
+    if sorted(children) != sorted(set(range(skeleton.num_joints)) - {skeleton.root}):
+        raise ValueError(f"skeleton {skeleton.name!r}: the chains must hold every joint once")
+    return children, before
 
 
 def forward_kinematics(

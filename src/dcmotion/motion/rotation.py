@@ -38,6 +38,7 @@ __all__ = [
     "as_tensor_fn",
     "qmul",
     "qrot",
+    "qrot_many",
     "qinv",
     "qnormalize",
     "qbetween",
@@ -124,6 +125,16 @@ def qrot(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 
 @as_tensor_fn
+def qrot_many(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Rotate (..., J, 3) vectors by one (..., 4) unit quaternion each group of J: `qrot(q[...,
+    None, :], v)` computed as one matrix product per quaternion (several times faster than the
+    cross-product form when J is large, equal to rounding)."""
+    _check_last(q, 4, "qrot_many q")
+    _check_last(v, 3, "qrot_many v")
+    return v @ quat_to_matrix(q).transpose(-1, -2)
+
+
+@as_tensor_fn
 def qinv(q: torch.Tensor) -> torch.Tensor:
     """Conjugate (w, -x, -y, -z): the inverse of a unit quaternion."""
     _check_last(q, 4, "qinv")
@@ -141,11 +152,9 @@ def qbetween(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     _check_last(a, 3, "qbetween a")
     _check_last(b, 3, "qbetween b")
     a, b = torch.broadcast_tensors(a, b)
-    cross = torch.linalg.cross(a, b, dim=-1)
-    w = (a.norm(dim=-1) * b.norm(dim=-1) + (a * b).sum(-1)).unsqueeze(-1)
-    q = torch.cat((w, cross), dim=-1)
-    norm = q.norm(dim=-1, keepdim=True)
     scale = a.norm(dim=-1, keepdim=True) * b.norm(dim=-1, keepdim=True)
+    q = torch.cat((scale + (a * b).sum(-1, keepdim=True), torch.linalg.cross(a, b, dim=-1)), -1)
+    norm = q.norm(dim=-1, keepdim=True)
     degenerate = norm <= 1e-9 * scale.clamp_min(_EPS)
     if degenerate.any():
         # axis perpendicular to a: a × e, with e the basis vector least aligned with a
@@ -153,7 +162,7 @@ def qbetween(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         e = basis[a.abs().argmin(dim=-1)]
         axis = torch.linalg.cross(a, e, dim=-1)
         axis = axis / axis.norm(dim=-1, keepdim=True).clamp_min(_EPS)
-        flip = torch.cat((torch.zeros_like(w), axis), dim=-1)
+        flip = torch.cat((torch.zeros_like(scale), axis), dim=-1)
         q = torch.where(degenerate, flip, q)
         norm = q.norm(dim=-1, keepdim=True)
     return q / norm.clamp_min(_EPS)
