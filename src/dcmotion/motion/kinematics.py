@@ -120,24 +120,21 @@ def inverse_kinematics(
     # Along a chain the accumulated rotation after bone a -> b is qmul(acc, qinv(acc) * swing_b)
     # = swing_b, the bone's global swing, so every bone is expressed in its predecessor's swing
     # (the root rotation for a chain's first bone), all at once instead of bone by bone.
-    children, before = _ik_order(skeleton)
+    children, before, order = _ik_order(skeleton)
     raw = _const(skeleton.raw_offsets, joints)
     parents = [skeleton.parents[b] for b in children]
     v = joints[..., children, :] - joints[..., parents, :]  # (..., T, J-1, 3)
     swing = qbetween(raw[children].expand_as(v), v)  # global swing of each bone
     frames = torch.cat((root_quat[..., None, :], swing), dim=-2)[..., before, :]
     local = qmul(qinv(frames), swing)
-    out = torch.cat((root_quat[..., None, :], local), dim=-2)  # root first, then `children`
-    order = [0] * skeleton.num_joints
-    for slot, joint in enumerate([skeleton.root, *children]):
-        order[joint] = slot
-    return out[..., order, :]
+    return torch.cat((root_quat[..., None, :], local), dim=-2)[..., order, :]
 
 
-def _ik_order(skeleton: Skeleton) -> tuple[list[int], list[int]]:
-    """The non-root joints in chain order, and for each the slot of the rotation its bone is
-    expressed in: 0 for the root rotation (a chain's first bone, arms included: quirk Q3),
-    1 + i for the swing of `children[i]`, the bone before it in its chain."""
+def _ik_order(skeleton: Skeleton) -> tuple[list[int], list[int], list[int]]:
+    """The non-root joints in chain order; for each the slot of the rotation its bone is
+    expressed in (0 for the root rotation: a chain's first bone, arms included, quirk Q3; 1 + i
+    for the swing of `children[i]`, the bone before it in its chain); and for each joint its slot
+    in [root, *children], which puts the result back in joint order."""
     children, before = [], []
     for chain in skeleton.kinematic_chains:
         for i, b in enumerate(chain[1:]):
@@ -145,7 +142,10 @@ def _ik_order(skeleton: Skeleton) -> tuple[list[int], list[int]]:
             children.append(b)
     if sorted(children) != sorted(set(range(skeleton.num_joints)) - {skeleton.root}):
         raise ValueError(f"skeleton {skeleton.name!r}: the chains must hold every joint once")
-    return children, before
+    order = [0] * skeleton.num_joints
+    for slot, joint in enumerate(children, start=1):
+        order[joint] = slot
+    return children, before, order
 
 
 def forward_kinematics(
@@ -192,16 +192,17 @@ def set_bone_lengths(
     lengths = _const(skeleton.target_bone_lengths, joints)
     raw = _const(skeleton.raw_offsets, joints)
     parents = skeleton.parents
-    src_leg = sum(
-        (joints[..., 0, j, :] - joints[..., 0, parents[j], :]).norm(dim=-1)
-        for j in skeleton.leg_joints
-    )
-    tgt_leg = sum(lengths[j] for j in skeleton.leg_joints)
-    scale = (tgt_leg / src_leg.clamp_min(_EPS))[..., None, None]  # (..., 1, 1)
-    if not scale_root:
-        scale = torch.ones_like(scale)
     out = [None] * skeleton.num_joints
-    out[skeleton.root] = joints[..., skeleton.root, :] * scale
+    out[skeleton.root] = joints[..., skeleton.root, :]
+    if scale_root:
+        src_leg = sum(
+            (joints[..., 0, j, :] - joints[..., 0, parents[j], :]).norm(dim=-1)
+            for j in skeleton.leg_joints
+        )
+        tgt_leg = sum(lengths[j] for j in skeleton.leg_joints)
+        out[skeleton.root] = (
+            out[skeleton.root] * (tgt_leg / src_leg.clamp_min(_EPS))[..., None, None]
+        )
     for chain in skeleton.kinematic_chains:
         for a, b in zip(chain[:-1], chain[1:]):
             v = joints[..., b, :] - joints[..., a, :]
