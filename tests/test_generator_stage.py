@@ -1,5 +1,7 @@
 """Training the text-conditioned stages on a frozen tokenizer (tiny sizes, real MiniLM)."""
 
+import json
+
 import pytest
 import torch
 
@@ -244,6 +246,76 @@ def test_diffusion_trains_on_generated_structure(
     assert ckpt.config["generated_structure"] == 0.5
     assert ckpt.meta["parents"]["generator"]["sha256"] == load_checkpoint(generator_run).sha256
     assert torch.isfinite(torch.tensor(ckpt.meta["metrics"]["val/loss"]))
+
+
+@pytest.fixture(scope="module")
+def cross_generator_run(tiny_folder, tokenizer_run, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("xgen") / "run"
+    args = ["train", "generator", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    assert main([*args, "--out", str(out), *SMALL, "model.cross_attention=true"]) == 0
+    return out
+
+
+def test_generated_tokens_of_a_cross_attention_generator_read_the_words(
+    tokenizer_run, cross_generator_run
+):
+    """The per-word features reach the generator's logits (other words with the same pooled
+    sentence give another distribution), and unmasked positions keep their true token."""
+    from dcmotion.diffusion.stage import generated_tokens
+
+    tok = load_tokenizer(tokenizer_run)
+    encoder = load_text_encoder("minilm")
+    gen = load_generator(cross_generator_run, tokenizer=tok, text_encoder=encoder)
+    torch.manual_seed(0)
+    x = torch.randn(2, 32, int(tok.normalizer.mean.shape[0]))
+    lengths = torch.tensor([32, 32])
+    tokens = tok.encode(x, lengths).tokens
+    text = encoder.encode(["a person walks forward", "someone jumps high and spins around"])
+    cond = text.pooled[:1].expand(2, -1)
+    seen = []
+    logits = gen.logits
+
+    def spy(*args, **kwargs):
+        out = logits(*args, **kwargs)
+        seen.append((kwargs.get("words"), out))
+        return out
+
+    gen.logits = spy
+    for first in (0, 1):  # each sentence's words for both rows
+        words, mask = text.tokens[first : first + 1], text.mask[first : first + 1]
+        drawn = generated_tokens(
+            gen,
+            tokens,
+            cond,
+            lengths,
+            torch.Generator().manual_seed(3),
+            words.expand(2, -1, -1),
+            mask.expand(2, -1),
+        )
+        _, masked = gen.mask_tokens(tokens, torch.Generator().manual_seed(3))
+        assert torch.equal(drawn[~masked], tokens[~masked])
+    assert all(words is not None for words, _ in seen)
+    assert not torch.allclose(seen[0][1], seen[1][1])  # same masks, other words
+
+
+def test_diffusion_trains_on_a_cross_attention_generators_structure(
+    tiny_folder, tokenizer_run, cross_generator_run, tmp_path
+):  # noqa: F811
+    """The stage caches per-word features for the generator (the denoiser reads the pooled
+    sentence only) and trains on the tokens it re-predicts."""
+    out = tmp_path / "d"
+    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    small = [o if o != "model.num_layers=2" else "model.num_layers=3" for o in SMALL]
+    args += ["--generator", str(cross_generator_run), "--out", str(out), *small]
+    args += [f"text.cache_dir={tmp_path / 'cache'}", "generated_structure=1.0"]
+    assert main(args) == 0
+    ckpt = load_checkpoint(out / "last", stage="diffusion")
+    assert ckpt.config["generated_structure"] == 1.0
+    assert torch.isfinite(torch.tensor(ckpt.meta["metrics"]["val/loss"]))
+    indexes = sorted((tmp_path / "cache").rglob("index.json"))
+    assert indexes, sorted((tmp_path / "cache").rglob("*"))
+    shards = json.loads(indexes[0].read_text())["shards"]
+    assert shards and all(info["tokens"] for info in shards.values())  # words were cached
 
 
 @pytest.mark.parametrize(

@@ -129,15 +129,21 @@ def generated_tokens(
     cond: torch.Tensor,
     lengths: torch.Tensor,
     generator=None,
+    words: torch.Tensor | None = None,
+    word_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Tokens y' (B, N) the frozen masked generator puts where it would: the true tokens y
     (B, N) are masked as in its training (`MaskedStructuralGenerator.mask_tokens`: a cosine
     share of positions, some of them a random code), and every masked position is drawn from
-    its predicted distribution given the text cond (B, C) and lengths (B,) frames. The errors
-    are the generator's own (plausible codes in context), unlike uniform `corrupt_structure`.
+    its predicted distribution given the text cond (B, C), for a cross-attention generator the
+    per-word features words (B, L, C') with word_mask (B, L), and lengths (B,) frames. The
+    errors are the generator's own (plausible codes in context), unlike uniform
+    `corrupt_structure`.
     """
     inputs, masked = structural_generator.mask_tokens(tokens, generator)
-    logits = structural_generator.logits(inputs, cond, lengths)  # (B, N, K)
+    logits = structural_generator.logits(
+        inputs, cond, lengths, words=words, word_mask=word_mask
+    )  # (B, N, K)
     probs = torch.softmax(logits.float(), dim=-1)
     drawn = torch.multinomial(probs.flatten(0, 1), 1, generator=generator).view(tokens.shape)
     return torch.where(masked, drawn, tokens)
@@ -196,11 +202,6 @@ class DiffusionStage(FrozenTokenizerStage):
             from dcmotion.generators.stage import load_generator
 
             model = load_generator(self.config.generator, self.tokenizer, self.text_encoder)
-            if getattr(model.config, "cross_attention", False):
-                raise ValueError(
-                    f"{self.config.generator}: generated_structure needs a generator conditioned "
-                    "on the sentence alone (this one cross-attends to words)"
-                )
             if not hasattr(model, "mask_tokens"):
                 raise ValueError(
                     f"{self.config.generator}: generated_structure needs a masked generator, "
@@ -210,6 +211,17 @@ class DiffusionStage(FrozenTokenizerStage):
                 p.requires_grad_(False)
             self._structural_generator = model.to(device)
         return self._structural_generator
+
+    @property
+    def _uses_words(self) -> bool:
+        """Per-word features are read by the frozen generator of `generated_structure` when it
+        cross-attends to words (the denoiser itself reads the pooled sentence only)."""
+        if self.config.generated_structure <= 0 or self.config.generator is None:
+            return False
+        if getattr(self, "_generator_words", None) is None:
+            model = load_checkpoint(self.config.generator).config.get("model", {})
+            self._generator_words = bool(model.get("cross_attention", False))
+        return self._generator_words
 
     def build_model(self) -> ResidualDenoiser:
         model = ResidualDenoiser(self.config.model)
@@ -255,7 +267,8 @@ class DiffusionStage(FrozenTokenizerStage):
         x0 = target / base.target_std
         augment = drop and c.uses_structure and c.target == "residual"
         generating = augment and self.config.generated_structure > 0
-        text = self._texts(list(batch.captions)).to(device) if c.uses_text or generating else None
+        features = self._text_features(list(batch.captions)) if c.uses_text or generating else None
+        text = features.pooled.to(device) if features is not None else None
         cond = text if c.uses_text else None
         if cond is not None and drop and c.cond_drop_prob > 0:
             dropped = torch.rand(cond.shape[0], generator=generator).to(device) < c.cond_drop_prob
@@ -274,12 +287,19 @@ class DiffusionStage(FrozenTokenizerStage):
             )
             redrawn = tokens.clone()
             if picked.any():  # the generator sees only the picked clips
+                words = {}
+                if features.tokens is not None:  # a cross-attention generator
+                    words = {
+                        "words": features.tokens.to(device)[picked],
+                        "word_mask": features.mask.to(device)[picked],
+                    }
                 redrawn[picked] = generated_tokens(
                     self.structural_generator(device),
                     tokens[picked],
                     text[picked],
                     lengths[picked],
                     generator,
+                    **words,
                 )
             structure, x0 = restructure(self.tokenizer, enc, x0, scale, redrawn)
         units = lengths // c.unit_length
