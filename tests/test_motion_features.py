@@ -163,6 +163,32 @@ def test_batched_equals_one_by_one():
     assert features_to_joints(batched.reshape(2, 2, 32, 263)).shape == (2, 2, 32, 22, 3)
 
 
+def test_a_batch_converted_in_pieces_equals_one_by_one(monkeypatch):
+    """Batches larger than CONVERT_FRAMES are converted piece by piece: the same values, the
+    leading dimensions kept, whatever the piece size (here 2 clips of 33 frames a piece, and a
+    piece smaller than one clip)."""
+    from dcmotion.motion import features
+
+    clips = np.stack([synthetic_motion("t2m", frames=33, seed=s) for s in range(5)])
+    whole = joints_to_features(clips)
+    for piece in (70, 10):
+        monkeypatch.setattr(features, "CONVERT_FRAMES", piece)
+        pieces = joints_to_features(clips)
+        assert np.abs(pieces - whole).max() < 1e-12
+        for i in range(5):
+            assert np.abs(pieces[i] - joints_to_features(clips[i])).max() < 1e-12
+        lead = joints_to_features(np.concatenate([clips, clips[:1]]).reshape(2, 3, 33, 22, 3))
+        assert lead.shape == (2, 3, 32, 263)
+        assert np.abs(lead.reshape(6, 32, 263)[:5] - whole).max() < 1e-12
+
+
+def test_the_heading_wrap_warning_names_the_callers_line():
+    joints = synthetic_motion("t2m", frames=120, seed=2, turn_degrees=400.0, amplitude=0.15)
+    with pytest.warns(HeadingWrapWarning) as record:
+        joints_to_features(joints)
+    assert record[0].filename == __file__
+
+
 def test_numpy_in_numpy_out_torch_in_torch_out():
     joints = synthetic_motion("t2m", frames=20).astype(np.float32)
     out = joints_to_features(joints)

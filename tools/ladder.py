@@ -19,6 +19,9 @@ bone of the joints recovered from the features (`features_to_joints`), in millim
 
     python tools/ladder.py --data ~/.cache/dcmotion/datasets/bandai-namco [--model DIR] \\
         [--replications 5] [--diffusion-steps 10] [--json ladder.json] [--table ladder.md]
+
+The generated rungs sample the tokens with the pipeline's defaults; `--guidance`, `--steps`,
+`--temperature` and `--topk` set the token sampler instead (as `dcmotion generate` does).
 """
 
 from __future__ import annotations
@@ -85,8 +88,14 @@ class Recorder:
         }
 
 
-def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | None):
-    """{rung: generate(captions, lengths, seed, sources) -> (features, joints)}."""
+def make_rungs(
+    pipe,
+    diffusion_steps: int | None,
+    diffusion_guidance: float | None,
+    sampler: dict | None = None,
+):
+    """{rung: generate(captions, lengths, seed, sources) -> (features, joints)}; `sampler`:
+    the token sampler's settings (guidance, steps, temperature, topk) for the generated rungs."""
     from dcmotion.diffusion.schedule import ddim_sample
     from dcmotion.motion import features_to_joints, rigid_features
     from dcmotion.pipelines import TextToMotion
@@ -159,6 +168,7 @@ def make_rungs(pipe, diffusion_steps: int | None, diffusion_guidance: float | No
                 seed=seed,
                 diffusion_steps=diffusion_steps,
                 diffusion_guidance=guidance if model.diffusion is not None else None,
+                **(sampler or {}),
             )
             return out.features, out.joints
 
@@ -216,6 +226,10 @@ def main() -> None:
     parser.add_argument("--replications", type=int, default=5)
     parser.add_argument("--diffusion-steps", type=int, default=None)
     parser.add_argument("--diffusion-guidance", type=float, default=None)
+    parser.add_argument("--guidance", type=float, default=None, help="token guidance")
+    parser.add_argument("--steps", type=int, default=None, help="masked token steps")
+    parser.add_argument("--temperature", type=float, default=None)
+    parser.add_argument("--topk", type=int, default=None)
     parser.add_argument("--rungs", nargs="*", default=None, help=f"a subset of {list(RUNGS)}")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None)
@@ -228,7 +242,12 @@ def main() -> None:
     pipe.tokenizer.float()
     evaluator = load_evaluator(args.evaluator or default_evaluator())
     vectorizer = load_evaluator_vectorizer(evaluator)
-    rungs = make_rungs(pipe, args.diffusion_steps, args.diffusion_guidance)
+    sampler = {
+        k: getattr(args, k)
+        for k in ("guidance", "steps", "temperature", "topk")
+        if getattr(args, k) is not None
+    }
+    rungs = make_rungs(pipe, args.diffusion_steps, args.diffusion_guidance, sampler)
     if args.rungs:
         unknown = sorted(set(args.rungs) - set(rungs))
         if unknown:
@@ -260,6 +279,7 @@ def main() -> None:
         "split": args.split,
         "replications": args.replications,
         "diffusion_steps": args.diffusion_steps,
+        "sampler": sampler,
         "rows": rows,
     }
     if args.json:

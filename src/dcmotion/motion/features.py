@@ -51,6 +51,10 @@ __all__ = [
 
 #: Heading smoothing of HumanML3D's IK, in frames (gaussian sigma).
 HEADING_SMOOTH_SIGMA = 20.0
+#: Frames of a batch `joints_to_features` converts at once: clips are independent, and pieces of
+#: about this size keep the per-joint intermediates in the CPU cache (larger batches run slower
+#: per frame; benchmarks/bench_motion.py).
+CONVERT_FRAMES = 4096
 
 
 class MotionShapeError(ValueError):
@@ -176,7 +180,33 @@ def joints_to_features(joints, skeleton: str | Skeleton = "t2m", *, fix_heading_
     skel = get_skeleton(skeleton)
     x, restore = _to_tensor(joints, "joints")
     _check_joints(x, skel, min_frames=2)
-    g = _canonicalize(x, skel)  # (..., T, J, 3) global positions
+    lead, (frames, num_joints) = x.shape[:-3], x.shape[-3:-1]
+    flat = x.reshape(-1, frames, num_joints, 3)
+    per = max(1, CONVERT_FRAMES // frames)  # clips per piece
+    pieces = [
+        _joints_to_features(flat[i : i + per], skel, fix_heading_wrap)
+        for i in range(0, flat.shape[0], per)
+    ]
+    wrapped = torch.cat([w for _, w in pieces])
+    if bool(wrapped.any()):
+        at = wrapped.nonzero()[:, -1].unique().tolist()[:5]
+        warnings.warn(
+            f"joints_to_features: the facing yaw crosses ±180° at frame(s) {at}; like "
+            "HumanML3D, the yaw velocity there has the wrong sign and features_to_joints will "
+            "not recover the motion after it. Pass fix_heading_wrap=True to avoid this.",
+            HeadingWrapWarning,
+            stacklevel=2,
+        )
+    feats = torch.cat([f for f, _ in pieces])
+    return restore(feats.reshape(*lead, frames - 1, -1))
+
+
+def _joints_to_features(
+    x: torch.Tensor, skel: Skeleton, fix_heading_wrap: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """`joints_to_features` of (B, T, J, 3) float64 positions -> (features (B, T - 1, F),
+    (B, T - 1) bool: the frames whose yaw velocity has the wrong sign, quirk Q5)."""
+    g = _canonicalize(x, skel)  # (B, T, J, 3) global positions
 
     # foot contacts: squared displacement below the threshold (units²)
     feet = list(skel.foot_joints)
@@ -190,24 +220,15 @@ def joints_to_features(joints, skeleton: str | Skeleton = "t2m", *, fix_heading_
     lin_vel = qrot(r_rot[..., 1:, :], root_disp)[..., [0, 2]]
     # root angular velocity: arcsin of the y part of r_rot[t+1] r_rot[t]^-1 = half the yaw step
     q_vel = qmul(r_rot[..., 1:, :], qinv(r_rot[..., :-1, :]))
-    wrapped = q_vel[..., 0] < 0
+    wrapped = q_vel[..., 0] < 0  # (B, T-1)
     if fix_heading_wrap:
         q_vel = torch.where(wrapped[..., None], -q_vel, q_vel)
-    elif bool(wrapped.any()):
-        frames = wrapped.nonzero()[:, -1].unique().tolist()[:5]
-        warnings.warn(
-            f"joints_to_features: the facing yaw crosses ±180° at frame(s) {frames}; like "
-            "HumanML3D, the yaw velocity there has the wrong sign and features_to_joints will "
-            "not recover the motion after it. Pass fix_heading_wrap=True to avoid this.",
-            HeadingWrapWarning,
-            stacklevel=2,
-        )
     rot_vel = torch.asin(q_vel[..., 2].clamp(-1.0, 1.0))[..., None]
     root_y = g[..., :-1, 0, 1:2]
 
     feats = torch.cat((rot_vel, lin_vel, root_y, _pose_features(g, r_rot, skel), contacts), dim=-1)
     assert feats.shape[-1] == feature_layout(skel).dim
-    return restore(feats)
+    return feats, (wrapped if not fix_heading_wrap else torch.zeros_like(wrapped))
 
 
 def _pose_features(g: torch.Tensor, r_rot: torch.Tensor, skel: Skeleton) -> torch.Tensor:
