@@ -22,6 +22,8 @@ bone of the joints recovered from the features (`features_to_joints`), in millim
 
 The generated rungs sample the tokens with the pipeline's defaults; `--guidance`, `--steps`,
 `--temperature` and `--topk` set the token sampler instead (as `dcmotion generate` does).
+`--residual-scale L` decodes C[y] + L r~ / s in the rungs with a sampled residual (1: the
+method; 0: the tokens alone), to see whether the residual helps in proportion.
 """
 
 from __future__ import annotations
@@ -230,6 +232,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="masked token steps")
     parser.add_argument("--temperature", type=float, default=None)
     parser.add_argument("--topk", type=int, default=None)
+    parser.add_argument("--residual-scale", type=float, default=1.0)
     parser.add_argument("--rungs", nargs="*", default=None, help=f"a subset of {list(RUNGS)}")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None)
@@ -240,6 +243,10 @@ def main() -> None:
     model = args.model or default_model()
     pipe = TextToMotion.from_pretrained(model)
     pipe.tokenizer.float()
+    if pipe.diffusion is not None and args.residual_scale != 1.0:
+        if pipe.diffusion.config.target != "residual":
+            parser.error("--residual-scale needs a residual diffusion")
+        pipe.diffusion.target_std.mul_(args.residual_scale)  # r~ = sample * target_std
     evaluator = load_evaluator(args.evaluator or default_evaluator())
     vectorizer = load_evaluator_vectorizer(evaluator)
     sampler = {
@@ -280,6 +287,7 @@ def main() -> None:
         "replications": args.replications,
         "diffusion_steps": args.diffusion_steps,
         "sampler": sampler,
+        "residual_scale": args.residual_scale,
         "rows": rows,
     }
     if args.json:
