@@ -1,7 +1,8 @@
 """Throughput of joints_to_features and features_to_joints (frames per second).
 
 Usage:
-    .venv/bin/python benchmarks/bench_motion.py [--clips 1500] [--frames 200] [--threads N]
+    .venv/bin/python benchmarks/bench_motion.py [--clips 1500] [--frames 200] [--chunk 64] [--threads N]
+        [--piece-frames N]
 
 Converts a batch of synthetic 22-joint clips (the shape of HumanML3D clips: up to 200 frames)
 in chunks, as a dataset builder would, and reports frames per second for each direction and the
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from dcmotion.motion import features_to_joints, joints_to_features  # noqa: E402
+from dcmotion.motion import features, features_to_joints, joints_to_features  # noqa: E402
 from tests.conftest import synthetic_motion  # noqa: E402
 
 
@@ -30,7 +31,15 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=200)
     parser.add_argument("--chunk", type=int, default=64, help="clips per batched call")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument(
+        "--piece-frames",
+        type=int,
+        default=None,
+        help="frames joints_to_features converts at once (default: its CONVERT_FRAMES)",
+    )
     args = parser.parse_args()
+    if args.piece_frames:
+        features.CONVERT_FRAMES = args.piece_frames
     if args.threads:
         torch.set_num_threads(args.threads)
 
@@ -55,7 +64,10 @@ def main() -> None:
         f"machine: {platform.processor() or platform.machine()}, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, python {platform.python_version()}"
     )
-    print(f"clips: {len(clips)} x {args.frames} frames = {total_frames} frames, chunk {args.chunk}")
+    print(
+        f"clips: {len(clips)} x {args.frames} frames = {total_frames} frames, chunk {args.chunk}, "
+        f"pieces of {features.CONVERT_FRAMES} frames"
+    )
     for name, secs in (("joints_to_features", j2f), ("features_to_joints", f2j)):
         fps = total_frames / secs
         print(f"{name:20s} {secs:7.2f} s  {fps:10.0f} frames/s  300k frames: {3e5 / fps:6.1f} s")

@@ -54,7 +54,7 @@ HEADING_SMOOTH_SIGMA = 20.0
 #: Frames of a batch `joints_to_features` converts at once: clips are independent, and pieces of
 #: about this size keep the per-joint intermediates in the CPU cache (larger batches run slower
 #: per frame; benchmarks/bench_motion.py).
-CONVERT_FRAMES = 4096
+CONVERT_FRAMES = 8192
 
 
 class MotionShapeError(ValueError):
