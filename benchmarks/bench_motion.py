@@ -1,8 +1,8 @@
 """Throughput of joints_to_features and features_to_joints (frames per second).
 
 Usage:
-    .venv/bin/python benchmarks/bench_motion.py [--clips 1500] [--frames 200] [--chunk 64] [--threads N]
-        [--piece-frames N]
+    .venv/bin/python benchmarks/bench_motion.py [--clips 1500] [--frames 200] [--chunk 64] \
+        [--threads N] [--piece-frames N]
 
 Converts a batch of synthetic 22-joint clips (the shape of HumanML3D clips: up to 200 frames)
 in chunks, as a dataset builder would, and reports frames per second for each direction and the
