@@ -233,16 +233,21 @@ def test_generated_structure_redraws_masked_tokens_and_completes_to_the_clean_la
     torch.testing.assert_close(structure, tok.prototype(redrawn))
 
 
+def _train_on_generated_structure(folder, tokenizer_run, generator_run, share, tmp_path):
+    """A tiny diffusion trained with generated_structure=share; returns its last checkpoint."""
+    out = tmp_path / "d"
+    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(folder)]
+    small = [o if o != "model.num_layers=2" else "model.num_layers=3" for o in SMALL]
+    args += ["--generator", str(generator_run), "--out", str(out), *small]
+    args += [f"text.cache_dir={tmp_path / 'cache'}", f"generated_structure={share}"]
+    assert main(args) == 0
+    return load_checkpoint(out / "last", stage="diffusion")
+
+
 def test_diffusion_trains_on_generated_structure(
     tiny_folder, tokenizer_run, generator_run, tmp_path
 ):  # noqa: F811
-    out = tmp_path / "d"
-    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
-    small = [o if o != "model.num_layers=2" else "model.num_layers=3" for o in SMALL]
-    args += ["--generator", str(generator_run), "--out", str(out), *small]
-    args += [f"text.cache_dir={tmp_path / 'cache'}", "generated_structure=0.5"]
-    assert main(args) == 0
-    ckpt = load_checkpoint(out / "last", stage="diffusion")
+    ckpt = _train_on_generated_structure(tiny_folder, tokenizer_run, generator_run, 0.5, tmp_path)
     assert ckpt.config["generated_structure"] == 0.5
     assert ckpt.meta["parents"]["generator"]["sha256"] == load_checkpoint(generator_run).sha256
     assert torch.isfinite(torch.tensor(ckpt.meta["metrics"]["val/loss"]))
@@ -303,13 +308,9 @@ def test_diffusion_trains_on_a_cross_attention_generators_structure(
 ):  # noqa: F811
     """The stage caches per-word features for the generator (the denoiser reads the pooled
     sentence only) and trains on the tokens it re-predicts."""
-    out = tmp_path / "d"
-    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
-    small = [o if o != "model.num_layers=2" else "model.num_layers=3" for o in SMALL]
-    args += ["--generator", str(cross_generator_run), "--out", str(out), *small]
-    args += [f"text.cache_dir={tmp_path / 'cache'}", "generated_structure=1.0"]
-    assert main(args) == 0
-    ckpt = load_checkpoint(out / "last", stage="diffusion")
+    ckpt = _train_on_generated_structure(
+        tiny_folder, tokenizer_run, cross_generator_run, 1.0, tmp_path
+    )
     assert ckpt.config["generated_structure"] == 1.0
     assert torch.isfinite(torch.tensor(ckpt.meta["metrics"]["val/loss"]))
     indexes = sorted((tmp_path / "cache").rglob("index.json"))

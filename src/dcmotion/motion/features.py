@@ -188,7 +188,7 @@ def joints_to_features(joints, skeleton: str | Skeleton = "t2m", *, fix_heading_
         for i in range(0, flat.shape[0], per)
     ]
     wrapped = torch.cat([w for _, w in pieces])
-    if bool(wrapped.any()):
+    if not fix_heading_wrap and bool(wrapped.any()):
         at = wrapped.nonzero()[:, -1].unique().tolist()[:5]
         warnings.warn(
             f"joints_to_features: the facing yaw crosses ±180° at frame(s) {at}; like "
@@ -205,7 +205,8 @@ def _joints_to_features(
     x: torch.Tensor, skel: Skeleton, fix_heading_wrap: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """`joints_to_features` of (B, T, J, 3) float64 positions -> (features (B, T - 1, F),
-    (B, T - 1) bool: the frames whose yaw velocity has the wrong sign, quirk Q5)."""
+    (B, T - 1) bool: the frames where the heading wraps, quirk Q5; their yaw velocity has the
+    wrong sign unless fix_heading_wrap)."""
     g = _canonicalize(x, skel)  # (B, T, J, 3) global positions
 
     # foot contacts: squared displacement below the threshold (units²)
@@ -228,7 +229,7 @@ def _joints_to_features(
 
     feats = torch.cat((rot_vel, lin_vel, root_y, _pose_features(g, r_rot, skel), contacts), dim=-1)
     assert feats.shape[-1] == feature_layout(skel).dim
-    return feats, (wrapped if not fix_heading_wrap else torch.zeros_like(wrapped))
+    return feats, wrapped
 
 
 def _pose_features(g: torch.Tensor, r_rot: torch.Tensor, skel: Skeleton) -> torch.Tensor:
