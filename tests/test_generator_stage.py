@@ -233,13 +233,16 @@ def test_generated_structure_redraws_masked_tokens_and_completes_to_the_clean_la
     torch.testing.assert_close(structure, tok.prototype(redrawn))
 
 
-def _train_on_generated_structure(folder, tokenizer_run, generator_run, share, tmp_path):
-    """A tiny diffusion trained with generated_structure=share; returns its last checkpoint."""
+def _train_on_generated_structure(
+    folder, tokenizer_run, generator_run, share, tmp_path, extra=()
+):
+    """A tiny diffusion trained with generated_structure=share (and the overrides extra);
+    returns its last checkpoint."""
     out = tmp_path / "d"
     args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(folder)]
     small = [o if o != "model.num_layers=2" else "model.num_layers=3" for o in SMALL]
     args += ["--generator", str(generator_run), "--out", str(out), *small]
-    args += [f"text.cache_dir={tmp_path / 'cache'}", f"generated_structure={share}"]
+    args += [f"text.cache_dir={tmp_path / 'cache'}", f"generated_structure={share}", *extra]
     assert main(args) == 0
     return load_checkpoint(out / "last", stage="diffusion")
 
@@ -307,11 +310,17 @@ def test_diffusion_trains_on_a_cross_attention_generators_structure(
     tiny_folder, tokenizer_run, cross_generator_run, tmp_path
 ):  # noqa: F811
     """The stage caches per-word features for the generator (the denoiser reads the pooled
-    sentence only) and trains on the tokens it re-predicts."""
+    sentence only) and trains on the tokens its sampler fills in."""
     ckpt = _train_on_generated_structure(
-        tiny_folder, tokenizer_run, cross_generator_run, 1.0, tmp_path
+        tiny_folder,
+        tokenizer_run,
+        cross_generator_run,
+        1.0,
+        tmp_path,
+        ["generated_structure_steps=2", "generated_structure_guidance=2"],
     )
     assert ckpt.config["generated_structure"] == 1.0
+    assert ckpt.config["generated_structure_steps"] == 2
     assert torch.isfinite(torch.tensor(ckpt.meta["metrics"]["val/loss"]))
     indexes = sorted((tmp_path / "cache").rglob("index.json"))
     assert indexes, sorted((tmp_path / "cache").rglob("*"))
@@ -319,10 +328,50 @@ def test_diffusion_trains_on_a_cross_attention_generators_structure(
     assert shards and all(info["tokens"] for info in shards.values())  # words were cached
 
 
+def test_generated_tokens_by_the_sampler_keep_the_unmasked_tokens(
+    tokenizer_run, cross_generator_run
+):
+    """With steps >= 1 the generator's own sampler fills exactly the positions its training
+    masking picked, the rest stay the clip's tokens; the same seed gives the same tokens, and
+    the sampler's choice differs from one pass's draws."""
+    from dcmotion.diffusion.stage import generated_tokens
+
+    tok = load_tokenizer(tokenizer_run)
+    encoder = load_text_encoder("minilm")
+    gen = load_generator(cross_generator_run, tokenizer=tok, text_encoder=encoder)
+    torch.manual_seed(1)
+    x = torch.randn(4, 32, int(tok.normalizer.mean.shape[0]))
+    lengths = torch.tensor([32, 28, 24, 32])
+    tokens = tok.encode(x, lengths).tokens
+    text = encoder.encode(["a person walks forward"] * 4)
+
+    def draw(steps, seed=5):
+        g = torch.Generator().manual_seed(seed)
+        return generated_tokens(
+            gen, tokens, text.pooled, lengths, g, text.tokens, text.mask, steps=steps
+        )
+
+    sampled = draw(3)
+    _, masked = gen.mask_tokens(tokens, torch.Generator().manual_seed(5))
+    assert torch.equal(sampled[~masked], tokens[~masked])
+    assert sampled.dtype == tokens.dtype and 0 <= int(sampled.min())
+    assert int(sampled.max()) < tok.config.num_codes  # never [MASK] or FREE
+    assert torch.equal(sampled, draw(3))
+    assert not torch.equal(sampled, draw(0))
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
         (["generated_structure=0.5"], "needs the generator that re-predicts the tokens"),
+        (
+            ["generated_structure_steps=-1"],
+            "generated_structure_steps must be 0 to 100, got -1",
+        ),
+        (
+            ["generated_structure_guidance=nan"],
+            "generated_structure_guidance must be in [0, 100], got nan",
+        ),
         (["generated_structure=-0.1"], "generated_structure must be in [0, 1], got -0.1"),
         (
             ["generated_structure=0.5", "structure_noise=0.2", "--generator", "G"],

@@ -7,11 +7,13 @@
 # DATA: the prepared folder (e.g. ~/.cache/dcmotion/datasets/bandai-namco, from `dcmotion
 # prepare bandai-namco`); RUNS: where the runs go (one sub-folder per stage); BUNDLE_DIR: where
 # the bundle is written (default RUNS/bundle; copy it over src/dcmotion/assets/model to ship it).
-# Each stage resumes where a killed run stopped (`--resume`), so the script can be re-run. The
-# diffusion does not need the generator to train (it learns on the true z_q), so the two may also
-# be run side by side by hand, as for the shipped model (docs/performance.md).
-# Overrides per stage: TOKENIZER_ARGS, GENERATOR_ARGS, LENGTH_ARGS, DIFFUSION_ARGS (key=value
-# lists). Measured times on the 2-core machine are in docs/performance.md.
+# Each stage resumes where a killed run stopped (`--resume`), so the script can be re-run.
+# The recipe (docs/results.md, "The bundled model"): the tokenizer trains 4,000 steps; the
+# generator 4,000 steps with cross-attention to the caption's words and action-balanced sampling
+# (data.repeat_threshold=0.1); the diffusion predicts x0 and learns its residual on the frozen
+# generator's own sampled structure (generated_structure=1.0), so the generator trains first.
+# Extra overrides per stage, applied after the recipe's: TOKENIZER_ARGS, GENERATOR_ARGS,
+# LENGTH_ARGS, DIFFUSION_ARGS (key=value lists). Measured times are in docs/performance.md.
 set -euo pipefail
 if [ $# -lt 2 ]; then
     echo "usage: $0 DATA RUNS [BUNDLE_DIR]" >&2
@@ -39,23 +41,24 @@ stage() {  # stage NAME OUT ARGS...: train, resuming a run that has a checkpoint
 }
 
 # shellcheck disable=SC2086  # the *_ARGS are word lists on purpose
-stage tokenizer "$RUNS/tok" ${TOKENIZER_ARGS:-}
-stage generator "$RUNS/gen" --tokenizer "$RUNS/tok" ${GENERATOR_ARGS:-}
+stage tokenizer "$RUNS/tok" train.max_steps=4000 train.val_every=500 ${TOKENIZER_ARGS:-}
+stage generator "$RUNS/gen" --tokenizer "$RUNS/tok" model.cross_attention=true \
+    data.repeat_threshold=0.1 train.max_steps=4000 ${GENERATOR_ARGS:-}
 stage length "$RUNS/len" --tokenizer "$RUNS/tok" ${LENGTH_ARGS:-}
-stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" \
-    --length "$RUNS/len" ${DIFFUSION_ARGS:-}
+stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" --length "$RUNS/len" \
+    --generator "$RUNS/gen" model.noise.prediction=sample generated_structure=1.0 ${DIFFUSION_ARGS:-}
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"
-"$DCMOTION" bundle --model "$RUNS/diff" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
+"$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
     --half --sampling-steps 10 --diffusion-guidance 1 --smoothing 1 --force
 echo "== evaluate $(date -u +%FT%TZ)"
 "$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test --replications 20 \
-    --lengths both --mm-prompts 32 --mm-repeats 10 --json "$RUNS/eval_test.json" \
+    --lengths both --mm-prompts 32 --mm-repeats 10 --workers 2 --json "$RUNS/eval_test.json" \
     --table "$RUNS/eval_test.md" --force
 "$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test_unseen --replications 20 \
-    --lengths gt --diversity-pairs 60 --mm-prompts 0 --json "$RUNS/eval_unseen.json" \
+    --lengths gt --diversity-pairs 60 --mm-prompts 0 --workers 2 --json "$RUNS/eval_unseen.json" \
     --table "$RUNS/eval_unseen.md" --force
 echo "== model card with the measured metrics $(date -u +%FT%TZ)"
-"$DCMOTION" bundle --model "$RUNS/diff" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
+"$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
     --half --sampling-steps 10 --diffusion-guidance 1 --smoothing 1 --force \
     --metrics "$RUNS/eval_test.json" --metrics "$RUNS/eval_unseen.json"
 echo "== done $(date -u +%FT%TZ)"

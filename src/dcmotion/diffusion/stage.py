@@ -65,6 +65,11 @@ class DiffusionStageConfig:
     # training only: the share of clips whose structural tokens the frozen generator
     # (`generator`) re-predicts after masking them (`generated_structure`), 0 = none
     generated_structure: float = 0.0
+    # how it re-predicts them: 0 = every masked position drawn at once from one pass (as in
+    # the generator's training); S >= 1 = its own sampler fills them in S masked steps with
+    # classifier-free guidance `generated_structure_guidance`, as the pipeline samples
+    generated_structure_steps: int = 0
+    generated_structure_guidance: float = 4.0
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self) -> None:
@@ -72,6 +77,13 @@ class DiffusionStageConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if not 0 <= self.generated_structure_steps <= 100:
+            raise ValueError(
+                f"generated_structure_steps must be 0 to 100, got {self.generated_structure_steps}"
+            )
+        g = self.generated_structure_guidance
+        if not (math.isfinite(g) and 0.0 <= g <= 100.0):
+            raise ValueError(f"generated_structure_guidance must be in [0, 100], got {g}")
         if self.generated_structure > 0 and self.structure_noise > 0:
             raise ValueError(
                 "structure_noise and generated_structure are two ways to corrupt the structure; "
@@ -131,16 +143,34 @@ def generated_tokens(
     generator=None,
     words: torch.Tensor | None = None,
     word_mask: torch.Tensor | None = None,
+    steps: int = 0,
+    guidance: float = 4.0,
 ) -> torch.Tensor:
     """Tokens y' (B, N) the frozen masked generator puts where it would: the true tokens y
     (B, N) are masked as in its training (`MaskedStructuralGenerator.mask_tokens`: a cosine
-    share of positions, some of them a random code), and every masked position is drawn from
-    its predicted distribution given the text cond (B, C), for a cross-attention generator the
-    per-word features words (B, L, C') with word_mask (B, L), and lengths (B,) frames. The
-    errors are the generator's own (plausible codes in context), unlike uniform
-    `corrupt_structure`.
+    share of positions, some of them a random code), and the masked positions are re-predicted
+    given the text cond (B, C), for a cross-attention generator the per-word features words
+    (B, L, C') with word_mask (B, L), and lengths (B,) frames: with steps = 0 each is drawn from
+    one pass's predicted distribution, as in the generator's training; with steps S >= 1 the
+    generator's sampler fills them in S masked steps with classifier-free guidance `guidance`
+    (`MaskedStructuralGenerator.generate(fixed_tokens=...)`, the unmasked tokens kept), the
+    structure the pipeline samples, anchored to the clip. The errors are the generator's own
+    (plausible codes in context), unlike uniform `corrupt_structure`.
     """
     inputs, masked = structural_generator.mask_tokens(tokens, generator)
+    if steps > 0:
+        from dcmotion.generators.masked import FREE
+
+        return structural_generator.generate(
+            cond,
+            lengths,
+            words=words,
+            word_mask=word_mask,
+            steps=steps,
+            guidance=guidance,
+            generator=generator,
+            fixed_tokens=tokens.masked_fill(masked, FREE),
+        )
     logits = structural_generator.logits(
         inputs, cond, lengths, words=words, word_mask=word_mask
     )  # (B, N, K)
@@ -300,6 +330,8 @@ class DiffusionStage(FrozenTokenizerStage):
                     lengths[picked],
                     generator,
                     **words,
+                    steps=self.config.generated_structure_steps,
+                    guidance=self.config.generated_structure_guidance,
                 )
             structure, x0 = restructure(self.tokenizer, enc, x0, scale, redrawn)
         units = lengths // c.unit_length
