@@ -140,6 +140,29 @@ def test_planted_foot_pin_is_still_and_fades_out():
     np.testing.assert_allclose(targets[:, FEET[1]], joints[:, FEET[1]])
 
 
+def test_a_toe_pinned_with_its_ankle_is_pinned_at_the_rigid_foot_length():
+    """A generated foot 3 cm longer than the skeleton's: with foot_lengths the toe's pin moves
+    onto the bone's sphere around the ankle's pin, along the direction between the two; a toe
+    planted while its ankle is not keeps its own mean."""
+    frames, bone = 20, 0.14
+    joints = np.zeros((frames, 22, 3))
+    joints[:, FEET[1]] = [0.0, 0.0, bone + 0.03]  # left toe, in front of the left ankle
+    joints[:, FEET[3]] = [0.5, 0.0, bone - 0.02]  # right toe; right ankle at x = 0.5
+    joints[:, FEET[2]] = [0.5, 0.0, 0.0]
+    contacts = np.zeros((frames, 4))
+    contacts[2:12, [0, 1]] = 1.0  # left ankle and toe planted together
+    contacts[2:12, 3] = 1.0  # right toe planted alone
+    targets, pinned = foot_targets(joints, contacts, FEET, foot_lengths=[bone, 0.15])
+    np.testing.assert_allclose(targets[2:12, FEET[0]], 0.0, atol=1e-12)  # the ankle's own pin
+    np.testing.assert_allclose(targets[2:12, FEET[1]], [[0.0, 0.0, bone]] * 10, atol=1e-12)
+    np.testing.assert_allclose(targets[2:12, FEET[3]], joints[2:12, FEET[3]], atol=1e-12)
+    plain, plain_pinned = foot_targets(joints, contacts, FEET)
+    np.testing.assert_array_equal(pinned, plain_pinned)  # which rows are pinned is unchanged
+    np.testing.assert_allclose(plain[2:12, FEET[1]], joints[2:12, FEET[1]], atol=1e-12)
+    with pytest.raises(ValueError, match="foot_lengths"):
+        foot_targets(joints, contacts, FEET, foot_lengths=[bone, np.nan])
+
+
 def test_bad_motions_are_refused():
     joints = synthetic_t2m_joints(frames=10)
     with pytest.raises(MotionShapeError, match=r"\(T, 22, 3\)"):

@@ -233,9 +233,7 @@ def test_generated_structure_redraws_masked_tokens_and_completes_to_the_clean_la
     torch.testing.assert_close(structure, tok.prototype(redrawn))
 
 
-def _train_on_generated_structure(
-    folder, tokenizer_run, generator_run, share, tmp_path, extra=()
-):
+def _train_on_generated_structure(folder, tokenizer_run, generator_run, share, tmp_path, extra=()):
     """A tiny diffusion trained with generated_structure=share (and the overrides extra);
     returns its last checkpoint."""
     out = tmp_path / "d"

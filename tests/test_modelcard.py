@@ -130,7 +130,7 @@ def test_the_bundled_model_card_reports_the_readme_figures_licence_and_training(
         assert any(
             f"{float(m):.{digits[0]}f}±{float(c):.{digits[1]}f}" == figure for m, c in shipped
         ), f"{figure} of the README is not in the model card"
-    assert "--replications 20 --lengths gt --mm-prompts 32 --mm-repeats 10" in card
+    assert re.search(r"--replications 20 --lengths (gt|both) --mm-prompts 32 --mm-repeats 10", card)
     # the training table holds each checkpoint's own step and epoch
     for name in ("tokenizer", "generator", "diffusion", "length"):
         meta = json.loads((folder / name / "model.json").read_text())

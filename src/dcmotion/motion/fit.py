@@ -54,11 +54,13 @@ in the features' `foot_contact` group), each run of frames where a joint is plan
 and the joint moves less than HumanML3D's own contact threshold) pins that joint's target to
 the run's mean position and weights it 200, so the foot stands still; around the run the pin's
 correction fades out linearly over `blend` frames, so the foot does not jump when it lifts
-(`foot_targets`). This is the usual foot-lock of animation pipelines, driven by the model's own
-contact labels (Guo et al. 2022, "Generating Diverse and Natural 3D Human Motions from Text",
-Sec. 3 for the labels). A run whose foot strays more than `max_spread` (3 cm) from its mean is
-not pinned: there the labels disagree with the joints (a body that glides with all four
-contacts on), pinning would pull the body far from the generated motion, and the fix that
+(`foot_targets`); a toe pinned while its ankle is pinned sits at the skeleton's foot-bone length
+from the ankle's pin (a generated foot's own length differs by centimetres, and a rigid foot
+could not reach both means). This is the usual foot-lock of animation pipelines, driven by the
+model's own contact labels (Guo et al. 2022, "Generating Diverse and Natural 3D Human Motions
+from Text", Sec. 3 for the labels). A run whose foot strays more than `max_spread` (3 cm) from
+its mean is not pinned: there the labels disagree with the joints (a body that glides with all
+four contacts on), pinning would pull the body far from the generated motion, and the fix that
 belongs there is moving the root (`dcmotion.motion.contact.remove_foot_sliding`, the
 pipeline's foot clean-up), not bending the legs.
 
@@ -310,6 +312,7 @@ def foot_targets(
     step_limit: float = 0.002,
     max_spread: float = 0.03,
     blend: int = 4,
+    foot_lengths=None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Targets with planted feet pinned, and which foot joints are pinned.
 
@@ -324,13 +327,23 @@ def foot_targets(
     motion. Around a pinned run the correction fades out linearly over `blend` frames, so the
     foot does not jump when it lifts.
 
+    Generated feet are not rigid: the ankle-to-toe distance of the joints differs from the
+    skeleton's foot bone (by 2-4 cm on generated motions), so an ankle and a toe pinned at their
+    own means cannot both be reached by a rigid foot, and the fit would split the difference,
+    moving both. With `foot_lengths`, a toe run that overlaps a pinned run of its ankle is pinned
+    at the foot bone's length from the ankle's pin instead, along the direction between the two
+    means: both stay still and the foot keeps its generated direction.
+
     Args:
         joints: (T, J, 3) metres.
-        contacts: (T, 4) contact channels of the joints `feet` (4 indices).
+        contacts: (T, 4) contact channels of the joints `feet` (4 indices: left ankle, left
+            toe, right ankle, right toe).
         threshold: contact channel value above which a joint counts as planted.
         step_limit: squared metres per frame.
         max_spread: metres.
         blend: frames.
+        foot_lengths: None, or the (2,) ankle-to-toe bone lengths (metres) of the left and
+            right foot of the skeleton that will be fitted.
     Returns:
         targets (T, J, 3) (a copy of `joints` with the pinned foot joints moved) and pinned
         (T, 4) in {0, 1}: the planted rows whose run is pinned (the last row is never planted:
@@ -349,7 +362,13 @@ def foot_targets(
     planted[-1] = False
     pinned = np.zeros_like(planted)
     targets = joints.copy()
-    for k, j in enumerate(feet):
+    if foot_lengths is not None:
+        foot_lengths = np.asarray(foot_lengths, dtype=np.float64)
+        if foot_lengths.shape != (2,) or not (np.isfinite(foot_lengths).all()):
+            raise ValueError(f"foot_lengths: expected (2,) finite metres, got {foot_lengths}")
+    anchors = np.full((joints.shape[0], len(feet), 3), np.nan)  # each pinned row's pin
+    for k in (0, 2, 1, 3):  # the ankles' pins first: a toe's pin may follow its ankle's
+        j = feet[k]
         flags = np.concatenate(([False], planted[:, k], [False]))
         edges = np.flatnonzero(flags[1:] != flags[:-1])
         offset = np.zeros((joints.shape[0], 3))
@@ -359,7 +378,18 @@ def foot_targets(
             anchor = joints[start:end, j].mean(axis=0)
             if np.linalg.norm(joints[start:end, j] - anchor, axis=-1).max() > max_spread:
                 continue
+            if foot_lengths is not None and k in (1, 3):
+                heel = anchors[start:stop, k - 1]
+                heel = heel[np.isfinite(heel[:, 0])]
+                if len(heel):  # the ankle's pin this run overlaps longest
+                    pins, counts = np.unique(heel, axis=0, return_counts=True)
+                    heel = pins[counts.argmax()]
+                    along = anchor - heel
+                    norm = np.linalg.norm(along)
+                    if norm > 1e-9:
+                        anchor = heel + along * (foot_lengths[k // 2] / norm)
             pinned[start:stop, k] = True
+            anchors[start:stop, k] = anchor
             # fade: 1 inside the run, falling linearly to 0 `blend` frames outside it; outside,
             # the correction is the one at the nearest frame of the run
             near = np.clip(frames, start, end - 1)
@@ -491,6 +521,7 @@ def fit_skeleton(
             step_limit=skel.contact_threshold,
             max_spread=max_spread,
             blend=blend,
+            foot_lengths=lengths[[feet[1], feet[3]]],
         )
         weights[:, feet] = np.where(planted > 0, _PLANTED_WEIGHT, weights[:, feet])
 
