@@ -283,6 +283,32 @@ def test_cross_attention_reads_words_and_no_words_is_the_null_memory():
     assert torch.allclose(all_masked, without, atol=1e-6)
 
 
+@pytest.mark.parametrize("causal", [False, True])
+def test_cross_attention_layers_in_eval_mode_compute_torchs_decoder_layer(causal):
+    """Eval mode runs each decoder layer by batch-first matrix products (the generators'
+    `_decoder_layer`); with dropout 0 training mode is torch's own layer: the two agree, with
+    padded words, causal or not, in float32 and under bfloat16 autocast."""
+    model = masked_model(cross_attention=True, word_dim=5, dropout=0.0)
+    stack = model.transformer
+    g = seeded(1)
+    x = torch.randn(3, 7, SIZES["d_model"], generator=g)
+    cond = torch.randn(3, C, generator=g)
+    units = torch.tensor([10, 20, 30])
+    words = torch.randn(3, 4, 5, generator=g)
+    word_mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
+    kwargs = dict(causal=causal, words=words, word_mask=word_mask)
+    stack.train()
+    expected = stack(x, cond, units, **kwargs)
+    stack.eval()
+    torch.testing.assert_close(stack(x, cond, units, **kwargs), expected, atol=1e-5, rtol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        fast = stack(x, cond, units, **kwargs)
+        stack.train()
+        slow = stack(x, cond, units, **kwargs)
+    torch.testing.assert_close(fast.float(), slow.float(), atol=0.1, rtol=0.05)
+    assert (fast.float() - expected).abs().max() < 0.1
+
+
 def train(model, tokens, cond, lengths, steps: int, lr: float = 3e-3) -> None:
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr)
     for _ in range(steps):

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcmotion.generators.length import (
@@ -237,6 +238,50 @@ def init_weights(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
+def _attention(
+    attn: nn.MultiheadAttention,
+    query: Tensor,
+    memory: Tensor | None = None,
+    keep: Tensor | None = None,
+    causal: bool = False,
+) -> Tensor:
+    """`nn.MultiheadAttention` (batch first, no dropout) computed on batch-first tensors.
+
+    query (B, Q, d); memory (B, K, d) or None for self-attention; keep (B, K) bool, True on
+    keys to attend to; causal blocks later positions. Returns (B, Q, d). torch's module
+    transposes to (Q, B, d) first, and under bfloat16 autocast its projections of that
+    non-contiguous layout go through a batched matmul that copies the weight once per
+    position; here every projection is one matrix product.
+    """
+    batch, size, dim = query.shape
+    heads = attn.num_heads
+    weight, bias = attn.in_proj_weight, attn.in_proj_bias
+    if memory is None:
+        q, k, v = F.linear(query, weight, bias).chunk(3, dim=-1)
+    else:
+        q = F.linear(query, weight[:dim], bias[:dim])
+        k, v = F.linear(memory, weight[dim:], bias[dim:]).chunk(2, dim=-1)
+
+    def split(t: Tensor) -> Tensor:  # (B, L, d) -> (B, heads, L, d / heads)
+        return t.view(batch, t.shape[1], heads, dim // heads).transpose(1, 2)
+
+    mask = None if keep is None else keep[:, None, None, :]
+    out = F.scaled_dot_product_attention(
+        split(q), split(k), split(v), attn_mask=mask, is_causal=causal and mask is None
+    )
+    return attn.out_proj(out.transpose(1, 2).reshape(batch, size, dim))
+
+
+def _decoder_layer(
+    layer: nn.TransformerDecoderLayer, x: Tensor, memory: Tensor, keep: Tensor, causal: bool
+) -> Tensor:
+    """A pre-norm `nn.TransformerDecoderLayer` in eval mode (dropout off) by `_attention`: the
+    same parameters and the same result, without torch's (Q, B, d) transposes."""
+    x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
+    x = x + _attention(layer.multihead_attn, layer.norm2(x), memory, keep)
+    return x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
+
+
 class ConditionalTransformer(nn.Module):
     """The stack both generators run: [text, length, tokens] (B, 2 + n, d) -> (B, 2 + n, d).
 
@@ -306,9 +351,16 @@ class ConditionalTransformer(nn.Module):
                 memory = torch.cat([memory, self.word_proj(words)], dim=1)
                 keep = torch.cat([keep, word_mask], dim=1)
             for layer in self.layers:
-                x = layer(
-                    x, memory, tgt_mask=mask, tgt_is_causal=causal, memory_key_padding_mask=~keep
-                )
+                if self.training:  # torch's layer, with its dropout
+                    x = layer(
+                        x,
+                        memory,
+                        tgt_mask=mask,
+                        tgt_is_causal=causal,
+                        memory_key_padding_mask=~keep,
+                    )
+                else:
+                    x = _decoder_layer(layer, x, memory, keep, causal)
         else:
             for layer in self.layers:
                 x = layer(x, src_mask=mask, is_causal=causal)
