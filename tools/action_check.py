@@ -6,6 +6,13 @@ as `dcmotion generate` without --seconds) and the geometric check of that action
 the joints. An action passes when at least `--need` of the seeds do it.
 
     python tools/action_check.py [--model DIR] [--seeds 3] [--need 2] [--json out.json]
+
+With `--tokenizer RUN --data DIR` it checks a tokenizer instead: for every action, the clips
+of `--split` labelled with it (`labels.txt`, at most `--clips`, their first 196 frames) are
+reconstructed, and the same geometric check is applied to the real clip, its decoding from z
+and from z_q alone. An action the tokenizer cannot reconstruct, no generator on it can make.
+
+    python tools/action_check.py --tokenizer RUN --data DIR [--split train] [--clips 12]
 """
 
 from __future__ import annotations
@@ -16,6 +23,53 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
+
+
+def check_tokenizer(args) -> None:
+    """The --tokenizer mode (module docstring)."""
+    import numpy as np
+
+    from dcmotion.data.folder import HumanML3DFolder
+    from dcmotion.evaluation.actions import ACTIONS, does_action
+    from dcmotion.io.files import atomic_write_text
+    from dcmotion.tokenizer.stage import load_tokenizer
+
+    tok = load_tokenizer(args.tokenizer).eval()
+    folder = HumanML3DFolder(args.data)
+    labels = folder.labels() or {}
+    names = folder.read_split(args.split)
+    norm = tok.normalizer
+    frames = 196  # the T2M loader's crop (`data.max_motion_length`)
+    rows = {}
+    print(f"| action | {args.split} clips | real | decode(z) | decode(z_q) |")
+    print("| --- | --- | --- | --- | --- |")
+    for label in sorted(set(ACTIONS) - {"dance-long"}):
+        clips = [n for n in names if labels.get(n) == label][: args.clips]
+        counts = np.zeros(3, dtype=int)
+        for name in clips:
+            feats = np.load(folder.motion_path(name))
+            length = min(len(feats), frames) // 4 * 4
+            x = torch.from_numpy(norm.normalize(feats[:length])).float()[None]
+            lengths = torch.tensor([length])
+            with torch.no_grad():
+                enc = tok.encode(x, lengths)
+                decoded = (
+                    x,
+                    tok.decode(enc.latent, lengths),
+                    tok.decode_tokens(enc.tokens, lengths),
+                )
+            for k, f in enumerate(decoded):
+                counts[k] += does_action(label, tok.joints(f)[0].numpy(), skeleton=folder.skeleton)
+        rows[label] = {
+            "clips": len(clips),
+            "real": int(counts[0]),
+            "z": int(counts[1]),
+            "z_q": int(counts[2]),
+        }
+        print(f"| {label} | {len(clips)} | {counts[0]} | {counts[1]} | {counts[2]} |", flush=True)
+    if args.json:
+        record = {"tokenizer": str(args.tokenizer), "split": args.split, "actions": rows}
+        atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
 
 
 def main() -> None:
@@ -30,8 +84,16 @@ def main() -> None:
     parser.add_argument("--need", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--tokenizer", type=Path, default=None, help="check a tokenizer run")
+    parser.add_argument("--data", type=Path, default=None, help="the prepared folder (--tokenizer)")
+    parser.add_argument("--split", default="train", help="clips to reconstruct (--tokenizer)")
+    parser.add_argument("--clips", type=int, default=12, help="at most this many per action")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.tokenizer is not None:
+        if args.data is None:
+            parser.error("--tokenizer needs --data DIR")
+        return check_tokenizer(args)
     model = args.model or default_model()
     pipe = TextToMotion.from_pretrained(model)
     rows, passed = {}, 0
