@@ -2,7 +2,7 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_motion.py [--clips 1500] [--frames 200] [--chunk 64] \
-        [--threads N] [--piece-frames N]
+        [--threads N] [--piece-frames N] [--dtype float32|float64]
 
 Converts a batch of synthetic 22-joint clips (the shape of HumanML3D clips: up to 200 frames)
 in chunks, as a dataset builder would, and reports frames per second for each direction and the
@@ -32,6 +32,12 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=64, help="clips per batched call")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument(
+        "--dtype",
+        choices=["float32", "float64"],
+        default="float32",
+        help="the clips' dtype (float32 as HumanML3D's files; computed in it)",
+    )
+    parser.add_argument(
         "--piece-frames",
         type=int,
         default=None,
@@ -44,7 +50,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
 
     base = np.stack([synthetic_motion("t2m", frames=args.frames, seed=s) for s in range(16)])
-    clips = np.concatenate([base] * (args.clips // 16 + 1))[: args.clips].astype(np.float32)
+    clips = np.concatenate([base] * (args.clips // 16 + 1))[: args.clips].astype(args.dtype)
     total_frames = clips.shape[0] * clips.shape[1]
 
     joints_to_features(clips[:2])  # warm-up
@@ -65,8 +71,8 @@ def main() -> None:
         f"{torch.get_num_threads()} threads, python {platform.python_version()}"
     )
     print(
-        f"clips: {len(clips)} x {args.frames} frames = {total_frames} frames, chunk {args.chunk}, "
-        f"pieces of {features.CONVERT_FRAMES} frames"
+        f"clips: {len(clips)} x {args.frames} frames = {total_frames} frames, {args.dtype}, "
+        f"chunk {args.chunk}, pieces of {features.CONVERT_FRAMES} float64 frames' bytes"
     )
     for name, secs in (("joints_to_features", j2f), ("features_to_joints", f2j)):
         fps = total_frames / secs

@@ -201,6 +201,17 @@ def test_numpy_in_numpy_out_torch_in_torch_out():
     assert isinstance(rec, torch.Tensor) and rec.dtype == torch.float32
 
 
+def test_float32_arrays_are_computed_in_float32_and_agree_with_float64():
+    joints = synthetic_motion("t2m", frames=120, seed=4).astype(np.float32)
+    single = joints_to_features(joints)
+    double = joints_to_features(joints.astype(np.float64))
+    assert single.dtype == np.float32 and double.dtype == np.float64
+    assert np.array_equal(single, joints_to_features(torch.from_numpy(joints)).numpy())
+    assert np.abs(single - double).max() < 1e-4
+    contact = feature_layout("t2m")["foot_contact"]
+    assert (single[:, contact] == double[:, contact]).mean() > 0.99
+
+
 def test_torch_path_is_differentiable():
     feats = torch.from_numpy(
         joints_to_features(synthetic_motion("t2m", frames=20))

@@ -106,6 +106,17 @@ def test_qbetween_opposite_directions_is_a_half_turn():
     assert np.allclose(qrot(q, a), -a, atol=1e-12)
 
 
+def test_qbetween_opposite_directions_in_float32_is_a_half_turn():
+    """In float32 a·b of opposite vectors rounds to about 1e-7 |a||b|, far above float64's
+    tolerance: the degenerate case is still found, and near-opposite ones stay accurate."""
+    a = torch.tensor([[0.3, 0.4, 0.5], [0.1, -0.7, 0.2], [1e-3, 2.0, -0.37]])
+    for b in (-a, -1.7 * a, -a + 1e-7):
+        q = qbetween(a, b)
+        assert q.dtype == torch.float32
+        turned = qrot(q, a) / a.norm(dim=-1, keepdim=True)
+        torch.testing.assert_close(turned, b / b.norm(dim=-1, keepdim=True), atol=1e-6, rtol=0)
+
+
 @settings(max_examples=50, deadline=None)
 @given(arrays(np.float64, (16, 3), elements=st.floats(-3.0, 3.0, width=64)))
 def test_axis_angle_round_trip(aa):

@@ -7,8 +7,10 @@ them); the one that breaks recovery, the yaw-velocity sign flip at ±180° (Q5),
 with `fix_heading_wrap=True`, which dcmotion's own dataset builders use.
 
 Shapes: joints (..., T, J, 3) in the skeleton's units (metres for t2m); features (..., T', F).
-Both functions accept numpy arrays (computed in float64, returned in the input's float dtype) or
-torch tensors (computed and returned in their dtype and device).
+Both functions accept numpy arrays (float32 computed in float32, as HumanML3D's own processing
+is, which reproduces the released features to the same bounds as float64; every other dtype in
+float64; returned in the input's float dtype) or torch tensors (computed and returned in their
+dtype and device).
 """
 
 from __future__ import annotations
@@ -51,9 +53,10 @@ __all__ = [
 
 #: Heading smoothing of HumanML3D's IK, in frames (gaussian sigma).
 HEADING_SMOOTH_SIGMA = 20.0
-#: Frames of a batch `joints_to_features` converts at once: clips are independent, and pieces of
-#: about this size keep the per-joint intermediates in the CPU cache (larger batches run slower
-#: per frame; benchmarks/bench_motion.py).
+#: Frames of a float64 batch `joints_to_features` converts at once (a float32 batch: twice as
+#: many, the same bytes): clips are independent, and pieces of about this size keep the
+#: per-joint intermediates in the CPU cache (larger batches run slower per frame;
+#: benchmarks/bench_motion.py).
 CONVERT_FRAMES = 8192
 
 
@@ -67,7 +70,8 @@ class HeadingWrapWarning(UserWarning):
 
 # --- input handling ------------------------------------------------------------------------------
 def _to_tensor(x, name: str) -> tuple[torch.Tensor, object]:
-    """Return (float tensor, restore) where restore(out) converts back to the input's kind."""
+    """Return (float tensor, restore) where restore(out) converts back to the input's kind:
+    torch as given (integers as float64), numpy float32 as float32, other numpy as float64."""
     if isinstance(x, torch.Tensor):
         if not x.is_floating_point():
             x = x.double()
@@ -76,7 +80,8 @@ def _to_tensor(x, name: str) -> tuple[torch.Tensor, object]:
     if not np.issubdtype(arr.dtype, np.number):
         raise MotionShapeError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
     out_dtype = arr.dtype if np.issubdtype(arr.dtype, np.floating) else np.dtype(np.float32)
-    return torch.from_numpy(arr.astype(np.float64)), lambda out: out.numpy().astype(out_dtype)
+    work = np.float32 if arr.dtype == np.float32 else np.float64
+    return torch.from_numpy(arr.astype(work)), lambda out: out.numpy().astype(out_dtype)
 
 
 def _check_finite(x: torch.Tensor, name: str) -> None:
@@ -182,7 +187,8 @@ def joints_to_features(joints, skeleton: str | Skeleton = "t2m", *, fix_heading_
     _check_joints(x, skel, min_frames=2)
     lead, (frames, num_joints) = x.shape[:-3], x.shape[-3:-1]
     flat = x.reshape(-1, frames, num_joints, 3)
-    per = max(1, CONVERT_FRAMES // frames)  # clips per piece
+    budget = CONVERT_FRAMES * 8 // x.element_size()  # frames of this dtype per piece
+    per = max(1, budget // frames)  # clips per piece
     pieces = [
         _joints_to_features(flat[i : i + per], skel, fix_heading_wrap)
         for i in range(0, flat.shape[0], per)

@@ -147,7 +147,9 @@ def qbetween(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
     Same formula as HumanML3D (w = |a||b| + a·b, xyz = a × b, normalised), so w >= 0. Where a
     and b are opposite the formula is 0/0; there we rotate by 180° about an axis perpendicular
-    to a, so the result is always a valid rotation.
+    to a, so the result is always a valid rotation. "Opposite" is decided relative to the
+    rounding of the dtype (|q| below 1e-9 |a||b| in float64, 64 eps |a||b| in float32, where the
+    rounding of a·b alone is about 1e-7 |a||b|).
     """
     _check_last(a, 3, "qbetween a")
     _check_last(b, 3, "qbetween b")
@@ -155,7 +157,8 @@ def qbetween(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     scale = a.norm(dim=-1, keepdim=True) * b.norm(dim=-1, keepdim=True)
     q = torch.cat((scale + (a * b).sum(-1, keepdim=True), torch.linalg.cross(a, b, dim=-1)), -1)
     norm = q.norm(dim=-1, keepdim=True)
-    degenerate = norm <= 1e-9 * scale.clamp_min(_EPS)
+    tolerance = max(1e-9, 64 * torch.finfo(q.dtype).eps) if q.is_floating_point() else 1e-9
+    degenerate = norm <= tolerance * scale.clamp_min(_EPS)
     if degenerate.any():
         # axis perpendicular to a: a × e, with e the basis vector least aligned with a
         basis = torch.eye(3, dtype=a.dtype, device=a.device)
