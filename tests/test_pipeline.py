@@ -9,6 +9,7 @@ import torch
 
 from dcmotion.app.cli import main
 from dcmotion.diffusion.stage import load_diffusion
+from dcmotion.motion import features_to_joints
 from dcmotion.pipelines import PIPELINE_FILE, PipelineError, TextToMotion, resolve_stages
 from dcmotion.tokenizer.stage import load_tokenizer
 from dcmotion.training import CheckpointError, load_checkpoint
@@ -188,6 +189,10 @@ def test_bfloat16_precision_generates_and_is_recorded(runs):
         assert j.shape == (len(f), 22, 3) and np.isfinite(j).all()
     # the same networks: outputs of the same scale (not garbage), though not the same samples
     assert 0.5 < np.abs(half.features[0]).mean() / np.abs(full.features[0]).mean() < 2.0
+    # the decoder and the joints stay float32: the joints are the features' own, not rounded to
+    # bfloat16 (its 8-bit mantissa made millimetre frame-to-frame noise: jerk doubled)
+    for f, j in zip(half.features, half.joints):
+        np.testing.assert_allclose(j, features_to_joints(f), atol=1e-5, rtol=0)
     with pytest.raises(PipelineError, match="precision 'float16'"):
         pipe(["a person walks"], [40], precision="float16")
 

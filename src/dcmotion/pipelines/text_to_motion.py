@@ -289,9 +289,10 @@ class TextToMotion:
     ) -> MotionBatch:
         """Generate one motion per text (`generate` has the arguments and settings).
 
-        precision: "float32", or "bfloat16" to run the networks under `torch.autocast` in
-            bfloat16, faster on CPUs with bfloat16 units such as AMX; the samples differ from
-            float32 ones (docs/performance.md has the speed and the protocol's metrics of both).
+        precision: "float32", or "bfloat16" to run the generator and the denoiser under
+            `torch.autocast` in bfloat16 (the decoder stays float32), faster on CPUs with
+            bfloat16 units; the samples differ from float32 ones (docs/performance.md has the
+            speed and the protocol's metrics of both).
         """
         if precision not in PRECISIONS:
             raise PipelineError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
@@ -460,26 +461,33 @@ class TextToMotion:
                 else:
                     features_norm = sample.masked_fill(~frame_mask[..., None], 0.0)
 
-        with timer("decode"):
-            if residual is not None:  # z^ = z_q^ + r^ / s (the tokenizer's own composition)
-                features_norm = self.tokenizer.decode_tokens(tokens, frames_dev, residual)
-            elif features_norm is None:
-                features_norm = self.tokenizer.decode(latent, frames_dev)
-            feats = self.tokenizer.normalizer.denormalize(features_norm.float().cpu())
-        if foot_cleanup:
-            from dcmotion.motion.contact import remove_foot_sliding
+        # the decoder and what follows run in float32 (a few ms): under bfloat16 autocast their
+        # rounding shows as frame-to-frame noise in the joints (docs/performance.md)
+        with torch.autocast(self.device.type, enabled=False):
+            with timer("decode"):
+                if residual is not None:  # z^ = z_q^ + r^ / s (the tokenizer's own composition)
+                    features_norm = self.tokenizer.decode_tokens(
+                        tokens, frames_dev, residual.float()
+                    )
+                elif features_norm is None:
+                    features_norm = self.tokenizer.decode(latent.float(), frames_dev)
+                feats = self.tokenizer.normalizer.denormalize(features_norm.float().cpu())
+            if foot_cleanup:
+                from dcmotion.motion.contact import remove_foot_sliding
 
-            with timer("feet"):
-                feats = [
-                    remove_foot_sliding(feats[i, :n], self.skeleton)
-                    for i, n in enumerate(frames.tolist())
-                ]
-        with timer("joints"):
-            out_feats, out_joints = [], []
-            for i, n in enumerate(frames.tolist()):
-                f = feats[i][:n]
-                out_feats.append(f.numpy().astype(np.float32))
-                out_joints.append(features_to_joints(f, self.skeleton).numpy().astype(np.float32))
+                with timer("feet"):
+                    feats = [
+                        remove_foot_sliding(feats[i, :n], self.skeleton)
+                        for i, n in enumerate(frames.tolist())
+                    ]
+            with timer("joints"):
+                out_feats, out_joints = [], []
+                for i, n in enumerate(frames.tolist()):
+                    f = feats[i][:n]
+                    out_feats.append(f.numpy().astype(np.float32))
+                    out_joints.append(
+                        features_to_joints(f, self.skeleton).numpy().astype(np.float32)
+                    )
         settings = dict(
             seed=seed,
             samples=samples,
