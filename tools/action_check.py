@@ -31,15 +31,17 @@ def check_tokenizer(args) -> None:
 
     from dcmotion.data.folder import HumanML3DFolder
     from dcmotion.evaluation.actions import ACTIONS, does_action
+    from dcmotion.generators.length import UNIT_LENGTH
     from dcmotion.io.files import atomic_write_text
     from dcmotion.tokenizer.stage import load_tokenizer
+    from dcmotion.training.common import DataConfig
 
     tok = load_tokenizer(args.tokenizer).eval()
     folder = HumanML3DFolder(args.data)
     labels = folder.labels() or {}
     names = folder.read_split(args.split)
     norm = tok.normalizer
-    frames = 196  # the T2M loader's crop (`data.max_motion_length`)
+    frames = DataConfig().max_motion_length  # the T2M loader's crop
     rows = {}
     print(f"| action | {args.split} clips | real | decode(z) | decode(z_q) |")
     print("| --- | --- | --- | --- | --- |")
@@ -48,7 +50,7 @@ def check_tokenizer(args) -> None:
         counts = np.zeros(3, dtype=int)
         for name in clips:
             feats = np.load(folder.motion_path(name))
-            length = min(len(feats), frames) // 4 * 4
+            length = min(len(feats), frames) // UNIT_LENGTH * UNIT_LENGTH
             x = torch.from_numpy(norm.normalize(feats[:length])).float()[None]
             lengths = torch.tensor([length])
             with torch.no_grad():

@@ -157,7 +157,7 @@ def qbetween(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     scale = a.norm(dim=-1, keepdim=True) * b.norm(dim=-1, keepdim=True)
     q = torch.cat((scale + (a * b).sum(-1, keepdim=True), torch.linalg.cross(a, b, dim=-1)), -1)
     norm = q.norm(dim=-1, keepdim=True)
-    tolerance = max(1e-9, 64 * torch.finfo(q.dtype).eps) if q.is_floating_point() else 1e-9
+    tolerance = max(1e-9, 64 * torch.finfo(q.dtype).eps)
     degenerate = norm <= tolerance * scale.clamp_min(_EPS)
     if degenerate.any():
         # axis perpendicular to a: a × e, with e the basis vector least aligned with a
