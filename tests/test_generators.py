@@ -309,6 +309,59 @@ def test_cross_attention_layers_in_eval_mode_compute_torchs_decoder_layer(causal
     assert (fast.float() - expected).abs().max() < 0.1
 
 
+@pytest.mark.parametrize("causal", [False, True])
+@pytest.mark.parametrize("guidance", [1.0, 3.0])
+def test_the_precomputed_word_memory_gives_the_logits_of_the_words(causal, guidance):
+    """A sampling loop computes the words' cross-attention keys and values once and adds one
+    constant for the rows without words (the null half of guidance); the logits are those of
+    the words read at every step, with padded and empty word masks, and without words."""
+    from dcmotion.generators.transformer import guided_logits, prepare_condition
+
+    model = masked_model(cross_attention=True, word_dim=5).eval()
+    _, cond, lengths = batch(3)
+    units = torch.as_tensor(lengths) // 4
+    words = torch.randn(3, 4, 5, generator=seeded(2))
+    word_mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
+    inputs = torch.randint(0, K + 1, (3, N), generator=seeded(3))
+
+    def direct(x, c, u, w, m, memory):
+        assert memory is None
+        out = model.transformer(model.token_embedding(x), c, u, causal=causal, words=w, word_mask=m)
+        return out
+
+    def cached(x, c, u, w, m, memory):
+        assert memory is not None and memory.attending == (3 if w is not None else 0)
+        return model.transformer(model.token_embedding(x), c, u, causal=causal, memory=memory)
+
+    for w, m in ((words, word_mask), (None, None)):
+        step = prepare_condition(model.transformer, cond, units, w, m, guidance)
+        model.train()  # training mode: no memory, the words are read
+        slow_step = prepare_condition(model.transformer, cond, units, w, m, guidance)
+        model.eval()
+        expected = guided_logits(direct, inputs, slow_step)
+        torch.testing.assert_close(guided_logits(cached, inputs, step), expected)
+    with pytest.raises(ValueError, match="eval mode"):
+        model.train()
+        model.transformer(model.token_embedding(inputs), cond, units, memory=step.memory)
+
+
+def test_plain_attention_is_scaled_dot_product_attention():
+    """The bfloat16 path's attention (three ops, softmax in float32) computes torch's fused
+    one: checked in float32 with a key mask, causal, and both."""
+    from dcmotion.generators.transformer import _plain_attention
+
+    g = seeded(4)
+    q, k, v = (torch.randn(2, 3, 6, 8, generator=g) for _ in range(3))
+    keep = torch.tensor([[1, 1, 1, 0, 1, 0], [1] * 6], dtype=torch.bool)[:, None, None, :]
+    F = torch.nn.functional
+    for mask, causal in ((None, False), (keep, False), (None, True)):
+        expected = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal)
+        torch.testing.assert_close(_plain_attention(q, k, v, mask, causal), expected)
+    both = keep & torch.ones(6, 6, dtype=torch.bool).tril()
+    expected = F.scaled_dot_product_attention(q, k, v, attn_mask=both)
+    torch.testing.assert_close(_plain_attention(q, k, v, keep, True), expected)
+
+
 def train(model, tokens, cond, lengths, steps: int, lr: float = 3e-3) -> None:
     optimizer = torch.optim.AdamW(model.parameters(), lr=lr)
     for _ in range(steps):

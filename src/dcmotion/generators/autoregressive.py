@@ -28,11 +28,14 @@ from dcmotion.generators.sampling import sample_logits
 from dcmotion.generators.transformer import (
     ConditionalTransformer,
     GeneratorConfig,
+    StepCondition,
+    WordMemory,
     check_condition,
     check_training_batch,
     drop_condition,
     guided_logits,
     init_weights,
+    prepare_condition,
 )
 from dcmotion.seeding import Generators
 
@@ -69,25 +72,25 @@ class AutoregressiveGenerator(nn.Module):
         prefix: Tensor,
         cond: Tensor,
         units: Tensor,
-        words: Tensor | None,
-        word_mask: Tensor | None,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
+        memory: WordMemory | None = None,
     ) -> Tensor:
         hidden = self.transformer(
-            self.token_embedding(prefix), cond, units, causal=True, words=words, word_mask=word_mask
+            self.token_embedding(prefix),
+            cond,
+            units,
+            causal=True,
+            words=words,
+            word_mask=word_mask,
+            memory=memory,
         )
         # outputs at the length token and y_1..y_n predict y_1..y_{n+1}
         return self.head(hidden[:, 1:])
 
-    def _guided_logits(
-        self,
-        prefix: Tensor,
-        cond: Tensor,
-        units: Tensor,
-        words: Tensor | None,
-        word_mask: Tensor | None,
-        guidance: float,
-    ) -> Tensor:
-        return guided_logits(self._logits, prefix, cond, units, words, word_mask, guidance)
+    def _guided_logits(self, prefix: Tensor, step: StepCondition) -> Tensor:
+        """Logits (B, n, K) of prefix (B, n) under the loop's condition (`prepare_condition`)."""
+        return guided_logits(self._logits, prefix, step)
 
     def _check_prefix(self, prefix: Tensor, batch: int) -> None:
         c = self.config
@@ -125,7 +128,8 @@ class AutoregressiveGenerator(nn.Module):
         units = check_lengths(
             lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
         ).to(cond.device)
-        return self._guided_logits(prefix, cond, units, words, word_mask, guidance)
+        step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
+        return self._guided_logits(prefix, step)
 
     def loss(
         self,
@@ -190,8 +194,9 @@ class AutoregressiveGenerator(nn.Module):
         was_training = self.training
         self.eval()
         try:
+            step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
             for _ in range(c.num_tokens):
-                logits = self._guided_logits(tokens, cond, units, words, word_mask, guidance)
+                logits = self._guided_logits(tokens, step)
                 ids, _ = sample_logits(logits[:, -1], temperature, topk, generator)
                 tokens = torch.cat([tokens, ids[:, None]], dim=1)
         finally:

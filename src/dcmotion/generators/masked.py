@@ -41,12 +41,15 @@ from dcmotion.generators.schedule import Schedule, masked_counts, masking_ratio
 from dcmotion.generators.transformer import (
     ConditionalTransformer,
     GeneratorConfig,
+    StepCondition,
+    WordMemory,
     check_condition,
     check_tokens,
     check_training_batch,
     drop_condition,
     guided_logits,
     init_weights,
+    prepare_condition,
 )
 from dcmotion.seeding import Generators, rand
 
@@ -92,24 +95,23 @@ class MaskedStructuralGenerator(nn.Module):
         inputs: Tensor,
         cond: Tensor,
         units: Tensor,
-        words: Tensor | None,
-        word_mask: Tensor | None,
+        words: Tensor | None = None,
+        word_mask: Tensor | None = None,
+        memory: WordMemory | None = None,
     ) -> Tensor:
         hidden = self.transformer(
-            self.token_embedding(inputs), cond, units, words=words, word_mask=word_mask
+            self.token_embedding(inputs),
+            cond,
+            units,
+            words=words,
+            word_mask=word_mask,
+            memory=memory,
         )
         return self.head(hidden[:, 2:])  # drop the text and length prefix
 
-    def _guided_logits(
-        self,
-        inputs: Tensor,
-        cond: Tensor,
-        units: Tensor,
-        words: Tensor | None,
-        word_mask: Tensor | None,
-        guidance: float,
-    ) -> Tensor:
-        return guided_logits(self._logits, inputs, cond, units, words, word_mask, guidance)
+    def _guided_logits(self, inputs: Tensor, step: StepCondition) -> Tensor:
+        """Logits (B, n, K) of inputs (B, n) under the loop's condition (`prepare_condition`)."""
+        return guided_logits(self._logits, inputs, step)
 
     def logits(
         self,
@@ -133,7 +135,8 @@ class MaskedStructuralGenerator(nn.Module):
         units = check_lengths(
             lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
         ).to(cond.device)
-        return self._guided_logits(inputs, cond, units, words, word_mask, guidance)
+        step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
+        return self._guided_logits(inputs, step)
 
     # -- training ----------------------------------------------------------------------------
     def mask_tokens(
@@ -257,13 +260,14 @@ class MaskedStructuralGenerator(nn.Module):
         self.eval()
         history = []
         try:
+            step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
             for t in range(steps):
                 target = remaining[:, t]
                 if not bool((masked.sum(dim=1) > target).any()):
                     if per_sample and temperature != 0:  # advance each stream as alone
                         rand((batch, n, c.num_codes), generator, device=device)
                 else:
-                    logits = self._guided_logits(tokens, cond, units, words, word_mask, guidance)
+                    logits = self._guided_logits(tokens, step)
                     ids, confidence = sample_logits(logits, temperature, topk, generator)
                     # known tokens rank above every new one, so only new ones can be re-masked
                     confidence = confidence.masked_fill(~masked, float("inf"))

@@ -40,6 +40,9 @@ __all__ = [
     "drop_condition",
     "null_condition",
     "check_tokens",
+    "StepCondition",
+    "WordMemory",
+    "prepare_condition",
 ]
 
 
@@ -196,34 +199,90 @@ def drop_condition(
     return cond, word_mask, dropped
 
 
-def guided_logits(
-    logits_fn,
-    inputs: Tensor,
+@dataclass
+class WordMemory:
+    """The cross-attention of every layer as far as it does not change across sampling steps.
+
+    The first A rows of the batch attend to [null slot, their words]; the other B - A rows
+    have no words (the null condition of guidance), and attention over the null slot alone
+    returns that slot's value whatever the query, so their cross-attention output is one
+    constant vector per layer.
+
+    keys[i], values[i]  (A, heads, 1 + L, d / heads)  layer i's projections of [null, words]
+    keep                (A, 1 + L) bool               True on slots to attend to
+    null_outputs[i]     (1, 1, d)                     layer i's output for a row without words
+    """
+
+    keys: list[Tensor]
+    values: list[Tensor]
+    keep: Tensor
+    null_outputs: list[Tensor]
+
+    @property
+    def attending(self) -> int:
+        """A, the rows that attend to words."""
+        return self.keep.shape[0]
+
+
+@dataclass
+class StepCondition:
+    """The condition of every step of a sampling loop, built once by `prepare_condition`.
+
+    Guided (guidance != 1): cond (2B, C), units (2B,), words (2B, L, C') and word_mask (2B, L)
+    hold the conditional rows then the null ones (`null_condition`); otherwise (B, ...).
+    memory: the words' keys and values of every layer (eval mode with cross-attention), else
+    None and the layers read the words.
+    """
+
+    cond: Tensor
+    units: Tensor
+    words: Tensor | None
+    word_mask: Tensor | None
+    memory: WordMemory | None
+    guidance: float
+
+
+def prepare_condition(
+    transformer: ConditionalTransformer,
     cond: Tensor,
     units: Tensor,
     words: Tensor | None,
     word_mask: Tensor | None,
     guidance: float,
-) -> Tensor:
-    """Classifier-free guidance around `logits_fn(inputs, cond, units, words, word_mask)`.
+) -> StepCondition:
+    """What does not change across a sampling loop's steps, computed once: the [conditional,
+    null] doubling of classifier-free guidance and the words' cross-attention keys and values
+    of every layer (`ConditionalTransformer.word_memory`, in eval mode: dropout would change
+    them at every step)."""
+    if guidance != 1.0:
+        null_cond, null_mask = null_condition(cond, word_mask)
+        cond, units = torch.cat([cond, null_cond]), torch.cat([units, units])
+        if words is not None:
+            words, word_mask = torch.cat([words, words]), torch.cat([word_mask, null_mask])
+    memory = None
+    if transformer.config.cross_attention and not transformer.training:
+        # the null half of a guided batch (and every row, without words) sees no word
+        without = cond.shape[0] if words is None else cond.shape[0] // 2 if guidance != 1.0 else 0
+        memory = transformer.word_memory(words, word_mask, cond.shape[0] - without)
+    return StepCondition(cond, units, words, word_mask, memory, guidance)
+
+
+def guided_logits(logits_fn, inputs: Tensor, step: StepCondition) -> Tensor:
+    """Classifier-free guidance around `logits_fn(inputs, cond, units, words, word_mask,
+    memory)` (B, n, K), the condition from `prepare_condition`.
 
     Scale 1 is the conditional model itself (no unconditional pass); otherwise one doubled
     batch gives uncond + s (cond - uncond) with the null condition (`null_condition`).
     """
     from dcmotion.generators.sampling import guide
 
-    if guidance == 1.0:
-        return logits_fn(inputs, cond, units, words, word_mask)
-    null_cond, null_mask = null_condition(cond, word_mask)
+    if step.guidance == 1.0:
+        return logits_fn(inputs, step.cond, step.units, step.words, step.word_mask, step.memory)
     both = logits_fn(
-        torch.cat([inputs, inputs]),
-        torch.cat([cond, null_cond]),
-        torch.cat([units, units]),
-        None if words is None else torch.cat([words, words]),
-        None if word_mask is None else torch.cat([word_mask, null_mask]),
+        torch.cat([inputs, inputs]), step.cond, step.units, step.words, step.word_mask, step.memory
     )
     cond_logits, uncond_logits = both.chunk(2)
-    return guide(cond_logits, uncond_logits, guidance)
+    return guide(cond_logits, uncond_logits, step.guidance)
 
 
 def init_weights(module: nn.Module) -> None:
@@ -238,38 +297,65 @@ def init_weights(module: nn.Module) -> None:
         nn.init.zeros_(module.bias)
 
 
+def _split_heads(t: Tensor, heads: int) -> Tensor:
+    """(B, L, d) -> (B, heads, L, d / heads)."""
+    batch, size, dim = t.shape
+    return t.view(batch, size, heads, dim // heads).transpose(1, 2)
+
+
 def _attention(
     attn: nn.MultiheadAttention,
     query: Tensor,
-    memory: Tensor | None = None,
+    memory: Tensor | tuple[Tensor, Tensor] | None = None,
     keep: Tensor | None = None,
     causal: bool = False,
 ) -> Tensor:
     """`nn.MultiheadAttention` (batch first, no dropout) computed on batch-first tensors.
 
-    query (B, Q, d); memory (B, K, d) or None for self-attention; keep (B, K) bool, True on
-    keys to attend to; causal blocks later positions. Returns (B, Q, d). torch's module
-    transposes to (Q, B, d) first, and under bfloat16 autocast its projections of that
-    non-contiguous layout go through a batched matmul that copies the weight once per
-    position; here every projection is one matrix product.
+    query (B, Q, d); memory (B, K, d), or its projected (keys, values) (B, heads, K, d / heads)
+    (`memory_projections`), or None for self-attention; keep (B, K) bool, True on keys to
+    attend to; causal blocks later positions. Returns (B, Q, d). torch's module transposes to
+    (Q, B, d) first, and under bfloat16 autocast its projections of that non-contiguous layout
+    go through a batched matmul that copies the weight once per position; here every
+    projection is one matrix product.
     """
     batch, size, dim = query.shape
     heads = attn.num_heads
     weight, bias = attn.in_proj_weight, attn.in_proj_bias
     if memory is None:
-        q, k, v = F.linear(query, weight, bias).chunk(3, dim=-1)
+        q, k, v = (_split_heads(t, heads) for t in F.linear(query, weight, bias).chunk(3, dim=-1))
     else:
-        q = F.linear(query, weight[:dim], bias[:dim])
-        k, v = F.linear(memory, weight[dim:], bias[dim:]).chunk(2, dim=-1)
-
-    def split(t: Tensor) -> Tensor:  # (B, L, d) -> (B, heads, L, d / heads)
-        return t.view(batch, t.shape[1], heads, dim // heads).transpose(1, 2)
-
+        q = _split_heads(F.linear(query, weight[:dim], bias[:dim]), heads)
+        k, v = memory if isinstance(memory, tuple) else memory_projections(attn, memory)
     mask = None if keep is None else keep[:, None, None, :]
-    out = F.scaled_dot_product_attention(
-        split(q), split(k), split(v), attn_mask=mask, is_causal=causal and mask is None
-    )
+    if q.dtype in (torch.float32, torch.float64):
+        out = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, is_causal=causal and mask is None
+        )
+    else:  # bfloat16: torch's fused CPU kernel is slower than three ops at these sizes
+        out = _plain_attention(q, k, v, mask, causal)
     return attn.out_proj(out.transpose(1, 2).reshape(batch, size, dim))
+
+
+def _plain_attention(q: Tensor, k: Tensor, v: Tensor, keep: Tensor | None, causal: bool) -> Tensor:
+    """softmax(q k^T / sqrt(d_h)) v over (B, heads, L, d_h), the softmax in float32; keep
+    (B, 1, 1, K) bool or None; causal blocks later keys."""
+    scores = torch.matmul(q, k.transpose(-1, -2)).float() * q.shape[-1] ** -0.5
+    if causal:
+        size = scores.shape[-1]
+        later = torch.ones(size, size, dtype=torch.bool, device=q.device).triu(1)
+        scores = scores.masked_fill(later, float("-inf"))
+    if keep is not None:
+        scores = scores.masked_fill(~keep, float("-inf"))
+    return torch.matmul(scores.softmax(-1).to(v.dtype), v)
+
+
+def memory_projections(attn: nn.MultiheadAttention, memory: Tensor) -> tuple[Tensor, Tensor]:
+    """The keys and values of `attn` for memory (B, K, d): two (B, heads, K, d / heads)."""
+    dim = memory.shape[-1]
+    weight, bias = attn.in_proj_weight[dim:], attn.in_proj_bias[dim:]
+    k, v = F.linear(memory, weight, bias).chunk(2, dim=-1)
+    return _split_heads(k, attn.num_heads), _split_heads(v, attn.num_heads)
 
 
 def _decoder_layer(
@@ -279,6 +365,25 @@ def _decoder_layer(
     same parameters and the same result, without torch's (Q, B, d) transposes."""
     x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
     x = x + _attention(layer.multihead_attn, layer.norm2(x), memory, keep)
+    return x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
+
+
+def _cached_decoder_layer(
+    layer: nn.TransformerDecoderLayer, x: Tensor, memory: WordMemory, index: int, causal: bool
+) -> Tensor:
+    """`_decoder_layer` with layer `index`'s cross-attention read from `memory`: the first A
+    rows attend to their precomputed keys and values, the others add the null output."""
+    x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
+    attending, (batch, size, dim) = memory.attending, x.shape
+    kv = (memory.keys[index], memory.values[index])
+    null = memory.null_outputs[index].to(x.dtype).expand(batch - attending, size, dim)
+    if attending == 0:
+        cross = null
+    else:
+        cross = _attention(layer.multihead_attn, layer.norm2(x[:attending]), kv, memory.keep)
+        if attending < batch:
+            cross = torch.cat([cross, null.to(cross.dtype)])
+    x = x + cross
     return x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
 
 
@@ -331,11 +436,14 @@ class ConditionalTransformer(nn.Module):
         causal: bool = False,
         words: Tensor | None = None,
         word_mask: Tensor | None = None,
+        memory: WordMemory | None = None,
     ) -> Tensor:
         """token_embeddings (B, n, d) with n <= N, cond (B, C), units (B,) -> (B, 2 + n, d).
 
         Learned positions 0..n-1 are added to the tokens; the two prefix tokens have none (they
         are told apart by their own projections). `causal` blocks attention to later positions.
+        `memory` (eval mode, cross-attention): the words' keys and values from `word_memory`,
+        in place of words and word_mask.
         """
         batch, n = token_embeddings.shape[:2]
         prefix = torch.stack([self.text_proj(cond), self.length_embedding(units)], dim=1)
@@ -345,23 +453,60 @@ class ConditionalTransformer(nn.Module):
             size = x.shape[1]
             mask = torch.full((size, size), float("-inf"), device=x.device).triu(1)
         if self.config.cross_attention:
-            memory = self.null_word.expand(batch, 1, -1)
-            keep = torch.ones(batch, 1, dtype=torch.bool, device=x.device)
-            if words is not None:
-                memory = torch.cat([memory, self.word_proj(words)], dim=1)
-                keep = torch.cat([keep, word_mask], dim=1)
+            if memory is not None:
+                if self.training:
+                    raise ValueError("a precomputed word memory is for eval mode (no dropout)")
+                for i, layer in enumerate(self.layers):
+                    x = _cached_decoder_layer(layer, x, memory, i, causal)
+                return self.norm(x)
+            slots, keep = self._memory(words, word_mask, batch)
             for layer in self.layers:
                 if self.training:  # torch's layer, with its dropout
                     x = layer(
                         x,
-                        memory,
+                        slots,
                         tgt_mask=mask,
                         tgt_is_causal=causal,
                         memory_key_padding_mask=~keep,
                     )
                 else:
-                    x = _decoder_layer(layer, x, memory, keep, causal)
+                    x = _decoder_layer(layer, x, slots, keep, causal)
         else:
             for layer in self.layers:
                 x = layer(x, src_mask=mask, is_causal=causal)
         return self.norm(x)
+
+    def _memory(
+        self, words: Tensor | None, word_mask: Tensor | None, batch: int
+    ) -> tuple[Tensor, Tensor]:
+        """The attention memory [null slot, projected words] (B, 1 + L, d) and its keep mask."""
+        memory = self.null_word.expand(batch, 1, -1)
+        keep = torch.ones(batch, 1, dtype=torch.bool, device=memory.device)
+        if words is not None:
+            memory = torch.cat([memory, self.word_proj(words)], dim=1)
+            keep = torch.cat([keep, word_mask], dim=1)
+        return memory, keep
+
+    def word_memory(
+        self, words: Tensor | None, word_mask: Tensor | None, attending: int
+    ) -> WordMemory:
+        """Every layer's cross-attention keys and values of [null slot, words] for the first
+        `attending` rows (words (>= A, L, C'), word_mask (>= A, L) as in `forward`; the other
+        rows have no words), and the constant output of a row without words, for a sampling
+        loop to compute once."""
+        if not self.config.cross_attention:
+            raise ValueError("word_memory needs a model with cross_attention")
+        if words is not None:
+            words, word_mask = words[:attending], word_mask[:attending]
+        slots, keep = self._memory(words, word_mask, attending)
+        keys, values, null_outputs = [], [], []
+        for layer in self.layers:
+            k, v = memory_projections(layer.multihead_attn, slots)
+            keys.append(k)
+            values.append(v)
+            # softmax over the null slot alone weighs it 1: the output is out_proj(its value)
+            _, null_value = memory_projections(layer.multihead_attn, self.null_word)
+            null_outputs.append(
+                layer.multihead_attn.out_proj(null_value.transpose(1, 2).flatten(2))
+            )
+        return WordMemory(keys, values, keep, null_outputs)
