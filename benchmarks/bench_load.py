@@ -2,7 +2,8 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_load.py [--model DIR] [--sentences 8] \\
-        [--policies auto torch 1] [--competitor-threads 2] [--conditions idle load]
+        [--policies auto torch 1] [--competitor-threads 2] [--conditions idle load] \\
+        [--competitor-session same|new] [--repeats 3]
 
 Each (condition, policy) runs in a fresh process, because torch's threads and its warm-up are
 per process: the process chooses its threads, loads the pipeline and generates `--sentences`
@@ -19,10 +20,18 @@ includes the warm-up, where contention hurts most. Policies:
 
 Under `load`, a competing process trains a small transformer layer with
 `--competitor-threads` torch threads (forward and backward, as a training job or a notebook
-would) from 2 s before the measured process starts until it ends.
+would) from 2 s before the measured process starts until it ends. `--competitor-session new` starts
+it in a session of its own, as a job started from another terminal or by a service is; `same`
+(the default) keeps it in the benchmark's session, as a job started with `&` from the same shell
+is. Linux's scheduler with autogroups (/proc/sys/kernel/sched_autogroup_enabled, on by default
+on desktop kernels) shares the cores fairly between sessions first and between threads within
+a session second, so the two can differ.
 
-Prints one row per run and, per policy, the loaded time over the idle time (first sentence and
-median sentence); results go to docs/performance.md with the machine and its load.
+`--repeats R` runs each (condition, policy) R times, alternating conditions, and takes the
+median of the runs' first and median sentences (a 2-core machine's idle time varies by tens of
+percent from one process to the next). Prints one row per run and, per policy, the loaded time
+over the idle time (first sentence and median sentence); results go to docs/performance.md
+with the machine and its load.
 """
 
 from __future__ import annotations
@@ -61,14 +70,16 @@ while True:
 """
 
 
-def start_competitor(threads: int) -> subprocess.Popen:
-    """A process training a small transformer layer with `threads` torch threads (until killed)."""
+def start_competitor(threads: int, new_session: bool = False) -> subprocess.Popen:
+    """A process training a small transformer layer with `threads` torch threads (until
+    killed), in a session of its own with `new_session`."""
     env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
     proc = subprocess.Popen(
         [sys.executable, "-c", COMPETITOR, str(threads)],
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=new_session,
     )
     time.sleep(2.0)  # imported and running
     if proc.poll() is not None:
@@ -154,6 +165,8 @@ def main() -> None:
         "--conditions", nargs="+", default=["idle", "load"], choices=["idle", "load"]
     )
     parser.add_argument("--competitor-threads", type=int, default=2)
+    parser.add_argument("--competitor-session", choices=["same", "new"], default="same")
+    parser.add_argument("--repeats", type=int, default=1, help="runs per (condition, policy)")
     parser.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child is not None:
@@ -162,21 +175,41 @@ def main() -> None:
 
     with open("/proc/loadavg") as f:
         print(f"load average before: {f.read().split()[:3]}; cores: {os.cpu_count()}")
-    results = {}
-    for condition in args.conditions:
-        for policy in args.policies:
-            competitor = start_competitor(args.competitor_threads) if condition == "load" else None
-            try:
-                res = run_child(policy, args)
-            finally:
-                if competitor is not None:
-                    stop(competitor)
-            results[condition, policy] = res
+    autogroup = Path("/proc/sys/kernel/sched_autogroup_enabled")
+    print(
+        f"competitor session: {args.competitor_session}; scheduler autogroups: "
+        f"{autogroup.read_text().strip() if autogroup.exists() else 'unknown'}"
+    )
+    runs: dict[tuple[str, str], list[dict]] = {}
+    for _ in range(args.repeats):
+        for condition in args.conditions:
+            for policy in args.policies:
+                competitor = None
+                if condition == "load":
+                    new = args.competitor_session == "new"
+                    competitor = start_competitor(args.competitor_threads, new)
+                try:
+                    res = run_child(policy, args)
+                finally:
+                    if competitor is not None:
+                        stop(competitor)
+                runs.setdefault((condition, policy), []).append(res)
+                print(
+                    f"{condition:4s} policy {policy:5s} threads {res['threads']}: load "
+                    f"{res['load_s']:.2f} s, first sentence {res['first_s']:.3f} s, median "
+                    f"{res['median_s']:.3f} s  ({', '.join(f'{t:.3f}' for t in res['times'])})",
+                    flush=True,
+                )
+    results = {
+        key: {name: statistics.median(r[name] for r in rs) for name in ("first_s", "median_s")}
+        for key, rs in runs.items()
+    }
+    if args.repeats > 1:
+        print(f"\nmedians of {args.repeats} runs:")
+        for (condition, policy), res in results.items():
             print(
-                f"{condition:4s} policy {policy:5s} threads {res['threads']}: load "
-                f"{res['load_s']:.2f} s, first sentence {res['first_s']:.3f} s, median "
-                f"{res['median_s']:.3f} s  ({', '.join(f'{t:.3f}' for t in res['times'])})",
-                flush=True,
+                f"  {condition:4s} {policy:5s}: first {res['first_s']:.3f} s, median "
+                f"{res['median_s']:.3f} s"
             )
     if "idle" in args.conditions and "load" in args.conditions:
         base = results["idle", args.policies[0]]
