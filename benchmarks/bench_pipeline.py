@@ -1,7 +1,8 @@
 """Generation time per stage of the whole pipeline, for DC-Motion and its variants.
 
 Usage:
-    .venv/bin/python benchmarks/bench_pipeline.py [--model RUN] [--threads N] [--ddim 50 10]
+    .venv/bin/python benchmarks/bench_pipeline.py [--model RUN] [--threads N] [--ddim 50 10] \\
+        [--precision float32|bfloat16] [--token-steps S]
     .venv/bin/python benchmarks/bench_pipeline.py --steps-sweep RUN --data DIR
 
 Timing (default): every variant runs in its own process (so its peak RSS is its own) with the
@@ -65,13 +66,23 @@ def _pipeline(variant: str):
     return TextToMotion(tokenizer, enc, generator, diffusion)
 
 
-def _time(pipe, batch: int, steps: int | None, repeats: int, precision: str = "float32") -> dict:
+def _time(
+    pipe,
+    batch: int,
+    steps: int | None,
+    repeats: int,
+    precision: str = "float32",
+    token_steps: int | None = None,
+) -> dict:
     texts = ["a person walks forward and waves with the right hand"] * batch
-    pipe(texts, [196] * batch, seed=0, diffusion_steps=steps, precision=precision)  # warm-up
+    settings = dict(diffusion_steps=steps, precision=precision)
+    if token_steps is not None:
+        settings["steps"] = token_steps
+    pipe(texts, [196] * batch, seed=0, **settings)  # warm-up
     totals, stages = [], []
     for r in range(repeats):
         t0 = time.perf_counter()
-        out = pipe(texts, [196] * batch, seed=r, diffusion_steps=steps, precision=precision)
+        out = pipe(texts, [196] * batch, seed=r, **settings)
         totals.append(time.perf_counter() - t0)
         stages.append(out.timings)
     keys = stages[0].keys()
@@ -87,6 +98,7 @@ def run_variant(
     model: str | None,
     precision: str = "float32",
     ddim: tuple[int, ...] = (50, 10),
+    token_steps: int | None = None,
 ) -> dict:
     torch.set_num_threads(threads)
     if variant == "trained":
@@ -98,8 +110,8 @@ def run_variant(
     result = {"variant": variant, "threads": threads, "precision": precision}
     for steps in ddim if pipe.diffusion is not None else (None,):
         tag = f"ddim{steps}" if steps else "no-diffusion"
-        result[f"b1_{tag}"] = _time(pipe, 1, steps, 7, precision)
-        result[f"b32_{tag}"] = _time(pipe, 32, steps, 3, precision)
+        result[f"b1_{tag}"] = _time(pipe, 1, steps, 7, precision, token_steps)
+        result[f"b32_{tag}"] = _time(pipe, 32, steps, 3, precision, token_steps)
     result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     params = {
         name: sum(p.numel() for p in m.parameters())
@@ -186,6 +198,13 @@ def main() -> None:
         metavar="S",
         help="DDIM step counts to time (default 50 10)",
     )
+    ap.add_argument(
+        "--token-steps",
+        type=int,
+        default=None,
+        metavar="S",
+        help="masked-generator steps (default: the model's own, 10 in the bundle)",
+    )
     ap.add_argument("--steps-sweep", metavar="RUN")
     ap.add_argument("--data")
     args = ap.parse_args()
@@ -196,7 +215,12 @@ def main() -> None:
         print(
             json.dumps(
                 run_variant(
-                    args.variant, args.threads, args.model, args.precision, tuple(args.ddim)
+                    args.variant,
+                    args.threads,
+                    args.model,
+                    args.precision,
+                    tuple(args.ddim),
+                    args.token_steps,
                 )
             )
         )
@@ -204,7 +228,11 @@ def main() -> None:
     variants = VARIANTS + (["trained"] if args.model else [])
     if args.only:
         variants = [args.only]
-    print(f"threads {args.threads}; 196 frames; {args.precision}; medians (s)")
+    token_steps = args.token_steps or "the model's"
+    print(
+        f"threads {args.threads}; 196 frames; {args.precision}; {token_steps} token steps; "
+        "medians (s)"
+    )
     for v in variants:
         cmd = [
             sys.executable,
@@ -218,6 +246,8 @@ def main() -> None:
             "--ddim",
             *map(str, args.ddim),
         ]
+        if args.token_steps is not None:
+            cmd += ["--token-steps", str(args.token_steps)]
         if args.model:
             cmd += ["--model", args.model]
         res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
