@@ -261,9 +261,10 @@ def prepare_condition(
             words, word_mask = torch.cat([words, words]), torch.cat([word_mask, null_mask])
     memory = None
     if transformer.config.cross_attention and not transformer.training:
-        # the null half of a guided batch (and every row, without words) sees no word
-        without = cond.shape[0] if words is None else cond.shape[0] // 2 if guidance != 1.0 else 0
-        memory = transformer.word_memory(words, word_mask, cond.shape[0] - without)
+        # the rows that attend to words: none without words, else the conditional half of a
+        # guided batch (its null half sees no word) or every row
+        attending = 0 if words is None else len(cond) // 2 if guidance != 1.0 else len(cond)
+        memory = transformer.word_memory(words, word_mask, attending)
     return StepCondition(cond, units, words, word_mask, memory, guidance)
 
 
@@ -359,20 +360,12 @@ def memory_projections(attn: nn.MultiheadAttention, memory: Tensor) -> tuple[Ten
 
 
 def _decoder_layer(
-    layer: nn.TransformerDecoderLayer, x: Tensor, memory: Tensor, keep: Tensor, causal: bool
-) -> Tensor:
-    """A pre-norm `nn.TransformerDecoderLayer` in eval mode (dropout off) by `_attention`: the
-    same parameters and the same result, without torch's (Q, B, d) transposes."""
-    x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
-    x = x + _attention(layer.multihead_attn, layer.norm2(x), memory, keep)
-    return x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
-
-
-def _cached_decoder_layer(
     layer: nn.TransformerDecoderLayer, x: Tensor, memory: WordMemory, index: int, causal: bool
 ) -> Tensor:
-    """`_decoder_layer` with layer `index`'s cross-attention read from `memory`: the first A
-    rows attend to their precomputed keys and values, the others add the null output."""
+    """A pre-norm `nn.TransformerDecoderLayer` in eval mode (dropout off) by `_attention`: the
+    same parameters and the same result, without torch's (Q, B, d) transposes. Layer `index`'s
+    cross-attention reads `memory`: the first A rows attend to their keys and values, the
+    others add the null output."""
     x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
     attending, (batch, size, dim) = memory.attending, x.shape
     kv = (memory.keys[index], memory.values[index])
@@ -452,25 +445,19 @@ class ConditionalTransformer(nn.Module):
         if causal:
             size = x.shape[1]
             mask = torch.full((size, size), float("-inf"), device=x.device).triu(1)
-        if self.config.cross_attention:
+        if self.config.cross_attention and self.training:  # torch's layer, with its dropout
             if memory is not None:
-                if self.training:
-                    raise ValueError("a precomputed word memory is for eval mode (no dropout)")
-                for i, layer in enumerate(self.layers):
-                    x = _cached_decoder_layer(layer, x, memory, i, causal)
-                return self.norm(x)
+                raise ValueError("a precomputed word memory is for eval mode (no dropout)")
             slots, keep = self._memory(words, word_mask, batch)
             for layer in self.layers:
-                if self.training:  # torch's layer, with its dropout
-                    x = layer(
-                        x,
-                        slots,
-                        tgt_mask=mask,
-                        tgt_is_causal=causal,
-                        memory_key_padding_mask=~keep,
-                    )
-                else:
-                    x = _decoder_layer(layer, x, slots, keep, causal)
+                x = layer(
+                    x, slots, tgt_mask=mask, tgt_is_causal=causal, memory_key_padding_mask=~keep
+                )
+        elif self.config.cross_attention:
+            if memory is None:
+                memory = self.word_memory(words, word_mask, 0 if words is None else batch)
+            for i, layer in enumerate(self.layers):
+                x = _decoder_layer(layer, x, memory, i, causal)
         else:
             for layer in self.layers:
                 x = layer(x, src_mask=mask, is_causal=causal)
