@@ -8,6 +8,7 @@ from dcmotion.diffusion import DenoiserConfig, NoiseScheduleConfig, ResidualDeno
 from dcmotion.diffusion.denoiser import timestep_embedding
 from dcmotion.diffusion.schedule import (
     add_noise,
+    predicted_x0,
     regression_target,
     sampling_scheduler,
     train_scheduler,
@@ -147,6 +148,61 @@ def test_an_oracle_in_every_parameterisation_samples_the_same_point():
     for kind in ("sample", "v_prediction"):
         np.testing.assert_allclose(samples[kind].numpy(), samples["epsilon"].numpy(), atol=1e-4)
     assert (samples["sample"] - x0).abs().max() < 0.15
+
+
+def test_trailing_spacing_starts_at_the_last_timestep():
+    """Trailing spacing (Lin et al. 2024) puts the first of S steps at T - 1 where leading
+    (MLD's) puts 1 step at t = 1; both end near 0 for many steps."""
+    want = {
+        ("leading", 1): [1],
+        ("leading", 2): [501, 1],
+        ("trailing", 1): [999],
+        ("trailing", 2): [999, 499],
+        ("trailing", 4): [999, 749, 499, 249],
+    }
+    for (spacing, steps), timesteps in want.items():
+        scheduler = sampling_scheduler(NoiseScheduleConfig(timestep_spacing=spacing))
+        scheduler.set_timesteps(steps)
+        assert scheduler.timesteps.tolist() == timesteps
+    with pytest.raises(ValueError, match="timestep_spacing"):
+        NoiseScheduleConfig(timestep_spacing="linspace").validate()
+
+
+def test_predicted_x0_inverts_every_parameterisation():
+    x0, noise = torch.randn(4, 3, 2), torch.randn(4, 3, 2)
+    t = torch.tensor([0, 10, 500, 999])
+    for kind in ("epsilon", "sample", "v_prediction"):
+        scheduler = train_scheduler(NoiseScheduleConfig(prediction=kind))
+        x_t = add_noise(scheduler, x0, noise, t)
+        out = regression_target(scheduler, x0, noise, t)
+        np.testing.assert_allclose(predicted_x0(scheduler, out, x_t, t), x0, atol=2e-3)
+
+
+@pytest.mark.parametrize("steps", [1, 2, 4])
+def test_student_inputs_are_where_a_perfect_student_stands(steps):
+    """A student whose x_0 estimate is the teacher's sample at every step meets, at DDIM step i,
+    exactly the x_i `student_inputs` trains it on, and lands on the sample."""
+    from dcmotion.diffusion.stage import student_inputs
+
+    config = NoiseScheduleConfig(prediction="sample", timestep_spacing="trailing")
+    x0 = torch.randn(3, 4, 5, generator=torch.Generator().manual_seed(3))
+    start = torch.randn(3, 4, 5, generator=torch.Generator().manual_seed(4))
+    seen = []
+
+    def perfect(x_t, t):
+        seen.append((x_t.clone(), t.clone()))
+        return x0
+
+    final = ddim_sample(perfect, tuple(x0.shape), config, steps=steps, noise=start)
+    scheduler = sampling_scheduler(config)
+    scheduler.set_timesteps(steps)
+    for i, (x_t, t) in enumerate(seen):
+        want, t_want = student_inputs(scheduler, start, x0, torch.full((3,), i))
+        assert t.tolist() == t_want.tolist()
+        np.testing.assert_allclose(want.numpy(), x_t.numpy(), atol=1e-5)
+    np.testing.assert_allclose(seen[0][0].numpy(), start.numpy(), atol=1e-6)
+    # the last step lands on x_0 but for sqrt(1 - abar_0) of the first step's noise direction
+    assert (final - x0).abs().max() < 0.2
 
 
 # --- the denoiser ---------------------------------------------------------------------------------

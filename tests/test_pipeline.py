@@ -139,6 +139,109 @@ def test_a_denoiser_predicting_x0_or_v_trains_and_samples(runs, tiny_folder, pre
     np.testing.assert_array_equal(a.features[0], b.features[0])
 
 
+def test_a_distilled_student_learns_the_teachers_sample_in_few_steps(runs, tiny_folder):  # noqa: F811
+    """`distill_from`: the student starts as the teacher, is configured for 2 trailing steps
+    without guidance, names its teacher, and after training its 2-step samples are closer to
+    the teacher's 6-step samples than they were at the start (the same batch, noise and draws)."""
+    from dcmotion.diffusion.stage import DiffusionStage, DiffusionStageConfig
+    from dcmotion.training.config import load_config
+
+    out = runs["root"] / "student"
+    common = [
+        "--tokenizer",
+        str(runs["tokenizer"]),
+        "--data",
+        str(tiny_folder),
+        f"text.cache_dir={runs['root'] / 'cache'}",
+        f"distill_from={runs['diffusion']}",
+        "distill_steps=2",
+        "distill_teacher_steps=6",
+        "distill_guidance=2",
+    ]
+    training = [o for o in DIFFUSION if not o.startswith(("model.", "train.max_steps"))]
+    overrides = [*training, "train.max_steps=40", "train.lr=3e-3", "train.warmup_steps=0"]
+    assert main(["train", "diffusion", "--out", str(out), *common, *overrides]) == 0
+    teacher = load_checkpoint(runs["diffusion"])
+    student = load_checkpoint(out, stage="diffusion")
+    noise = student.config["model"]["noise"]
+    assert (noise["sampling_steps"], noise["timestep_spacing"], noise["sampling_guidance"]) == (
+        2,
+        "trailing",
+        1.0,
+    )
+    assert student.config["model"]["cond_drop_prob"] == 0.0
+    assert student.config["model"]["d_model"] == teacher.config["model"]["d_model"]
+    assert student.meta["parents"]["teacher"]["sha256"] == teacher.sha256
+
+    config = load_config(
+        DiffusionStageConfig,
+        "diffusion",
+        "cpu",
+        [
+            f"tokenizer={runs['tokenizer']}",
+            f"data.dir={tiny_folder}",
+            *common[4:],
+            *overrides,
+        ],
+    )
+    stage = DiffusionStage(config)
+    model = stage.build_model().eval()
+    for name, value in teacher.state_dict.items():  # the student starts as the teacher
+        torch.testing.assert_close(model.state_dict()[name], value)
+    val = stage.val_dataset()
+    batch = stage.collate([val[i] for i in range(min(4, len(val)))])
+
+    def loss(m):
+        with torch.no_grad():
+            return float(stage._distill_loss(m, batch, torch.Generator().manual_seed(5), False))
+
+    before = loss(model)
+    model.load_state_dict(student.state_dict)
+    after = loss(model)
+    assert after < 0.7 * before
+    pipe = TextToMotion.from_checkpoints(runs["tokenizer"], runs["generator"], out)
+    a = pipe("a person walks", 32, seed=2, steps=2)
+    assert a.settings["diffusion_steps"] == 2 and np.isfinite(a.features[0]).all()
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("distill_steps=0", "distill_steps must be 1 to 100"),
+        ("distill_precision=float16", "distill_precision must be"),
+        ("distill_guidance=nan", "distill_guidance must be in"),
+    ],
+)
+def test_distillation_settings_are_checked(runs, tiny_folder, tmp_path, capsys, override, message):  # noqa: F811
+    args = [
+        "train",
+        "diffusion",
+        "--out",
+        str(tmp_path / "s"),
+        "--tokenizer",
+        str(runs["tokenizer"]),
+    ]
+    args += ["--data", str(tiny_folder), f"distill_from={runs['diffusion']}", override]
+    assert main(args) != 0
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "s" / "last").exists()
+
+
+def test_a_teacher_that_is_not_a_diffusion_run_is_refused(runs, tiny_folder, tmp_path, capsys):  # noqa: F811
+    args = [
+        "train",
+        "diffusion",
+        "--out",
+        str(tmp_path / "s"),
+        "--tokenizer",
+        str(runs["tokenizer"]),
+    ]
+    args += ["--data", str(tiny_folder), f"distill_from={runs['generator']}"]
+    assert main(args) != 0
+    err = capsys.readouterr().err
+    assert "a 'generator' checkpoint, expected a 'diffusion' one" in err and "gen" in err
+
+
 def test_pipeline_same_seed_same_motion_and_shapes(runs):
     pipe = TextToMotion.from_pretrained(runs["diffusion"])
     kw = dict(seed=3, steps=3, diffusion_steps=4)

@@ -31,11 +31,19 @@ __all__ = [
     "ddim_sample",
     "add_noise",
     "regression_target",
+    "predicted_x0",
     "PREDICTIONS",
+    "SPACINGS",
 ]
 
 BetaSchedule = Literal["linear", "scaled_linear"]
 Prediction = Literal["epsilon", "sample", "v_prediction"]
+Spacing = Literal["leading", "trailing"]
+#: Where DDIM's S timesteps fall: "leading" (MLD, diffusers' default) t = k * T/S + 1 for
+#: k < S, so a few steps start far from pure noise (1 step: t = 1 only); "trailing" t = T - 1 -
+#: k * T/S, so the first step is always at t = T - 1 (Lin et al. 2024, "Common Diffusion Noise
+#: Schedules and Sample Steps are Flawed", Sec. 3.3), what a few-step sampler needs.
+SPACINGS: tuple[str, ...] = ("leading", "trailing")
 #: What the network outputs: the noise (MLD, the paper's Eq. 7), x_0 itself (MDM: Tevet et al.
 #: 2022, "Human Motion Diffusion Model", Sec. 3) or v = sqrt(abar) eps - sqrt(1 - abar) x_0
 #: (Salimans and Ho 2022, "Progressive Distillation for Fast Sampling of Diffusion Models",
@@ -58,6 +66,7 @@ class NoiseScheduleConfig:
     eta: float = 0.0  # DDIM eta (MLD: 0, deterministic given the start noise)
     # the network's output and regression target (PREDICTIONS); the paper's is epsilon
     prediction: Prediction = "epsilon"
+    timestep_spacing: Spacing = "leading"  # SPACINGS; MLD's is leading
 
     def validate(self) -> None:
         if self.num_train_timesteps < 2:
@@ -77,6 +86,10 @@ class NoiseScheduleConfig:
             raise ValueError(f"eta must be in [0, 1], got {self.eta}")
         if self.prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}, got {self.prediction!r}")
+        if self.timestep_spacing not in SPACINGS:
+            raise ValueError(
+                f"timestep_spacing must be one of {SPACINGS}, got {self.timestep_spacing!r}"
+            )
         check_guidance(self.sampling_guidance)
 
 
@@ -113,7 +126,8 @@ def train_scheduler(config: NoiseScheduleConfig):
 
 
 def sampling_scheduler(config: NoiseScheduleConfig):
-    """diffusers.DDIMScheduler with MLD's sampling settings (MLD configs/modules/scheduler.yaml)."""
+    """diffusers.DDIMScheduler with MLD's sampling settings (MLD configs/modules/scheduler.yaml)
+    and the config's timestep spacing (MLD's: leading)."""
     from diffusers import DDIMScheduler
 
     return DDIMScheduler(
@@ -125,7 +139,22 @@ def sampling_scheduler(config: NoiseScheduleConfig):
         set_alpha_to_one=False,
         steps_offset=1,
         prediction_type=config.prediction,
+        timestep_spacing=config.timestep_spacing,
     )
+
+
+def predicted_x0(scheduler, output: Tensor, x_t: Tensor, timesteps: Tensor) -> Tensor:
+    """x_0 from the network's output on x_t (B, ...) at timesteps (B,) int, for the scheduler's
+    prediction_type: x_0 itself, (x_t - sqrt(1 - abar) eps) / sqrt(abar), or
+    sqrt(abar) x_t - sqrt(1 - abar) v (Salimans and Ho 2022, Sec. 4)."""
+    kind = scheduler.config.prediction_type
+    if kind == "sample":
+        return output
+    abar = scheduler.alphas_cumprod.to(x_t.device)[timesteps.to(x_t.device)].to(x_t.dtype)
+    abar = abar.view(-1, *([1] * (x_t.dim() - 1)))
+    if kind == "epsilon":
+        return (x_t - (1 - abar).sqrt() * output) / abar.sqrt()
+    return abar.sqrt() * x_t - (1 - abar).sqrt() * output
 
 
 def add_noise(scheduler, x0: Tensor, noise: Tensor, timesteps: Tensor) -> Tensor:

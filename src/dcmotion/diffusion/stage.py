@@ -19,6 +19,15 @@ The structural generator and the length estimator are not needed to train this s
 (`--generator`, `--length`) so the checkpoint names the whole DC-Motion pipeline and
 `TextToMotion.from_pretrained(RUN)` can load it from this run alone.
 
+Few-step distillation (`distill_from=TEACHER_RUN`): the student, of the teacher's architecture
+and initialised from its weights, is trained on the same batches (structure included) to map the
+start noise x_T to the sample the teacher's DDIM gives from it in `distill_teacher_steps` steps
+with guidance `distill_guidance` (Luhman and Luhman 2021, "Knowledge Distillation in Iterative
+Generative Models for Improved Sampling Speed"; for S > 1 student steps each step's input is
+where the DDIM path of a perfect student stands, `student_inputs`). Its loss is the squared
+error of its x_0 estimate against the teacher's sample; it samples in `distill_steps` trailing
+steps with one pass each (the teacher's guidance is in what it learned).
+
 Validation: the diffusion loss at fixed timesteps (the same noise every time), and for targets
 with structure a sampled reconstruction: r drawn by DDIM (`val_sampling_steps`) given the true z_q
 and text, decoded, MPJPE in mm against the clip, next to decoding z_q alone (how much of the gap
@@ -34,7 +43,14 @@ from pathlib import Path
 import torch
 
 from dcmotion.diffusion.denoiser import DenoiserConfig, ResidualDenoiser
-from dcmotion.diffusion.schedule import add_noise, ddim_sample, regression_target, train_scheduler
+from dcmotion.diffusion.schedule import (
+    add_noise,
+    ddim_sample,
+    predicted_x0,
+    regression_target,
+    sampling_scheduler,
+    train_scheduler,
+)
 from dcmotion.evaluation.metrics import mpjpe_sum
 from dcmotion.motion import get_skeleton
 from dcmotion.tokenizer.model import RESIDUAL_KINDS
@@ -42,7 +58,14 @@ from dcmotion.training.checkpoint import CheckpointError, load_checkpoint
 from dcmotion.training.common import DataConfig, FrozenTokenizerStage, TextConfig, check_parents
 from dcmotion.training.loop import TrainConfig
 
-__all__ = ["DiffusionStageConfig", "DiffusionStage", "load_diffusion", "diffusion_target"]
+__all__ = [
+    "DiffusionStageConfig",
+    "DiffusionStage",
+    "load_diffusion",
+    "diffusion_target",
+    "student_config",
+    "student_inputs",
+]
 
 #: Training crops `target_std` is estimated on.
 TARGET_STD_CLIPS = 512
@@ -70,6 +93,16 @@ class DiffusionStageConfig:
     # classifier-free guidance `generated_structure_guidance`, as the pipeline samples
     generated_structure_steps: int = 0
     generated_structure_guidance: float = 4.0
+    # few-step distillation: a student, initialised from the diffusion run `distill_from`
+    # (the teacher) and of its architecture, learns to give in `distill_steps` DDIM steps
+    # (trailing spacing, one network pass each) the sample the teacher gives in
+    # `distill_teacher_steps` steps with text guidance `distill_guidance`; the teacher samples in
+    # `distill_precision` ("float32" or "bfloat16" under autocast)
+    distill_from: str | None = None
+    distill_steps: int = 1
+    distill_teacher_steps: int = 10
+    distill_guidance: float = 1.0
+    distill_precision: str = "float32"
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self) -> None:
@@ -84,6 +117,19 @@ class DiffusionStageConfig:
         g = self.generated_structure_guidance
         if not (math.isfinite(g) and 0.0 <= g <= 100.0):
             raise ValueError(f"generated_structure_guidance must be in [0, 100], got {g}")
+        if not 1 <= self.distill_steps <= 100:
+            raise ValueError(f"distill_steps must be 1 to 100, got {self.distill_steps}")
+        if not 1 <= self.distill_teacher_steps <= 1000:
+            raise ValueError(
+                f"distill_teacher_steps must be 1 to 1000, got {self.distill_teacher_steps}"
+            )
+        g = self.distill_guidance
+        if not (math.isfinite(g) and 0.0 <= g <= 100.0):
+            raise ValueError(f"distill_guidance must be in [0, 100], got {g}")
+        if self.distill_precision not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"distill_precision must be 'float32' or 'bfloat16', got {self.distill_precision!r}"
+            )
         if self.generated_structure > 0 and self.structure_noise > 0:
             raise ValueError(
                 "structure_noise and generated_structure are two ways to corrupt the structure; "
@@ -179,6 +225,53 @@ def generated_tokens(
     return torch.where(masked, drawn, tokens)
 
 
+def student_config(teacher: DenoiserConfig, steps: int) -> DenoiserConfig:
+    """The distilled student's configuration: the teacher's network and noise process, sampled
+    in `steps` DDIM steps with trailing spacing (the first at t = T - 1, where the start noise
+    is) and no guidance (the teacher's guidance is in what it learns; one pass a step), trained
+    without the text dropout guidance needs."""
+    import copy
+
+    student = copy.deepcopy(teacher)
+    student.noise.sampling_steps = steps
+    student.noise.timestep_spacing = "trailing"
+    student.noise.sampling_guidance = 1.0
+    student.cond_drop_prob = 0.0
+    student.validate()
+    return student
+
+
+def student_inputs(
+    scheduler, noise: torch.Tensor, x0: torch.Tensor, step: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where a student that predicts the teacher's sample exactly stands at each of its DDIM
+    steps (Luhman and Luhman 2021, "Knowledge Distillation in Iterative Generative Models for
+    Improved Sampling Speed": one network evaluation maps the start noise to the teacher's
+    sample; here for S >= 1 student steps).
+
+    With eta = 0 and a perfect x_0 estimate, every DDIM step keeps the noise direction of the
+    first, eps_1 = (x_T - sqrt(abar_1) x_0) / sqrt(1 - abar_1) (DDIM's Eq. 12 at sigma = 0: Song
+    et al. 2021, "Denoising Diffusion Implicit Models"), so the input at student step i is
+    x_i = sqrt(abar_i) x_0 + sqrt(1 - abar_i) eps_1 (x_1 = x_T).
+
+    Args:
+        scheduler: the student's sampling scheduler after `set_timesteps(S)`.
+        noise: the start x_T (B, ...) the teacher's sample was drawn from.
+        x0: the teacher's sample (B, ...).
+        step: (B,) int64 student step index in [0, S).
+    Returns:
+        (x_i (B, ...), t_i (B,) int64 timesteps).
+    """
+    timesteps = scheduler.timesteps.to(noise.device)
+    abar = scheduler.alphas_cumprod.to(device=noise.device, dtype=noise.dtype)
+    view = (-1, *([1] * (noise.dim() - 1)))
+    first = abar[timesteps[0]]
+    eps = (noise - first.sqrt() * x0) / (1 - first).sqrt()
+    t = timesteps[step.to(noise.device)]
+    a = abar[t].view(view)
+    return a.sqrt() * x0 + (1 - a).sqrt() * eps, t
+
+
 def diffusion_target(
     config: DenoiserConfig, tokenizer, encoding, features: torch.Tensor
 ) -> torch.Tensor:
@@ -206,6 +299,12 @@ class DiffusionStage(FrozenTokenizerStage):
                 "re-predicts the tokens (--generator RUN)"
             )
         super().__init__(config, "diffusion")
+        self.teacher = None
+        if config.distill_from is not None:
+            self.teacher = load_diffusion(config.distill_from, self.tokenizer, self.text_encoder)
+            for p in self.teacher.parameters():
+                p.requires_grad_(False)
+            config.model = student_config(self.teacher.config, config.distill_steps)
         m, tk = config.model, self.tokenizer
         if m.target == "residual" and tk.kind not in RESIDUAL_KINDS:
             raise ValueError(
@@ -225,6 +324,9 @@ class DiffusionStage(FrozenTokenizerStage):
         m.cond_dim = self.text_encoder.dim
         m.validate()
         self.scheduler = train_scheduler(m.noise)
+        if self.teacher is not None:
+            self.student_scheduler = sampling_scheduler(m.noise)
+            self.student_scheduler.set_timesteps(config.distill_steps)
 
     def structural_generator(self, device):
         """The frozen masked generator of `generated_structure`, loaded on first use."""
@@ -256,6 +358,8 @@ class DiffusionStage(FrozenTokenizerStage):
     def build_model(self) -> ResidualDenoiser:
         model = ResidualDenoiser(self.config.model)
         model.register_buffer("target_std", torch.ones(()))
+        if self.teacher is not None:  # the student starts as the teacher (its target_std too)
+            model.load_state_dict(self.teacher.state_dict())
         return model
 
     # -- batches ------------------------------------------------------------------------------
@@ -287,8 +391,10 @@ class DiffusionStage(FrozenTokenizerStage):
         super().on_fit_start(model, dist)
         self.scheduler.alphas_cumprod = self.scheduler.alphas_cumprod.to(dist.device)
         base = model.module if hasattr(model, "module") else model
-        # deterministic (fixed crops), so every rank and every resume gets the same value
-        self._estimate_target_std(base, dist.device)
+        # deterministic (fixed crops), so every rank and every resume gets the same value;
+        # a student keeps its teacher's (it predicts the teacher's samples, in its units)
+        if self.teacher is None:
+            self._estimate_target_std(base, dist.device)
 
     def _inputs(self, model, batch, device, generator=None, drop: bool = True):
         x, lengths, enc, target, mask = self._encode(batch, device)
@@ -360,8 +466,52 @@ class DiffusionStage(FrozenTokenizerStage):
             loss = err.mean()
         return loss
 
+    def teacher_sample(
+        self, shape, cond, structure, units, frame_mask, generator=None, device="cpu"
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x_T, the teacher's DDIM sample from it), both (B, L, in_dim) in the target's units
+        over target_std; no gradients."""
+        teacher = self.teacher.to(device)
+        noise = torch.randn(shape, generator=generator).to(device)
+        guidance = self.config.distill_guidance
+        bf16 = self.config.distill_precision == "bfloat16"
+        with (
+            torch.no_grad(),
+            torch.autocast(torch.device(device).type, dtype=torch.bfloat16, enabled=bf16),
+        ):
+            x0 = ddim_sample(
+                lambda x_t, t: teacher.guided_eps(
+                    x_t, t, cond, structure, units, frame_mask, guidance
+                ),
+                tuple(shape),
+                teacher.config.noise,
+                steps=self.config.distill_teacher_steps,
+                device=device,
+                noise=noise,
+            )
+        return noise, x0.float()
+
+    def _distill_loss(self, model, batch, generator=None, drop=True):
+        """Mean squared error between the student's x_0 estimate at one of its steps (drawn
+        per clip) and the teacher's sample, over valid frames for the motion target."""
+        device = next(model.parameters()).device
+        _, _, _, x0, cond, structure, units, frame_mask, _ = self._inputs(
+            model, batch, device, generator, drop
+        )
+        noise, target = self.teacher_sample(
+            x0.shape, cond, structure, units, frame_mask, generator, device
+        )
+        step = torch.randint(0, self.config.distill_steps, (x0.shape[0],), generator=generator)
+        x_t, t = student_inputs(self.student_scheduler, noise, target, step)
+        out = model(x_t, t, cond, structure, units, frame_mask)
+        err = (predicted_x0(self.student_scheduler, out, x_t, t) - target).pow(2).mean(-1)
+        return err[frame_mask].mean() if frame_mask is not None else err.mean()
+
     def loss(self, model, batch):
-        loss = self._loss(model, batch)
+        if self.teacher is not None:
+            loss = self._distill_loss(model, batch)
+        else:
+            loss = self._loss(model, batch)
         return loss, {"loss": float(loss.detach())}
 
     # -- validation -----------------------------------------------------------------------------
@@ -374,11 +524,17 @@ class DiffusionStage(FrozenTokenizerStage):
         loss_sum, count = 0.0, 0
         sums: dict[str, float] = {}
         frames = 0
+        steps = self.config.val_sampling_steps
+        if self.teacher is not None:  # the student's loss and its own few steps
+            steps = self.config.distill_steps
         for batch in loader:
             n = len(batch)
-            for t in grid:
-                loss = self._loss(model, batch, torch.full((n,), int(t)), generator, drop=False)
-                loss_sum += float(loss) * n
+            if self.teacher is not None:
+                loss_sum += float(self._distill_loss(model, batch, generator, drop=False)) * n
+            else:
+                for t in grid:
+                    loss = self._loss(model, batch, torch.full((n,), int(t)), generator, False)
+                    loss_sum += float(loss) * n / len(grid)
             count += n
             if c.target in ("residual", "latent") and c.uses_structure:
                 x, lengths, enc, x0, cond, structure, units, _, mask = self._inputs(
@@ -389,7 +545,7 @@ class DiffusionStage(FrozenTokenizerStage):
                         lambda x_t, t: model(x_t, t, cond, structure, units),
                         tuple(x0.shape),
                         c.noise,
-                        steps=self.config.val_sampling_steps,
+                        steps=steps,
                         generator=generator,
                         device=device,
                     )
@@ -409,7 +565,7 @@ class DiffusionStage(FrozenTokenizerStage):
                     s, k = mpjpe_sum(self.tokenizer.joints(recon), truth, mask)
                     sums[name] = sums.get(name, 0.0) + s
                 frames += k
-        out = {"val/loss": loss_sum / max(count * len(grid), 1)}
+        out = {"val/loss": loss_sum / max(count, 1)}
         mm = 1000.0 * get_skeleton(self.folder.skeleton).unit_scale
         for name, total in sums.items():
             out[f"val/mpjpe_mm_{name}"] = total / max(frames, 1) * mm
@@ -425,12 +581,14 @@ class DiffusionStage(FrozenTokenizerStage):
             "condition": c.condition,
             "beta_schedule": c.noise.beta_schedule,
             "dataset": str(self.config.data.dir),
+            **({"distilled_from": str(self.config.distill_from)} if self.teacher else {}),
         }
 
     def parents(self) -> dict:
         out = super().parents()
-        for name in ("generator", "length"):
-            path = getattr(self.config, name)
+        named = (("generator", "generator"), ("length", "length"), ("teacher", "distill_from"))
+        for name, key in named:
+            path = getattr(self.config, key)
             if path is not None:
                 ckpt = load_checkpoint(path)
                 out[name] = {"path": str(ckpt.path), "sha256": ckpt.sha256}
