@@ -390,3 +390,61 @@ def test_generated_structure_bad_settings_are_refused(
     assert main(args) != 0
     assert message in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+
+
+@pytest.fixture(scope="module")
+def ar_run(tiny_folder, tokenizer_run, tmp_path_factory):  # noqa: F811
+    out = tmp_path_factory.mktemp("ar") / "run"
+    args = ["train", "ar", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    assert main([*args, "--out", str(out), *SMALL]) == 0
+    return out
+
+
+def test_autoregressive_tokens_come_from_one_guided_teacher_forced_pass(tokenizer_run, ar_run):
+    """The AR generator reads the clip's true prefix (tokens[:, :-1]) under the given guidance,
+    once; a head rigged to one code gives that code at every position, and a head that copies
+    nothing but its bias gives the code the bias picks per call."""
+    from dcmotion.diffusion.stage import autoregressive_tokens
+
+    tok = load_tokenizer(tokenizer_run)
+    gen = load_generator(ar_run, tokenizer=tok, text_encoder=load_text_encoder("minilm"))
+    torch.manual_seed(0)
+    x = torch.randn(3, 32, int(tok.normalizer.mean.shape[0]))
+    lengths = torch.tensor([32, 28, 24])
+    tokens = tok.encode(x, lengths).tokens
+    cond = torch.randn(3, 384)
+    calls = []
+    logits = gen.logits
+
+    def spy(prefix, *args, **kwargs):
+        calls.append((prefix.clone(), kwargs.get("guidance")))
+        return logits(prefix, *args, **kwargs)
+
+    gen.logits = spy
+    drawn = autoregressive_tokens(gen, tokens, cond, lengths, torch.Generator().manual_seed(0))
+    assert len(calls) == 1 and torch.equal(calls[0][0], tokens[:, :-1]) and calls[0][1] == 4.0
+    assert drawn.shape == tokens.shape and drawn.dtype == torch.long
+    assert int(drawn.min()) >= 0 and int(drawn.max()) < tok.config.num_codes
+    with torch.no_grad():
+        gen.head.weight.zero_()
+        gen.head.bias.fill_(-1e4)
+        gen.head.bias[5] = 1e4
+    rigged = autoregressive_tokens(gen, tokens, cond, lengths, guidance=2.0)
+    assert (rigged == 5).all()
+
+
+def test_diffusion_trains_on_an_autoregressive_generators_structure(
+    tiny_folder, tokenizer_run, ar_run, tmp_path, capsys
+):  # noqa: F811
+    ckpt = _train_on_generated_structure(tiny_folder, tokenizer_run, ar_run, 1.0, tmp_path)
+    assert ckpt.meta["parents"]["generator"]["sha256"] == load_checkpoint(ar_run).sha256
+    assert torch.isfinite(torch.tensor(ckpt.meta["metrics"]["val/loss"]))
+    args = ["train", "diffusion", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    small = [o if o != "model.num_layers=2" else "model.num_layers=3" for o in SMALL]
+    args += ["--generator", str(ar_run), "--out", str(tmp_path / "s"), *small]
+    args += ["generated_structure=1", "generated_structure_steps=2"]
+    assert main(args) != 0
+    assert not (tmp_path / "s").exists()
+    err = capsys.readouterr().err
+    assert "generated_structure_steps=2 needs a masked generator" in err
+    assert "AutoregressiveGenerator" in err

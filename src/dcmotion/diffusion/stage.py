@@ -65,6 +65,8 @@ __all__ = [
     "diffusion_target",
     "student_config",
     "student_inputs",
+    "generated_tokens",
+    "autoregressive_tokens",
 ]
 
 #: Training crops `target_std` is estimated on.
@@ -86,11 +88,13 @@ class DiffusionStageConfig:
     # (`corrupt_structure`), 0 = the paper's teacher forcing on the true z_q
     structure_noise: float = 0.0
     # training only: the share of clips whose structural tokens the frozen generator
-    # (`generator`) re-predicts after masking them (`generated_structure`), 0 = none
+    # (`generator`) re-predicts (`generated_tokens`, `autoregressive_tokens`), 0 = none
     generated_structure: float = 0.0
-    # how it re-predicts them: 0 = every masked position drawn at once from one pass (as in
-    # the generator's training); S >= 1 = its own sampler fills them in S masked steps with
-    # classifier-free guidance `generated_structure_guidance`, as the pipeline samples
+    # how a masked generator re-predicts them: 0 = every masked position drawn at once from
+    # one pass (as in the generator's training); S >= 1 = its own sampler fills them in S
+    # masked steps with classifier-free guidance `generated_structure_guidance`, as the
+    # pipeline samples. An autoregressive generator re-draws every token from one
+    # teacher-forced pass with that guidance (`autoregressive_tokens`; S must be 0)
     generated_structure_steps: int = 0
     generated_structure_guidance: float = 4.0
     # few-step distillation: a student, initialised from the diffusion run `distill_from`
@@ -178,6 +182,30 @@ def restructure(
     residual that completes it to the encoding's z: r' = r + s (C[y] - C[y'])."""
     noisy = tokenizer.prototype(tokens)
     return noisy, x0 + (tokenizer.structure(encoding) - noisy) * scale
+
+
+@torch.no_grad()
+def autoregressive_tokens(
+    structural_generator,
+    tokens: torch.Tensor,
+    cond: torch.Tensor,
+    lengths: torch.Tensor,
+    generator=None,
+    words: torch.Tensor | None = None,
+    word_mask: torch.Tensor | None = None,
+    guidance: float = 4.0,
+) -> torch.Tensor:
+    """Tokens y' (B, N) a frozen autoregressive generator puts where it would: each y'_i drawn
+    from its guided next-token distribution given the clip's true prefix y_<i (one
+    teacher-forced pass, `AutoregressiveGenerator.logits(tokens[:, :-1])`), text cond (B, C),
+    per-word features for cross-attention and lengths (B,) frames. Where it is sure it gives
+    the true token back; elsewhere a plausible code in context, the errors its sampler makes at
+    one step, anchored to the clip (its own continuation would drift away from it)."""
+    logits = structural_generator.logits(
+        tokens[:, :-1], cond, lengths, words=words, word_mask=word_mask, guidance=guidance
+    )  # (B, N, K)
+    probs = torch.softmax(logits.float(), dim=-1)
+    return torch.multinomial(probs.flatten(0, 1), 1, generator=generator).view(tokens.shape)
 
 
 @torch.no_grad()
@@ -299,6 +327,15 @@ class DiffusionStage(FrozenTokenizerStage):
                 "re-predicts the tokens (--generator RUN)"
             )
         super().__init__(config, "diffusion")
+        if config.generated_structure > 0 and config.generated_structure_steps > 0:
+            kind = load_checkpoint(config.generator).stage
+            if kind != "generator":
+                raise ValueError(
+                    f"{config.generator}: generated_structure_steps="
+                    f"{config.generated_structure_steps} needs a masked generator, this is an "
+                    f"{kind!r} run (an AutoregressiveGenerator re-draws the tokens in one "
+                    "teacher-forced pass: set generated_structure_steps=0)"
+                )
         self.teacher = None
         if config.distill_from is not None:
             self.teacher = load_diffusion(config.distill_from, self.tokenizer, self.text_encoder)
@@ -329,16 +366,12 @@ class DiffusionStage(FrozenTokenizerStage):
             self.student_scheduler.set_timesteps(config.distill_steps)
 
     def structural_generator(self, device):
-        """The frozen masked generator of `generated_structure`, loaded on first use."""
+        """The frozen generator of `generated_structure` (masked or autoregressive), loaded on
+        first use."""
         if getattr(self, "_structural_generator", None) is None:
             from dcmotion.generators.stage import load_generator
 
             model = load_generator(self.config.generator, self.tokenizer, self.text_encoder)
-            if not hasattr(model, "mask_tokens"):
-                raise ValueError(
-                    f"{self.config.generator}: generated_structure needs a masked generator, "
-                    f"this one is {type(model).__name__}"
-                )
             for p in model.parameters():
                 p.requires_grad_(False)
             self._structural_generator = model.to(device)
@@ -429,15 +462,21 @@ class DiffusionStage(FrozenTokenizerStage):
                         "words": features.tokens.to(device)[picked],
                         "word_mask": features.mask.to(device)[picked],
                     }
-                redrawn[picked] = generated_tokens(
-                    self.structural_generator(device),
+                structural = self.structural_generator(device)
+                settings = dict(guidance=self.config.generated_structure_guidance)
+                if hasattr(structural, "mask_tokens"):
+                    draw = generated_tokens
+                    settings["steps"] = self.config.generated_structure_steps
+                else:
+                    draw = autoregressive_tokens
+                redrawn[picked] = draw(
+                    structural,
                     tokens[picked],
                     text[picked],
                     lengths[picked],
                     generator,
                     **words,
-                    steps=self.config.generated_structure_steps,
-                    guidance=self.config.generated_structure_guidance,
+                    **settings,
                 )
             structure, x0 = restructure(self.tokenizer, enc, x0, scale, redrawn)
         units = lengths // c.unit_length
