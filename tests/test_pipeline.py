@@ -204,6 +204,19 @@ def test_a_distilled_student_learns_the_teachers_sample_in_few_steps(runs, tiny_
     assert a.settings["diffusion_steps"] == 2 and np.isfinite(a.features[0]).all()
 
 
+def _distill_args(runs, folder, tmp_path, teacher, *overrides) -> list[str]:
+    """`dcmotion train diffusion` arguments distilling `teacher` into tmp_path/s."""
+    args = [
+        "train",
+        "diffusion",
+        "--out",
+        str(tmp_path / "s"),
+        "--tokenizer",
+        str(runs["tokenizer"]),
+    ]
+    return [*args, "--data", str(folder), f"distill_from={teacher}", *overrides]
+
+
 @pytest.mark.parametrize(
     "override, message",
     [
@@ -213,31 +226,13 @@ def test_a_distilled_student_learns_the_teachers_sample_in_few_steps(runs, tiny_
     ],
 )
 def test_distillation_settings_are_checked(runs, tiny_folder, tmp_path, capsys, override, message):  # noqa: F811
-    args = [
-        "train",
-        "diffusion",
-        "--out",
-        str(tmp_path / "s"),
-        "--tokenizer",
-        str(runs["tokenizer"]),
-    ]
-    args += ["--data", str(tiny_folder), f"distill_from={runs['diffusion']}", override]
-    assert main(args) != 0
+    assert main(_distill_args(runs, tiny_folder, tmp_path, runs["diffusion"], override)) != 0
     assert message in capsys.readouterr().err
     assert not (tmp_path / "s" / "last").exists()
 
 
 def test_a_teacher_that_is_not_a_diffusion_run_is_refused(runs, tiny_folder, tmp_path, capsys):  # noqa: F811
-    args = [
-        "train",
-        "diffusion",
-        "--out",
-        str(tmp_path / "s"),
-        "--tokenizer",
-        str(runs["tokenizer"]),
-    ]
-    args += ["--data", str(tiny_folder), f"distill_from={runs['generator']}"]
-    assert main(args) != 0
+    assert main(_distill_args(runs, tiny_folder, tmp_path, runs["generator"])) != 0
     err = capsys.readouterr().err
     assert "a 'generator' checkpoint, expected a 'diffusion' one" in err and "gen" in err
 

@@ -36,6 +36,7 @@ between z_q and z the diffusion closes).
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,22 +115,11 @@ class DiffusionStageConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
-        if not 0 <= self.generated_structure_steps <= 100:
-            raise ValueError(
-                f"generated_structure_steps must be 0 to 100, got {self.generated_structure_steps}"
-            )
-        g = self.generated_structure_guidance
-        if not (math.isfinite(g) and 0.0 <= g <= 100.0):
-            raise ValueError(f"generated_structure_guidance must be in [0, 100], got {g}")
-        if not 1 <= self.distill_steps <= 100:
-            raise ValueError(f"distill_steps must be 1 to 100, got {self.distill_steps}")
-        if not 1 <= self.distill_teacher_steps <= 1000:
-            raise ValueError(
-                f"distill_teacher_steps must be 1 to 1000, got {self.distill_teacher_steps}"
-            )
-        g = self.distill_guidance
-        if not (math.isfinite(g) and 0.0 <= g <= 100.0):
-            raise ValueError(f"distill_guidance must be in [0, 100], got {g}")
+        _check_range("generated_structure_steps", self.generated_structure_steps, 0, 100)
+        _check_range("generated_structure_guidance", self.generated_structure_guidance, 0.0, 100.0)
+        _check_range("distill_steps", self.distill_steps, 1, 100)
+        _check_range("distill_teacher_steps", self.distill_teacher_steps, 1, 1000)
+        _check_range("distill_guidance", self.distill_guidance, 0.0, 100.0)
         if self.distill_precision not in ("float32", "bfloat16"):
             raise ValueError(
                 f"distill_precision must be 'float32' or 'bfloat16', got {self.distill_precision!r}"
@@ -139,6 +129,14 @@ class DiffusionStageConfig:
                 "structure_noise and generated_structure are two ways to corrupt the structure; "
                 "set one of them"
             )
+
+
+def _check_range(name: str, value, lo, hi) -> None:
+    """ValueError naming the setting unless lo <= value <= hi (and finite)."""
+    if not (math.isfinite(value) and lo <= value <= hi):
+        if isinstance(lo, int):
+            raise ValueError(f"{name} must be {lo} to {hi}, got {value}")
+        raise ValueError(f"{name} must be in [{lo:g}, {hi:g}], got {value}")
 
 
 def corrupt_structure(
@@ -258,8 +256,6 @@ def student_config(teacher: DenoiserConfig, steps: int) -> DenoiserConfig:
     in `steps` DDIM steps with trailing spacing (the first at t = T - 1, where the start noise
     is) and no guidance (the teacher's guidance is in what it learns; one pass a step), trained
     without the text dropout guidance needs."""
-    import copy
-
     student = copy.deepcopy(teacher)
     student.noise.sampling_steps = steps
     student.noise.timestep_spacing = "trailing"
