@@ -1,14 +1,20 @@
 """Token generation time of the structural generators (untrained weights; speed only).
 
 Usage:
-    .venv/bin/python benchmarks/bench_generators.py [THREADS]
+    .venv/bin/python benchmarks/bench_generators.py [--threads T] [--tokens N] [--repeats R]
 
-Sizes like a cpu preset: d 256, 6 layers, 4 heads, ff 1024, N 16, K 512, S 10, 120 frames.
-Prints the median and minimum of repeated runs for one sentence and a batch of 32.
+Sizes of the `cpu` presets (configs/generator/cpu.yaml, configs/ar/cpu.yaml): d 256, 4 layers,
+4 heads, ff 512, K 512; N 49 tokens (196 frames, 4 frames a token); masked S = 10 steps.
+The autoregressive generator is timed twice: `generate` (each step runs the new token alone,
+with a key/value cache) and a loop over `logits(prefix)` that recomputes the whole prefix every
+step, the way a decoder without a cache samples. Prints the median and minimum of repeated
+runs for one sentence and a batch of 32.
 """
 
+from __future__ import annotations
+
+import argparse
 import statistics
-import sys
 import time
 
 import torch
@@ -18,26 +24,11 @@ from dcmotion.generators import (
     AutoregressiveGeneratorConfig,
     MaskedGeneratorConfig,
     MaskedStructuralGenerator,
+    sample_logits,
 )
 
-threads = int(sys.argv[1]) if len(sys.argv) > 1 else torch.get_num_threads()
-torch.set_num_threads(threads)
-sizes = dict(
-    num_codes=512,
-    num_tokens=16,
-    cond_dim=384,
-    d_model=256,
-    num_layers=6,
-    num_heads=4,
-    ff_size=1024,
-    dropout=0.1,
-)
-torch.manual_seed(0)
-masked = MaskedStructuralGenerator(MaskedGeneratorConfig(**sizes)).eval()
-ar = AutoregressiveGenerator(AutoregressiveGeneratorConfig(**sizes)).eval()
 
-
-def bench(fn, repeats):
+def bench(fn, repeats: int) -> tuple[float, float]:
     fn()  # warm-up
     times = []
     for _ in range(repeats):
@@ -47,19 +38,61 @@ def bench(fn, repeats):
     return statistics.median(times), min(times)
 
 
-print(f"threads {threads}")
-for b in (1, 32):
-    cond = torch.randn(b, 384)
-    lengths = torch.full((b,), 120)
-    for name, model, kw in [
-        ("masked S=10 cos2 g=4", masked, dict(steps=10, guidance=4.0, schedule="cos2")),
-        ("masked S=10 cos2 g=1", masked, dict(steps=10, guidance=1.0, schedule="cos2")),
-        ("masked S=10 cos  g=4", masked, dict(steps=10, guidance=4.0, schedule="cos")),
-        ("AR N=16 g=1", ar, dict(guidance=1.0)),
-        ("AR N=16 g=4", ar, dict(guidance=4.0)),
-    ]:
+def recompute_prefix(model: AutoregressiveGenerator, cond, lengths, guidance, generator):
+    """Left-to-right sampling without a cache: N passes over growing prefixes."""
+    tokens = torch.empty(cond.shape[0], 0, dtype=torch.long)
+    for _ in range(model.config.num_tokens):
+        logits = model.logits(tokens, cond, lengths, guidance=guidance)[:, -1]
+        ids, _ = sample_logits(logits, 1.0, None, generator)
+        tokens = torch.cat([tokens, ids[:, None]], dim=1)
+    return tokens
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--tokens", type=int, default=49, help="N, tokens per motion")
+    parser.add_argument("--repeats", type=int, default=7, help="timed runs at batch 1 (3 at 32)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    sizes = dict(
+        num_codes=512,
+        num_tokens=args.tokens,
+        cond_dim=384,
+        d_model=256,
+        num_layers=4,
+        num_heads=4,
+        ff_size=512,
+        dropout=0.0,
+    )
+    torch.manual_seed(0)
+    masked = MaskedStructuralGenerator(MaskedGeneratorConfig(**sizes)).eval()
+    ar = AutoregressiveGenerator(AutoregressiveGeneratorConfig(**sizes)).eval()
+    frames = 4 * args.tokens
+    print(f"threads {args.threads}, N {args.tokens}, {frames} frames")
+    for b in (1, 32):
+        cond = torch.randn(b, 384)
+        lengths = torch.full((b,), frames)
         g = torch.Generator().manual_seed(0)
-        med, best = bench(
-            lambda: model.generate(cond, lengths, generator=g, **kw), 7 if b == 1 else 3
-        )
-        print(f"B={b:2d} {name:22s} median {med:7.1f} ms  min {best:7.1f} ms")
+
+        def masked_run(guidance):
+            return lambda: masked.generate(cond, lengths, steps=10, guidance=guidance, generator=g)
+
+        def ar_run(guidance):
+            return lambda: ar.generate(cond, lengths, guidance=guidance, generator=g)
+
+        rows = [
+            ("masked S=10 g=4", masked_run(4.0)),
+            ("masked S=10 g=1", masked_run(1.0)),
+            ("AR cache g=1", ar_run(1.0)),
+            ("AR cache g=4", ar_run(4.0)),
+            ("AR no cache g=1", lambda: recompute_prefix(ar, cond, lengths, 1.0, g)),
+        ]
+        for name, fn in rows:
+            with torch.inference_mode():
+                med, best = bench(fn, args.repeats if b == 1 else 3)
+            print(f"B={b:2d} {name:18s} median {med:7.1f} ms  min {best:7.1f} ms", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -408,15 +408,16 @@ def test_autoregressive_generation_is_left_to_right_and_seeded():
     assert torch.equal(first, model.generate(cond, lengths, generator=seeded(0)))
     assert not torch.equal(first, model.generate(cond, lengths, generator=seeded(1)))
 
-    # from token 10 on, the model is forced to say 0: the earlier tokens do not change
-    guided = model._guided_logits
+    # from token 10 on, the head is forced to say 0: the earlier tokens do not change
+    calls = []
 
-    def forced(prefix, *args):
-        logits = guided(prefix, *args)
-        return logits.index_fill(-1, torch.tensor([0]), 1e4) if prefix.shape[1] >= 9 else logits
+    def forced(module, args, out):
+        calls.append(1)
+        return out.index_fill(-1, torch.tensor([0]), 1e4) if len(calls) >= 10 else out
 
-    model._guided_logits = forced
+    model.head.register_forward_hook(forced)
     late = model.generate(cond, lengths, generator=seeded(0))
+    assert len(calls) == N  # one head pass per token
     assert torch.equal(late[:, :9], first[:, :9])
     assert late[:, 9:].eq(0).all()
 
@@ -424,12 +425,86 @@ def test_autoregressive_generation_is_left_to_right_and_seeded():
 def test_autoregressive_guidance_one_runs_no_unconditional_pass():
     model = ar_model()
     _, cond, lengths = batch(2)
-    sizes = count_passes(model)
+    sizes: list[int] = []
+    model.head.register_forward_pre_hook(lambda mod, args: sizes.append(args[0].shape[0]))
     model.generate(cond, lengths, guidance=1.0, generator=seeded(0))
     assert sizes == [2] * N
     sizes.clear()
     model.generate(cond, lengths, guidance=2.5, generator=seeded(0))
     assert sizes == [4] * N
+
+
+@pytest.mark.parametrize("cross_attention", [False, True])
+def test_the_key_value_cache_gives_the_causal_forward_pass(cross_attention):
+    """Decoding with a key/value cache (`ConditionalTransformer.extend`): the prefix and then
+    blocks of 1 and 3 tokens give the rows of one causal pass over the whole sequence, with
+    and without cross-attention to padded words, in float32 and under bfloat16 autocast."""
+    from dcmotion.generators.transformer import KeyValueCache
+
+    extra = dict(cross_attention=True, word_dim=5) if cross_attention else {}
+    model = ar_model(**extra).eval()
+    stack = model.transformer
+    g = seeded(5)
+    x = torch.randn(3, N, SIZES["d_model"], generator=g)
+    cond = torch.randn(3, C, generator=g)
+    units = torch.tensor([10, 20, 30])
+    words, word_mask, memory = None, None, None
+    if cross_attention:
+        words = torch.randn(3, 4, 5, generator=g)
+        word_mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [0, 0, 0, 0]], dtype=torch.bool)
+        memory = stack.word_memory(words, word_mask, 3)
+    blocks = [2, 1, 3, 1, N - 7]  # tokens per call after the first
+
+    def incremental():
+        cache = KeyValueCache([], [])
+        out = [stack.extend(x[:, :0], cache, cond=cond, units=units, memory=memory)]
+        start = 0
+        for size in blocks:
+            out.append(stack.extend(x[:, start : start + size], cache, memory=memory))
+            start += size
+        assert cache.length == 2 + N
+        return torch.cat(out, dim=1)
+
+    expected = stack(x, cond, units, causal=True, words=words, word_mask=word_mask)
+    got = incremental()
+    assert got.shape == (3, 2 + N, SIZES["d_model"])
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        fast = incremental().float()
+    assert (fast - expected).abs().max() < 0.1
+
+    cache = KeyValueCache([], [])
+    with pytest.raises(ValueError, match="needs cond and units"):
+        stack.extend(x[:, :1], cache, memory=memory)
+    stack.extend(x, cache, cond=cond, units=units, memory=memory)
+    with pytest.raises(ValueError, match="exceed N"):
+        stack.extend(x[:, :1], cache, memory=memory)
+    stack.train()
+    with pytest.raises(ValueError, match="eval mode"):
+        stack.extend(x[:, :1], KeyValueCache([], []), cond=cond, units=units, memory=memory)
+
+
+@pytest.mark.parametrize("guidance", [1.0, 2.5])
+@pytest.mark.parametrize("cross_attention", [False, True])
+def test_cached_generation_draws_what_the_full_prefix_logits_draw(guidance, cross_attention):
+    """`generate` (a key/value cache) draws, with the same per-sample generators, the tokens a
+    loop over `logits(prefix)` (the whole prefix recomputed each step) draws: the cache is
+    an implementation detail, not a different sampler."""
+    extra = dict(cross_attention=True, word_dim=5) if cross_attention else {}
+    model = ar_model(**extra).eval()
+    _, cond, lengths = batch(3)
+    words = torch.randn(3, 4, 5, generator=seeded(6)) if cross_attention else None
+    word_mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0], [1, 0, 0, 0]], dtype=torch.bool)
+    kwargs = dict(words=words, word_mask=word_mask if cross_attention else None)
+    generators = [seeded(10 + b) for b in range(3)]
+    got = model.generate(cond, lengths, guidance=guidance, generator=generators, **kwargs)
+    generators = [seeded(10 + b) for b in range(3)]
+    tokens = torch.empty(3, 0, dtype=torch.long)
+    for _ in range(N):
+        logits = model.logits(tokens, cond, lengths, guidance=guidance, **kwargs)[:, -1]
+        ids, _ = sample_logits(logits, 1.0, None, generators)
+        tokens = torch.cat([tokens, ids[:, None]], dim=1)
+    assert torch.equal(got, tokens)
 
 
 def test_a_tiny_autoregressive_generator_memorises_a_tiny_dataset():

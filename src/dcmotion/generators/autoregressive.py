@@ -10,8 +10,10 @@ Training (`loss`): teacher forcing; each input token is kept with probability `p
 otherwise replaced by a random code (T2M-GPT's corruption, which makes the model robust to its
 own mistakes at inference); condition dropout as in the masked generator; cross-entropy over
 all N positions. Inference (`generate`): N steps, one token each, with guidance, top-k,
-temperature and Gumbel-max sampling from a `torch.Generator`. There is no key/value cache: at
-N = 16 recomputing the prefix is cheap (benchmarks/bench_generators.py measures it).
+temperature and Gumbel-max sampling from a `torch.Generator`. Each step runs the new token
+alone through the layers, attending to the earlier positions' keys and values kept in a cache
+(`ConditionalTransformer.extend`), so the N steps cost about one pass over the sequence instead
+of N passes over growing prefixes (benchmarks/bench_generators.py measures both).
 """
 
 from __future__ import annotations
@@ -24,10 +26,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcmotion.generators.length import check_lengths
-from dcmotion.generators.sampling import sample_logits
+from dcmotion.generators.sampling import guide, sample_logits
 from dcmotion.generators.transformer import (
     ConditionalTransformer,
     GeneratorConfig,
+    KeyValueCache,
     StepCondition,
     WordMemory,
     check_condition,
@@ -180,8 +183,9 @@ class AutoregressiveGenerator(nn.Module):
     ) -> Tensor:
         """Tokens (B, N) int64 for text (B, C) and lengths (B,) frames, left to right.
 
-        Token i is drawn from the logits of the prefix y_1..y_{i-1} alone; sampling settings as
-        in `MaskedStructuralGenerator.generate` (T2M-GPT uses no guidance: the default 1);
+        Token i is drawn from the logits of the prefix y_1..y_{i-1} alone (the last row of
+        `logits(y_1..y_{i-1})`, computed incrementally with a key/value cache); sampling settings
+        as in `MaskedStructuralGenerator.generate` (T2M-GPT uses no guidance: the default 1);
         `generator` may be one per sample (`dcmotion.seeding`).
         Runs in eval mode (no dropout) and restores the previous mode.
         """
@@ -195,10 +199,24 @@ class AutoregressiveGenerator(nn.Module):
         self.eval()
         try:
             step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
-            for _ in range(c.num_tokens):
-                logits = self._guided_logits(tokens, step)
-                ids, _ = sample_logits(logits[:, -1], temperature, topk, generator)
+            guided = step.guidance != 1.0
+            cache = KeyValueCache([], [])
+            rows = len(step.cond)  # 2B with guidance: [conditional, null]
+            empty = self.token_embedding.weight.new_zeros(rows, 0, c.d_model)
+            hidden = self.transformer.extend(
+                empty, cache, cond=step.cond, units=step.units, memory=step.memory
+            )
+            for i in range(c.num_tokens):
+                logits = self.head(hidden[:, -1])  # the last position predicts token i
+                if guided:
+                    logits = guide(*logits.chunk(2), step.guidance)
+                ids, _ = sample_logits(logits, temperature, topk, generator)
                 tokens = torch.cat([tokens, ids[:, None]], dim=1)
+                if i + 1 < c.num_tokens:
+                    new = self.token_embedding(ids)[:, None]
+                    if guided:
+                        new = torch.cat([new, new])
+                    hidden = self.transformer.extend(new, cache, memory=step.memory)
         finally:
             self.train(was_training)
         return tokens

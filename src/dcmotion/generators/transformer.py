@@ -339,8 +339,9 @@ def _attention(
 
 
 def _plain_attention(q: Tensor, k: Tensor, v: Tensor, keep: Tensor | None, causal: bool) -> Tensor:
-    """softmax(q k^T / sqrt(d_h)) v over (B, heads, L, d_h), the softmax in float32; keep
-    (B, 1, 1, K) bool or None; causal blocks later keys."""
+    """softmax(q k^T / sqrt(d_h)) v over (B, heads, L, d_h), the softmax in float32; keep bool
+    broadcastable to the scores (B, heads, Q, K), e.g. (B, 1, 1, K), or None; causal blocks
+    later keys."""
     scores = torch.matmul(q, k.transpose(-1, -2)).float() * q.shape[-1] ** -0.5
     if causal:
         size = scores.shape[-1]
@@ -359,14 +360,71 @@ def memory_projections(attn: nn.MultiheadAttention, memory: Tensor) -> tuple[Ten
     return _split_heads(k, attn.num_heads), _split_heads(v, attn.num_heads)
 
 
+@dataclass
+class KeyValueCache:
+    """The self-attention keys and values of the positions a left-to-right decoder has seen.
+
+    keys[i], values[i]  (B, heads, n, d / heads)  layer i's projections of positions 0..n-1
+    (the text and length tokens first), extended in place of the lists by `_cached_self_attention`.
+    """
+
+    keys: list[Tensor]
+    values: list[Tensor]
+
+    @property
+    def length(self) -> int:
+        """n, the positions held (0 before the first call)."""
+        return self.keys[0].shape[2] if self.keys else 0
+
+
+def _cached_self_attention(
+    attn: nn.MultiheadAttention, query: Tensor, cache: KeyValueCache, index: int
+) -> Tensor:
+    """Causal self-attention of the next Q positions query (B, Q, d) over the n cached ones and
+    themselves -> (B, Q, d), as `_attention(attn, all positions, causal=True)` gives for those
+    rows (a position's keys do not depend on later ones). Appends the Q positions' keys and
+    values to layer `index`'s entry of `cache`."""
+    batch, size, dim = query.shape
+    heads = attn.num_heads
+    q, k, v = (
+        _split_heads(t, heads)
+        for t in F.linear(query, attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
+    )
+    if index < len(cache.keys):
+        k = torch.cat([cache.keys[index], k], dim=2)
+        v = torch.cat([cache.values[index], v], dim=2)
+        cache.keys[index], cache.values[index] = k, v
+    else:
+        cache.keys.append(k)
+        cache.values.append(v)
+    past = k.shape[2] - size
+    keep = None
+    if size > 1:  # new position j sees the past and new positions up to j
+        keep = torch.ones(size, past + size, dtype=torch.bool, device=query.device).tril(past)
+    if q.dtype in (torch.float32, torch.float64):
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=keep)
+    else:
+        out = _plain_attention(q, k, v, keep, causal=False)
+    return attn.out_proj(out.transpose(1, 2).reshape(batch, size, dim))
+
+
 def _decoder_layer(
-    layer: nn.TransformerDecoderLayer, x: Tensor, memory: WordMemory, index: int, causal: bool
+    layer: nn.TransformerDecoderLayer,
+    x: Tensor,
+    memory: WordMemory,
+    index: int,
+    causal: bool,
+    cache: KeyValueCache | None = None,
 ) -> Tensor:
     """A pre-norm `nn.TransformerDecoderLayer` in eval mode (dropout off) by `_attention`: the
     same parameters and the same result, without torch's (Q, B, d) transposes. Layer `index`'s
     cross-attention reads `memory`: the first A rows attend to their keys and values, the
-    others add the null output."""
-    x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
+    others add the null output. With `cache` (causal), x is the next positions only and the
+    self-attention reads and extends the cache."""
+    if cache is None:
+        x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
+    else:
+        x = x + _cached_self_attention(layer.self_attn, layer.norm1(x), cache, index)
     attending, (batch, size, dim) = memory.attending, x.shape
     kv = (memory.keys[index], memory.values[index])
     null = memory.null_outputs[index].to(x.dtype).expand(batch - attending, size, dim)
@@ -378,6 +436,15 @@ def _decoder_layer(
             cross = torch.cat([cross, null.to(cross.dtype)])
     x = x + cross
     return x + layer.linear2(layer.activation(layer.linear1(layer.norm3(x))))
+
+
+def _encoder_layer(
+    layer: nn.TransformerEncoderLayer, x: Tensor, cache: KeyValueCache, index: int
+) -> Tensor:
+    """A pre-norm `nn.TransformerEncoderLayer` in eval mode on the next positions x (B, Q, d),
+    its causal self-attention reading and extending `cache` (`_cached_self_attention`)."""
+    x = x + _cached_self_attention(layer.self_attn, layer.norm1(x), cache, index)
+    return x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
 
 
 class ConditionalTransformer(nn.Module):
@@ -461,6 +528,50 @@ class ConditionalTransformer(nn.Module):
         else:
             for layer in self.layers:
                 x = layer(x, src_mask=mask, is_causal=causal)
+        return self.norm(x)
+
+    def extend(
+        self,
+        token_embeddings: Tensor,
+        cache: KeyValueCache,
+        *,
+        cond: Tensor | None = None,
+        units: Tensor | None = None,
+        memory: WordMemory | None = None,
+    ) -> Tensor:
+        """Causal decoding with a key/value cache (eval mode): the outputs (B, q, d) of the next
+        positions, the same as `forward(..., causal=True)`'s rows for them.
+
+        The first call (an empty cache) takes cond (B, C) and units (B,) and runs the text and
+        length tokens before token_embeddings (B, n, d), n >= 0: it returns (B, 2 + n, d). Later
+        calls take only the next tokens' embeddings (B, q, d); learned positions continue from
+        the cache. `memory`: the words' keys and values (`word_memory`) of a cross-attention
+        model. Cost per call: the new positions only, not the prefix again.
+        """
+        if self.training:
+            raise ValueError("decoding with a key/value cache is for eval mode (no dropout)")
+        start = cache.length
+        if start == 0:
+            if cond is None or units is None:
+                raise ValueError("the first call on an empty cache needs cond and units")
+            prefix = torch.stack([self.text_proj(cond), self.length_embedding(units)], dim=1)
+        n = token_embeddings.shape[1]
+        first = max(0, start - 2)  # index of the first new token among y_1..y_N
+        if first + n > self.config.num_tokens:
+            raise ValueError(
+                f"the cache holds {first} tokens; {n} more exceed N = {self.config.num_tokens}"
+            )
+        x = token_embeddings + self.position[first : first + n]
+        if start == 0:
+            x = torch.cat([prefix, x], dim=1)
+        if self.config.cross_attention:
+            if memory is None:
+                raise ValueError("a cross-attention model decodes with its word memory")
+            for i, layer in enumerate(self.layers):
+                x = _decoder_layer(layer, x, memory, i, causal=True, cache=cache)
+        else:
+            for i, layer in enumerate(self.layers):
+                x = _encoder_layer(layer, x, cache, i)
         return self.norm(x)
 
     def _memory(
