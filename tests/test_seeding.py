@@ -97,6 +97,39 @@ def test_masked_generator_batch_equals_one_at_a_time_with_editing_masks():
         assert torch.equal(batch[i], alone[0]), i
 
 
+@pytest.mark.parametrize("guidance", [1.0, 3.0])
+def test_autoregressive_generator_batch_equals_one_at_a_time(guidance):
+    """The left-to-right sampler with its key/value cache: each sample's tokens come from its
+    own stream (a repeated text is its second sample), so a batch gives what each sample gives
+    alone."""
+    from dcmotion.generators import AutoregressiveGenerator, AutoregressiveGeneratorConfig
+
+    torch.manual_seed(0)
+    cfg = AutoregressiveGeneratorConfig(
+        num_codes=16,
+        num_tokens=8,
+        d_model=16,
+        num_layers=2,
+        num_heads=2,
+        ff_size=32,
+        cond_dim=8,
+        dropout=0.0,
+    )
+    gen = AutoregressiveGenerator(cfg).eval()
+    cond = torch.randn(3, 8)
+    lengths = [40, 24, 32]
+    texts = ["a", "b", "a"]
+    batch = gen.generate(cond, lengths, generator=sample_generators(5, texts), guidance=guidance)
+    for i in range(3):
+        alone = gen.generate(
+            cond[i : i + 1],
+            lengths[i : i + 1],
+            generator=sample_generators(5, texts)[i : i + 1],
+            guidance=guidance,
+        )
+        assert torch.equal(batch[i], alone[0]), i
+
+
 def _bundled_pipeline():
     from dcmotion.app.assets import default_model
     from dcmotion.pipelines import TextToMotion
