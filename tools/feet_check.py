@@ -130,7 +130,12 @@ def main() -> None:
         return
 
     print("| generated, setting | stride / root | skate ratio | smaller toe lift (cm) |")
+    from dcmotion.generators.masked import MaskedStructuralGenerator
+
+    masked = isinstance(pipe.generator, MaskedStructuralGenerator)
     for label, kw in SETTINGS.items():
+        if "steps" in kw and not masked:  # a left-to-right generator has no masked steps
+            continue
         ratios, skates, lifts = [], [], []
         for seed in range(args.seeds):
             out = pipe(PROMPTS, [FRAMES] * len(PROMPTS), seed=seed, **kw)

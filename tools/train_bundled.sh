@@ -9,10 +9,10 @@
 # the bundle is written (default RUNS/bundle; copy it over src/dcmotion/assets/model to ship it).
 # Each stage resumes where a killed run stopped (`--resume`), so the script can be re-run.
 # The recipe (docs/results.md, "The bundled model"): the tokenizer trains 4,000 steps; the
-# generator 4,000 steps with cross-attention to the caption's words and action-balanced sampling
-# (data.repeat_threshold=0.1); the diffusion predicts x0 and learns its residual on the frozen
-# generator's own structure, filled in by its sampler in 4 masked steps (generated_structure=1.0
-# generated_structure_steps=4), so the generator trains first.
+# structural generator is the left-to-right (autoregressive) one of Table VI, 4,000 steps with
+# action-balanced sampling (data.repeat_threshold=0.1); the diffusion predicts x0 and learns its
+# residual on the frozen generator's own structure, each token re-drawn from one guided
+# teacher-forced pass (generated_structure=1.0), so the generator trains first.
 # Extra overrides per stage, applied after the recipe's: TOKENIZER_ARGS, GENERATOR_ARGS,
 # LENGTH_ARGS, DIFFUSION_ARGS (key=value lists). Measured times are in docs/performance.md.
 set -euo pipefail
@@ -43,12 +43,12 @@ stage() {  # stage NAME OUT ARGS...: train, resuming a run that has a checkpoint
 
 # shellcheck disable=SC2086  # the *_ARGS are word lists on purpose
 stage tokenizer "$RUNS/tok" train.max_steps=4000 train.val_every=500 ${TOKENIZER_ARGS:-}
-stage generator "$RUNS/gen" --tokenizer "$RUNS/tok" model.cross_attention=true \
-    data.repeat_threshold=0.1 train.max_steps=4000 ${GENERATOR_ARGS:-}
+stage ar "$RUNS/gen" --tokenizer "$RUNS/tok" data.repeat_threshold=0.1 train.max_steps=4000 \
+    ${GENERATOR_ARGS:-}
 stage length "$RUNS/len" --tokenizer "$RUNS/tok" ${LENGTH_ARGS:-}
 stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" --length "$RUNS/len" \
     --generator "$RUNS/gen" model.noise.prediction=sample generated_structure=1.0 \
-    generated_structure_steps=4 ${DIFFUSION_ARGS:-}
+    ${DIFFUSION_ARGS:-}
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"
 "$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
     --half --sampling-steps 10 --diffusion-guidance 1 --smoothing 1 --force
