@@ -60,22 +60,19 @@ def test_seeds_outside_64_bits_are_refused_naming_the_range(seed):
     assert check_seed(2**64 - 1) == 2**64 - 1
 
 
+#: a generator small enough for a test: K 16, N 8, width 16, text vectors of 8
+TINY_GENERATOR = dict(
+    num_codes=16, num_tokens=8, d_model=16, num_heads=2, ff_size=32, cond_dim=8, dropout=0.0
+)
+
+
 def test_masked_generator_batch_equals_one_at_a_time_with_editing_masks():
     """Different free positions per sample (editing) make the batch run steps that one sample
     alone skips; each stream still advances as it would alone, so the tokens are identical."""
     from dcmotion.generators.masked import FREE, MaskedGeneratorConfig, MaskedStructuralGenerator
 
     torch.manual_seed(0)
-    cfg = MaskedGeneratorConfig(
-        num_codes=16,
-        num_tokens=8,
-        d_model=16,
-        num_layers=1,
-        num_heads=2,
-        ff_size=32,
-        cond_dim=8,
-        dropout=0.0,
-    )
+    cfg = MaskedGeneratorConfig(**TINY_GENERATOR, num_layers=1)
     gen = MaskedStructuralGenerator(cfg).eval()
     cond = torch.randn(3, 8)
     lengths = [40, 24, 32]
@@ -105,16 +102,7 @@ def test_autoregressive_generator_batch_equals_one_at_a_time(guidance):
     from dcmotion.generators import AutoregressiveGenerator, AutoregressiveGeneratorConfig
 
     torch.manual_seed(0)
-    cfg = AutoregressiveGeneratorConfig(
-        num_codes=16,
-        num_tokens=8,
-        d_model=16,
-        num_layers=2,
-        num_heads=2,
-        ff_size=32,
-        cond_dim=8,
-        dropout=0.0,
-    )
+    cfg = AutoregressiveGeneratorConfig(**TINY_GENERATOR, num_layers=2)
     gen = AutoregressiveGenerator(cfg).eval()
     cond = torch.randn(3, 8)
     lengths = [40, 24, 32]

@@ -329,13 +329,19 @@ def _attention(
         q = _split_heads(F.linear(query, weight[:dim], bias[:dim]), heads)
         k, v = memory if isinstance(memory, tuple) else memory_projections(attn, memory)
     mask = None if keep is None else keep[:, None, None, :]
-    if q.dtype in (torch.float32, torch.float64):
-        out = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=mask, is_causal=causal and mask is None
-        )
-    else:  # bfloat16: torch's fused CPU kernel is slower than three ops at these sizes
-        out = _plain_attention(q, k, v, mask, causal)
+    out = _attend(q, k, v, mask, causal)
     return attn.out_proj(out.transpose(1, 2).reshape(batch, size, dim))
+
+
+def _attend(q: Tensor, k: Tensor, v: Tensor, keep: Tensor | None, causal: bool) -> Tensor:
+    """Attention over (B, heads, L, d_h) with keep (bool, broadcastable to the scores) or None:
+    torch's fused kernel in float32, `_plain_attention` otherwise (bfloat16: the fused CPU
+    kernel is slower than three ops at these sizes). `causal` applies only without keep."""
+    if q.dtype in (torch.float32, torch.float64):
+        return F.scaled_dot_product_attention(
+            q, k, v, attn_mask=keep, is_causal=causal and keep is None
+        )
+    return _plain_attention(q, k, v, keep, causal)
 
 
 def _plain_attention(q: Tensor, k: Tensor, v: Tensor, keep: Tensor | None, causal: bool) -> Tensor:
@@ -401,10 +407,7 @@ def _cached_self_attention(
     keep = None
     if size > 1:  # new position j sees the past and new positions up to j
         keep = torch.ones(size, past + size, dtype=torch.bool, device=query.device).tril(past)
-    if q.dtype in (torch.float32, torch.float64):
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=keep)
-    else:
-        out = _plain_attention(q, k, v, keep, causal=False)
+    out = _attend(q, k, v, keep, causal=False)
     return attn.out_proj(out.transpose(1, 2).reshape(batch, size, dim))
 
 
@@ -506,8 +509,7 @@ class ConditionalTransformer(nn.Module):
         in place of words and word_mask.
         """
         batch, n = token_embeddings.shape[:2]
-        prefix = torch.stack([self.text_proj(cond), self.length_embedding(units)], dim=1)
-        x = torch.cat([prefix, token_embeddings + self.position[:n]], dim=1)
+        x = torch.cat([self._prefix(cond, units), token_embeddings + self.position[:n]], dim=1)
         mask = None
         if causal:
             size = x.shape[1]
@@ -551,10 +553,8 @@ class ConditionalTransformer(nn.Module):
         if self.training:
             raise ValueError("decoding with a key/value cache is for eval mode (no dropout)")
         start = cache.length
-        if start == 0:
-            if cond is None or units is None:
-                raise ValueError("the first call on an empty cache needs cond and units")
-            prefix = torch.stack([self.text_proj(cond), self.length_embedding(units)], dim=1)
+        if start == 0 and (cond is None or units is None):
+            raise ValueError("the first call on an empty cache needs cond and units")
         n = token_embeddings.shape[1]
         first = max(0, start - 2)  # index of the first new token among y_1..y_N
         if first + n > self.config.num_tokens:
@@ -563,7 +563,7 @@ class ConditionalTransformer(nn.Module):
             )
         x = token_embeddings + self.position[first : first + n]
         if start == 0:
-            x = torch.cat([prefix, x], dim=1)
+            x = torch.cat([self._prefix(cond, units), x], dim=1)
         if self.config.cross_attention:
             if memory is None:
                 raise ValueError("a cross-attention model decodes with its word memory")
@@ -573,6 +573,10 @@ class ConditionalTransformer(nn.Module):
             for i, layer in enumerate(self.layers):
                 x = _encoder_layer(layer, x, cache, i)
         return self.norm(x)
+
+    def _prefix(self, cond: Tensor, units: Tensor) -> Tensor:
+        """The text and length tokens (B, 2, d), without positions."""
+        return torch.stack([self.text_proj(cond), self.length_embedding(units)], dim=1)
 
     def _memory(
         self, words: Tensor | None, word_mask: Tensor | None, batch: int
