@@ -456,7 +456,7 @@ def test_the_key_value_cache_gives_the_causal_forward_pass(cross_attention):
     blocks = [2, 1, 3, 1, N - 7]  # tokens per call after the first
 
     def incremental():
-        cache = KeyValueCache([], [])
+        cache = KeyValueCache(capacity=2 + N)
         out = [stack.extend(x[:, :0], cache, cond=cond, units=units, memory=memory)]
         start = 0
         for size in blocks:
@@ -473,15 +473,23 @@ def test_the_key_value_cache_gives_the_causal_forward_pass(cross_attention):
         fast = incremental().float()
     assert (fast - expected).abs().max() < 0.1
 
-    cache = KeyValueCache([], [])
+    cache = KeyValueCache(capacity=2 + N)
     with pytest.raises(ValueError, match="needs cond and units"):
         stack.extend(x[:, :1], cache, memory=memory)
     stack.extend(x, cache, cond=cond, units=units, memory=memory)
     with pytest.raises(ValueError, match="exceed N"):
         stack.extend(x[:, :1], cache, memory=memory)
+    small = KeyValueCache(capacity=3)
+    with pytest.raises(ValueError, match="0 of 3 positions; 4 more do not fit"):
+        stack.extend(x[:, :2], small, cond=cond, units=units, memory=memory)
+    assert small.length == 0
+    filled = KeyValueCache(capacity=2 + N)
+    stack.extend(x[:, :1], filled, cond=cond, units=units, memory=memory)
+    with pytest.raises(ValueError, match="holds 3 rows"):
+        stack.extend(x[:2, 1:2], filled, memory=memory)
     stack.train()
     with pytest.raises(ValueError, match="eval mode"):
-        stack.extend(x[:, :1], KeyValueCache([], []), cond=cond, units=units, memory=memory)
+        stack.extend(x[:, :1], KeyValueCache(capacity=2 + N), cond=cond, units=units, memory=memory)
 
 
 @pytest.mark.parametrize("guidance", [1.0, 2.5])
@@ -505,6 +513,10 @@ def test_cached_generation_draws_what_the_full_prefix_logits_draw(guidance, cros
         ids, _ = sample_logits(logits, 1.0, None, generators)
         tokens = torch.cat([tokens, ids[:, None]], dim=1)
     assert torch.equal(got, tokens)
+    # sampled under inference mode, returned as an ordinary tensor a training step may embed
+    assert not got.is_inference()
+    model.train()
+    model.loss(got, cond, lengths, **kwargs)[0].backward()
 
 
 def test_a_tiny_autoregressive_generator_memorises_a_tiny_dataset():

@@ -21,7 +21,7 @@ from dcmotion.generators.length import (
     length_accuracy,
 )
 from dcmotion.generators.masked import FREE, MaskedGeneratorConfig, MaskedStructuralGenerator
-from dcmotion.generators.sampling import guide, sample_logits, top_k_filter
+from dcmotion.generators.sampling import draw_ids, guide, sample_logits, top_k_filter
 from dcmotion.generators.schedule import (
     SCHEDULES,
     masked_counts,
@@ -42,6 +42,7 @@ __all__ = [
     "SCHEDULES",
     "check_lengths",
     "class_to_frames",
+    "draw_ids",
     "drop_condition",
     "frames_to_class",
     "guide",

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcmotion.generators.length import check_lengths
-from dcmotion.generators.sampling import guide, sample_logits
+from dcmotion.generators.sampling import draw_ids, guide
 from dcmotion.generators.transformer import (
     ConditionalTransformer,
     GeneratorConfig,
@@ -194,29 +194,30 @@ class AutoregressiveGenerator(nn.Module):
         units = check_lengths(
             lengths, c.min_length_units, c.max_length_units, c.unit_length, batch=cond.shape[0]
         ).to(cond.device)
-        tokens = torch.empty(cond.shape[0], 0, dtype=torch.long, device=cond.device)
+        tokens = torch.empty(cond.shape[0], c.num_tokens, dtype=torch.long, device=cond.device)
         was_training = self.training
         self.eval()
+        # inference mode skips the view and version tracking of ~100 small ops a step; the
+        # tokens are written into a tensor made outside it, so callers may train on them
         try:
-            step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
-            guided = step.guidance != 1.0
-            cache = KeyValueCache([], [])
-            rows = len(step.cond)  # 2B with guidance: [conditional, null]
-            empty = self.token_embedding.weight.new_zeros(rows, 0, c.d_model)
-            hidden = self.transformer.extend(
-                empty, cache, cond=step.cond, units=step.units, memory=step.memory
-            )
-            for i in range(c.num_tokens):
-                logits = self.head(hidden[:, -1])  # the last position predicts token i
-                if guided:
-                    logits = guide(*logits.chunk(2), step.guidance)
-                ids, _ = sample_logits(logits, temperature, topk, generator)
-                tokens = torch.cat([tokens, ids[:, None]], dim=1)
-                if i + 1 < c.num_tokens:
-                    new = self.token_embedding(ids)[:, None]
+            with torch.inference_mode():
+                step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
+                guided = step.guidance != 1.0
+                cache = KeyValueCache(capacity=2 + c.num_tokens)
+                rows = len(step.cond)  # 2B with guidance: [conditional, null]
+                empty = self.token_embedding.weight.new_zeros(rows, 0, c.d_model)
+                hidden = self.transformer.extend(
+                    empty, cache, cond=step.cond, units=step.units, memory=step.memory
+                )
+                for i in range(c.num_tokens):
+                    logits = self.head(hidden[:, -1])  # the last position predicts token i
                     if guided:
-                        new = torch.cat([new, new])
-                    hidden = self.transformer.extend(new, cache, memory=step.memory)
+                        logits = guide(*logits.chunk(2), step.guidance)
+                    ids = draw_ids(logits, temperature, topk, generator)
+                    tokens[:, i] = ids
+                    if i + 1 < c.num_tokens:
+                        new = self.token_embedding(ids.repeat(2) if guided else ids)[:, None]
+                        hidden = self.transformer.extend(new, cache, memory=step.memory)
         finally:
             self.train(was_training)
         return tokens

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from dcmotion.seeding import Generators, rand
 
-__all__ = ["guide", "top_k_filter", "sample_logits"]
+__all__ = ["guide", "top_k_filter", "draw_ids", "sample_logits"]
 
 
 def guide(cond_logits: Tensor, uncond_logits: Tensor, scale: float) -> Tensor:
@@ -37,30 +37,38 @@ def top_k_filter(logits: Tensor, k: int | None) -> Tensor:
     return logits.masked_fill(logits < kth, float("-inf"))
 
 
+def draw_ids(
+    logits: Tensor,
+    temperature: float = 1.0,
+    topk: int | None = None,
+    generator: Generators = None,
+) -> Tensor:
+    """Draw one id per row of `logits` (..., K) -> ids (...) int64: Gumbel-max over the top-k
+    logits / temperature; temperature 0 takes the argmax of the filtered logits (no randomness
+    used). generator: one for the whole tensor, or one per entry of the first axis (B
+    generators for logits (B, ..., K): sample b's noise then comes from generator b alone)."""
+    if not (math.isfinite(temperature) and temperature >= 0):
+        raise ValueError(f"temperature must be a finite number >= 0, got {temperature}")
+    filtered = top_k_filter(logits, topk)
+    if temperature == 0:
+        return filtered.argmax(dim=-1)
+    u = rand(logits.shape, generator, device=logits.device, dtype=logits.dtype)
+    gumbel = -torch.log(-torch.log(u.clamp(min=torch.finfo(u.dtype).tiny)))
+    return (filtered / temperature + gumbel).argmax(dim=-1)
+
+
 def sample_logits(
     logits: Tensor,
     temperature: float = 1.0,
     topk: int | None = None,
     generator: Generators = None,
 ) -> tuple[Tensor, Tensor]:
-    """Draw one id per row of `logits` (..., K).
+    """`draw_ids` and the drawn ids' confidence: (ids (...) int64, confidence (...)).
 
-    generator: one for the whole tensor, or one per entry of the first axis (B generators for
-    logits (B, ..., K): sample b's noise then comes from generator b alone).
-
-    Returns (ids (...) int64, confidence (...)): the confidence is the probability of the drawn
-    id under softmax(logits), i.e. before temperature and top-k (MoMask's rule), so the
-    sampling settings change what is drawn but not how sure the model was of it.
-    temperature 0 takes the argmax of the filtered logits (no randomness used).
+    The confidence is the probability of the drawn id under softmax(logits), i.e. before
+    temperature and top-k (MoMask's rule), so the sampling settings change what is drawn but
+    not how sure the model was of it.
     """
-    if not (math.isfinite(temperature) and temperature >= 0):
-        raise ValueError(f"temperature must be a finite number >= 0, got {temperature}")
-    filtered = top_k_filter(logits, topk)
-    if temperature == 0:
-        ids = filtered.argmax(dim=-1)
-    else:
-        u = rand(logits.shape, generator, device=logits.device, dtype=logits.dtype)
-        gumbel = -torch.log(-torch.log(u.clamp(min=torch.finfo(u.dtype).tiny)))
-        ids = (filtered / temperature + gumbel).argmax(dim=-1)
+    ids = draw_ids(logits, temperature, topk, generator)
     confidence = logits.softmax(dim=-1).gather(-1, ids.unsqueeze(-1)).squeeze(-1)
     return ids, confidence

@@ -19,7 +19,7 @@ the length token, so guidance amplifies what the text says and never the length.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -370,17 +370,24 @@ def memory_projections(attn: nn.MultiheadAttention, memory: Tensor) -> tuple[Ten
 class KeyValueCache:
     """The self-attention keys and values of the positions a left-to-right decoder has seen.
 
-    keys[i], values[i]  (B, heads, n, d / heads)  layer i's projections of positions 0..n-1
-    (the text and length tokens first), extended in place of the lists by `_cached_self_attention`.
+    keys[i], values[i]  (B, heads, capacity, d / heads)  layer i's buffers; positions 0..length-1
+    (the text and length tokens first) are filled. `_cached_self_attention` allocates them on
+    a layer's first call (capacity: the longest sequence the decoder will see) and writes each
+    new position in place, so a step copies its own keys and values only, not the whole past.
     """
 
-    keys: list[Tensor]
-    values: list[Tensor]
+    capacity: int
+    keys: list[Tensor] = field(default_factory=list)
+    values: list[Tensor] = field(default_factory=list)
+    length: int = 0  # positions filled in every layer; advanced by `advance` after a call
 
-    @property
-    def length(self) -> int:
-        """n, the positions held (0 before the first call)."""
-        return self.keys[0].shape[2] if self.keys else 0
+    def advance(self, size: int) -> None:
+        """Count `size` more positions as filled (after every layer has written them)."""
+        if self.length + size > self.capacity:
+            raise ValueError(
+                f"the cache holds {self.length} of {self.capacity} positions; {size} more do not fit"
+            )
+        self.length += size
 
 
 def _cached_self_attention(
@@ -388,22 +395,28 @@ def _cached_self_attention(
 ) -> Tensor:
     """Causal self-attention of the next Q positions query (B, Q, d) over the n cached ones and
     themselves -> (B, Q, d), as `_attention(attn, all positions, causal=True)` gives for those
-    rows (a position's keys do not depend on later ones). Appends the Q positions' keys and
-    values to layer `index`'s entry of `cache`."""
+    rows (a position's keys do not depend on later ones). Writes the Q positions' keys and
+    values into layer `index`'s buffers of `cache` at n..n+Q-1 (the caller advances it)."""
     batch, size, dim = query.shape
     heads = attn.num_heads
     q, k, v = (
         _split_heads(t, heads)
         for t in F.linear(query, attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
     )
-    if index < len(cache.keys):
-        k = torch.cat([cache.keys[index], k], dim=2)
-        v = torch.cat([cache.values[index], v], dim=2)
-        cache.keys[index], cache.values[index] = k, v
-    else:
-        cache.keys.append(k)
-        cache.values.append(v)
-    past = k.shape[2] - size
+    past = cache.length
+    if index == len(cache.keys):
+        shape = (batch, heads, cache.capacity, dim // heads)
+        cache.keys.append(k.new_empty(shape))
+        cache.values.append(v.new_empty(shape))
+    keys, values = cache.keys[index], cache.values[index]
+    if keys.shape[0] != batch or keys.dtype != k.dtype:
+        raise ValueError(
+            f"the cache holds {keys.shape[0]} rows of {keys.dtype}, the new positions "
+            f"{batch} of {k.dtype}"
+        )
+    keys[:, :, past : past + size] = k
+    values[:, :, past : past + size] = v
+    k, v = keys[:, :, : past + size], values[:, :, : past + size]
     keep = None
     if size > 1:  # new position j sees the past and new positions up to j
         keep = torch.ones(size, past + size, dtype=torch.bool, device=query.device).tril(past)
@@ -564,6 +577,11 @@ class ConditionalTransformer(nn.Module):
         x = token_embeddings + self.position[first : first + n]
         if start == 0:
             x = torch.cat([self._prefix(cond, units), x], dim=1)
+        if start + x.shape[1] > cache.capacity:
+            raise ValueError(
+                f"the cache holds {start} of {cache.capacity} positions; "
+                f"{x.shape[1]} more do not fit"
+            )
         if self.config.cross_attention:
             if memory is None:
                 raise ValueError("a cross-attention model decodes with its word memory")
@@ -572,6 +590,7 @@ class ConditionalTransformer(nn.Module):
         else:
             for i, layer in enumerate(self.layers):
                 x = _encoder_layer(layer, x, cache, i)
+        cache.advance(x.shape[1])
         return self.norm(x)
 
     def _prefix(self, cond: Tensor, units: Tensor) -> Tensor:
