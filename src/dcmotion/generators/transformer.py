@@ -381,12 +381,17 @@ class KeyValueCache:
     values: list[Tensor] = field(default_factory=list)
     length: int = 0  # positions filled in every layer; advanced by `advance` after a call
 
-    def advance(self, size: int) -> None:
-        """Count `size` more positions as filled (after every layer has written them)."""
+    def check_room(self, size: int) -> None:
+        """Raise ValueError unless `size` more positions fit."""
         if self.length + size > self.capacity:
             raise ValueError(
-                f"the cache holds {self.length} of {self.capacity} positions; {size} more do not fit"
+                f"the cache holds {self.length} of {self.capacity} positions; "
+                f"{size} more do not fit"
             )
+
+    def advance(self, size: int) -> None:
+        """Count `size` more positions as filled (after every layer has written them)."""
+        self.check_room(size)
         self.length += size
 
 
@@ -577,11 +582,7 @@ class ConditionalTransformer(nn.Module):
         x = token_embeddings + self.position[first : first + n]
         if start == 0:
             x = torch.cat([self._prefix(cond, units), x], dim=1)
-        if start + x.shape[1] > cache.capacity:
-            raise ValueError(
-                f"the cache holds {start} of {cache.capacity} positions; "
-                f"{x.shape[1]} more do not fit"
-            )
+        cache.check_room(x.shape[1])
         if self.config.cross_attention:
             if memory is None:
                 raise ValueError("a cross-attention model decodes with its word memory")
