@@ -370,15 +370,15 @@ def memory_projections(attn: nn.MultiheadAttention, memory: Tensor) -> tuple[Ten
 class KeyValueCache:
     """The self-attention keys and values of the positions a left-to-right decoder has seen.
 
-    keys[i], values[i]  (B, heads, capacity, d / heads)  layer i's buffers; positions 0..length-1
-    (the text and length tokens first) are filled. `_cached_self_attention` allocates them on
-    a layer's first call (capacity: the longest sequence the decoder will see) and writes each
-    new position in place, so a step copies its own keys and values only, not the whole past.
+    buffers[i]  (2, B, heads, capacity, d / heads)  layer i's keys ([0]) and values ([1]);
+    positions 0..length-1 (the text and length tokens first) are filled. `_cached_self_attention`
+    allocates a layer's buffer on its first call (capacity: the longest sequence the decoder
+    will see) and writes each new position in place, so a step copies its own keys and values
+    only, not the whole past.
     """
 
     capacity: int
-    keys: list[Tensor] = field(default_factory=list)
-    values: list[Tensor] = field(default_factory=list)
+    buffers: list[Tensor] = field(default_factory=list)
     length: int = 0  # positions filled in every layer; advanced by `advance` after a call
 
     def check_room(self, size: int) -> None:
@@ -401,31 +401,28 @@ def _cached_self_attention(
     """Causal self-attention of the next Q positions query (B, Q, d) over the n cached ones and
     themselves -> (B, Q, d), as `_attention(attn, all positions, causal=True)` gives for those
     rows (a position's keys do not depend on later ones). Writes the Q positions' keys and
-    values into layer `index`'s buffers of `cache` at n..n+Q-1 (the caller advances it)."""
+    values into layer `index`'s buffer of `cache` at n..n+Q-1 (the caller advances it)."""
     batch, size, dim = query.shape
     heads = attn.num_heads
-    q, k, v = (
-        _split_heads(t, heads)
-        for t in F.linear(query, attn.in_proj_weight, attn.in_proj_bias).chunk(3, dim=-1)
-    )
+    # (B, Q, 3d) -> (3, B, heads, Q, d / heads): q, k, v with their heads split, in few ops
+    qkv = F.linear(query, attn.in_proj_weight, attn.in_proj_bias)
+    qkv = qkv.view(batch, size, 3, heads, dim // heads).permute(2, 0, 3, 1, 4)
     past = cache.length
-    if index == len(cache.keys):
-        shape = (batch, heads, cache.capacity, dim // heads)
-        cache.keys.append(k.new_empty(shape))
-        cache.values.append(v.new_empty(shape))
-    keys, values = cache.keys[index], cache.values[index]
-    if keys.shape[0] != batch or keys.dtype != k.dtype:
+    if index == len(cache.buffers):
+        shape = (2, batch, heads, cache.capacity, dim // heads)
+        cache.buffers.append(qkv.new_empty(shape))
+    buffer = cache.buffers[index]
+    if buffer.shape[1] != batch or buffer.dtype != qkv.dtype:
         raise ValueError(
-            f"the cache holds {keys.shape[0]} rows of {keys.dtype}, the new positions "
-            f"{batch} of {k.dtype}"
+            f"the cache holds {buffer.shape[1]} rows of {buffer.dtype}, the new positions "
+            f"{batch} of {qkv.dtype}"
         )
-    keys[:, :, past : past + size] = k
-    values[:, :, past : past + size] = v
-    k, v = keys[:, :, : past + size], values[:, :, : past + size]
+    buffer[:, :, :, past : past + size] = qkv[1:]
+    keys, values = buffer[:, :, :, : past + size].unbind(0)
     keep = None
     if size > 1:  # new position j sees the past and new positions up to j
         keep = torch.ones(size, past + size, dtype=torch.bool, device=query.device).tril(past)
-    out = _attend(q, k, v, keep, causal=False)
+    out = _attend(qkv[0], keys, values, keep, causal=False)
     return attn.out_proj(out.transpose(1, 2).reshape(batch, size, dim))
 
 
