@@ -12,7 +12,9 @@
 # structural generator is the left-to-right (autoregressive) one of Table VI, 4,000 steps with
 # action-balanced sampling (data.repeat_threshold=0.1); the diffusion predicts x0 and learns its
 # residual on the frozen generator's own structure, each token re-drawn from one guided
-# teacher-forced pass (generated_structure=1.0), so the generator trains first.
+# teacher-forced pass (generated_structure=1.0), so the generator trains first; it trains the
+# preset's 1,500 steps, then continues to 3,000 (the cosine schedule stretched to the new end),
+# and the bundle samples it with 4 DDIM steps.
 # Extra overrides per stage, applied after the recipe's: TOKENIZER_ARGS, GENERATOR_ARGS,
 # LENGTH_ARGS, DIFFUSION_ARGS (key=value lists). Measured times are in docs/performance.md.
 set -euo pipefail
@@ -46,12 +48,21 @@ stage tokenizer "$RUNS/tok" train.max_steps=4000 train.val_every=500 ${TOKENIZER
 stage ar "$RUNS/gen" --tokenizer "$RUNS/tok" data.repeat_threshold=0.1 train.max_steps=4000 \
     ${GENERATOR_ARGS:-}
 stage length "$RUNS/len" --tokenizer "$RUNS/tok" ${LENGTH_ARGS:-}
-stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" --length "$RUNS/len" \
-    --generator "$RUNS/gen" model.noise.prediction=sample generated_structure=1.0 \
-    ${DIFFUSION_ARGS:-}
+steps_done() {  # the step of a run's last checkpoint (0 without one)
+    local meta=$1/last/model.json
+    [ -f "$meta" ] || { echo 0; return; }
+    grep -o '"step": [0-9]*' "$meta" | head -n 1 | grep -o '[0-9]*$'
+}
+for steps in 1500 3000; do
+    if [ "$(steps_done "$RUNS/diff")" -lt $steps ]; then
+        stage diffusion "$RUNS/diff" --tokenizer "$RUNS/tok" --length "$RUNS/len" \
+            --generator "$RUNS/gen" model.noise.prediction=sample generated_structure=1.0 \
+            train.max_steps=$steps ${DIFFUSION_ARGS:-}
+    fi
+done
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"
 "$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
-    --half --sampling-steps 10 --diffusion-guidance 1 --smoothing 1 --force
+    --half --sampling-steps 4 --diffusion-guidance 1 --smoothing 1 --force
 echo "== evaluate $(date -u +%FT%TZ)"
 "$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test --replications 20 \
     --lengths both --mm-prompts 32 --mm-repeats 10 --workers 2 --json "$RUNS/eval_test.json" \
@@ -61,6 +72,6 @@ echo "== evaluate $(date -u +%FT%TZ)"
     --table "$RUNS/eval_unseen.md" --force
 echo "== model card with the measured metrics $(date -u +%FT%TZ)"
 "$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
-    --half --sampling-steps 10 --diffusion-guidance 1 --smoothing 1 --force \
+    --half --sampling-steps 4 --diffusion-guidance 1 --smoothing 1 --force \
     --metrics "$RUNS/eval_test.json" --metrics "$RUNS/eval_unseen.json"
 echo "== done $(date -u +%FT%TZ)"
