@@ -116,8 +116,11 @@ def test_generated_motions_bone_lengths_end_effectors_and_planted_feet(generated
         assert acc(rigid.joints) < 1.25 * acc(joints) + 1 * MM
     assert max(raw_bone_err) > 5 * CM  # the generated skeletons are far from rigid
     all_errors = np.concatenate([e.ravel() for e in errors])
-    assert all_errors.mean() < 2 * CM  # measured 0.6 cm
-    assert all_errors.max() < 6 * CM  # measured 4.3 cm
+    assert all_errors.mean() < 2 * CM  # measured 0.35 cm
+    assert np.percentile(all_errors, 99) < 3 * CM  # measured 2.2 cm
+    # measured 6.1 cm: a planted toe of "a man dances happily." whose generated foot bone is
+    # 4.2 cm longer than the skeleton's, so no rigid foot on the pinned ankle reaches it
+    assert all_errors.max() < 8 * CM
 
 
 def test_planted_foot_pin_is_still_and_fades_out():
