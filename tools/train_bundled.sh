@@ -60,9 +60,13 @@ for steps in 1500 3000; do
             train.max_steps=$steps ${DIFFUSION_ARGS:-}
     fi
 done
+bundle() {  # the bundle's stages and settings, plus ARGS (the measured metrics)
+    "$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" \
+        --length "$RUNS/len" --out "$BUNDLE" --half --sampling-steps 4 --diffusion-guidance 1 \
+        --smoothing 1 --force "$@"
+}
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"
-"$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
-    --half --sampling-steps 4 --diffusion-guidance 1 --smoothing 1 --force
+bundle
 echo "== evaluate $(date -u +%FT%TZ)"
 "$DCMOTION" evaluate --model "$BUNDLE" --data "$DATA" --split test --replications 20 \
     --lengths both --mm-prompts 32 --mm-repeats 10 --workers 2 --json "$RUNS/eval_test.json" \
@@ -71,7 +75,5 @@ echo "== evaluate $(date -u +%FT%TZ)"
     --lengths gt --diversity-pairs 60 --mm-prompts 0 --workers 2 --json "$RUNS/eval_unseen.json" \
     --table "$RUNS/eval_unseen.md" --force
 echo "== model card with the measured metrics $(date -u +%FT%TZ)"
-"$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" --length "$RUNS/len" --out "$BUNDLE" \
-    --half --sampling-steps 4 --diffusion-guidance 1 --smoothing 1 --force \
-    --metrics "$RUNS/eval_test.json" --metrics "$RUNS/eval_unseen.json"
+bundle --metrics "$RUNS/eval_test.json" --metrics "$RUNS/eval_unseen.json"
 echo "== done $(date -u +%FT%TZ)"

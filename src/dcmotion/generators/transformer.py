@@ -390,8 +390,8 @@ class KeyValueCache:
             )
 
     def advance(self, size: int) -> None:
-        """Count `size` more positions as filled (after every layer has written them)."""
-        self.check_room(size)
+        """Count `size` more positions as filled (after `check_room(size)` and every layer has
+        written them)."""
         self.length += size
 
 
