@@ -614,3 +614,11 @@ def test_bad_fixed_tokens_and_steps_are_rejected():
         model.generate(cond, lengths, steps=0)
     with pytest.raises(ValueError, match="schedule"):
         model.generate(cond, lengths, schedule="linear")
+
+
+@pytest.mark.parametrize("config_cls", [MaskedGeneratorConfig, AutoregressiveGeneratorConfig])
+@pytest.mark.parametrize("scale", [float("nan"), -0.5, 100.5, float("inf"), True, "4"])
+def test_sampling_guidance_outside_its_range_is_refused(config_cls, scale):
+    with pytest.raises(ValueError, match=r"token guidance must be a number in \[0, 100\], got"):
+        config_cls(**SIZES, sampling_guidance=scale).validate()
+    config_cls(**SIZES, sampling_guidance=2.5).validate()  # inside: accepted

@@ -786,6 +786,36 @@ def test_bundle_sets_the_diffusion_guidance_default(runs, tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+def test_bundle_sets_the_token_guidance_default(runs, tmp_path, capsys):
+    """`--guidance G` becomes the bundled generator's default token guidance: generating without
+    the argument equals generating with G and the record names G; an explicit value still wins;
+    a value outside [0, 100] is refused before anything is written."""
+    out = tmp_path / "guided"
+    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--guidance", "2.5"]) == 0
+    assert json.loads((out / PIPELINE_FILE).read_text())["token_guidance"] == 2.5
+    assert "token guidance on the text 2.5" in (out / "README.md").read_text()
+    bundled, plain = (
+        TextToMotion.from_pretrained(out),
+        TextToMotion.from_pretrained(runs["diffusion"]),
+    )
+    assert bundled.generator.config.sampling_guidance == 2.5
+    assert plain.generator.config.sampling_guidance == 4.0  # as trained
+    texts = ["a person walks", "a person waves", "a person jumps", "a person bows"] * 2
+    kw = dict(seed=3, steps=2, diffusion_steps=2)
+    default = bundled(texts, 64, **kw)
+    assert default.settings["guidance"] == 2.5
+    np.testing.assert_array_equal(default.tokens, plain(texts, 64, guidance=2.5, **kw).tokens)
+    other = bundled(texts, 64, guidance=4.0, **kw)
+    assert other.settings["guidance"] == 4.0
+    np.testing.assert_array_equal(other.tokens, plain(texts, 64, **kw).tokens)
+    assert not np.array_equal(other.tokens, default.tokens)  # the two scales draw differently
+    for bad in ("-1", "nan", "1e30"):
+        target = tmp_path / f"bad{bad}"
+        assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(target), "--guidance", bad]) == 2
+        assert f"--guidance {float(bad)}" in capsys.readouterr().err
+        assert not target.exists()
+
+
 def test_diffusion_resumes_where_it_stopped(runs, tiny_folder, tmp_path):  # noqa: F811
     out = tmp_path / "diff"
     args = [

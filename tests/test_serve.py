@@ -27,7 +27,7 @@ from tests.test_bvh import synthetic_t2m_joints  # noqa: E402
 # gradio's queue statistics use pandas options that pandas 3 deprecates (not ours to fix)
 pytestmark = pytest.mark.filterwarnings("ignore::Warning:gradio.queueing")
 
-FAST = dict(guidance=4.0, steps=4)  # the page's default guidance, fewer masked steps
+FAST = dict(guidance=4.0, steps=4)  # a guidance other than the bundle's, few masked steps
 
 
 @pytest.fixture(scope="module")
@@ -262,3 +262,15 @@ def test_the_viewer_page_its_scripts_and_the_glb_are_served_by_the_demo(server, 
     with urllib.request.urlopen(url + "gradio_api/file=" + unquote(query)) as r:
         assert r.read(4) == b"glTF"  # the binary glTF magic
     assert "viewer.html" in viewer_html(None) and "?glb=" not in viewer_html(None)
+
+
+def test_the_guidance_slider_starts_at_the_models_default(server, pipe):
+    """The page offers the model's own token guidance (the bundle sets it), not a fixed 4."""
+    import gradio as gr
+
+    (slider,) = [
+        b
+        for b in server[1].blocks.values()
+        if isinstance(b, gr.Slider) and b.label == "Guidance (structural tokens)"
+    ]
+    assert slider.value == pipe.generator.config.sampling_guidance

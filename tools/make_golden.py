@@ -25,8 +25,8 @@ CASES = [
     ("a person walks forward and turns left.", 40, 0),
     ("a person raises both hands.", 40, 7),
 ]
-#: the settings `dcmotion generate` uses by default
-SETTINGS = dict(guidance=4.0, steps=10)
+#: the settings `dcmotion generate` uses by default (token guidance: the model's own)
+SETTINGS = dict(steps=10)
 #: features are kept for every 8th frame only: the joints cover the rest, the file stays small
 FEATURE_STRIDE = 8
 

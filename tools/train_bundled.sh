@@ -13,10 +13,11 @@
 # action-balanced sampling (data.repeat_threshold=0.1); the diffusion predicts x0 and learns its
 # residual on the frozen generator's own structure, each token re-drawn from one guided
 # teacher-forced pass (generated_structure=1.0), so the generator trains first; it trains the
-# preset's 1,500 steps, then continues to 3,000 (the cosine schedule stretched to the new end),
-# and the bundle samples it with 4 DDIM steps.
+# preset's 1,500 steps, then continues to 3,000 (the cosine schedule stretched to the new end);
+# a student distilled from its 4-step sampler (2 steps, 1,500 training steps) samples the
+# residual in one step; the bundle draws the tokens with guidance 2.5.
 # Extra overrides per stage, applied after the recipe's: TOKENIZER_ARGS, GENERATOR_ARGS,
-# LENGTH_ARGS, DIFFUSION_ARGS (key=value lists). Measured times are in docs/performance.md.
+# LENGTH_ARGS, DIFFUSION_ARGS, DISTILL_ARGS (key=value lists). Measured times are in docs/performance.md.
 set -euo pipefail
 if [ $# -lt 2 ]; then
     echo "usage: $0 DATA RUNS [BUNDLE_DIR]" >&2
@@ -60,9 +61,16 @@ for steps in 1500 3000; do
             train.max_steps=$steps ${DIFFUSION_ARGS:-}
     fi
 done
+if [ "$(steps_done "$RUNS/dist")" -lt 1500 ]; then
+    stage diffusion "$RUNS/dist" --tokenizer "$RUNS/tok" --length "$RUNS/len" \
+        --generator "$RUNS/gen" distill_from="$RUNS/diff" distill_steps=2 \
+        distill_teacher_steps=4 distill_guidance=1 distill_precision=bfloat16 \
+        generated_structure=1.0 train.max_steps=1500 train.warmup_steps=100 \
+        train.val_every=500 ${DISTILL_ARGS:-}
+fi
 bundle() {  # the bundle's stages and settings, plus ARGS (the measured metrics)
-    "$DCMOTION" bundle --model "$RUNS/diff" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" \
-        --length "$RUNS/len" --out "$BUNDLE" --half --sampling-steps 4 --diffusion-guidance 1 \
+    "$DCMOTION" bundle --model "$RUNS/dist" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" \
+        --length "$RUNS/len" --out "$BUNDLE" --half --sampling-steps 1 --guidance 2.5 \
         --smoothing 1 --force "$@"
 }
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"

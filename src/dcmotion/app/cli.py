@@ -877,8 +877,8 @@ FORMAT_ARG = arg(
         arg(
             "--guidance",
             type=_guidance,
-            default=4.0,
-            help="token generator guidance scale (0 to 100)",
+            default=None,
+            help="token generator guidance scale, 0 to 100 (default: the model's; 2.5 bundled)",
         ),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg(
@@ -1197,8 +1197,8 @@ def _generate_sequence(args: argparse.Namespace) -> int:
         arg(
             "--guidance",
             type=_guidance,
-            default=4.0,
-            help="token generator guidance scale (0 to 100)",
+            default=None,
+            help="token generator guidance scale, 0 to 100 (default: the model's; 2.5 bundled)",
         ),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
@@ -1313,6 +1313,13 @@ def edit(args: argparse.Namespace) -> int:
             help="the bundled diffusion's default DDIM steps (default: as trained)",
         ),
         arg(
+            "--guidance",
+            type=float,
+            metavar="G",
+            help="the bundled token generator's default guidance on the text (default: as "
+            "trained, 4; the shipped model uses 2.5)",
+        ),
+        arg(
             "--diffusion-guidance",
             type=float,
             metavar="G",
@@ -1349,6 +1356,7 @@ def bundle(args: argparse.Namespace) -> int:
 
     for flag, value in (
         ("--smoothing", args.smoothing),
+        ("--guidance", args.guidance),
         ("--diffusion-guidance", args.diffusion_guidance),
     ):
         if value is not None and not (math.isfinite(value) and 0 <= value <= 100):
@@ -1376,6 +1384,7 @@ def bundle(args: argparse.Namespace) -> int:
         force=args.force,
         sampling_steps=args.sampling_steps,
         sampling_guidance=args.diffusion_guidance,
+        token_guidance=args.guidance,
         output_smoothing=args.smoothing,
         evaluations=evaluations,
     )
@@ -1425,7 +1434,12 @@ def bundle(args: argparse.Namespace) -> int:
         arg("--mm-repeats", type=int, default=30, help="MultiModality samples each (T2M: 30)"),
         arg("--mm-pairs", type=int, default=10, help="MultiModality pairs per prompt (T2M: 10)"),
         arg("--diversity-pairs", type=int, default=300, help="Diversity pairs (T2M: 300)"),
-        arg("--guidance", type=_guidance, default=4.0),
+        arg(
+            "--guidance",
+            type=_guidance,
+            default=None,
+            help="token generator guidance scale, 0 to 100 (default: the model's)",
+        ),
         arg("--steps", type=int, default=10),
         arg("--diffusion-steps", type=int, default=None),
         arg(

@@ -150,11 +150,14 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
     generate = None
     model = None
     diffusion_steps, diffusion_guidance = args.diffusion_steps, args.diffusion_guidance
+    guidance = args.guidance
     if not args.real_only:
         from dcmotion.pipelines import TextToMotion
 
         model = model_or_default(args.model)
         pipe = TextToMotion.from_pretrained(model)
+        if guidance is None and pipe.generator is not None:  # the model's default
+            guidance = pipe.generator.config.sampling_guidance
         if pipe.diffusion is not None:  # the model's defaults, named in the record
             noise = pipe.diffusion.config.noise
             diffusion_steps = noise.sampling_steps if diffusion_steps is None else diffusion_steps
@@ -166,7 +169,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
                 captions,
                 lengths,
                 seed=seed,
-                guidance=args.guidance,
+                guidance=guidance,
                 steps=args.steps,
                 diffusion_steps=diffusion_steps,
                 diffusion_guidance=diffusion_guidance,
@@ -186,7 +189,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
             mm_pairs=args.mm_pairs,
             lengths=mode,
             seed=args.seed,
-            guidance=args.guidance,
+            guidance=guidance,
             steps=args.steps,
             diffusion_steps=diffusion_steps,
             diffusion_guidance=diffusion_guidance,

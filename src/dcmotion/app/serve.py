@@ -174,6 +174,15 @@ class DemoHandlers:
             )
         return frames
 
+    @property
+    def default_guidance(self) -> float:
+        """The model's token guidance (`GeneratorConfig.sampling_guidance`), the slider's start."""
+        from dcmotion.generators.transformer import GeneratorConfig
+
+        generator = self.pipe.generator
+        config = GeneratorConfig if generator is None else generator.config  # the class: 4
+        return float(config.sampling_guidance)
+
     # -- handlers -------------------------------------------------------------------------------
     def check_generate(
         self, prompt: str, seconds: float, seed: float, guidance: float, steps: float
@@ -419,7 +428,11 @@ def build_app(
                     )
                     with gr.Accordion("Sampling", open=True):
                         guidance = gr.Slider(
-                            0.0, 10.0, value=4.0, step=0.5, label="Guidance (structural tokens)"
+                            0.0,
+                            10.0,
+                            value=handlers.default_guidance,
+                            step=0.5,
+                            label="Guidance (structural tokens)",
                         )
                         steps = gr.Slider(1, 20, value=10, step=1, label="Masked generation steps")
                     button = gr.Button("Generate", variant="primary", elem_id="generate")

@@ -102,7 +102,7 @@ class ProtocolConfig:
     lengths: Literal["gt", "predicted"] = "gt"
     seed: int = 0
     # generation settings
-    guidance: float = 4.0
+    guidance: float | None = None  # None: the model's default
     steps: int = 10
     diffusion_steps: int | None = None
     diffusion_guidance: float | None = None  # None: the model's default

@@ -68,6 +68,9 @@ class GeneratorConfig:
     unit_length: int = UNIT_LENGTH  # frames per length unit
     min_length_units: int = MIN_LENGTH_UNITS  # 20 frames
     max_length_units: int = MAX_LENGTH_UNITS  # 196 frames
+    # classifier-free guidance that sampling uses when none is given (MoMask samples with 4;
+    # `dcmotion bundle --guidance` stores a model's own)
+    sampling_guidance: float = 4.0
 
     def validate(self) -> None:
         for name in (
@@ -93,6 +96,7 @@ class GeneratorConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0.0 <= self.cond_drop_prob <= 1.0:
             raise ValueError(f"cond_drop_prob must be in [0, 1], got {self.cond_drop_prob}")
+        check_sampling_guidance(self.sampling_guidance)
         if not 1 <= self.min_length_units <= self.max_length_units:
             raise ValueError(
                 f"need 1 <= min_length_units ({self.min_length_units}) <= "
@@ -102,6 +106,21 @@ class GeneratorConfig:
     @property
     def words_dim(self) -> int:
         return self.cond_dim if self.word_dim is None else self.word_dim
+
+
+#: the largest token guidance sampling accepts (far above any useful scale; the bound keeps
+#: the logits finite)
+GUIDANCE_MAX = 100.0
+
+
+def check_sampling_guidance(scale: float) -> None:
+    """ValueError unless `scale` is a finite number in [0, GUIDANCE_MAX]."""
+    if (
+        isinstance(scale, bool)
+        or not isinstance(scale, int | float)
+        or not 0.0 <= scale <= GUIDANCE_MAX
+    ):
+        raise ValueError(f"token guidance must be a number in [0, {GUIDANCE_MAX:g}], got {scale!r}")
 
 
 def check_tokens(

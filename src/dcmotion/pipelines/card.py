@@ -277,8 +277,9 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
     storage = "float16 (cast to float32 when loaded)" if spec.get("half") else "float32"
     defaults = [f"weights stored as {storage}"]
     for key, what in (
+        ("token_guidance", "token guidance on the text"),
         ("sampling_steps", "DDIM steps"),
-        ("sampling_guidance", "guidance on the text"),
+        ("sampling_guidance", "the diffusion's guidance on the text"),
         ("output_smoothing", "output smoothing (sigma, frames)"),
     ):
         if spec.get(key) is not None:

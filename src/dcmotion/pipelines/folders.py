@@ -145,6 +145,7 @@ def bundle_pipeline(
     force: bool = False,
     sampling_steps: int | None = None,
     sampling_guidance: float | None = None,
+    token_guidance: float | None = None,
     output_smoothing: float | None = None,
     evaluations: list[dict] | None = None,
 ) -> Path:
@@ -162,6 +163,8 @@ def bundle_pipeline(
         sampling_steps: the bundled diffusion's default DDIM steps (None: as trained).
         sampling_guidance: the bundled diffusion's default guidance on the text (None: as
             trained).
+        token_guidance: the bundled token generator's default guidance on the text
+            (`GeneratorConfig.sampling_guidance`; None: as trained).
         output_smoothing: the bundled tokenizer's Gaussian filter on decoded motion, sigma in
             frames (`TokenizerModelConfig.output_smoothing`; None: as trained).
         evaluations: `card.load_evaluation` results (`dcmotion evaluate --json` files) for the
@@ -188,6 +191,7 @@ def bundle_pipeline(
         force=force,
         sampling_steps=sampling_steps,
         sampling_guidance=sampling_guidance,
+        token_guidance=token_guidance,
         output_smoothing=output_smoothing,
         evaluations=evaluations,
     )
@@ -202,6 +206,7 @@ def write_pipeline_folder(
     force: bool = False,
     sampling_steps: int | None = None,
     sampling_guidance: float | None = None,
+    token_guidance: float | None = None,
     output_smoothing: float | None = None,
     evaluations: list[dict] | None = None,
 ) -> Path:
@@ -269,6 +274,12 @@ def write_pipeline_folder(
                 check_guidance(sampling_guidance)
                 config = json.loads(json.dumps(config))
                 config["model"]["noise"]["sampling_guidance"] = float(sampling_guidance)
+            if token_guidance is not None and name == "generator":
+                from dcmotion.generators.transformer import check_sampling_guidance
+
+                check_sampling_guidance(token_guidance)
+                config = json.loads(json.dumps(config))
+                config["model"]["sampling_guidance"] = float(token_guidance)
             if output_smoothing is not None and name == "tokenizer":
                 config = json.loads(json.dumps(config))
                 config["model"]["output_smoothing"] = float(output_smoothing)
@@ -294,6 +305,7 @@ def write_pipeline_folder(
             "half": half,
             "sampling_steps": sampling_steps,
             "sampling_guidance": sampling_guidance,
+            "token_guidance": token_guidance,
             "output_smoothing": output_smoothing,
             "stages": {name: entries[name] for name in STAGE_ORDER if name in entries},
         }

@@ -42,6 +42,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from dcmotion.generators.transformer import GUIDANCE_MAX
 from dcmotion.motion.skeleton import get_skeleton
 from dcmotion.pipelines.folders import PIPELINE_FILE, PipelineError, inside_folder, resolve_stages
 from dcmotion.seeding import check_seed, occurrence_indices, randn, sample_generators
@@ -54,7 +55,6 @@ PRECISIONS = ("float32", "bfloat16")
 #: Bounds of the sampling settings `generate` accepts: far beyond any useful value (guidance
 #: 1-10 and temperature 0-2 are the useful ranges), tight enough that a typo such as 1e30 is an
 #: error instead of a motion whose every token is the same.
-GUIDANCE_MAX = 100.0
 TEMPERATURE_MAX = 100.0
 STEPS_MAX = 1000
 
@@ -310,7 +310,7 @@ class TextToMotion:
         lengths: int | list[int] | None = None,
         *,
         seed: int = 0,
-        guidance: float = 4.0,
+        guidance: float | None = None,
         steps: int = 10,
         temperature: float = 1.0,
         topk: int | None = None,
@@ -332,8 +332,10 @@ class TextToMotion:
             samples: the sample index of each text (one int for all, or B ints; None: how
                 often the same text came earlier in `texts`). Sample k of a text is the same
                 motion whichever batch it is drawn in.
-            guidance, steps, temperature, topk: the token generator's classifier-free guidance,
-                masked steps S, sampling temperature and top-k.
+            guidance, steps, temperature, topk: the token generator's classifier-free guidance
+                (None: the model's default, `GeneratorConfig.sampling_guidance`: 4 unless the
+                bundle sets its own; 2.5 bundled), masked steps S, sampling temperature and
+                top-k.
             diffusion_steps: DDIM steps (None: the model's default, 50 in the paper).
             diffusion_guidance: classifier-free guidance of the denoiser on the text (None:
                 the model's default, `noise.sampling_guidance`; 1 bundled, 2.5 trained).
@@ -351,6 +353,8 @@ class TextToMotion:
             raise PipelineError("no texts given")
         batch = len(texts)
         seed = check_seed(seed)
+        if guidance is None and self.generator is not None:  # the model's default
+            guidance = self.generator.config.sampling_guidance
         _check_sampling(guidance, steps, temperature, topk, diffusion_steps, diffusion_guidance)
         if samples is None:
             samples = occurrence_indices(texts)
@@ -534,7 +538,8 @@ def _check_sampling(
         ):
             raise PipelineError(f"{name} {value!r}: expected an integer in [{lo}, {hi}]")
 
-    number("guidance", guidance, 0.0)
+    if guidance is not None:
+        number("guidance", guidance, 0.0)
     number("temperature", temperature, 0.0, TEMPERATURE_MAX)
     integer("steps", steps, 1, STEPS_MAX)
     if topk is not None:
