@@ -791,7 +791,10 @@ def test_bundle_sets_the_token_guidance_default(runs, tmp_path, capsys):
     the argument equals generating with G and the record names G; an explicit value still wins;
     a value outside [0, 100] is refused before anything is written."""
     out = tmp_path / "guided"
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--guidance", "2.5"]) == 0
+    assert (
+        main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--guidance", "2.5"])
+        == 0
+    )
     assert json.loads((out / PIPELINE_FILE).read_text())["token_guidance"] == 2.5
     assert "token guidance on the text 2.5" in (out / "README.md").read_text()
     bundled, plain = (
@@ -811,7 +814,20 @@ def test_bundle_sets_the_token_guidance_default(runs, tmp_path, capsys):
     assert not np.array_equal(other.tokens, default.tokens)  # the two scales draw differently
     for bad in ("-1", "nan", "1e30"):
         target = tmp_path / f"bad{bad}"
-        assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(target), "--guidance", bad]) == 2
+        assert (
+            main(
+                [
+                    "bundle",
+                    "--model",
+                    str(runs["diffusion"]),
+                    "--out",
+                    str(target),
+                    "--guidance",
+                    bad,
+                ]
+            )
+            == 2
+        )
         assert f"--guidance {float(bad)}" in capsys.readouterr().err
         assert not target.exists()
 

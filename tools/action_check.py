@@ -5,7 +5,8 @@ its plain sentence is generated with `--seeds` seeds (lengths from the model's l
 as `dcmotion generate` without --seconds) and the geometric check of that action is applied to
 the joints. An action passes when at least `--need` of the seeds do it.
 
-    python tools/action_check.py [--model DIR] [--seeds 3] [--need 2] [--json out.json]
+    python tools/action_check.py [--model DIR] [--seeds 3] [--need 2] [--guidance G]
+        [--json out.json]
 
 With `--tokenizer RUN --data DIR` it checks a tokenizer instead: for every action, the clips
 of `--split` labelled with it (`labels.txt`, at most `--clips`, their first 196 frames) are
@@ -85,6 +86,9 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--need", type=int, default=2)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--guidance", type=float, default=None, help="token guidance (default: the model's)"
+    )
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--tokenizer", type=Path, default=None, help="check a tokenizer run")
     parser.add_argument("--data", type=Path, default=None, help="the prepared folder (--tokenizer)")
@@ -106,7 +110,7 @@ def main() -> None:
         action = ACTIONS[label]
         done, seconds, described = [], [], []
         for seed in range(args.seeds):
-            out = pipe(action.prompt, seed=seed)
+            out = pipe(action.prompt, seed=seed, guidance=args.guidance)
             d = describe(out.joints[0], out.fps, out.skeleton)
             done.append(bool(action.check(d)))
             seconds.append(round(out.lengths[0] / out.fps, 1))
@@ -127,7 +131,15 @@ def main() -> None:
         )
     print(f"\n{passed} of {len(labels)} actions done in at least {args.need} of {args.seeds} seeds")
     if args.json:
-        record = {"model": str(model), "seeds": args.seeds, "need": args.need, "actions": rows}
+        record = {
+            "model": str(model),
+            "seeds": args.seeds,
+            "need": args.need,
+            "guidance": pipe.generator.config.sampling_guidance
+            if args.guidance is None
+            else args.guidance,
+            "actions": rows,
+        }
         atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
 
 

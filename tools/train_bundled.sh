@@ -15,7 +15,7 @@
 # teacher-forced pass (generated_structure=1.0), so the generator trains first; it trains the
 # preset's 1,500 steps, then continues to 3,000 (the cosine schedule stretched to the new end);
 # a student distilled from its 4-step sampler (2 steps, 1,500 training steps) samples the
-# residual in one step; the bundle draws the tokens with guidance 2.5.
+# residual in one step; the bundle draws the tokens with guidance 3.
 # Extra overrides per stage, applied after the recipe's: TOKENIZER_ARGS, GENERATOR_ARGS,
 # LENGTH_ARGS, DIFFUSION_ARGS, DISTILL_ARGS (key=value lists). Measured times are in docs/performance.md.
 set -euo pipefail
@@ -70,7 +70,7 @@ if [ "$(steps_done "$RUNS/dist")" -lt 1500 ]; then
 fi
 bundle() {  # the bundle's stages and settings, plus ARGS (the measured metrics)
     "$DCMOTION" bundle --model "$RUNS/dist" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" \
-        --length "$RUNS/len" --out "$BUNDLE" --half --sampling-steps 1 --guidance 2.5 \
+        --length "$RUNS/len" --out "$BUNDLE" --half --sampling-steps 1 --guidance 3 \
         --smoothing 1 --force "$@"
 }
 echo "== bundle -> $BUNDLE $(date -u +%FT%TZ)"

@@ -878,7 +878,7 @@ FORMAT_ARG = arg(
             "--guidance",
             type=_guidance,
             default=None,
-            help="token generator guidance scale, 0 to 100 (default: the model's; 2.5 bundled)",
+            help="token generator guidance scale, 0 to 100 (default: the model's; 3 bundled)",
         ),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg(
@@ -1198,7 +1198,7 @@ def _generate_sequence(args: argparse.Namespace) -> int:
             "--guidance",
             type=_guidance,
             default=None,
-            help="token generator guidance scale, 0 to 100 (default: the model's; 2.5 bundled)",
+            help="token generator guidance scale, 0 to 100 (default: the model's; 3 bundled)",
         ),
         arg("--steps", type=int, default=10, help="masked generation steps S"),
         arg("--diffusion-steps", type=int, default=None, help="DDIM steps (default: the model's)"),
@@ -1317,7 +1317,7 @@ def edit(args: argparse.Namespace) -> int:
             type=float,
             metavar="G",
             help="the bundled token generator's default guidance on the text (default: as "
-            "trained, 4; the shipped model uses 2.5)",
+            "trained, 4; the shipped model uses 3)",
         ),
         arg(
             "--diffusion-guidance",

@@ -334,7 +334,7 @@ class TextToMotion:
                 motion whichever batch it is drawn in.
             guidance, steps, temperature, topk: the token generator's classifier-free guidance
                 (None: the model's default, `GeneratorConfig.sampling_guidance`: 4 unless the
-                bundle sets its own; 2.5 bundled), masked steps S, sampling temperature and
+                bundle sets its own; 3 bundled), masked steps S, sampling temperature and
                 top-k.
             diffusion_steps: DDIM steps (None: the model's default, 50 in the paper).
             diffusion_guidance: classifier-free guidance of the denoiser on the text (None:
