@@ -11,8 +11,8 @@ timestep t it prints
     other = |eps(x_t, t, c) - eps(x_t, t, c')| / |eps(x_t, t, c)|    (c' = another sentence)
 
 (Frobenius norms over the batch; `dcmotion.diffusion.diagnostics.text_sensitivity`). A model
-that ignores its text gives about 0 for both; the bundled residual denoiser gives about 0.04 and
-0.02 (docs/results.md, "the tables"). Only the denoiser runs: no tokens are generated, nothing
+that ignores its text gives about 0 for both; the bundled residual denoiser gives about 0.02 and
+0.01 at t = 500 (docs/diffusion.md). Only the denoiser runs: no tokens are generated, nothing
 is decoded.
 """
 
