@@ -554,22 +554,15 @@ def test_pipeline_folder_checks_hashes(runs, tmp_path):
         TextToMotion.from_pretrained(folder)
 
 
+def bundle_cli(runs, out: str, *args: str) -> int:
+    """`dcmotion bundle --model <the tiny diffusion run> --out OUT ARGS...`'s exit code."""
+    return main(["bundle", "--model", str(runs["diffusion"]), "--out", out, *args])
+
+
 @pytest.mark.parametrize("half", [False, True])
 def test_bundle_command_makes_a_loadable_pipeline(runs, tmp_path, half):
     out = tmp_path / "bundle"
-    assert (
-        main(
-            [
-                "bundle",
-                "--model",
-                str(runs["diffusion"]),
-                "--out",
-                str(out),
-                *(["--half"] if half else []),
-            ]
-        )
-        == 0
-    )
+    assert bundle_cli(runs, str(out), *(["--half"] if half else [])) == 0
     spec = json.loads((out / PIPELINE_FILE).read_text())
     assert set(spec["stages"]) == {"tokenizer", "generator", "diffusion", "length"}
     assert not list(out.rglob("train_state*"))
@@ -581,15 +574,12 @@ def test_bundle_command_makes_a_loadable_pipeline(runs, tmp_path, half):
         assert np.abs(a.joints[0] - b.joints[0]).max() < 0.05
     else:
         np.testing.assert_array_equal(a.joints[0], b.joints[0])
-    assert main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out)]) == 2  # exists
+    assert bundle_cli(runs, str(out)) == 2  # exists
 
 
 def test_bundle_sets_the_tokenizer_output_smoothing(runs, tmp_path):
     out = tmp_path / "smoothed"
-    assert (
-        main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--smoothing", "1.5"])
-        == 0
-    )
+    assert bundle_cli(runs, str(out), "--smoothing", "1.5") == 0
     assert json.loads((out / PIPELINE_FILE).read_text())["output_smoothing"] == 1.5
     smoothed = TextToMotion.from_pretrained(out)
     assert smoothed.tokenizer.decoder.smoothing == 1.5
@@ -599,20 +589,7 @@ def test_bundle_sets_the_tokenizer_output_smoothing(runs, tmp_path):
     # the same motion, low-passed: jerk (third differences) shrinks
     jerk = [np.abs(np.diff(m.joints[0], 3, axis=0)).mean() for m in (a, b)]
     assert jerk[1] < jerk[0]
-    assert (
-        main(
-            [
-                "bundle",
-                "--model",
-                str(runs["diffusion"]),
-                "--out",
-                str(tmp_path / "bad"),
-                "--smoothing",
-                "-1",
-            ]
-        )
-        == 2
-    )
+    assert bundle_cli(runs, str(tmp_path / "bad"), "--smoothing", "-1") == 2
     assert not (tmp_path / "bad").exists()
 
 
@@ -650,20 +627,7 @@ def test_bundle_writes_a_model_card_and_names_no_absolute_path(runs, tmp_path):
     evaluation = tmp_path / "eval.json"
     evaluation.write_text(json.dumps(EVALUATION))
     out = tmp_path / "bundle"
-    assert (
-        main(
-            [
-                "bundle",
-                "--model",
-                str(runs["diffusion"]),
-                "--out",
-                str(out),
-                "--metrics",
-                str(evaluation),
-            ]
-        )
-        == 0
-    )
+    assert bundle_cli(runs, str(out), "--metrics", str(evaluation)) == 0
     assert absolute_paths(out) == []  # every file, the weights' headers included
     card = (out / "README.md").read_text(encoding="utf-8")
     # metrics: the evaluation's rows, with the command that produced them (paths shortened)
@@ -724,12 +688,7 @@ def test_bundle_refuses_an_evaluation_file_that_is_not_one(runs, tmp_path, capsy
     bad = tmp_path / "table.json"
     bad.write_text("[1, 2]")
     out = tmp_path / "bundle"
-    assert (
-        main(
-            ["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--metrics", str(bad)]
-        )
-        == 1
-    )
+    assert bundle_cli(runs, str(out), "--metrics", str(bad)) == 1
     assert "table.json: not a `dcmotion evaluate --json` file" in capsys.readouterr().err
     assert not out.exists() and not list(tmp_path.glob(".bundle*"))
 
@@ -738,20 +697,7 @@ def test_bundle_sets_the_diffusion_guidance_default(runs, tmp_path):
     """`--diffusion-guidance G` becomes the bundle's default: generating without the argument
     equals generating with G, and the record names G; an explicit value still wins."""
     out = tmp_path / "guided"
-    assert (
-        main(
-            [
-                "bundle",
-                "--model",
-                str(runs["diffusion"]),
-                "--out",
-                str(out),
-                "--diffusion-guidance",
-                "1",
-            ]
-        )
-        == 0
-    )
+    assert bundle_cli(runs, str(out), "--diffusion-guidance", "1") == 0
     assert json.loads((out / PIPELINE_FILE).read_text())["sampling_guidance"] == 1.0
     bundled, plain = (
         TextToMotion.from_pretrained(out),
@@ -769,20 +715,7 @@ def test_bundle_sets_the_diffusion_guidance_default(runs, tmp_path):
     assert other.settings["diffusion_guidance"] == 2.5
     np.testing.assert_array_equal(other.joints[0], plain(["a person walks"], [40], **kw).joints[0])
     assert not np.array_equal(other.joints[0], default.joints[0])
-    assert (
-        main(
-            [
-                "bundle",
-                "--model",
-                str(runs["diffusion"]),
-                "--out",
-                str(tmp_path / "bad"),
-                "--diffusion-guidance",
-                "-1",
-            ]
-        )
-        == 2
-    )
+    assert bundle_cli(runs, str(tmp_path / "bad"), "--diffusion-guidance", "-1") == 2
     assert not (tmp_path / "bad").exists()
 
 
@@ -791,10 +724,7 @@ def test_bundle_sets_the_token_guidance_default(runs, tmp_path, capsys):
     the argument equals generating with G and the record names G; an explicit value still wins;
     a value outside [0, 100] is refused before anything is written."""
     out = tmp_path / "guided"
-    assert (
-        main(["bundle", "--model", str(runs["diffusion"]), "--out", str(out), "--guidance", "2.5"])
-        == 0
-    )
+    assert bundle_cli(runs, str(out), "--guidance", "2.5") == 0
     assert json.loads((out / PIPELINE_FILE).read_text())["token_guidance"] == 2.5
     assert "token guidance on the text 2.5" in (out / "README.md").read_text()
     bundled, plain = (
@@ -814,20 +744,7 @@ def test_bundle_sets_the_token_guidance_default(runs, tmp_path, capsys):
     assert not np.array_equal(other.tokens, default.tokens)  # the two scales draw differently
     for bad in ("-1", "nan", "1e30"):
         target = tmp_path / f"bad{bad}"
-        assert (
-            main(
-                [
-                    "bundle",
-                    "--model",
-                    str(runs["diffusion"]),
-                    "--out",
-                    str(target),
-                    "--guidance",
-                    bad,
-                ]
-            )
-            == 2
-        )
+        assert bundle_cli(runs, str(target), "--guidance", bad) == 2
         assert f"--guidance {float(bad)}" in capsys.readouterr().err
         assert not target.exists()
 
