@@ -135,9 +135,7 @@ def main() -> None:
             "model": str(model),
             "seeds": args.seeds,
             "need": args.need,
-            "guidance": pipe.generator.config.sampling_guidance
-            if args.guidance is None
-            else args.guidance,
+            "guidance": pipe.default_guidance if args.guidance is None else args.guidance,
             "actions": rows,
         }
         atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")

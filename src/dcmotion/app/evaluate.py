@@ -156,8 +156,8 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
 
         model = model_or_default(args.model)
         pipe = TextToMotion.from_pretrained(model)
-        if guidance is None and pipe.generator is not None:  # the model's default
-            guidance = pipe.generator.config.sampling_guidance
+        if guidance is None:  # the model's default, named in the record
+            guidance = pipe.default_guidance
         if pipe.diffusion is not None:  # the model's defaults, named in the record
             noise = pipe.diffusion.config.noise
             diffusion_steps = noise.sampling_steps if diffusion_steps is None else diffusion_steps

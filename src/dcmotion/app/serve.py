@@ -179,9 +179,8 @@ class DemoHandlers:
         """The model's token guidance (`GeneratorConfig.sampling_guidance`), the slider's start."""
         from dcmotion.generators.transformer import GeneratorConfig
 
-        generator = self.pipe.generator
-        config = GeneratorConfig if generator is None else generator.config  # the class: 4
-        return float(config.sampling_guidance)
+        guidance = self.pipe.default_guidance
+        return float(GeneratorConfig.sampling_guidance) if guidance is None else guidance
 
     # -- handlers -------------------------------------------------------------------------------
     def check_generate(

@@ -261,6 +261,12 @@ class TextToMotion:
         configs = [m.config for m in (self.generator, self.diffusion) if m is not None]
         return max((c.unit_length for c in configs), default=1)
 
+    @property
+    def default_guidance(self) -> float | None:
+        """The token guidance `generate` uses when none is given: the generator's
+        `GeneratorConfig.sampling_guidance` (a bundle may set its own); None without a generator."""
+        return None if self.generator is None else float(self.generator.config.sampling_guidance)
+
     def round_frames(self, frames: float) -> int:
         """A duration in frames rounded to a multiple of `frame_unit`; the range is not checked
         (see `length_range`)."""
@@ -353,8 +359,8 @@ class TextToMotion:
             raise PipelineError("no texts given")
         batch = len(texts)
         seed = check_seed(seed)
-        if guidance is None and self.generator is not None:  # the model's default
-            guidance = self.generator.config.sampling_guidance
+        if guidance is None:
+            guidance = self.default_guidance
         _check_sampling(guidance, steps, temperature, topk, diffusion_steps, diffusion_guidance)
         if samples is None:
             samples = occurrence_indices(texts)
