@@ -96,3 +96,56 @@ def test_an_interrupt_waits_for_running_jobs_and_leaves_nothing(tmp_path):
             raise KeyboardInterrupt
     # the folder the block created is removed again, with nothing in it
     assert not (tmp_path / "o").exists()
+
+
+def test_a_drawing_process_gives_the_same_files(tmp_path):
+    """The animation drawn by a worker process is byte for byte the one drawn in the caller."""
+    files = {}
+    for processes in (0, 1):
+        out = tmp_path / f"p{processes}"
+        outputs = StagedOutputs(out, workers=1, processes=processes)
+        outputs.start()
+        with outputs:
+            files[processes] = _write(outputs, "000_slide")
+        assert sorted(p.name for p in out.iterdir()) == sorted(files[processes].values())
+    assert files[0] == files[1]
+    for name in files[0].values():
+        if not name.endswith(".json"):
+            assert (tmp_path / "p0" / name).read_bytes() == (tmp_path / "p1" / name).read_bytes()
+
+
+def test_a_failing_drawing_process_fails_the_batch_and_writes_nothing(tmp_path):
+    """An error raised in the worker process (joints with NaN) reaches the caller by name, and
+    nothing of the batch is moved into the folder."""
+    from dcmotion.io.render import render_motion
+    from dcmotion.motion import MotionShapeError
+
+    (tmp_path / "old.txt").write_text("previous")
+    bad = walking_pose(frames=6).astype(np.float32)
+    bad[3, 5, 1] = np.nan
+    with pytest.raises(MotionShapeError, match="NaN"):
+        with StagedOutputs(tmp_path, processes=1) as outputs:
+            outputs.path("a.txt").write_text("a")
+            outputs.submit_process(render_motion, outputs.path("b.gif"), bad, "t2m")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.txt"]
+
+
+def test_an_interrupt_stops_the_drawing_process_and_leaves_nothing(tmp_path):
+    outputs = StagedOutputs(tmp_path / "o", processes=1)
+    outputs.start()
+    with pytest.raises(KeyboardInterrupt):
+        with outputs:
+            _write(outputs, "000_slide")
+            raise KeyboardInterrupt
+    assert not (tmp_path / "o").exists()
+    assert outputs._process_pool is None  # shut down: no worker left running
+
+
+def test_the_renderer_does_not_import_torch():
+    """What a drawing process imports: the renderer and the skeletons, without torch."""
+    import subprocess
+    import sys
+
+    code = "import sys, dcmotion.io.render, dcmotion.io.outputs; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

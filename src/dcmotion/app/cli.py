@@ -965,28 +965,35 @@ def generate(args: argparse.Namespace) -> int:
 
     jobs = [(i, k, p) for i, p in enumerate(prompts) for k in range(args.num_samples)]
     stems = [motion_stem(i, p, k if args.num_samples > 1 else None) for i, k, p in jobs]
-    # with several motions, the slow files (animation, BVH) of one are written in the
-    # background while the next is generated, on a core kept free for them
+    # with several motions, the slow files of one are written in the background while the
+    # next is fitted and written: the BVH and the GLB by a thread, the animation by a worker
+    # process (its drawing holds the interpreter lock), on cores kept free for them
     background = 1 if len(jobs) > 1 else 0
-    outputs = StagedOutputs(args.out, force=args.force, workers=background)
+    drawing = background if args.format != "none" else 0
+    outputs = StagedOutputs(args.out, force=args.force, workers=background, processes=drawing)
     outputs.check([n for s in stems for n in motion_files(s, args.format).values()])
 
     start = time.perf_counter()
-    set_threads(args.threads, reserve=background)
-    pipe = load_model(args.model)
-    load_s = time.perf_counter() - start
-    pipe_fps = pipe.fps
-    lo, hi = pipe.length_range
-    frames = None
-    if args.seconds is not None or args.frames is not None:
-        raw = args.frames if args.frames is not None else args.seconds * pipe_fps
-        frames = pipe.round_frames(raw)
-        if not lo <= frames <= hi:
-            what = f"{args.frames} frames" if args.frames is not None else f"{args.seconds} s"
-            raise CommandError(
-                f"duration {what} is outside the model's range {lo}..{hi} frames "
-                f"({lo / pipe_fps:.1f}..{hi / pipe_fps:.1f} s at {pipe_fps:g} fps)"
-            )
+    outputs.start()  # the drawing process starts while the model loads
+    try:
+        set_threads(args.threads, reserve=background + drawing)
+        pipe = load_model(args.model)
+        load_s = time.perf_counter() - start
+        pipe_fps = pipe.fps
+        lo, hi = pipe.length_range
+        frames = None
+        if args.seconds is not None or args.frames is not None:
+            raw = args.frames if args.frames is not None else args.seconds * pipe_fps
+            frames = pipe.round_frames(raw)
+            if not lo <= frames <= hi:
+                what = f"{args.frames} frames" if args.frames is not None else f"{args.seconds} s"
+                raise CommandError(
+                    f"duration {what} is outside the model's range {lo}..{hi} frames "
+                    f"({lo / pipe_fps:.1f}..{hi / pipe_fps:.1f} s at {pipe_fps:g} fps)"
+                )
+    except BaseException:
+        outputs.stop()
+        raise
 
     from tqdm import tqdm
 

@@ -15,20 +15,25 @@ which say where the written feet stand (`RigidMotion.planted`: a foot they call 
 less than 1 cm to the next frame; where a generated foot glides under a "planted" label, the
 label is dropped). The record counts both ("foot_contacts").
 
-Files off the hot path: with `StagedOutputs(..., workers=N)` the animation, the BVH and the GLB
-(the slow files: a 196-frame GIF takes a few tenths of a second) are written by N background
-threads while the caller generates the next motion; `commit` waits for them, and an error in any
-of them fails the whole batch like an error in the caller (nothing is moved into the folder).
+Files off the hot path: with `StagedOutputs(..., workers=N)` the BVH and the GLB are written by
+N background threads while the caller goes on with the next motion; with `processes=M` the
+animation (the slowest file: a 196-frame GIF takes about 0.2 s of drawing and encoding, most of
+it Python that holds the interpreter lock) is drawn by M worker processes, started by `start()`
+(they import the renderer, not torch, while the caller loads its model). `commit` waits for every
+job, and an error in any of them fails the whole batch like an error in the caller (nothing is
+moved into the folder). Worker processes ignore Ctrl-C: the caller's handler stops them.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import re
 import shutil
+import signal
 import tempfile
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +69,17 @@ def motion_files(stem: str, video: str | None = "gif", bvh: bool = True) -> dict
     return files
 
 
+def _ignore_interrupt() -> None:
+    """Worker-process initialiser: Ctrl-C reaches the whole process group; the caller handles
+    it (stops the pool, removes the staging folder), so a worker does not die mid-file."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _import_renderer() -> None:
+    """A worker process's first job: import what drawing an animation needs (not torch)."""
+    import dcmotion.io.render  # noqa: F401
+
+
 class StagedOutputs:
     """Stage files for `folder`, move them in on `commit()`; discard them on error.
 
@@ -71,9 +87,17 @@ class StagedOutputs:
     KeyboardInterrupt) removes the staging folder and re-raises.
 
     workers: background threads for `submit` (0: `submit` runs the job at once).
+    processes: worker processes for `submit_process` (0: it goes to `submit`); its jobs must
+    be picklable (module-level functions, arrays, paths).
     """
 
-    def __init__(self, folder: str | os.PathLike, force: bool = False, workers: int = 0) -> None:
+    def __init__(
+        self,
+        folder: str | os.PathLike,
+        force: bool = False,
+        workers: int = 0,
+        processes: int = 0,
+    ) -> None:
         # "a/missing/../b" is a/b: normalised before mkdir, which would create a/missing too
         self.folder = Path(os.path.normpath(folder))
         self.force = force
@@ -81,8 +105,22 @@ class StagedOutputs:
         self._staging: Path | None = None
         self._created: list[Path] = []  # folders made by __enter__, removed again on error
         self.workers = int(workers)
+        self.processes = int(processes)
         self._pool: ThreadPoolExecutor | None = None
+        self._process_pool: ProcessPoolExecutor | None = None
         self._jobs: list[Future] = []
+
+    def start(self) -> None:
+        """Start the worker processes now (spawned: no forked torch state), so that their
+        start-up overlaps the caller's own (loading a model); the first job waits otherwise."""
+        if self.processes > 0 and self._process_pool is None:
+            self._process_pool = ProcessPoolExecutor(
+                self.processes,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_ignore_interrupt,
+            )
+            for _ in range(self.processes):
+                self._process_pool.submit(_import_renderer)
 
     def submit(self, fn, *args, **kwargs) -> None:
         """Run `fn(*args, **kwargs)` (it writes to `path(...)` names) in a background thread;
@@ -92,7 +130,19 @@ class StagedOutputs:
             return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="dcmotion-files")
-        self._jobs.append(self._pool.submit(fn, *args, **kwargs))
+        self._queue(self._pool, fn, args, kwargs)
+
+    def submit_process(self, fn, *args, **kwargs) -> None:
+        """`submit`, but in a worker process when there are `processes` (fn and its arguments
+        picklable)."""
+        if self.processes < 1:
+            self.submit(fn, *args, **kwargs)
+            return
+        self.start()
+        self._queue(self._process_pool, fn, args, kwargs)
+
+    def _queue(self, pool: Executor, fn, args, kwargs) -> None:
+        self._jobs.append(pool.submit(fn, *args, **kwargs))
         # an early failure stops the batch at the next sample, not after all of them
         for job in self._jobs:
             if job.done() and job.exception() is not None:
@@ -110,12 +160,13 @@ class StagedOutputs:
         if error is not None:
             raise error
 
-    def _stop(self) -> None:
+    def stop(self) -> None:
         """Cancel the jobs not started and wait for the running ones (they write only inside
         the staging folder, which is removed next)."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        for pool in (self._pool, self._process_pool):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+        self._pool = self._process_pool = None
         self._jobs = []
 
     def check(self, names: list[str]) -> None:
@@ -176,11 +227,11 @@ class StagedOutputs:
             try:
                 self.commit()
             finally:
-                self._stop()
+                self.stop()
                 if self._staging is not None:
                     shutil.rmtree(self._staging, ignore_errors=True)
             return False
-        self._stop()
+        self.stop()
         if self._staging is not None:
             shutil.rmtree(self._staging, ignore_errors=True)
             self._staging = None
@@ -210,9 +261,10 @@ def write_motion(
     docstring) in every other file and the features' contact channels by the fitted motion's;
     the record gets "skeleton_fit" (how far the fitted joints are from the model's, metres)
     and "foot_contacts". `record` is written as `<stem>.json` together with the file names;
-    video "gif", "mp4" or None / "none" (no animation). The animation, the BVH and the GLB go
-    through `outputs.submit` (in the background when `outputs` has workers); the arrays are
-    copied first, so the caller may reuse its own.
+    video "gif", "mp4" or None / "none" (no animation). The animation goes
+    through `outputs.submit_process` (a worker process when `outputs` has processes) and the BVH
+    and the GLB through `outputs.submit` (background threads when it has workers); the arrays
+    are copied first, so the caller may reuse its own.
     """
     from dcmotion.io.bvh import write_bvh
     from dcmotion.io.files import save_npy
@@ -259,7 +311,7 @@ def write_motion(
     save_npy(outputs.path(files["features"]), features)
     save_npy(outputs.path(files["joints"]), joints)
     if "animation" in files:
-        outputs.submit(
+        outputs.submit_process(
             render_motion,
             outputs.path(files["animation"]),
             joints,

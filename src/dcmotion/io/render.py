@@ -36,15 +36,9 @@ from pathlib import Path
 import numpy as np
 
 from dcmotion.io.files import MotionFileError, atomic_path, load_npy
-from dcmotion.motion import (
-    SKELETONS,
-    MotionShapeError,
-    Normalizer,
-    Skeleton,
-    feature_layout,
-    features_to_joints,
-    get_skeleton,
-)
+from dcmotion.motion.errors import MotionShapeError
+from dcmotion.motion.layout import feature_layout
+from dcmotion.motion.skeleton import SKELETONS, Skeleton, get_skeleton
 
 __all__ = [
     "LEFT_COLOR",
@@ -212,10 +206,14 @@ def load_joints(
             if name == "std" and (stat < 0).any():
                 raise MotionFileError(f"{stat_path}: std has negative values, expected >= 0")
             stats[name] = stat
+        from dcmotion.motion.normalizer import Normalizer
+
         array = Normalizer(stats["mean"], stats["std"], skeleton=skel.name).denormalize(
             array.astype(np.float32)
         )
     if is_features:
+        from dcmotion.motion.features import features_to_joints  # imports torch
+
         joints = features_to_joints(np.asarray(array, dtype=np.float32), skel)
     else:
         joints = np.asarray(array, dtype=np.float32)

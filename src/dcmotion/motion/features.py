@@ -20,6 +20,7 @@ import warnings
 import numpy as np
 import torch
 
+from dcmotion.motion.errors import MotionShapeError
 from dcmotion.motion.kinematics import (
     facing_direction,
     forward_kinematics,
@@ -58,10 +59,6 @@ HEADING_SMOOTH_SIGMA = 20.0
 #: per-joint intermediates in the CPU cache (larger batches run slower per frame;
 #: benchmarks/bench_motion.py).
 CONVERT_FRAMES = 8192
-
-
-class MotionShapeError(ValueError):
-    """A motion array of the wrong shape, size or content."""
 
 
 class HeadingWrapWarning(UserWarning):
