@@ -7,8 +7,10 @@ Sizes of the `cpu` presets (configs/generator/cpu.yaml, configs/ar/cpu.yaml): d 
 4 heads, ff 512, K 512; N 49 tokens (196 frames, 4 frames a token); masked S = 10 steps.
 The autoregressive generator is timed twice: `generate` (each step runs the new token alone,
 with a key/value cache) and a loop over `logits(prefix)` that recomputes the whole prefix every
-step, the way a decoder without a cache samples. Prints the median and minimum of repeated
-runs for one sentence and a batch of 32.
+step, the way a decoder without a cache samples. "AR cache g=3 d=16" runs the same loop (layers,
+heads, N, K, guidance 3 as bundled) at width 16: its time is what the step's operations cost
+beyond their arithmetic (dispatch, Python), the floor no faster matrix product lowers. Prints
+the median and minimum of repeated runs for one sentence and a batch of 32.
 """
 
 from __future__ import annotations
@@ -68,6 +70,9 @@ def main() -> None:
     torch.manual_seed(0)
     masked = MaskedStructuralGenerator(MaskedGeneratorConfig(**sizes)).eval()
     ar = AutoregressiveGenerator(AutoregressiveGeneratorConfig(**sizes)).eval()
+    narrow = AutoregressiveGenerator(
+        AutoregressiveGeneratorConfig(**{**sizes, "d_model": 16, "ff_size": 16})
+    ).eval()
     frames = 4 * args.tokens
     print(f"threads {args.threads}, N {args.tokens}, {frames} frames")
     for b in (1, 32):
@@ -78,14 +83,16 @@ def main() -> None:
         def masked_run(guidance):
             return lambda: masked.generate(cond, lengths, steps=10, guidance=guidance, generator=g)
 
-        def ar_run(guidance):
-            return lambda: ar.generate(cond, lengths, guidance=guidance, generator=g)
+        def ar_run(guidance, model=ar):
+            return lambda: model.generate(cond, lengths, guidance=guidance, generator=g)
 
         rows = [
             ("masked S=10 g=4", masked_run(4.0)),
             ("masked S=10 g=1", masked_run(1.0)),
             ("AR cache g=1", ar_run(1.0)),
+            ("AR cache g=3", ar_run(3.0)),
             ("AR cache g=4", ar_run(4.0)),
+            ("AR cache g=3 d=16", ar_run(3.0, narrow)),
             ("AR no cache g=1", lambda: recompute_prefix(ar, cond, lengths, 1.0, g)),
         ]
         for name, fn in rows:
