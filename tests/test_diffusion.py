@@ -70,6 +70,70 @@ def test_schedulers_have_the_papers_settings():
     assert sampler.timesteps.tolist() == list(range(981, 0, -20))
 
 
+@pytest.mark.parametrize("prediction", ["epsilon", "sample", "v_prediction"])
+@pytest.mark.parametrize("spacing", ["leading", "trailing"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_our_ddim_sampler_is_diffusers_ddim_bit_for_bit(prediction, spacing, dtype):
+    """`DDIMSampler` against diffusers' DDIMScheduler with MLD's settings: the same timesteps,
+    alpha-bars and samples, bit for bit, for every parameterisation, spacing, step count, eta
+    and dtype (a network that is a fixed nonlinear function of x_t and t)."""
+    from diffusers import DDIMScheduler
+
+    from dcmotion.diffusion.schedule import DDIMSampler
+
+    for schedule in ("linear", "scaled_linear"):
+        config = NoiseScheduleConfig(
+            beta_schedule=schedule, prediction=prediction, timestep_spacing=spacing
+        )
+        theirs = DDIMScheduler(
+            num_train_timesteps=config.num_train_timesteps,
+            beta_start=config.beta_start,
+            beta_end=config.beta_end,
+            beta_schedule=config.beta_schedule,
+            clip_sample=False,
+            set_alpha_to_one=False,
+            steps_offset=1,
+            prediction_type=config.prediction,
+            timestep_spacing=config.timestep_spacing,
+        )
+        ours = DDIMSampler(config)
+        assert torch.equal(ours.alphas_cumprod, theirs.alphas_cumprod)
+        for steps in (1, 2, 4, 10, 50):
+            for eta in (0.0, 0.5):
+                theirs.set_timesteps(steps)
+                ours.set_timesteps(steps)
+                assert ours.timesteps.tolist() == theirs.timesteps.tolist()
+                gen = torch.Generator().manual_seed(steps)
+                x_ours = torch.randn(3, 4, 5, generator=gen).to(dtype)
+                x_theirs = x_ours.clone()
+                for t in ours.timesteps.tolist():
+                    noise = torch.randn(3, 4, 5, generator=gen).to(dtype)
+                    out = torch.tanh(x_ours * 0.7 + t / 500)  # the same "network" for both
+                    x_ours = ours.step(out, t, x_ours, eta=eta, noise=noise)
+                    out = torch.tanh(x_theirs * 0.7 + t / 500)
+                    x_theirs = theirs.step(
+                        out, t, x_theirs, eta=eta, variance_noise=noise
+                    ).prev_sample
+                    assert x_ours.dtype == x_theirs.dtype == dtype
+                    assert torch.equal(x_ours, x_theirs), (schedule, steps, eta, t)
+
+
+def test_sampling_does_not_import_diffusers():
+    """Generating draws the residual with our DDIM sampler: diffusers' import (a scan of every
+    installed package's metadata) is not paid by the first sentence."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, torch\n"
+        "from dcmotion.diffusion.schedule import NoiseScheduleConfig, ddim_sample\n"
+        "ddim_sample(lambda x, t: x, (1, 2, 3), NoiseScheduleConfig(), steps=4)\n"
+        "print('diffusers' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_add_noise_is_the_closed_form_forward_process():
     config = NoiseScheduleConfig(beta_schedule="scaled_linear")
     scheduler = train_scheduler(config)
@@ -109,7 +173,8 @@ def test_schedule_config_validation():
 
 
 def test_regression_targets_are_the_closed_forms():
-    x0, noise = torch.randn(4, 3, 2), torch.randn(4, 3, 2)
+    gen = torch.Generator().manual_seed(0)  # fixed values: the tolerance below is for these
+    x0, noise = torch.randn(4, 3, 2, generator=gen), torch.randn(4, 3, 2, generator=gen)
     t = torch.tensor([0, 10, 500, 999])
     abar = np.cumprod(1.0 - _betas(NoiseScheduleConfig()))[t.numpy()][:, None, None]
     for kind, want in (
@@ -119,7 +184,8 @@ def test_regression_targets_are_the_closed_forms():
     ):
         scheduler = train_scheduler(NoiseScheduleConfig(prediction=kind))
         got = regression_target(scheduler, x0, noise, t).numpy()
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+        # diffusers computes in float32 (sqrt of float32 alpha-bars): 1e-6 of unit values
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=2e-6)
     with pytest.raises(ValueError, match="prediction"):
         NoiseScheduleConfig(prediction="x0").validate()
 

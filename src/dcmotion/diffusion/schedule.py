@@ -8,9 +8,12 @@ scheduler for training and a DDIM one for sampling with `clip_sample=False`,
 ChenFengYe/motion-latent-diffusion @ 081ce31). Both
 beta schedules are offered (`beta_schedule`); every run records which one it used in its config.
 
-diffusers is imported only here and only when a scheduler is built (the import takes seconds).
-Both schedulers are built from the same `NoiseScheduleConfig`, so training and sampling always
-agree on the betas.
+Training uses diffusers' `DDPMScheduler` (imported only here, only when it is built: the import
+takes 0.2 s to seconds, as diffusers scans the metadata of every installed package). Sampling
+uses `DDIMSampler`, our own few lines of the same arithmetic as diffusers' `DDIMScheduler` with
+MLD's settings (tests/test_diffusion.py checks them equal step by step), so that generating a
+motion never imports diffusers. Both are built from the same `NoiseScheduleConfig`, so training
+and sampling always agree on the betas.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -28,6 +32,7 @@ __all__ = [
     "NoiseScheduleConfig",
     "train_scheduler",
     "sampling_scheduler",
+    "DDIMSampler",
     "ddim_sample",
     "add_noise",
     "regression_target",
@@ -125,22 +130,94 @@ def train_scheduler(config: NoiseScheduleConfig):
     )
 
 
-def sampling_scheduler(config: NoiseScheduleConfig):
-    """diffusers.DDIMScheduler with MLD's sampling settings (MLD configs/modules/scheduler.yaml)
-    and the config's timestep spacing (MLD's: leading)."""
-    from diffusers import DDIMScheduler
+@dataclass(frozen=True)
+class SamplerSettings:
+    """The settings code written for diffusers' schedulers reads from `scheduler.config`."""
 
-    return DDIMScheduler(
-        num_train_timesteps=config.num_train_timesteps,
-        beta_start=config.beta_start,
-        beta_end=config.beta_end,
-        beta_schedule=config.beta_schedule,
-        clip_sample=False,
-        set_alpha_to_one=False,
-        steps_offset=1,
-        prediction_type=config.prediction,
-        timestep_spacing=config.timestep_spacing,
-    )
+    num_train_timesteps: int
+    prediction_type: str
+
+
+class DDIMSampler:
+    """DDIM sampling (Song et al. 2021, "Denoising Diffusion Implicit Models", Eq. 12) with MLD's
+    settings (MLD configs/modules/scheduler.yaml): no clipping of x_0, the last step towards
+    alpha-bar_0 (diffusers' `set_alpha_to_one=False`), leading timesteps offset by 1.
+
+    The interface and the arithmetic of diffusers' `DDIMScheduler` (huggingface/diffusers,
+    src/diffusers/schedulers/scheduling_ddim.py: `set_timesteps`, `step`), in the same float32
+    operations in the same order, so a sample is the one diffusers gives
+    (tests/test_diffusion.py), without importing diffusers.
+
+    alphas_cumprod (T,) float32: alpha-bar_t of the config's betas; timesteps (S,) int64 after
+    `set_timesteps(S)`, from high to low.
+    """
+
+    init_noise_sigma = 1.0
+
+    def __init__(self, config: NoiseScheduleConfig) -> None:
+        self.config = SamplerSettings(config.num_train_timesteps, config.prediction)
+        self.spacing = config.timestep_spacing
+        self.alphas_cumprod = torch.cumprod(1.0 - _betas(config), dim=0)
+        self.final_alpha_cumprod = self.alphas_cumprod[0]
+        self.num_inference_steps: int | None = None
+        self.timesteps: Tensor | None = None
+
+    def set_timesteps(self, steps: int) -> None:
+        """The S timesteps a sampler of `steps` steps visits (SPACINGS)."""
+        total = self.config.num_train_timesteps
+        check_steps(steps, total)
+        self.num_inference_steps = steps
+        if self.spacing == "leading":
+            timesteps = (np.arange(0, steps) * (total // steps)).round()[::-1].copy()
+            timesteps = timesteps.astype(np.int64) + 1  # steps_offset 1
+        else:  # trailing
+            timesteps = np.round(np.arange(total, 0, -total / steps)).astype(np.int64) - 1
+        self.timesteps = torch.from_numpy(timesteps)
+
+    def step(
+        self, output: Tensor, t: int, x: Tensor, eta: float = 0.0, noise: Tensor | None = None
+    ) -> Tensor:
+        """x_{t-1} from x_t (B, ...) and the network's output at timestep t; `noise` (x's
+        shape) is DDIM's fresh noise, needed when eta > 0."""
+        if self.num_inference_steps is None:
+            raise RuntimeError("DDIMSampler.step before set_timesteps")
+        prev = t - self.config.num_train_timesteps // self.num_inference_steps
+        abar = self.alphas_cumprod[t]
+        abar_prev = self.alphas_cumprod[prev] if prev >= 0 else self.final_alpha_cumprod
+        beta = 1 - abar
+        kind = self.config.prediction_type
+        if kind == "epsilon":
+            x0 = (x - beta ** (0.5) * output) / abar ** (0.5)
+            eps = output
+        elif kind == "sample":
+            x0 = output
+            eps = (x - abar ** (0.5) * x0) / beta ** (0.5)
+        else:  # v_prediction
+            x0 = (abar**0.5) * x - (beta**0.5) * output
+            eps = (abar**0.5) * output + (beta**0.5) * x
+        variance = ((1 - abar_prev) / beta) * (1 - abar / abar_prev)
+        std = eta * variance ** (0.5)
+        out = abar_prev ** (0.5) * x0 + (1 - abar_prev - std**2) ** (0.5) * eps
+        if eta > 0:
+            if noise is None:
+                raise ValueError("DDIM with eta > 0 needs its noise")
+            out = out + std * noise
+        return out
+
+
+def _betas(config: NoiseScheduleConfig) -> Tensor:
+    """(T,) float32 betas of the config's schedule, as diffusers computes them."""
+    n = config.num_train_timesteps
+    if config.beta_schedule == "linear":
+        return torch.linspace(config.beta_start, config.beta_end, n, dtype=torch.float32)
+    root = torch.linspace(config.beta_start**0.5, config.beta_end**0.5, n, dtype=torch.float32)
+    return root**2
+
+
+def sampling_scheduler(config: NoiseScheduleConfig) -> DDIMSampler:
+    """The DDIM sampler of the config: MLD's sampling settings and the config's timestep
+    spacing (MLD's: leading)."""
+    return DDIMSampler(config)
 
 
 def predicted_x0(scheduler, output: Tensor, x_t: Tensor, timesteps: Tensor) -> Tensor:
@@ -206,13 +283,11 @@ def ddim_sample(
     elif tuple(noise.shape) != tuple(shape):
         raise ValueError(f"noise must have shape {tuple(shape)}, got {tuple(noise.shape)}")
     x = (noise * scheduler.init_noise_sigma).to(device=device, dtype=dtype)
-    for t in scheduler.timesteps:
-        t_batch = torch.full((shape[0],), int(t), dtype=torch.long, device=device)
+    for t in scheduler.timesteps.tolist():
+        t_batch = torch.full((shape[0],), t, dtype=torch.long, device=device)
         eps = eps_fn(x, t_batch)
         variance_noise = None
         if config.eta > 0:
             variance_noise = randn(shape, generator).to(device=device, dtype=dtype)
-        x = scheduler.step(
-            eps, int(t), x, eta=config.eta, variance_noise=variance_noise
-        ).prev_sample
+        x = scheduler.step(eps, t, x, eta=config.eta, noise=variance_noise)
     return x
