@@ -1,5 +1,5 @@
 """Residual diffusion (paper section III-D): the denoiser eps_psi(r_t, t, c, z_q), its noise
-schedule and DDIM sampler (diffusers), and the training stage."""
+schedule (diffusers' DDPM) and our DDIM sampler, and the training stage."""
 
 from dcmotion.diffusion.denoiser import CONDITIONS, TARGETS, DenoiserConfig, ResidualDenoiser
 from dcmotion.diffusion.schedule import (
