@@ -275,7 +275,6 @@ def ddim_sample(
         noise: the start x_T instead of drawing it.
     """
     steps = config.sampling_steps if steps is None else steps
-    check_steps(steps, config.num_train_timesteps)
     scheduler = sampling_scheduler(config)
     scheduler.set_timesteps(steps)
     if noise is None:
