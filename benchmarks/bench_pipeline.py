@@ -2,7 +2,7 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_pipeline.py [--model RUN] [--threads N] [--ddim 50 10] \\
-        [--precision float32|bfloat16] [--token-steps S]
+        [--precision float32|bfloat16|int8] [--token-steps S]
     .venv/bin/python benchmarks/bench_pipeline.py --steps-sweep RUN --data DIR
 
 Timing (default): every variant runs in its own process (so its peak RSS is its own) with the
@@ -183,7 +183,7 @@ def main() -> None:
     ap.add_argument("--variant", help=argparse.SUPPRESS)
     ap.add_argument(
         "--precision",
-        choices=["float32", "bfloat16"],
+        choices=["float32", "bfloat16", "int8"],
         default="float32",
         help="the pipeline's network arithmetic (TextToMotion.__call__)",
     )

@@ -32,6 +32,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a module's tests: tiny models run fastest on one, and the suite
+    does not fight other jobs for the cores (`pytestmark = pytest.mark.usefixtures(...)`)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def bundled_pipeline():
+    """The bundled model as a `TextToMotion`; skips where the installation has none."""
+    from dcmotion.app.assets import default_model
+    from dcmotion.pipelines import TextToMotion
+
+    model = default_model()
+    if model is None:
+        pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
+    return TextToMotion.from_pretrained(model)
+
+
 def require(path: Path) -> Path:
     """Skip the calling test, naming the path, when a file from ../shared is absent."""
     if not path.exists():

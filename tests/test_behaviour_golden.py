@@ -26,14 +26,8 @@ def golden():
 
 
 @pytest.fixture(scope="module")
-def pipe():
-    from dcmotion.app.assets import default_model
-    from dcmotion.pipelines import TextToMotion
-
-    model = default_model()
-    if model is None:
-        pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
-    return TextToMotion.from_pretrained(model)
+def pipe(bundled_pipeline):
+    return bundled_pipeline
 
 
 def test_the_bundled_model_reproduces_the_stored_samples(golden, pipe):

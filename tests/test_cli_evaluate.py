@@ -6,7 +6,9 @@ import pytest
 
 from dcmotion.app.assets import default_model
 from dcmotion.app.cli import main
-from tests.test_evaluation_stage import TINY, glove, one_thread, toy_folder  # noqa: F401
+from tests.test_evaluation_stage import TINY, glove, toy_folder  # noqa: F401
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 OVERRIDES = [f"model.{k}={v}" for k, v in TINY.items()] + [
     "data.min_motion_len=24",

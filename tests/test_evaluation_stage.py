@@ -27,6 +27,8 @@ from dcmotion.training import CheckpointError, ConfigError, fit, from_dict, load
 from dcmotion.training.config import available_presets, load_config
 from tests.conftest import synthetic_motion
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 # 8 classes, each a walking speed and a turn; the caption names both
 SPEEDS = {"slowly": 0.4, "quickly": 2.4}
 TURNS = {
@@ -60,15 +62,6 @@ TINY = dict(
     dim_movement_dec_hidden=32,
     dim_movement_latent=32,
 )
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models run fastest on one thread (and do not fight other jobs for the cores)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def caption(speed: str, side: str, amount: str) -> Caption:

@@ -33,6 +33,8 @@ from dcmotion.generators import (
     top_k_filter,
 )
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 K, N, C = 16, 16, 8  # codes, tokens, text vector size of the tiny models
 SIZES = dict(
     num_codes=K,
@@ -44,15 +46,6 @@ SIZES = dict(
     ff_size=64,
     dropout=0.0,
 )
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny models run fastest on one thread (and do not fight other jobs for the cores)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def seeded(seed: int) -> torch.Generator:

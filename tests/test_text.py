@@ -28,6 +28,8 @@ from dcmotion.text import (
 )
 from dcmotion.text.encoders import _tokenizer_sha256
 
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 SENTENCES = [
     "a man walks forward.",
     "A person jumps, turns around (twice!) and then -- slowly -- sits down; then stands up again?",
@@ -41,15 +43,6 @@ NON_ASCII = [
     "a person dances 💃 happily",
     "naïve Ünïcödé",
 ]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    # 2-core machine shared with other jobs: one intra-op thread avoids oversubscription stalls
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture

@@ -827,12 +827,14 @@ def _read_prompts(path: Path) -> list[str]:
 PRECISION_ARG = arg(
     "--precision",
     type=resolve_precision,
-    choices=["float32", "bfloat16"],
+    choices=["float32", "bfloat16", "int8"],
     default="float32",
-    metavar="{float32,bfloat16,auto}",
+    metavar="{float32,bfloat16,int8,auto}",
     help="network arithmetic; auto: bfloat16 where the CPU computes it natively "
     "(AVX512-BF16 or AMX), else float32. bfloat16 changes the samples a "
-    "little and is about 2x faster on such CPUs (docs/performance.md)",
+    "little and is faster at large batches on such CPUs; int8 (CPU) stores the text "
+    "encoder's and the token generator's weights in int8, faster for a few sentences "
+    "(docs/performance.md)",
 )
 
 #: --format of generate and edit (dcmotion.io.outputs.VIDEO_FORMATS, not imported here: numpy)

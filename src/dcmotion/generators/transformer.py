@@ -31,6 +31,7 @@ from dcmotion.generators.length import (
     UNIT_LENGTH,
     check_lengths,
 )
+from dcmotion.int8 import in_projection
 
 __all__ = [
     "GeneratorConfig",
@@ -341,11 +342,10 @@ def _attention(
     """
     batch, size, dim = query.shape
     heads = attn.num_heads
-    weight, bias = attn.in_proj_weight, attn.in_proj_bias
     if memory is None:
-        q, k, v = (_split_heads(t, heads) for t in F.linear(query, weight, bias).chunk(3, dim=-1))
+        q, k, v = (_split_heads(t, heads) for t in in_projection(attn, query).chunk(3, dim=-1))
     else:
-        q = _split_heads(F.linear(query, weight[:dim], bias[:dim]), heads)
+        q = _split_heads(in_projection(attn, query, "q"), heads)
         k, v = memory if isinstance(memory, tuple) else memory_projections(attn, memory)
     mask = None if keep is None else keep[:, None, None, :]
     out = _attend(q, k, v, mask, causal)
@@ -379,9 +379,7 @@ def _plain_attention(q: Tensor, k: Tensor, v: Tensor, keep: Tensor | None, causa
 
 def memory_projections(attn: nn.MultiheadAttention, memory: Tensor) -> tuple[Tensor, Tensor]:
     """The keys and values of `attn` for memory (B, K, d): two (B, heads, K, d / heads)."""
-    dim = memory.shape[-1]
-    weight, bias = attn.in_proj_weight[dim:], attn.in_proj_bias[dim:]
-    k, v = F.linear(memory, weight, bias).chunk(2, dim=-1)
+    k, v = in_projection(attn, memory, "kv").chunk(2, dim=-1)
     return _split_heads(k, attn.num_heads), _split_heads(v, attn.num_heads)
 
 
@@ -424,8 +422,9 @@ def _cached_self_attention(
     batch, size, dim = query.shape
     heads = attn.num_heads
     # (B, Q, 3d) -> (3, B, heads, Q, d / heads): q, k, v with their heads split, in few ops
-    qkv = F.linear(query, attn.in_proj_weight, attn.in_proj_bias)
-    qkv = qkv.view(batch, size, 3, heads, dim // heads).permute(2, 0, 3, 1, 4)
+    qkv = (
+        in_projection(attn, query).view(batch, size, 3, heads, dim // heads).permute(2, 0, 3, 1, 4)
+    )
     past = cache.length
     if index == len(cache.buffers):
         shape = (2, batch, heads, cache.capacity, dim // heads)
@@ -481,6 +480,13 @@ def _encoder_layer(
     """A pre-norm `nn.TransformerEncoderLayer` in eval mode on the next positions x (B, Q, d),
     its causal self-attention reading and extending `cache` (`_cached_self_attention`)."""
     x = x + _cached_self_attention(layer.self_attn, layer.norm1(x), cache, index)
+    return x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
+
+
+def _int8_encoder_layer(layer: nn.TransformerEncoderLayer, x: Tensor, causal: bool) -> Tensor:
+    """A pre-norm `nn.TransformerEncoderLayer` of an int8 copy (`dcmotion.int8.int8_copy`) in
+    eval mode on x (B, L, d): torch's own forward multiplies by the float weights."""
+    x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
     return x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
 
 
@@ -563,7 +569,10 @@ class ConditionalTransformer(nn.Module):
                 x = _decoder_layer(layer, x, memory, i, causal)
         else:
             for layer in self.layers:
-                x = layer(x, src_mask=mask, is_causal=causal)
+                if hasattr(layer.self_attn, "int8_in_proj"):  # `dcmotion.int8.int8_copy`
+                    x = _int8_encoder_layer(layer, x, causal)
+                else:
+                    x = layer(x, src_mask=mask, is_causal=causal)
         return self.norm(x)
 
     def extend(

@@ -51,7 +51,7 @@ from dcmotion.tokenizer.model import RESIDUAL_KINDS
 __all__ = ["TextToMotion", "MotionBatch", "PipelineError"]
 
 #: Arithmetic the networks can run in (`TextToMotion.__call__`).
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("float32", "bfloat16", "int8")
 #: Bounds of the sampling settings `generate` accepts: far beyond any useful value (guidance
 #: 1-10 and temperature 0-2 are the useful ranges), tight enough that a typo such as 1e30 is an
 #: error instead of a motion whose every token is the same.
@@ -145,6 +145,7 @@ class TextToMotion:
         for module in (self.tokenizer, self.generator, self.diffusion, self.length_estimator):
             if module is not None:
                 module.to(self.device)
+        self._int8: TextToMotion | None = None  # `int8_pipeline`, built on first use
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -290,24 +291,54 @@ class TextToMotion:
         texts: str | list[str],
         lengths: int | list[int] | None = None,
         *,
-        precision: Literal["float32", "bfloat16"] = "float32",
+        precision: Literal["float32", "bfloat16", "int8"] = "float32",
         **settings,
     ) -> MotionBatch:
         """Generate one motion per text (`generate` has the arguments and settings).
 
-        precision: "float32", or "bfloat16" to run the generator and the denoiser under
+        precision: "float32"; "bfloat16" to run the generator and the denoiser under
             `torch.autocast` in bfloat16 (the decoder stays float32), faster on CPUs with
-            bfloat16 units; the samples differ from float32 ones (docs/performance.md has the
-            speed and the protocol's metrics of both).
+            bfloat16 units; or "int8" (CPU) to run the text encoder and the token generator
+            with int8 weights (`int8_pipeline`). The samples of both differ
+            from float32 ones (docs/performance.md has the speed and the protocol's metrics).
         """
         if precision not in PRECISIONS:
             raise PipelineError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
+        pipe = self.int8_pipeline() if precision == "int8" else self
         with torch.autocast(
             self.device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16"
         ):
-            out = self.generate(texts, lengths, **settings)
+            out = pipe.generate(texts, lengths, **settings)
         out.settings["precision"] = precision
         return out
+
+    def int8_pipeline(self) -> TextToMotion:
+        """This pipeline with the text encoder and the token generator converted to int8
+        weights (`dcmotion.int8.int8_copy`: one scale per output row, products with bfloat16
+        activations), built once and kept. The length estimator, the
+        denoiser and the decoder are this pipeline's own, in float32 (the denoiser's one or
+        few steps gain nothing measurable; the decoder's rounding would show in the joints).
+        PipelineError off the CPU or where torch has no int8 engine."""
+        if self._int8 is None:
+            from dcmotion.int8 import int8_available, int8_copy
+
+            if self.device.type != "cpu":
+                raise PipelineError(f"precision 'int8' runs on the CPU, not on {self.device}")
+            if not int8_available():
+                raise PipelineError(
+                    f"precision 'int8' needs torch._weight_int8pack_mm, which torch "
+                    f"{torch.__version__} does not have"
+                )
+            generator = None if self.generator is None else int8_copy(self.generator)
+            self._int8 = TextToMotion(
+                self.tokenizer,
+                self.text_encoder.int8_copy(),
+                generator,
+                self.diffusion,
+                self.length_estimator,
+                device=self.device,
+            )
+        return self._int8
 
     @torch.no_grad()
     def generate(

@@ -50,6 +50,7 @@ attention and zeroed in `tokens`. `L` is the longest tokenised length in the cal
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import json
 import warnings
@@ -330,6 +331,17 @@ class TextEncoder(ABC):
                 f"the model was trained with another text encoder ({details}); load the encoder "
                 f"it was trained with (recorded name {recorded.get('name')!r})"
             )
+
+    def int8_copy(self) -> TextEncoder:
+        """This encoder with its transformer's linear layers in int8 (`dcmotion.int8`): pooled
+        vectors within int8 rounding of this encoder's. Its identity says "int8", so no cache
+        mixes its features with float32 ones."""
+        from dcmotion.int8 import int8_copy
+
+        out = copy.copy(self)
+        out._identity = {**self.identity(), "arithmetic": "int8"}
+        out.model = int8_copy(self.model)
+        return out
 
     def __deepcopy__(self, memo: dict) -> TextEncoder:
         # frozen weights are never modified, so copies of a model that holds the encoder share it
