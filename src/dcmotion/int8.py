@@ -12,10 +12,10 @@ torchao's `int8_weight_only` do for language models):
 
 Nothing is calibrated and the activations keep a float format, so BERT-like text encoders,
 whose activations have outlying channels that per-tensor int8 activations round badly, stay
-close to float32 (MiniLM's pooled vectors: cosine above 0.998 to float32's, tests/test_int8.py). At the sizes here a
-sampling step multiplies two rows by a few hundred kilobytes of weights and is bound by moving
-them; int8 weights are a quarter of float32's bytes (docs/performance.md has the speed and the
-protocol's metrics).
+close to float32 (MiniLM's pooled vectors: cosine above 0.998 to float32's). At the sizes here
+a sampling step multiplies two rows by a few hundred kilobytes of weights and is bound by
+moving them; int8 weights are a quarter of float32's bytes (docs/performance.md has the speed
+and the protocol's metrics).
 
 What is converted: every `nn.Linear`, and the input projection of every `nn.MultiheadAttention`
 (`in_projection`). torch's own attention and transformer-layer forwards read the float weights,
