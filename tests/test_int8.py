@@ -181,3 +181,18 @@ def test_generate_records_int8(tmp_path):
     assert main([*args, "--precision", "int8", "--threads", "1"]) == 0
     record = json.loads(next(out.glob("*.json")).read_text())
     assert record["settings"]["precision"] == "int8"
+
+
+def test_generate_without_the_int8_kernel_says_so_and_writes_nothing(tmp_path, monkeypatch, capsys):
+    import dcmotion.int8
+    from dcmotion.app.assets import default_model
+    from dcmotion.app.cli import main
+
+    if default_model() is None:
+        pytest.skip("this installation has no bundled model (src/dcmotion/assets/model)")
+    monkeypatch.setattr(dcmotion.int8, "int8_available", lambda: False)
+    out = tmp_path / "m"
+    args = ["generate", "a person waves", "-o", str(out), "--format", "none", "--frames", "40"]
+    assert main([*args, "--precision", "int8", "--threads", "1"]) == 1
+    assert "precision 'int8' needs torch._weight_int8pack_mm" in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())

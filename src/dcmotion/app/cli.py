@@ -980,6 +980,8 @@ def generate(args: argparse.Namespace) -> int:
     try:
         set_threads(args.threads, reserve=background + drawing)
         pipe = load_model(args.model)
+        if args.precision == "int8":  # converted with the loading, not in the first sentence
+            pipe.int8_pipeline()
         load_s = time.perf_counter() - start
         pipe_fps = pipe.fps
         lo, hi = pipe.length_range

@@ -156,6 +156,8 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
 
         model = model_or_default(args.model)
         pipe = TextToMotion.from_pretrained(model)
+        if args.precision == "int8":
+            pipe.int8_pipeline()
         if guidance is None:  # the model's default, named in the record
             guidance = pipe.default_guidance
         if pipe.diffusion is not None:  # the model's defaults, named in the record
