@@ -475,18 +475,20 @@ def _decoder_layer(
 
 
 def _encoder_layer(
-    layer: nn.TransformerEncoderLayer, x: Tensor, cache: KeyValueCache, index: int
+    layer: nn.TransformerEncoderLayer,
+    x: Tensor,
+    index: int,
+    causal: bool,
+    cache: KeyValueCache | None = None,
 ) -> Tensor:
-    """A pre-norm `nn.TransformerEncoderLayer` in eval mode on the next positions x (B, Q, d),
-    its causal self-attention reading and extending `cache` (`_cached_self_attention`)."""
-    x = x + _cached_self_attention(layer.self_attn, layer.norm1(x), cache, index)
-    return x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
-
-
-def _int8_encoder_layer(layer: nn.TransformerEncoderLayer, x: Tensor, causal: bool) -> Tensor:
-    """A pre-norm `nn.TransformerEncoderLayer` of an int8 copy (`dcmotion.int8.int8_copy`) in
-    eval mode on x (B, L, d): torch's own forward multiplies by the float weights."""
-    x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
+    """A pre-norm `nn.TransformerEncoderLayer` in eval mode by `_attention`, as
+    `_decoder_layer` without the cross-attention: x (B, L, d), or with `cache` (causal) the next
+    positions only, the self-attention reading and extending the cache. The full pass runs an
+    int8 copy's layers (`dcmotion.int8.int8_copy`), whose float weights torch's forward reads."""
+    if cache is None:
+        x = x + _attention(layer.self_attn, layer.norm1(x), causal=causal)
+    else:
+        x = x + _cached_self_attention(layer.self_attn, layer.norm1(x), cache, index)
     return x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
 
 
@@ -570,7 +572,7 @@ class ConditionalTransformer(nn.Module):
         else:
             for layer in self.layers:
                 if hasattr(layer.self_attn, "int8_in_proj"):  # `dcmotion.int8.int8_copy`
-                    x = _int8_encoder_layer(layer, x, causal)
+                    x = _encoder_layer(layer, x, 0, causal)
                 else:
                     x = layer(x, src_mask=mask, is_causal=causal)
         return self.norm(x)
@@ -615,7 +617,7 @@ class ConditionalTransformer(nn.Module):
                 x = _decoder_layer(layer, x, memory, i, causal=True, cache=cache)
         else:
             for i, layer in enumerate(self.layers):
-                x = _encoder_layer(layer, x, cache, i)
+                x = _encoder_layer(layer, x, i, causal=True, cache=cache)
         cache.advance(x.shape[1])
         return self.norm(x)
 

@@ -299,8 +299,8 @@ class TextToMotion:
         precision: "float32"; "bfloat16" to run the generator and the denoiser under
             `torch.autocast` in bfloat16 (the decoder stays float32), faster on CPUs with
             bfloat16 units; or "int8" (CPU) to run the text encoder and the token generator
-            with int8 weights (`int8_pipeline`). The samples of both differ
-            from float32 ones (docs/performance.md has the speed and the protocol's metrics).
+            with int8 weights (`int8_pipeline`). The samples of both differ from float32 ones
+            (docs/performance.md has the speed and the protocol's metrics).
         """
         if precision not in PRECISIONS:
             raise PipelineError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
@@ -315,10 +315,10 @@ class TextToMotion:
     def int8_pipeline(self) -> TextToMotion:
         """This pipeline with the text encoder and the token generator converted to int8
         weights (`dcmotion.int8.int8_copy`: one scale per output row, products with bfloat16
-        activations), built once and kept. The length estimator, the
-        denoiser and the decoder are this pipeline's own, in float32 (the denoiser's one or
-        few steps gain nothing measurable; the decoder's rounding would show in the joints).
-        PipelineError off the CPU or where torch has no int8 engine."""
+        activations), built once and kept. The length estimator, the denoiser and the decoder
+        are this pipeline's own, in float32 (the denoiser's one or few steps gain nothing
+        measurable; the decoder's rounding would show in the joints). PipelineError off the
+        CPU or where torch has no int8-weight kernel."""
         if self._int8 is None:
             from dcmotion.int8 import int8_available, int8_copy
 
