@@ -2,6 +2,7 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_generators.py [--threads T] [--tokens N] [--repeats R]
+    .venv/bin/python benchmarks/bench_generators.py --compile [--threads T]
 
 Sizes of the `cpu` presets (configs/generator/cpu.yaml, configs/ar/cpu.yaml): d 256, 4 layers,
 4 heads, ff 512, K 512; N 49 tokens (196 frames, 4 frames a token); masked S = 10 steps.
@@ -11,6 +12,15 @@ step, the way a decoder without a cache samples. "AR cache g=3 d=16" runs the sa
 heads, N, K, guidance 3 as bundled) at width 16: its time is what the step's operations cost
 beyond their arithmetic (dispatch, Python), the floor no faster matrix product lowers. Prints
 the median and minimum of repeated runs for one sentence and a batch of 32.
+
+--compile: what `torch.compile` (inductor, which builds C++ for the CPU) would save on the
+left-to-right steps at batch 1 with guidance (two rows). The N steps without sampling are timed
+three ways, in float32 and with int8 weights (`dcmotion.int8.int8_copy`): the shipped
+`ConditionalTransformer.extend` with its growing key/value cache; the step of fixed shapes
+that `generate(compiled=True)` compiles (`ConditionalTransformer.step_fixed`: every step
+attends over the cache's whole capacity with a mask and writes its keys and values with
+`index_copy_`, as gpt-fast compiles its decoding step), run eagerly; and that step compiled
+(`fullgraph=True, dynamic=False`; the compile time is printed).
 """
 
 from __future__ import annotations
@@ -50,11 +60,61 @@ def recompute_prefix(model: AutoregressiveGenerator, cond, lengths, guidance, ge
     return tokens
 
 
+def compile_comparison(ar: AutoregressiveGenerator, repeats: int) -> None:
+    """--compile: the N steps at batch 1, guidance on (two rows), three ways (module docstring)."""
+    from dcmotion.generators.transformer import KeyValueCache
+    from dcmotion.int8 import int8_available, int8_copy
+
+    n, dim = ar.config.num_tokens, ar.config.d_model
+    rows, capacity = 2, 2 + n
+    heads = ar.transformer.layers[0].self_attn.num_heads
+    models = [("float32", ar)] + ([("int8", int8_copy(ar))] if int8_available() else [])
+    for name, model in models:
+        cond, units = torch.randn(rows, 384), torch.full((rows,), n)
+        x = torch.randn(rows, 1, dim)
+
+        def shipped(model=model, cond=cond, units=units, x=x):
+            cache = KeyValueCache(capacity=capacity)
+            empty = x.new_zeros(rows, 0, dim)
+            hidden = model.transformer.extend(empty, cache, cond=cond, units=units)
+            for i in range(n):
+                logits = model.head(hidden[:, -1])
+                if i + 1 < n:
+                    hidden = model.transformer.extend(x, cache)
+            return logits
+
+        shape = (rows, heads, capacity, dim // heads)
+        keys = [torch.zeros(shape) for _ in model.transformer.layers]
+        values = [torch.zeros(shape) for _ in model.transformer.layers]
+        step = model._fixed_logits  # ConditionalTransformer.step_fixed and the head
+        positions = [torch.tensor([2 + i]) for i in range(n)]
+
+        def run(f, x=x, keys=keys, values=values, positions=positions):
+            return [f(x, p, keys, values) for p in positions]
+
+        with torch.inference_mode():
+            compiled = torch.compile(step, fullgraph=True, dynamic=False)
+            t0 = time.perf_counter()
+            compiled(x, positions[0], keys, values)
+            compile_s = time.perf_counter() - t0
+            for label, fn in [
+                ("cached extend (shipped)", shipped),
+                ("fixed-shape step", lambda f=step: run(f)),
+                ("fixed-shape, compiled", lambda f=compiled: run(f)),
+            ]:
+                med, best = bench(fn, repeats)
+                print(f"{name:7s} {label:24s} median {med:6.1f} ms  min {best:6.1f} ms", flush=True)
+        print(f"{name:7s} compile time {compile_s:.1f} s", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--tokens", type=int, default=49, help="N, tokens per motion")
     parser.add_argument("--repeats", type=int, default=7, help="timed runs at batch 1 (3 at 32)")
+    parser.add_argument(
+        "--compile", action="store_true", help="time torch.compile on the left-to-right steps"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     sizes = dict(
@@ -75,6 +135,9 @@ def main() -> None:
     ).eval()
     frames = 4 * args.tokens
     print(f"threads {args.threads}, N {args.tokens}, {frames} frames")
+    if args.compile:
+        compile_comparison(ar, args.repeats)
+        return
     for b in (1, 32):
         cond = torch.randn(b, 384)
         lengths = torch.full((b,), frames)

@@ -2,7 +2,7 @@
 
 Usage:
     .venv/bin/python benchmarks/bench_pipeline.py [--model RUN] [--threads N] [--ddim 50 10] \\
-        [--precision float32|bfloat16|int8] [--token-steps S]
+        [--precision float32|bfloat16|int8] [--token-steps S] [--compile]
     .venv/bin/python benchmarks/bench_pipeline.py --steps-sweep RUN --data DIR
 
 Timing (default): every variant runs in its own process (so its peak RSS is its own) with the
@@ -73,12 +73,13 @@ def _time(
     repeats: int,
     precision: str = "float32",
     token_steps: int | None = None,
+    compiled: bool = False,
 ) -> dict:
     texts = ["a person walks forward and waves with the right hand"] * batch
-    settings = dict(diffusion_steps=steps, precision=precision)
+    settings = dict(diffusion_steps=steps, precision=precision, compiled=compiled)
     if token_steps is not None:
         settings["steps"] = token_steps
-    pipe(texts, [196] * batch, seed=0, **settings)  # warm-up
+    pipe(texts, [196] * batch, seed=0, **settings)  # warm-up (and compilation, with compiled)
     totals, stages = [], []
     for r in range(repeats):
         t0 = time.perf_counter()
@@ -99,6 +100,7 @@ def run_variant(
     precision: str = "float32",
     ddim: tuple[int, ...] = (50, 10),
     token_steps: int | None = None,
+    compiled: bool = False,
 ) -> dict:
     torch.set_num_threads(threads)
     if variant == "trained":
@@ -107,11 +109,11 @@ def run_variant(
         pipe = TextToMotion.from_pretrained(model)
     else:
         pipe = _pipeline(variant)
-    result = {"variant": variant, "threads": threads, "precision": precision}
+    result = {"variant": variant, "threads": threads, "precision": precision, "compiled": compiled}
     for steps in ddim if pipe.diffusion is not None else (None,):
         tag = f"ddim{steps}" if steps else "no-diffusion"
-        result[f"b1_{tag}"] = _time(pipe, 1, steps, 7, precision, token_steps)
-        result[f"b32_{tag}"] = _time(pipe, 32, steps, 3, precision, token_steps)
+        result[f"b1_{tag}"] = _time(pipe, 1, steps, 7, precision, token_steps, compiled)
+        result[f"b32_{tag}"] = _time(pipe, 32, steps, 3, precision, token_steps, compiled)
     result["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     params = {
         name: sum(p.numel() for p in m.parameters())
@@ -205,6 +207,12 @@ def main() -> None:
         metavar="S",
         help="masked-generator steps (default: the model's own, 10 in the bundle)",
     )
+    ap.add_argument(
+        "--compile",
+        action="store_true",
+        help="compile the left-to-right generator's token steps (TextToMotion.generate's "
+        "compiled; timed after the warm-up that compiles them)",
+    )
     ap.add_argument("--steps-sweep", metavar="RUN")
     ap.add_argument("--data")
     args = ap.parse_args()
@@ -221,6 +229,7 @@ def main() -> None:
                     args.precision,
                     tuple(args.ddim),
                     args.token_steps,
+                    args.compile,
                 )
             )
         )
@@ -231,7 +240,7 @@ def main() -> None:
     token_steps = args.token_steps or "the model's"
     print(
         f"threads {args.threads}; 196 frames; {args.precision}; {token_steps} token steps; "
-        "medians (s)"
+        f"{'compiled' if args.compile else 'eager'} token steps; medians (s)"
     )
     for v in variants:
         cmd = [
@@ -248,6 +257,8 @@ def main() -> None:
         ]
         if args.token_steps is not None:
             cmd += ["--token-steps", str(args.token_steps)]
+        if args.compile:
+            cmd.append("--compile")
         if args.model:
             cmd += ["--model", args.model]
         res = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)

@@ -512,6 +512,91 @@ def test_cached_generation_draws_what_the_full_prefix_logits_draw(guidance, cros
     model.loss(got, cond, lengths, **kwargs)[0].backward()
 
 
+def test_fixed_shape_steps_give_the_rows_of_the_causal_pass():
+    """`ConditionalTransformer.step_fixed` (the step `compiled=True` compiles), run eagerly one
+    position at a time over preallocated keys and values, gives the rows of one causal pass:
+    the text and length tokens, then each token embedding with its learned position."""
+    model = ar_model().eval()
+    stack = model.transformer
+    g = seeded(7)
+    x = torch.randn(3, N, SIZES["d_model"], generator=g)
+    cond, units = torch.randn(3, C, generator=g), torch.tensor([10, 20, 30])
+    heads, dim = SIZES["num_heads"], SIZES["d_model"]
+    shape = (3, heads, 2 + N, dim // heads)
+    # positions not yet written hold garbage that the mask must weigh 0 (zeros in generate)
+    keys = [torch.full(shape, 1e6) for _ in stack.layers]
+    values = [torch.full(shape, 1e6) for _ in stack.layers]
+    inputs = torch.cat([stack._prefix(cond, units), x + stack.position], dim=1)
+    with torch.inference_mode():
+        rows = [
+            stack.step_fixed(inputs[:, p : p + 1], torch.tensor([p]), keys, values)
+            for p in range(2 + N)
+        ]
+        expected = stack(x, cond, units, causal=True)
+    torch.testing.assert_close(torch.cat(rows, dim=1), expected, atol=1e-5, rtol=1e-5)
+    stack.train()
+    with pytest.raises(ValueError, match="eval mode"):
+        stack.step_fixed(inputs[:, :1], torch.tensor([0]), keys, values)
+
+
+def _has_cxx() -> bool:
+    import shutil
+
+    return any(shutil.which(c) for c in ("g++", "c++", "clang++"))
+
+
+@pytest.mark.skipif(
+    not _has_cxx(), reason="torch.compile (inductor) needs a C++ compiler: none on PATH"
+)
+def test_compiled_steps_draw_the_uncompiled_tokens_and_batch_like_single():
+    """`generate(compiled=True)`: the token steps as one graph compiled by torch.compile draw
+    what the uncompiled key/value-cache steps draw (this tiny model's logits agree to
+    rounding), again on a second call, and a batch draws what each prompt draws alone. With
+    int8 weights (what compiling is for: `--precision int8` at batch 1) where torch has the
+    kernel, else float32; one compilation per batch size, about 20 s each."""
+    from dcmotion.int8 import int8_available, int8_copy
+
+    model = ar_model().eval()
+    if int8_available():
+        model = int8_copy(model)
+    _, cond, lengths = batch(2)
+
+    def draw(rows, compiled):
+        gens = [seeded(20 + b) for b in rows]
+        return model.generate(
+            cond[rows], lengths[rows], guidance=2.5, generator=gens, compiled=compiled
+        )
+
+    eager = draw([0, 1], False)
+    compiled = draw([0, 1], True)
+    assert torch.equal(compiled, eager)
+    assert torch.equal(draw([0, 1], True), compiled)
+    assert torch.equal(torch.cat([draw([0], True), draw([1], True)]), compiled)
+
+
+def test_compiled_steps_name_a_failed_compilation_and_refuse_cross_attention(monkeypatch):
+    """Where torch.compile cannot build the step (no C++ compiler, ...), generate raises a
+    RuntimeError that says so; cross-attention models are refused before compiling."""
+    import dcmotion.generators.autoregressive as ar
+
+    def no_compiler(fn, **kwargs):
+        def fails(*args):
+            raise RuntimeError("InvalidCxxCompiler: No working C++ compiler found")
+
+        return fails
+
+    monkeypatch.setattr(ar.torch, "compile", no_compiler)
+    _, cond, lengths = batch(1)
+    failed = "compiling the token steps with torch.compile failed.*C\\+\\+ compiler"
+    with pytest.raises(RuntimeError, match=failed):
+        ar_model().generate(cond, lengths, compiled=True)
+    words = torch.randn(1, 4, 5)
+    with pytest.raises(ValueError, match="without cross-attention"):
+        ar_model(cross_attention=True, word_dim=5).generate(
+            cond, lengths, words=words, compiled=True
+        )
+
+
 def test_a_tiny_autoregressive_generator_memorises_a_tiny_dataset():
     model = ar_model(cond_drop_prob=0.0, pkeep=1.0)
     tokens, cond, lengths = batch(8)

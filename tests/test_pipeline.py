@@ -315,6 +315,10 @@ def test_pipeline_bad_input(runs):
         TextToMotion.from_pretrained(runs["root"] / "missing")
     with pytest.raises(PipelineError, match="'tokenizer' checkpoint"):
         TextToMotion.from_pretrained(runs["tokenizer"])
+    # compiled token steps exist for the left-to-right generator only (this one is masked)
+    masked = "left-to-right token generator; this model's is masked"
+    with pytest.raises(PipelineError, match=masked):
+        pipe(["a person walks"], [40], compiled=True)
 
 
 def test_mismatched_stages_are_refused(runs, tiny_folder, tmp_path):  # noqa: F811

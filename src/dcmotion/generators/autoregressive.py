@@ -18,6 +18,7 @@ of N passes over growing prefixes (benchmarks/bench_generators.py measures both)
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -180,6 +181,7 @@ class AutoregressiveGenerator(nn.Module):
         temperature: float = 1.0,
         topk: int | None = None,
         generator: Generators = None,
+        compiled: bool = False,
     ) -> Tensor:
         """Tokens (B, N) int64 for text (B, C) and lengths (B,) frames, left to right.
 
@@ -188,6 +190,12 @@ class AutoregressiveGenerator(nn.Module):
         as in `MaskedStructuralGenerator.generate` (T2M-GPT uses no guidance: the default 1);
         `generator` may be one per sample (`dcmotion.seeding`).
         Runs in eval mode (no dropout) and restores the previous mode.
+
+        compiled: run each step as one graph compiled by `torch.compile` (inductor; it needs a
+            C++ compiler on the CPU): fixed shapes, one compilation per batch size, kept for
+            the life of the process (`ConditionalTransformer.step_fixed`). The logits match the
+            uncompiled steps' to rounding, so a rare token can differ; models with
+            cross-attention are not supported. RuntimeError where compiling fails.
         """
         c = self.config
         cond, words, word_mask = check_condition(cond, words, word_mask, c)
@@ -203,21 +211,77 @@ class AutoregressiveGenerator(nn.Module):
             with torch.inference_mode():
                 step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
                 guided = step.guidance != 1.0
-                cache = KeyValueCache(capacity=2 + c.num_tokens)
-                rows = len(step.cond)  # 2B with guidance: [conditional, null]
-                empty = self.token_embedding.weight.new_zeros(rows, 0, c.d_model)
-                hidden = self.transformer.extend(
-                    empty, cache, cond=step.cond, units=step.units, memory=step.memory
-                )
+                # logits (rows, K) of the first token, then next(ids, i): those of token i + 1
+                decode = self._fixed_steps if compiled else self._cached_steps
+                logits, advance = decode(step)
                 for i in range(c.num_tokens):
-                    logits = self.head(hidden[:, -1])  # the last position predicts token i
                     if guided:
                         logits = guide(*logits.chunk(2), step.guidance)
                     ids = draw_ids(logits, temperature, topk, generator)
                     tokens[:, i] = ids
                     if i + 1 < c.num_tokens:
-                        new = self.token_embedding(ids.repeat(2) if guided else ids)[:, None]
-                        hidden = self.transformer.extend(new, cache, memory=step.memory)
+                        logits = advance(ids.repeat(2) if guided else ids, i)
         finally:
             self.train(was_training)
         return tokens
+
+    def _cached_steps(self, step: StepCondition):
+        """(logits of token 0, advance) by `ConditionalTransformer.extend` and its cache: rows
+        = 2B with guidance ([conditional, null]), B without."""
+        c, rows = self.config, len(step.cond)
+        cache = KeyValueCache(capacity=2 + c.num_tokens)
+        empty = self.token_embedding.weight.new_zeros(rows, 0, c.d_model)
+        hidden = self.transformer.extend(
+            empty, cache, cond=step.cond, units=step.units, memory=step.memory
+        )
+
+        def advance(ids: Tensor, i: int) -> Tensor:
+            new = self.token_embedding(ids)[:, None]
+            return self.head(self.transformer.extend(new, cache, memory=step.memory)[:, -1])
+
+        return self.head(hidden[:, -1]), advance  # the last position predicts the next token
+
+    def _fixed_logits(
+        self, x: Tensor, position: Tensor, keys: list[Tensor], values: list[Tensor]
+    ) -> Tensor:
+        """The next token's logits (B, K) from one fixed-shape step (`step_fixed`)."""
+        return self.head(self.transformer.step_fixed(x, position, keys, values)[:, -1])
+
+    def _fixed_steps(self, step: StepCondition):
+        """`_cached_steps` by one compiled graph a position: the text and length tokens go in
+        one at a time (causal attention gives the same rows as passing them together)."""
+        c, t = self.config, self.transformer
+        if c.cross_attention:
+            raise ValueError("compiled steps support generators without cross-attention")
+        rows, heads = len(step.cond), t.layers[0].self_attn.num_heads
+        weight = self.token_embedding.weight
+        capacity = 2 + c.num_tokens
+        shape = (rows, heads, capacity, c.d_model // heads)
+        keys = [weight.new_zeros(shape) for _ in t.layers]
+        values = [weight.new_zeros(shape) for _ in t.layers]
+        positions = torch.arange(capacity, device=weight.device)[:, None]
+        compiled = _COMPILED.get(self)
+        if compiled is None:
+            compiled = torch.compile(self._fixed_logits, fullgraph=True, dynamic=False)
+        prefix = t._prefix(step.cond, step.units)
+        try:
+            for p in range(2):
+                logits = compiled(prefix[:, p : p + 1], positions[p], keys, values)
+        except Exception as error:  # inductor's failures have many types (no compiler, ...)
+            raise RuntimeError(
+                f"compiling the token steps with torch.compile failed: {type(error).__name__}: "
+                f"{str(error).strip().splitlines()[0] if str(error).strip() else ''} (inductor "
+                "needs a C++ compiler; generate without compiled steps)"
+            ) from error
+        _COMPILED[self] = compiled
+
+        def advance(ids: Tensor, i: int) -> Tensor:
+            x = self.token_embedding(ids)[:, None] + t.position[i]
+            return compiled(x, positions[2 + i], keys, values)
+
+        return logits, advance
+
+
+#: `torch.compile`d step of each generator that sampled with `compiled=True` (weak keys: a
+#: generator that is freed takes its compiled graphs with it).
+_COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

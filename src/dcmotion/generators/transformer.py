@@ -444,6 +444,24 @@ def _cached_self_attention(
     return attn.out_proj(out.transpose(1, 2).reshape(batch, size, dim))
 
 
+def _fixed_self_attention(
+    attn: nn.MultiheadAttention, query: Tensor, keys: Tensor, values: Tensor, position: Tensor
+) -> Tensor:
+    """`_cached_self_attention` for one new position in shapes that do not change from step to
+    step, for `torch.compile`: query (B, 1, d); keys and values (B, heads, capacity, d / heads),
+    written in place at `position` (1,) int64; the step attends over the whole capacity with
+    the positions after `position` masked out. Returns (B, 1, d)."""
+    batch, size, dim = query.shape
+    heads, capacity = attn.num_heads, keys.shape[2]
+    qkv = in_projection(attn, query).view(batch, 1, 3, heads, dim // heads)
+    q, k, v = qkv.permute(2, 0, 3, 1, 4)
+    keys.index_copy_(2, position, k)
+    values.index_copy_(2, position, v)
+    keep = (torch.arange(capacity, device=query.device) <= position)[None, None, None, :]
+    out = _attend(q, keys, values, keep, causal=False)
+    return attn.out_proj(out.transpose(1, 2).reshape(batch, 1, dim))
+
+
 def _decoder_layer(
     layer: nn.TransformerDecoderLayer,
     x: Tensor,
@@ -619,6 +637,24 @@ class ConditionalTransformer(nn.Module):
             for i, layer in enumerate(self.layers):
                 x = _encoder_layer(layer, x, i, causal=True, cache=cache)
         cache.advance(x.shape[1])
+        return self.norm(x)
+
+    def step_fixed(
+        self, x: Tensor, position: Tensor, keys: list[Tensor], values: list[Tensor]
+    ) -> Tensor:
+        """One position of causal decoding in shapes that never change, the step that
+        `torch.compile` turns into one graph (`AutoregressiveGenerator.generate(compiled=True)`):
+        x (B, 1, d) the position's input (a prefix token, or a token embedding with its learned
+        position added), position (1,) int64 its index in the sequence, keys and values one
+        (B, heads, capacity, d / heads) buffer per layer, written in place at `position` and
+        read up to it. Returns the normed output (B, 1, d): `extend`'s row for that position.
+        Eval mode, models without cross-attention."""
+        if self.training or self.config.cross_attention:
+            raise ValueError("fixed-shape steps are for eval mode, without cross-attention")
+        for i, layer in enumerate(self.layers):
+            attn = layer.self_attn
+            x = x + _fixed_self_attention(attn, layer.norm1(x), keys[i], values[i], position)
+            x = x + layer.linear2(layer.activation(layer.linear1(layer.norm2(x))))
         return self.norm(x)
 
     def _prefix(self, cond: Tensor, units: Tensor) -> Tensor:

@@ -356,6 +356,7 @@ class TextToMotion:
         length_mode: Literal["sample", "argmax"] = "sample",
         foot_cleanup: bool = False,
         samples: int | list[int] | None = None,
+        compiled: bool = False,
     ) -> MotionBatch:
         """Generate one motion per text.
 
@@ -379,6 +380,12 @@ class TextToMotion:
             foot_cleanup: move the root so that feet the motion marks as planted do not slide
                 (`dcmotion.motion.contact.remove_foot_sliding`; the pose is unchanged, the
                 distance travelled can shrink: docs/diffusion.md, "Sliding feet").
+            compiled: run the left-to-right generator's token steps as one graph each,
+                compiled by `torch.compile` the first time (about 10 s, then kept for the
+                process; inductor needs a C++ compiler), for many calls of one or a few
+                sentences (`AutoregressiveGenerator.generate`; docs/performance.md). A rare
+                token can differ from the uncompiled steps' (rounding); each compiled result
+                is deterministic and the same batched as alone.
         """
         from dcmotion.diffusion.schedule import ddim_sample
         from dcmotion.motion import features_to_joints
@@ -454,7 +461,19 @@ class TextToMotion:
                 )
                 if isinstance(self.generator, MaskedStructuralGenerator):  # AR has no steps
                     kwargs["steps"] = steps
-                tokens = self.generator.generate(cond, frames_dev, **kwargs)
+                    if compiled:
+                        raise PipelineError(
+                            "compiled steps are for a left-to-right token generator; this "
+                            "model's is masked"
+                        )
+                elif compiled:
+                    kwargs["compiled"] = True
+                try:
+                    tokens = self.generator.generate(cond, frames_dev, **kwargs)
+                except RuntimeError as error:
+                    if not compiled:
+                        raise
+                    raise PipelineError(str(error)) from error
                 prototype = self.tokenizer.prototype(tokens)
 
         latent, residual = prototype, None
@@ -541,6 +560,7 @@ class TextToMotion:
             diffusion_guidance=diffusion_guidance if self.diffusion else None,
             length_mode=length_mode if lengths is None else "given",
             foot_cleanup=bool(foot_cleanup),
+            compiled=bool(compiled),
         )
         return MotionBatch(
             texts=texts,
