@@ -13,14 +13,10 @@ heads, N, K, guidance 3 as bundled) at width 16: its time is what the step's ope
 beyond their arithmetic (dispatch, Python), the floor no faster matrix product lowers. Prints
 the median and minimum of repeated runs for one sentence and a batch of 32.
 
---compile: what `torch.compile` (inductor, which builds C++ for the CPU) would save on the
-left-to-right steps at batch 1 with guidance (two rows). The N steps without sampling are timed
-three ways, in float32 and with int8 weights (`dcmotion.int8.int8_copy`): the shipped
-`ConditionalTransformer.extend` with its growing key/value cache; the step of fixed shapes
-that `generate(compiled=True)` compiles (`ConditionalTransformer.step_fixed`: every step
-attends over the cache's whole capacity with a mask and writes its keys and values with
-`index_copy_`, as gpt-fast compiles its decoding step), run eagerly; and that step compiled
-(`fullgraph=True, dynamic=False`; the compile time is printed).
+--compile: the autoregressive generator's `generate` at batch 1 with guidance 3, with and
+without `compiled=True` (each step and its draw one graph built by `torch.compile`, inductor,
+which compiles C++ for the CPU), in float32 and with int8 weights (`dcmotion.int8.int8_copy`);
+the first compiled call, which compiles, is timed apart.
 """
 
 from __future__ import annotations
@@ -61,50 +57,25 @@ def recompute_prefix(model: AutoregressiveGenerator, cond, lengths, guidance, ge
 
 
 def compile_comparison(ar: AutoregressiveGenerator, repeats: int) -> None:
-    """--compile: the N steps at batch 1, guidance on (two rows), three ways (module docstring)."""
-    from dcmotion.generators.transformer import KeyValueCache
+    """--compile: one sentence's N tokens with guidance 3 (the bundle's), uncompiled and
+    compiled, in float32 and with int8 weights (module docstring)."""
     from dcmotion.int8 import int8_available, int8_copy
 
-    n, dim = ar.config.num_tokens, ar.config.d_model
-    rows, capacity = 2, 2 + n
-    heads = ar.transformer.layers[0].self_attn.num_heads
     models = [("float32", ar)] + ([("int8", int8_copy(ar))] if int8_available() else [])
+    cond, lengths = torch.randn(1, 384), torch.full((1,), 4 * ar.config.num_tokens)
     for name, model in models:
-        cond, units = torch.randn(rows, 384), torch.full((rows,), n)
-        x = torch.randn(rows, 1, dim)
 
-        def shipped(model=model, cond=cond, units=units, x=x):
-            cache = KeyValueCache(capacity=capacity)
-            empty = x.new_zeros(rows, 0, dim)
-            hidden = model.transformer.extend(empty, cache, cond=cond, units=units)
-            for i in range(n):
-                logits = model.head(hidden[:, -1])
-                if i + 1 < n:
-                    hidden = model.transformer.extend(x, cache)
-            return logits
+        def run(compiled, model=model):
+            g = torch.Generator().manual_seed(0)
+            return model.generate(cond, lengths, guidance=3.0, generator=g, compiled=compiled)
 
-        shape = (rows, heads, capacity, dim // heads)
-        keys = [torch.zeros(shape) for _ in model.transformer.layers]
-        values = [torch.zeros(shape) for _ in model.transformer.layers]
-        step = model._fixed_logits  # ConditionalTransformer.step_fixed and the head
-        positions = [torch.tensor([2 + i]) for i in range(n)]
-
-        def run(f, x=x, keys=keys, values=values, positions=positions):
-            return [f(x, p, keys, values) for p in positions]
-
-        with torch.inference_mode():
-            compiled = torch.compile(step, fullgraph=True, dynamic=False)
-            t0 = time.perf_counter()
-            compiled(x, positions[0], keys, values)
-            compile_s = time.perf_counter() - t0
-            for label, fn in [
-                ("cached extend (shipped)", shipped),
-                ("fixed-shape step", lambda f=step: run(f)),
-                ("fixed-shape, compiled", lambda f=compiled: run(f)),
-            ]:
-                med, best = bench(fn, repeats)
-                print(f"{name:7s} {label:24s} median {med:6.1f} ms  min {best:6.1f} ms", flush=True)
-        print(f"{name:7s} compile time {compile_s:.1f} s", flush=True)
+        t0 = time.perf_counter()
+        run(True)
+        compile_s = time.perf_counter() - t0
+        for label, compiled in [("uncompiled", False), ("compiled", True)]:
+            med, best = bench(lambda c=compiled: run(c), repeats)
+            print(f"{name:7s} {label:10s} median {med:6.1f} ms  min {best:6.1f} ms", flush=True)
+        print(f"{name:7s} first compiled call (compiling) {compile_s:.1f} s", flush=True)
 
 
 def main() -> None:

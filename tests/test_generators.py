@@ -590,6 +590,9 @@ def test_compiled_steps_name_a_failed_compilation_and_refuse_cross_attention(mon
     failed = "compiling the token steps with torch.compile failed.*C\\+\\+ compiler"
     with pytest.raises(RuntimeError, match=failed):
         ar_model().generate(cond, lengths, compiled=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        with pytest.raises(ValueError, match="not autocast"):
+            ar_model().generate(cond, lengths, compiled=True)
     words = torch.randn(1, 4, 5)
     with pytest.raises(ValueError, match="without cross-attention"):
         ar_model(cross_attention=True, word_dim=5).generate(

@@ -319,6 +319,8 @@ def test_pipeline_bad_input(runs):
     masked = "left-to-right token generator; this model's is masked"
     with pytest.raises(PipelineError, match=masked):
         pipe(["a person walks"], [40], compiled=True)
+    with pytest.raises(PipelineError, match="float32 or int8, not bfloat16"):
+        pipe(["a person walks"], [40], compiled=True, precision="bfloat16")
 
 
 def test_mismatched_stages_are_refused(runs, tiny_folder, tmp_path):  # noqa: F811

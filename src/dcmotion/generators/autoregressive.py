@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dcmotion.generators.length import check_lengths
-from dcmotion.generators.sampling import draw_ids, guide
+from dcmotion.generators.sampling import draw_ids, guide, gumbel_max, top_k_filter
 from dcmotion.generators.transformer import (
     ConditionalTransformer,
     GeneratorConfig,
@@ -41,7 +41,7 @@ from dcmotion.generators.transformer import (
     init_weights,
     prepare_condition,
 )
-from dcmotion.seeding import Generators
+from dcmotion.seeding import Generators, rand
 
 __all__ = ["AutoregressiveGeneratorConfig", "AutoregressiveGenerator"]
 
@@ -210,49 +210,70 @@ class AutoregressiveGenerator(nn.Module):
         try:
             with torch.inference_mode():
                 step = prepare_condition(self.transformer, cond, units, words, word_mask, guidance)
+                if compiled:
+                    self._compiled_generate(step, temperature, topk, generator, tokens)
+                    return tokens
                 guided = step.guidance != 1.0
-                # logits (rows, K) of the first token, then next(ids, i): those of token i + 1
-                decode = self._fixed_steps if compiled else self._cached_steps
-                logits, advance = decode(step)
+                cache = KeyValueCache(capacity=2 + c.num_tokens)
+                rows = len(step.cond)  # 2B with guidance: [conditional, null]
+                empty = self.token_embedding.weight.new_zeros(rows, 0, c.d_model)
+                hidden = self.transformer.extend(
+                    empty, cache, cond=step.cond, units=step.units, memory=step.memory
+                )
                 for i in range(c.num_tokens):
+                    logits = self.head(hidden[:, -1])  # the last position predicts token i
                     if guided:
                         logits = guide(*logits.chunk(2), step.guidance)
                     ids = draw_ids(logits, temperature, topk, generator)
                     tokens[:, i] = ids
                     if i + 1 < c.num_tokens:
-                        logits = advance(ids.repeat(2) if guided else ids, i)
+                        new = self.token_embedding(ids.repeat(2) if guided else ids)[:, None]
+                        hidden = self.transformer.extend(new, cache, memory=step.memory)
         finally:
             self.train(was_training)
         return tokens
 
-    def _cached_steps(self, step: StepCondition):
-        """(logits of token 0, advance) by `ConditionalTransformer.extend` and its cache: rows
-        = 2B with guidance ([conditional, null]), B without."""
-        c, rows = self.config, len(step.cond)
-        cache = KeyValueCache(capacity=2 + c.num_tokens)
-        empty = self.token_embedding.weight.new_zeros(rows, 0, c.d_model)
-        hidden = self.transformer.extend(
-            empty, cache, cond=step.cond, units=step.units, memory=step.memory
-        )
-
-        def advance(ids: Tensor, i: int) -> Tensor:
-            new = self.token_embedding(ids)[:, None]
-            return self.head(self.transformer.extend(new, cache, memory=step.memory)[:, -1])
-
-        return self.head(hidden[:, -1]), advance  # the last position predicts the next token
-
-    def _fixed_logits(
-        self, x: Tensor, position: Tensor, keys: list[Tensor], values: list[Tensor]
+    def _fixed_draw(
+        self,
+        x: Tensor,
+        position: Tensor,
+        noise: Tensor,
+        keys: list[Tensor],
+        values: list[Tensor],
+        guidance: float,
+        temperature: float,
+        topk: int | None,
     ) -> Tensor:
-        """The next token's logits (B, K) from one fixed-shape step (`step_fixed`)."""
-        return self.head(self.transformer.step_fixed(x, position, keys, values)[:, -1])
+        """One fixed-shape step (`ConditionalTransformer.step_fixed`) and the draw of the next
+        token, the graph `compiled=True` compiles: x (rows, 1, d) the input at `position`
+        (1,) int64, noise (B, K) uniform draws for the Gumbel-max -> ids (B,) int64. Guidance
+        1 runs B rows, otherwise 2B ([conditional, null]); temperature 0 takes the argmax."""
+        logits = self.head(self.transformer.step_fixed(x, position, keys, values)[:, -1])
+        if guidance != 1.0:
+            logits = guide(*logits.chunk(2), guidance)
+        logits = top_k_filter(logits, topk)
+        if temperature == 0:
+            return logits.argmax(dim=-1)
+        return gumbel_max(logits, temperature, noise)
 
-    def _fixed_steps(self, step: StepCondition):
-        """`_cached_steps` by one compiled graph a position: the text and length tokens go in
-        one at a time (causal attention gives the same rows as passing them together)."""
+    def _compiled_generate(
+        self,
+        step: StepCondition,
+        temperature: float,
+        topk: int | None,
+        generator: Generators,
+        tokens: Tensor,
+    ) -> None:
+        """`generate`'s loop by one compiled graph a step (`_fixed_draw`), writing tokens
+        (B, N). The text and length tokens go in one position at a time (causal attention
+        gives the rows of passing them together); the noise of all N draws is drawn first,
+        step by step, so each generator gives what the uncompiled loop draws from it."""
         c, t = self.config, self.transformer
         if c.cross_attention:
             raise ValueError("compiled steps support generators without cross-attention")
+        if torch.is_autocast_enabled("cpu"):
+            raise ValueError("compiled steps run in float32 or with int8 weights, not autocast")
+        batch, guided = len(tokens), step.guidance != 1.0
         rows, heads = len(step.cond), t.layers[0].self_attn.num_heads
         weight = self.token_embedding.weight
         capacity = 2 + c.num_tokens
@@ -260,26 +281,33 @@ class AutoregressiveGenerator(nn.Module):
         keys = [weight.new_zeros(shape) for _ in t.layers]
         values = [weight.new_zeros(shape) for _ in t.layers]
         positions = torch.arange(capacity, device=weight.device)[:, None]
+        draws = (batch, c.num_codes)
+        if temperature == 0:
+            noise = weight.new_zeros(c.num_tokens, *draws)
+        else:  # the uncompiled loop's draws, in its order
+            noise = [rand(draws, generator, device=weight.device) for _ in range(c.num_tokens)]
+            noise = torch.stack(noise)
         compiled = _COMPILED.get(self)
         if compiled is None:
-            compiled = torch.compile(self._fixed_logits, fullgraph=True, dynamic=False)
+            compiled = torch.compile(self._fixed_draw, fullgraph=True, dynamic=False)
+        settings = (step.guidance, temperature, topk)
         prefix = t._prefix(step.cond, step.units)
-        try:
-            for p in range(2):
-                logits = compiled(prefix[:, p : p + 1], positions[p], keys, values)
+        try:  # the text token's draw is not used; the length token's is token 1's
+            compiled(prefix[:, :1], positions[0], noise[0], keys, values, *settings)
+            ids = compiled(prefix[:, 1:], positions[1], noise[0], keys, values, *settings)
         except Exception as error:  # inductor's failures have many types (no compiler, ...)
+            message = str(error).strip().splitlines()
             raise RuntimeError(
                 f"compiling the token steps with torch.compile failed: {type(error).__name__}: "
-                f"{str(error).strip().splitlines()[0] if str(error).strip() else ''} (inductor "
-                "needs a C++ compiler; generate without compiled steps)"
+                f"{message[0] if message else ''} (inductor needs a C++ compiler; generate "
+                "without compiled steps)"
             ) from error
         _COMPILED[self] = compiled
-
-        def advance(ids: Tensor, i: int) -> Tensor:
-            x = self.token_embedding(ids)[:, None] + t.position[i]
-            return compiled(x, positions[2 + i], keys, values)
-
-        return logits, advance
+        tokens[:, 0] = ids
+        for i in range(1, c.num_tokens):
+            x = self.token_embedding(ids.repeat(2) if guided else ids)[:, None] + t.position[i - 1]
+            ids = compiled(x, positions[1 + i], noise[i], keys, values, *settings)
+            tokens[:, i] = ids
 
 
 #: `torch.compile`d step of each generator that sampled with `compiled=True` (weak keys: a

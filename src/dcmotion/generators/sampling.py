@@ -15,7 +15,7 @@ from torch import Tensor
 
 from dcmotion.seeding import Generators, rand
 
-__all__ = ["guide", "top_k_filter", "draw_ids", "sample_logits"]
+__all__ = ["guide", "top_k_filter", "gumbel_max", "draw_ids", "sample_logits"]
 
 
 def guide(cond_logits: Tensor, uncond_logits: Tensor, scale: float) -> Tensor:
@@ -37,6 +37,13 @@ def top_k_filter(logits: Tensor, k: int | None) -> Tensor:
     return logits.masked_fill(logits < kth, float("-inf"))
 
 
+def gumbel_max(logits: Tensor, temperature: float, u: Tensor) -> Tensor:
+    """argmax(logits / T + g) over the last axis, g = -log(-log u) Gumbel noise made from
+    uniform u (same shape): one draw from softmax(logits / T) per row (T > 0)."""
+    gumbel = -torch.log(-torch.log(u.clamp(min=torch.finfo(u.dtype).tiny)))
+    return (logits / temperature + gumbel).argmax(dim=-1)
+
+
 def draw_ids(
     logits: Tensor,
     temperature: float = 1.0,
@@ -53,8 +60,7 @@ def draw_ids(
     if temperature == 0:
         return filtered.argmax(dim=-1)
     u = rand(logits.shape, generator, device=logits.device, dtype=logits.dtype)
-    gumbel = -torch.log(-torch.log(u.clamp(min=torch.finfo(u.dtype).tiny)))
-    return (filtered / temperature + gumbel).argmax(dim=-1)
+    return gumbel_max(filtered, temperature, u)
 
 
 def sample_logits(

@@ -304,6 +304,8 @@ class TextToMotion:
         """
         if precision not in PRECISIONS:
             raise PipelineError(f"precision {precision!r}: expected one of {list(PRECISIONS)}")
+        if precision == "bfloat16" and settings.get("compiled"):
+            raise PipelineError("compiled token steps run in float32 or int8, not bfloat16")
         pipe = self.int8_pipeline() if precision == "int8" else self
         with torch.autocast(
             self.device.type, dtype=torch.bfloat16, enabled=precision == "bfloat16"
