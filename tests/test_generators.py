@@ -572,6 +572,19 @@ def test_compiled_steps_draw_the_uncompiled_tokens_and_batch_like_single():
     assert torch.equal(compiled, eager)
     assert torch.equal(draw([0, 1], True), compiled)
     assert torch.equal(torch.cat([draw([0], True), draw([1], True)]), compiled)
+    # other guidance and temperature values are inputs of the same graph, not new graphs
+    from torch._dynamo.utils import counters
+
+    graphs = counters["stats"]["unique_graphs"]
+    gens = [seeded(30)]
+    other = model.generate(
+        cond[:1], lengths[:1], guidance=4.0, temperature=0.8, generator=gens, compiled=True
+    )
+    assert counters["stats"]["unique_graphs"] == graphs
+    gens = [seeded(30)]
+    assert torch.equal(
+        other, model.generate(cond[:1], lengths[:1], guidance=4.0, temperature=0.8, generator=gens)
+    )
 
 
 def test_compiled_steps_name_a_failed_compilation_and_refuse_cross_attention(monkeypatch):
@@ -589,6 +602,19 @@ def test_compiled_steps_name_a_failed_compilation_and_refuse_cross_attention(mon
     _, cond, lengths = batch(1)
     failed = "compiling the token steps with torch.compile failed.*C\\+\\+ compiler"
     with pytest.raises(RuntimeError, match=failed):
+        ar_model().generate(cond, lengths, compiled=True)
+
+    class FailOnRecompileLimitHit(Exception):  # torch._dynamo's, raised under fullgraph=True
+        pass
+
+    def limit(fn, **kwargs):
+        def fails(*args):
+            raise FailOnRecompileLimitHit("Hard failure due to fullgraph=True")
+
+        return fails
+
+    monkeypatch.setattr(ar.torch, "compile", limit)
+    with pytest.raises(RuntimeError, match="limit of 64 graphs of the step is reached"):
         ar_model().generate(cond, lengths, compiled=True)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         with pytest.raises(ValueError, match="not autocast"):

@@ -191,11 +191,12 @@ class AutoregressiveGenerator(nn.Module):
         `generator` may be one per sample (`dcmotion.seeding`).
         Runs in eval mode (no dropout) and restores the previous mode.
 
-        compiled: run each step as one graph compiled by `torch.compile` (inductor; it needs a
-            C++ compiler on the CPU): fixed shapes, one compilation per batch size, kept for
-            the life of the process (`ConditionalTransformer.step_fixed`). The logits match the
-            uncompiled steps' to rounding, so a rare token can differ; models with
-            cross-attention are not supported. RuntimeError where compiling fails.
+        compiled: run each step and its draw as one graph compiled by `torch.compile`
+            (inductor; it needs a C++ compiler on the CPU; `_fixed_draw`): fixed shapes, one
+            compilation per batch size and sampling mode (`GRAPH_LIMIT`), kept for the life of
+            the process. The logits match the uncompiled steps' to rounding, so a rare token
+            can differ; models with cross-attention are not supported. RuntimeError where
+            compiling fails.
         """
         c = self.config
         cond, words, word_mask = check_condition(cond, words, word_mask, c)
@@ -240,19 +241,23 @@ class AutoregressiveGenerator(nn.Module):
         noise: Tensor,
         keys: list[Tensor],
         values: list[Tensor],
-        guidance: float,
-        temperature: float,
+        scale: Tensor,
+        temperature: Tensor,
+        guided: bool,
+        greedy: bool,
         topk: int | None,
     ) -> Tensor:
         """One fixed-shape step (`ConditionalTransformer.step_fixed`) and the draw of the next
         token, the graph `compiled=True` compiles: x (rows, 1, d) the input at `position`
-        (1,) int64, noise (B, K) uniform draws for the Gumbel-max -> ids (B,) int64. Guidance
-        1 runs B rows, otherwise 2B ([conditional, null]); temperature 0 takes the argmax."""
+        (1,) int64, noise (B, K) uniform draws for the Gumbel-max -> ids (B,) int64. The
+        guidance scale and the temperature are 0-d tensors, so other values reuse the graph;
+        `guided` (rows = 2B, [conditional, null]; else B), `greedy` (temperature 0: the argmax)
+        and topk are fixed in it."""
         logits = self.head(self.transformer.step_fixed(x, position, keys, values)[:, -1])
-        if guidance != 1.0:
-            logits = guide(*logits.chunk(2), guidance)
+        if guided:
+            logits = guide(*logits.chunk(2), scale)
         logits = top_k_filter(logits, topk)
-        if temperature == 0:
+        if greedy:
             return logits.argmax(dim=-1)
         return gumbel_max(logits, temperature, noise)
 
@@ -290,17 +295,32 @@ class AutoregressiveGenerator(nn.Module):
         compiled = _COMPILED.get(self)
         if compiled is None:
             compiled = torch.compile(self._fixed_draw, fullgraph=True, dynamic=False)
-        settings = (step.guidance, temperature, topk)
+        numbers = weight.new_tensor(step.guidance), weight.new_tensor(temperature or 1.0)
+        settings = (*numbers, guided, temperature == 0, topk)
+        # with the strides of every later input (a size-1 axis keeps its slice's stride under
+        # .contiguous()): another stride would be another graph
         prefix = t._prefix(step.cond, step.units)
+        first, second = (
+            prefix[:, p : p + 1].clone(memory_format=torch.contiguous_format) for p in range(2)
+        )
+        # graphs are kept per code object, so every generator instance, batch size and
+        # setting counts against one limit: GRAPH_LIMIT rather than torch's default 8
+        limit = torch._dynamo.config.patch(recompile_limit=GRAPH_LIMIT)
         try:  # the text token's draw is not used; the length token's is token 1's
-            compiled(prefix[:, :1], positions[0], noise[0], keys, values, *settings)
-            ids = compiled(prefix[:, 1:], positions[1], noise[0], keys, values, *settings)
+            with limit:  # a new graph is compiled here, if one is needed
+                compiled(first, positions[0], noise[0], keys, values, *settings)
+                ids = compiled(second, positions[1], noise[0], keys, values, *settings)
         except Exception as error:  # inductor's failures have many types (no compiler, ...)
             message = str(error).strip().splitlines()
+            why = (
+                f"the limit of {GRAPH_LIMIT} graphs of the step is reached (one per generator, "
+                "batch size, guidance on or off, temperature 0 or not, top-k and thread count)"
+                if "RecompileLimit" in type(error).__name__
+                else "inductor needs a C++ compiler"
+            )
             raise RuntimeError(
                 f"compiling the token steps with torch.compile failed: {type(error).__name__}: "
-                f"{message[0] if message else ''} (inductor needs a C++ compiler; generate "
-                "without compiled steps)"
+                f"{message[0] if message else ''} ({why}; generate without compiled steps)"
             ) from error
         _COMPILED[self] = compiled
         tokens[:, 0] = ids
@@ -309,6 +329,10 @@ class AutoregressiveGenerator(nn.Module):
             ids = compiled(x, positions[1 + i], noise[i], keys, values, *settings)
             tokens[:, i] = ids
 
+
+#: How many graphs of the compiled step a process may build (torch._dynamo's recompile_limit
+#: while one is compiled): generators x batch sizes x settings in use.
+GRAPH_LIMIT = 64
 
 #: `torch.compile`d step of each generator that sampled with `compiled=True` (weak keys: a
 #: generator that is freed takes its compiled graphs with it).
