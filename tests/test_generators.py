@@ -587,6 +587,23 @@ def test_compiled_steps_draw_the_uncompiled_tokens_and_batch_like_single():
     )
 
 
+@pytest.mark.skipif(
+    not _has_cxx(), reason="torch.compile (inductor) needs a C++ compiler: none on PATH"
+)
+def test_a_generator_that_sampled_compiled_steps_can_be_freed():
+    """The compiled step keeps no generator alive: once the caller drops it, it is freed."""
+    import gc
+    import weakref
+
+    model = ar_model().eval()
+    _, cond, lengths = batch(1)
+    model.generate(cond, lengths, guidance=2.0, generator=[seeded(1)], compiled=True)
+    ref = weakref.ref(model)
+    del model
+    gc.collect()
+    assert ref() is None
+
+
 def test_compiled_steps_name_a_failed_compilation_and_refuse_cross_attention(monkeypatch):
     """Where torch.compile cannot build the step (no C++ compiler, ...), generate raises a
     RuntimeError that says so; cross-attention models are refused before compiling."""
@@ -599,6 +616,7 @@ def test_compiled_steps_name_a_failed_compilation_and_refuse_cross_attention(mon
         return fails
 
     monkeypatch.setattr(ar.torch, "compile", no_compiler)
+    monkeypatch.setattr(ar, "_compiled_draw", None)  # compiled again, by the patched compile
     _, cond, lengths = batch(1)
     failed = "compiling the token steps with torch.compile failed.*C\\+\\+ compiler"
     with pytest.raises(RuntimeError, match=failed):
@@ -614,6 +632,7 @@ def test_compiled_steps_name_a_failed_compilation_and_refuse_cross_attention(mon
         return fails
 
     monkeypatch.setattr(ar.torch, "compile", limit)
+    monkeypatch.setattr(ar, "_compiled_draw", None)
     with pytest.raises(RuntimeError, match="limit of 64 graphs of the step is reached"):
         ar_model().generate(cond, lengths, compiled=True)
     with torch.autocast("cpu", dtype=torch.bfloat16):

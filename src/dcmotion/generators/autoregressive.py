@@ -18,7 +18,7 @@ of N passes over growing prefixes (benchmarks/bench_generators.py measures both)
 
 from __future__ import annotations
 
-import weakref
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -292,9 +292,12 @@ class AutoregressiveGenerator(nn.Module):
         else:  # the uncompiled loop's draws, in its order
             noise = [rand(draws, generator, device=weight.device) for _ in range(c.num_tokens)]
             noise = torch.stack(noise)
-        compiled = _COMPILED.get(self)
-        if compiled is None:
-            compiled = torch.compile(self._fixed_draw, fullgraph=True, dynamic=False)
+        global _compiled_draw
+        if _compiled_draw is None:  # one compiled function; its graphs are kept per generator
+            _compiled_draw = torch.compile(
+                AutoregressiveGenerator._fixed_draw, fullgraph=True, dynamic=False
+            )
+        compiled = functools.partial(_compiled_draw, self)
         numbers = weight.new_tensor(step.guidance), weight.new_tensor(temperature or 1.0)
         settings = (*numbers, guided, temperature == 0, topk)
         # with the strides of every later input (a size-1 axis keeps its slice's stride under
@@ -306,7 +309,7 @@ class AutoregressiveGenerator(nn.Module):
         # graphs are kept per code object, so every generator instance, batch size and
         # setting counts against one limit: GRAPH_LIMIT rather than torch's default 8
         limit = torch._dynamo.config.patch(recompile_limit=GRAPH_LIMIT)
-        try:  # the text token's draw is not used; the length token's is token 1's
+        try:  # the text token's draw is not used; the length token's is y_1's
             with limit:  # a new graph is compiled here, if one is needed
                 compiled(first, positions[0], noise[0], keys, values, *settings)
                 ids = compiled(second, positions[1], noise[0], keys, values, *settings)
@@ -316,13 +319,12 @@ class AutoregressiveGenerator(nn.Module):
                 f"the limit of {GRAPH_LIMIT} graphs of the step is reached (one per generator, "
                 "batch size, guidance on or off, temperature 0 or not, top-k and thread count)"
                 if "RecompileLimit" in type(error).__name__
-                else "inductor needs a C++ compiler"
+                else "the usual cause: no working C++ compiler for inductor"
             )
             raise RuntimeError(
                 f"compiling the token steps with torch.compile failed: {type(error).__name__}: "
                 f"{message[0] if message else ''} ({why}; generate without compiled steps)"
             ) from error
-        _COMPILED[self] = compiled
         tokens[:, 0] = ids
         for i in range(1, c.num_tokens):
             x = self.token_embedding(ids.repeat(2) if guided else ids)[:, None] + t.position[i - 1]
@@ -334,6 +336,6 @@ class AutoregressiveGenerator(nn.Module):
 #: while one is compiled): generators x batch sizes x settings in use.
 GRAPH_LIMIT = 64
 
-#: `torch.compile`d step of each generator that sampled with `compiled=True` (weak keys: a
-#: generator that is freed takes its compiled graphs with it).
-_COMPILED: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+#: `torch.compile` of `AutoregressiveGenerator._fixed_draw`, made on the first use of
+#: `compiled=True` in the process.
+_compiled_draw = None
