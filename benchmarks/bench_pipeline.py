@@ -4,6 +4,8 @@ Usage:
     .venv/bin/python benchmarks/bench_pipeline.py [--model RUN] [--threads N] [--ddim 50 10] \\
         [--precision float32|bfloat16|int8] [--token-steps S] [--compile]
     .venv/bin/python benchmarks/bench_pipeline.py --steps-sweep RUN --data DIR
+    .venv/bin/python benchmarks/bench_pipeline.py --compare-compiled MODEL --data DIR \
+        [--captions 64]
 
 Timing (default): every variant runs in its own process (so its peak RSS is its own) with the
 `cpu` preset's sizes and untrained weights (speed does not depend on the weights): DC-Motion
@@ -15,6 +17,11 @@ with DDIM at 50 steps (the paper) and at 10. With --model RUN the trained pipeli
 --steps-sweep: how few DDIM steps the residual needs. On the validation split, the residual is
 drawn from noise given the clip's true structure z_q and caption, decoded, and compared with the
 clip (MPJPE, mm), for 1..50 steps, next to z_q alone and to the true residual.
+
+--compare-compiled: do compiled token steps (`TextToMotion.generate(compiled=True)`) draw the
+uncompiled steps' tokens? The first caption of each of the first --captions test clips, seed 0,
+196 frames, the model's guidance, in one batch, float32 and with int8 weights: how many
+captions get the same N tokens, and the fraction of tokens that agree.
 """
 
 from __future__ import annotations
@@ -128,6 +135,30 @@ def run_variant(
     return result
 
 
+def compare_compiled(model: str, data: str, captions: int) -> None:
+    from dcmotion.data.folder import HumanML3DFolder
+    from dcmotion.pipelines import TextToMotion
+    from dcmotion.seeding import sample_generators
+
+    folder = HumanML3DFolder(data)
+    texts = [folder.read_captions(n)[0].caption for n in folder.read_split("test")[:captions]]
+    pipe = TextToMotion.from_pretrained(model)
+    for name, p in [("float32", pipe), ("int8", pipe.int8_pipeline())]:
+        cond = p.text_encoder.encode(texts).pooled
+        guidance = p.default_guidance
+
+        def draw(compiled, p=p, cond=cond, guidance=guidance):
+            gens = sample_generators(0, texts, [0] * len(texts))
+            return p.generator.generate(
+                cond, [196] * len(texts), guidance=guidance, generator=gens, compiled=compiled
+            )
+
+        eager, compiled = draw(False), draw(True)
+        same = int((eager == compiled).all(dim=1).sum())
+        agree = float((eager == compiled).float().mean())
+        print(f"{name}: {same} of {len(texts)} captions with the same tokens; {agree:.1%} agree")
+
+
 def steps_sweep(run: str, data: str) -> None:
     from dcmotion.data import Text2MotionDataset, collate
     from dcmotion.diffusion.schedule import ddim_sample
@@ -214,10 +245,15 @@ def main() -> None:
         "compiled; timed after the warm-up that compiles them)",
     )
     ap.add_argument("--steps-sweep", metavar="RUN")
+    ap.add_argument("--compare-compiled", metavar="MODEL")
+    ap.add_argument("--captions", type=int, default=64, help="with --compare-compiled")
     ap.add_argument("--data")
     args = ap.parse_args()
     if args.steps_sweep:
         steps_sweep(args.steps_sweep, args.data)
+        return
+    if args.compare_compiled:
+        compare_compiled(args.compare_compiled, args.data, args.captions)
         return
     if args.variant:
         print(
