@@ -342,6 +342,23 @@ class TextToMotion:
             )
         return self._int8
 
+    def _check_compilable(self) -> None:
+        """PipelineError unless this pipeline's token generator can run compiled steps (a
+        left-to-right one without cross-attention), before any work is done. A pipeline
+        without a token generator has no steps to compile and is left alone."""
+        from dcmotion.generators.autoregressive import AutoregressiveGenerator
+
+        if self.generator is None:
+            return
+        if not isinstance(self.generator, AutoregressiveGenerator):
+            raise PipelineError(
+                "compiled steps are for a left-to-right token generator; this model's is masked"
+            )
+        if self.generator.config.cross_attention:
+            raise PipelineError(
+                "compiled steps support left-to-right generators without cross-attention"
+            )
+
     @torch.no_grad()
     def generate(
         self,
@@ -383,8 +400,9 @@ class TextToMotion:
                 (`dcmotion.motion.contact.remove_foot_sliding`; the pose is unchanged, the
                 distance travelled can shrink: docs/diffusion.md, "Sliding feet").
             compiled: run the left-to-right generator's token steps as one graph each,
-                compiled by `torch.compile` the first time (about 10 s, then kept for the
-                process; inductor needs a C++ compiler), for many calls of one or a few
+                compiled by `torch.compile` (5-12 s the first time per batch size, less once
+                inductor has cached it on disk; kept for the process; inductor needs a C++
+                compiler), for many calls of one or a few
                 sentences (`AutoregressiveGenerator.generate`; docs/performance.md). A rare
                 token can differ from the uncompiled steps' (rounding); each compiled result
                 is deterministic and the same batched as alone.
@@ -402,6 +420,8 @@ class TextToMotion:
         if guidance is None:
             guidance = self.default_guidance
         _check_sampling(guidance, steps, temperature, topk, diffusion_steps, diffusion_guidance)
+        if compiled:
+            self._check_compilable()
         if samples is None:
             samples = occurrence_indices(texts)
         elif isinstance(samples, int | np.integer):
@@ -463,12 +483,7 @@ class TextToMotion:
                 )
                 if isinstance(self.generator, MaskedStructuralGenerator):  # AR has no steps
                     kwargs["steps"] = steps
-                    if compiled:
-                        raise PipelineError(
-                            "compiled steps are for a left-to-right token generator; this "
-                            "model's is masked"
-                        )
-                elif compiled:
+                elif compiled:  # `_check_compilable` has passed
                     kwargs["compiled"] = True
                 try:
                     tokens = self.generator.generate(cond, frames_dev, **kwargs)
