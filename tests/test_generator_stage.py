@@ -448,3 +448,39 @@ def test_diffusion_trains_on_an_autoregressive_generators_structure(
     err = capsys.readouterr().err
     assert "generated_structure_steps=2 needs a masked generator" in err
     assert "AutoregressiveGenerator" in err
+
+
+def test_refit_decoder_keeps_the_codes_and_the_stages_trained_on_them(
+    tiny_folder, tokenizer_run, tmp_path, capsys  # noqa: F811
+):
+    from dcmotion.pipelines import TextToMotion
+
+    refit = tmp_path / "refit"
+    args = ["train", "tokenizer", "--data", str(tiny_folder), "--out", str(refit)]
+    common = [*TINY_TOKENIZER, "train.max_steps=3", f"refit_decoder={tokenizer_run}"]
+    assert main([*args, *common, "model.bone_weight=1", "train.lr=1e-2"]) == 0
+    parent, child = load_tokenizer(tokenizer_run), load_tokenizer(refit)
+    before, after = parent.state_dict(), child.state_dict()
+    for key in before:
+        same = torch.equal(before[key], after[key])
+        if key.startswith(("encoder.", "quantizer.", "residual_scale", "norm_")):
+            assert same, key  # the codes and what they mean are the parent's
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("decoder."))
+    assert load_checkpoint(refit).extra["codes_sha256"] == [parent.checkpoint.sha256]
+
+    # a generator trained on the parent's tokens loads with the refit decoder, also once bundled
+    gen = tmp_path / "gen"
+    train_gen = ["train", "ar", "--tokenizer", str(tokenizer_run), "--data", str(tiny_folder)]
+    assert main([*train_gen, "--out", str(gen), f"text.cache_dir={tmp_path / 'c'}", *SMALL]) == 0
+    pipe = TextToMotion.from_checkpoints(refit, generator=gen)
+    folder = pipe.save_pretrained(tmp_path / "bundle")
+    again = TextToMotion.from_pretrained(folder)
+    bundled = again.tokenizer.state_dict()
+    assert all(torch.equal(bundled[k], after[k]) for k in after)
+
+    # another architecture is refused, naming the field, and writes no run
+    bad = tmp_path / "bad"
+    bad_args = ["train", "tokenizer", "--data", str(tiny_folder), "--out", str(bad)]
+    assert main([*bad_args, *common, "model.ff_size=64"]) != 0
+    assert "model.ff_size is 32" in capsys.readouterr().err
+    assert not (bad / "last").exists()

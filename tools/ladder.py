@@ -20,6 +20,10 @@ bone of the joints recovered from the features (`features_to_joints`), in millim
     python tools/ladder.py --data ~/.cache/dcmotion/datasets/bandai-namco [--model DIR] \\
         [--replications 5] [--diffusion-steps 10] [--json ladder.json] [--table ladder.md]
 
+`--tokenizer RUN` scores a tokenizer checkpoint (a training run's folder or its `best`) in place
+of the model's own, on the rungs that need no generator ("recon z", "true z_q" and their rigid
+forms): a tokenizer's ceiling, measured before a generator is trained on it.
+
 The generated rungs sample the tokens with the pipeline's defaults; `--guidance`, `--steps`,
 `--temperature` and `--topk` set the token sampler instead (as `dcmotion generate` does).
 `--residual-scale L` decodes C[y] + L r~ / s in the rungs with a sampled residual (1: the
@@ -39,6 +43,8 @@ import torch
 BASE_RUNGS = ("real", "recon z", "true z_q", "true z_q + r~", "gen z_q", "gen z_q + r~")
 RIGID = " (rigid)"  # suffix: the rung's features made rigid (dcmotion.motion.rigid_features)
 RUNGS = BASE_RUNGS + tuple(r + RIGID for r in BASE_RUNGS if r != "real")
+#: The rungs a tokenizer alone decodes (`--tokenizer`).
+TOKENIZER_RUNGS = ("real", "recon z", "true z_q", "recon z" + RIGID, "true z_q" + RIGID)
 
 
 def bone_errors_mm(joints: np.ndarray, skeleton) -> np.ndarray:
@@ -223,6 +229,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, required=True, help="the prepared dataset folder")
     parser.add_argument("--model", type=Path, default=None, help="default: the bundled model")
+    parser.add_argument(
+        "--tokenizer",
+        type=Path,
+        default=None,
+        help="score this tokenizer checkpoint instead of the model's (rungs without a generator)",
+    )
     parser.add_argument("--evaluator", type=Path, default=None, help="default: the bundled one")
     parser.add_argument("--split", default="test")
     parser.add_argument("--replications", type=int, default=5)
@@ -242,6 +254,10 @@ def main() -> None:
 
     model = args.model or default_model()
     pipe = TextToMotion.from_pretrained(model)
+    if args.tokenizer is not None:
+        from dcmotion.tokenizer.stage import load_tokenizer
+
+        pipe.tokenizer = load_tokenizer(args.tokenizer)
     pipe.tokenizer.float()
     if pipe.diffusion is not None and args.residual_scale != 1.0:
         if pipe.diffusion.config.target != "residual":
@@ -255,6 +271,8 @@ def main() -> None:
         if getattr(args, k) is not None
     }
     rungs = make_rungs(pipe, args.diffusion_steps, args.diffusion_guidance, sampler)
+    if args.tokenizer is not None:  # the model's generator and diffusion fit its own codebook
+        rungs = {k: v for k, v in rungs.items() if k in TOKENIZER_RUNGS}
     if args.rungs:
         unknown = sorted(set(args.rungs) - set(rungs))
         if unknown:
@@ -283,6 +301,7 @@ def main() -> None:
     print(table)
     record = {
         "model": str(model),
+        "tokenizer": None if args.tokenizer is None else str(args.tokenizer),
         "split": args.split,
         "replications": args.replications,
         "diffusion_steps": args.diffusion_steps,

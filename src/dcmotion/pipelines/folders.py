@@ -244,6 +244,7 @@ def write_pipeline_folder(
         known = {}  # absolute source paths -> the stage's name in the bundle
         for name, header in headers.items():
             known.update(source_names(name, header.path))
+        lineage = {name: h.extra.get("codes_sha256", []) for name, h in headers.items()}
         for name in _parents_first(headers):
             weights, ckpt = stages[name]
             old_sha[name] = ckpt.sha256
@@ -253,7 +254,9 @@ def write_pipeline_folder(
             parents = {}
             for pname, info in ckpt.meta.get("parents", {}).items():
                 info = dict(info)
-                if pname in new_sha and info.get("sha256") == old_sha.get(pname):
+                # the parent itself, or (a refit tokenizer decoder) one it shares its codes with
+                fits = [old_sha.get(pname), *lineage.get(pname, [])]
+                if pname in new_sha and info.get("sha256") in fits:
                     info = {
                         "path": pname,
                         "sha256": new_sha[pname],

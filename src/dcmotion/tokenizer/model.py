@@ -53,12 +53,31 @@ __all__ = [
     "TokenizerOutput",
     "KINDS",
     "RESIDUAL_KINDS",
+    "CODE_FIELDS",
 ]
 
 KINDS = ("dc", "vq", "rvq", "ae", "cont")
 Kind = Literal["dc", "vq", "rvq", "ae", "cont"]
 #: Kinds whose structure a residual diffusion can complete (`Tokenizer.residual`).
 RESIDUAL_KINDS = ("dc", "rvq")
+#: The config fields that decide the weights' shapes and what the encoder and codebook compute:
+#: a refit decoder (`Tokenizer.freeze_codes`) keeps its parent's values of all of them.
+CODE_FIELDS = (
+    "kind",
+    "num_tokens",
+    "dim",
+    "num_codes",
+    "num_levels",
+    "num_layers",
+    "num_heads",
+    "ff_size",
+    "skip",
+    "token_mode",
+    "max_len",
+    "position",
+    "decoder_reach",
+    "ema",
+)
 
 
 @dataclass
@@ -243,6 +262,31 @@ class Tokenizer(nn.Module):
         self.register_buffer("norm_mean", torch.from_numpy(normalizer.mean.copy()))
         self.register_buffer("norm_std", torch.from_numpy(normalizer.effective_std.copy()))
         self._normalizer_state = normalizer.state_dict()
+        self.codes_frozen = False  # `freeze_codes`
+
+    # -- refitting the decoder ----------------------------------------------------------------
+    def code_modules(self) -> list[nn.Module]:
+        """The modules that make the tokens and the residual from a motion: the encoder, the
+        codebook and (`cont`) the variance head."""
+        found = [self.encoder, self.quantizer, getattr(self, "logvar_head", None)]
+        return [m for m in found if m is not None]
+
+    def freeze_codes(self) -> None:
+        """Train the decoder alone from here on: the `code_modules` get no gradient and stay in
+        eval mode through `train()` (no EMA update or dead-code reset of the codebook, no
+        dropout in the encoder), so every clip keeps its tokens y and residual r, and the
+        stages trained on them stay valid with the refit decoder."""
+        self.codes_frozen = True
+        for module in self.code_modules():
+            module.requires_grad_(False)
+            module.eval()
+
+    def train(self, mode: bool = True) -> Tokenizer:
+        super().train(mode)
+        if self.codes_frozen:
+            for module in self.code_modules():
+                module.eval()
+        return self
 
     # -- helpers ------------------------------------------------------------------------------
     @property
@@ -320,8 +364,9 @@ class Tokenizer(nn.Module):
     @torch.no_grad()
     def estimate_residual_scale(self, batches) -> float:
         """Set s = 1 / std(z - z_q) over `batches` of (features (B, T, F), lengths (B,)), so
-        that r = s (z - z_q) has unit variance over the data (eval mode, no updates)."""
-        if self.kind != "dc":
+        that r = s (z - z_q) has unit variance over the data (eval mode, no updates). Kept as
+        it is once the codes are frozen: s is part of what the residual means."""
+        if self.kind != "dc" or self.codes_frozen:
             return float(self.residual_scale)
         was_training = self.training
         self.eval()
@@ -381,7 +426,8 @@ class Tokenizer(nn.Module):
         """
         cfg = self.config
         mask = self.mask_from_lengths(lengths, features.shape[1])
-        z = self.encoder(features, lengths)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.codes_frozen):
+            z = self.encoder(features, lengths)
         terms: dict[str, Tensor] = {}
         tokens = proto = residual = None
         if self.kind == "cont":

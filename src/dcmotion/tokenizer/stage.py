@@ -21,7 +21,7 @@ from dcmotion.data import HumanML3DFolder, Text2MotionDataset, collate
 from dcmotion.evaluation.metrics import mpjpe_sum
 from dcmotion.motion import Normalizer, get_skeleton
 from dcmotion.motion.kinematics import bone_length_error
-from dcmotion.tokenizer.model import Tokenizer, TokenizerModelConfig
+from dcmotion.tokenizer.model import CODE_FIELDS, Tokenizer, TokenizerModelConfig
 from dcmotion.training.checkpoint import Checkpoint, load_checkpoint
 from dcmotion.training.common import DataConfig
 from dcmotion.training.loop import TrainConfig
@@ -58,6 +58,21 @@ class TokenizerConfig:
     model: TokenizerModelConfig = field(default_factory=TokenizerModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    # a trained tokenizer (checkpoint or run folder) to start from, training its decoder alone
+    # with this config's losses: its encoder, codebook, residual scale and normaliser are kept,
+    # so the tokens and residuals of every clip, and the stages trained on them, stay valid
+    # (docs/tokenizer.md, "Refitting the decoder")
+    refit_decoder: str | None = None
+
+
+def codes_lineage(tokenizer: Tokenizer) -> list[str]:
+    """The weights hashes of every checkpoint whose encoder and codebook `tokenizer` shares:
+    its own and, for a refit decoder, its parents' (a stage trained on any of them reads
+    the same tokens and residuals)."""
+    ckpt = getattr(tokenizer, "checkpoint", None)
+    if ckpt is None:
+        return []
+    return [*ckpt.extra.get("codes_sha256", []), ckpt.sha256]
 
 
 def load_tokenizer(path: str | Path, map_location: str = "cpu") -> Tokenizer:
@@ -98,11 +113,34 @@ class TokenizerStage:
         self.folder = HumanML3DFolder(config.data.dir)
         self.normalizer = self.folder.normalizer(feat_bias=config.data.feat_bias)
         self.metres = get_skeleton(self.folder.skeleton).unit_scale
+        self.parent = None
+        if config.refit_decoder is not None:
+            self.parent = self._refit_parent(config)
+            self.normalizer = self.parent.normalizer  # the tokens are defined in its units
         if config.model.max_len < config.data.max_motion_length:
             raise ValueError(
                 f"model.max_len ({config.model.max_len}) must cover data.max_motion_length "
                 f"({config.data.max_motion_length})"
             )
+
+    def _refit_parent(self, config: TokenizerConfig) -> Tokenizer:
+        """The tokenizer whose decoder is refit, checked against this config and data."""
+        path = config.refit_decoder
+        parent = load_tokenizer(path)
+        where = f"refit_decoder={path}"
+        for name in CODE_FIELDS:
+            mine, theirs = getattr(config.model, name), getattr(parent.config, name)
+            if mine != theirs:
+                raise ValueError(
+                    f"{where}: its model.{name} is {theirs!r}, this config's {mine!r}; a refit "
+                    f"decoder keeps its tokenizer's architecture (set model.{name}={theirs})"
+                )
+        if parent.skeleton != self.folder.skeleton:
+            raise ValueError(
+                f"{where}: trained on the {parent.skeleton!r} skeleton, the data "
+                f"{self.folder.root} is {self.folder.skeleton!r}"
+            )
+        return parent
 
     # -- data -------------------------------------------------------------------------------------
     def _dataset(self, split: str, seed: int) -> Text2MotionDataset:
@@ -135,7 +173,11 @@ class TokenizerStage:
 
     # -- model ------------------------------------------------------------------------------------
     def build_model(self) -> Tokenizer:
-        return Tokenizer(self.config.model, self.normalizer)
+        model = Tokenizer(self.config.model, self.normalizer)
+        if self.parent is not None:
+            model.load_state_dict(self.parent.state_dict())
+            model.freeze_codes()
+        return model
 
     def on_fit_start(self, model, dist) -> None:
         pass
@@ -170,6 +212,7 @@ class TokenizerStage:
             "residual_scale": float(model.residual_scale),
             "kind": model.kind,
             "dataset": str(self.folder.root),
+            **({"codes_sha256": codes_lineage(self.parent)} if self.parent is not None else {}),
         }
 
     def parents(self) -> dict:
