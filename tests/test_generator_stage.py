@@ -451,7 +451,10 @@ def test_diffusion_trains_on_an_autoregressive_generators_structure(
 
 
 def test_refit_decoder_keeps_the_codes_and_the_stages_trained_on_them(
-    tiny_folder, tokenizer_run, tmp_path, capsys  # noqa: F811
+    tiny_folder,
+    tokenizer_run,
+    tmp_path,
+    capsys,  # noqa: F811
 ):
     from dcmotion.pipelines import TextToMotion
 
