@@ -29,7 +29,9 @@ a session second, so the two can differ.
 
 `--repeats R` runs each (condition, policy) R times, alternating conditions, and takes the
 median of the runs' first and median sentences (a 2-core machine's idle time varies by tens of
-percent from one process to the next). Prints one row per run and, per policy, the loaded time
+percent from one process to the next); it also gives each loaded run's whole time (all its
+sentences, the first included) over the idle runs' median, and how many loaded runs had a first
+sentence over twice the idle one. Prints one row per run and, per policy, the loaded time
 over the idle time (first sentence and median sentence); results go to docs/performance.md
 with the machine and its load.
 """
@@ -211,8 +213,12 @@ def main() -> None:
                 f"  {condition:4s} {policy:5s}: first {res['first_s']:.3f} s, median "
                 f"{res['median_s']:.3f} s"
             )
+    for rs in runs.values():  # the whole run: every sentence, the first included
+        for r in rs:
+            r["run_s"] = sum(r["times"])
     if "idle" in args.conditions and "load" in args.conditions:
         base = results["idle", args.policies[0]]
+        base_run = statistics.median(r["run_s"] for r in runs["idle", args.policies[0]])
         print(
             f"\nloaded / idle ({args.policies[0]} idle as the base: first {base['first_s']:.3f} "
             f"s, median {base['median_s']:.3f} s)"
@@ -222,6 +228,13 @@ def main() -> None:
             print(
                 f"  {policy:5s}: first {res['first_s'] / base['first_s']:.2f}x, median "
                 f"{res['median_s'] / base['median_s']:.2f}x"
+            )
+            whole = sorted(r["run_s"] / base_run for r in runs["load", policy])
+            over = sum(r["first_s"] > 2 * base["first_s"] for r in runs["load", policy])
+            print(
+                f"         each run's {args.sentences} sentences against the idle median "
+                f"({base_run:.3f} s): {', '.join(f'{x:.2f}x' for x in whole)}; first sentence "
+                f"over 2x the idle one in {over} of {len(whole)} runs"
             )
 
 
