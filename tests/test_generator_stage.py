@@ -480,6 +480,8 @@ def test_refit_decoder_keeps_the_codes_and_the_stages_trained_on_them(
     again = TextToMotion.from_pretrained(folder)
     bundled = again.tokenizer.state_dict()
     assert all(torch.equal(bundled[k], after[k]) for k in after)
+    card = (folder / "README.md").read_text()
+    assert "trained its decoder alone" in card and parent.checkpoint.sha256[:16] in card
 
     # another architecture is refused, naming the field, and writes no run
     bad = tmp_path / "bad"

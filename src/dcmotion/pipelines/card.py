@@ -337,6 +337,13 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
             f"{train.get('max_steps', '?')} | {train.get('batch_size', '?')} | "
             f"{train.get('lr', '?')} | {shown or '-'} |"
         )
+    for name in stages:
+        lineage = metas[name].get("extra", {}).get("codes_sha256")
+        if lineage:  # a refit decoder (`refit_decoder`): its run trained the decoder alone
+            lines.append(
+                f"\nThe {name}'s run trained its decoder alone, from a trained tokenizer whose "
+                f"encoder and codebook it keeps (weights sha256 `{lineage[-1][:16]}…`)."
+            )
 
     # -- licence and use
     lines += ["", "## Licence", ""]
