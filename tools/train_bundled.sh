@@ -15,9 +15,11 @@
 # teacher-forced pass (generated_structure=1.0), so the generator trains first; it trains the
 # preset's 1,500 steps, then continues to 3,000 (the cosine schedule stretched to the new end);
 # a student distilled from its 4-step sampler (2 steps, 1,500 training steps) samples the
-# residual in one step; the bundle draws the tokens with guidance 3.
+# residual in one step; last, the tokenizer's decoder alone is refit with the bone-length term
+# (refit_decoder, 3,000 steps; the encoder and codebook the other stages read are kept), and the
+# bundle draws the tokens with guidance 3.
 # Extra overrides per stage, applied after the recipe's: TOKENIZER_ARGS, GENERATOR_ARGS,
-# LENGTH_ARGS, DIFFUSION_ARGS, DISTILL_ARGS (key=value lists). Measured times are in docs/performance.md.
+# LENGTH_ARGS, DIFFUSION_ARGS, DISTILL_ARGS, REFIT_ARGS (key=value lists). Measured times are in docs/performance.md.
 set -euo pipefail
 if [ $# -lt 2 ]; then
     echo "usage: $0 DATA RUNS [BUNDLE_DIR]" >&2
@@ -68,8 +70,11 @@ if [ "$(steps_done "$RUNS/dist")" -lt 1500 ]; then
         generated_structure=1.0 train.max_steps=1500 train.warmup_steps=100 \
         train.val_every=500 ${DISTILL_ARGS:-}
 fi
+# shellcheck disable=SC2086
+stage tokenizer "$RUNS/refit" refit_decoder="$RUNS/tok" model.bone_weight=1 \
+    train.max_steps=3000 train.warmup_steps=100 train.val_every=500 ${REFIT_ARGS:-}
 bundle() {  # the bundle's stages and settings, plus ARGS (the measured metrics)
-    "$DCMOTION" bundle --model "$RUNS/dist" --tokenizer "$RUNS/tok" --generator "$RUNS/gen" \
+    "$DCMOTION" bundle --model "$RUNS/dist" --tokenizer "$RUNS/refit" --generator "$RUNS/gen" \
         --length "$RUNS/len" --out "$BUNDLE" --half --sampling-steps 1 --guidance 3 \
         --smoothing 1 --force "$@"
 }
