@@ -222,6 +222,7 @@ def write_pipeline_folder(
         portable,
         source_names,
     )
+    from dcmotion.tokenizer.stage import codes_lineage
     from dcmotion.training.checkpoint import load_checkpoint, save_checkpoint
 
     out = Path(out)
@@ -244,7 +245,8 @@ def write_pipeline_folder(
         known = {}  # absolute source paths -> the stage's name in the bundle
         for name, header in headers.items():
             known.update(source_names(name, header.path))
-        lineage = {name: h.extra.get("codes_sha256", []) for name, h in headers.items()}
+        # a refit tokenizer decoder shares its codes with earlier checkpoints (their stages fit)
+        lineage = {name: codes_lineage(h) for name, h in headers.items()}
         for name in _parents_first(headers):
             weights, ckpt = stages[name]
             old_sha[name] = ckpt.sha256
@@ -254,9 +256,7 @@ def write_pipeline_folder(
             parents = {}
             for pname, info in ckpt.meta.get("parents", {}).items():
                 info = dict(info)
-                # the parent itself, or (a refit tokenizer decoder) one it shares its codes with
-                fits = [old_sha.get(pname), *lineage.get(pname, [])]
-                if pname in new_sha and info.get("sha256") in fits:
+                if pname in new_sha and info.get("sha256") in lineage.get(pname, []):
                     info = {
                         "path": pname,
                         "sha256": new_sha[pname],

@@ -65,13 +65,10 @@ class TokenizerConfig:
     refit_decoder: str | None = None
 
 
-def codes_lineage(tokenizer: Tokenizer) -> list[str]:
-    """The weights hashes of every checkpoint whose encoder and codebook `tokenizer` shares:
-    its own and, for a refit decoder, its parents' (a stage trained on any of them reads
-    the same tokens and residuals)."""
-    ckpt = getattr(tokenizer, "checkpoint", None)
-    if ckpt is None:
-        return []
+def codes_lineage(ckpt: Checkpoint) -> list[str]:
+    """The weights hashes of every checkpoint whose encoder and codebook the tokenizer
+    checkpoint `ckpt` shares: for a refit decoder its parents', then its own (a stage trained
+    on any of them reads the same tokens and residuals)."""
     return [*ckpt.extra.get("codes_sha256", []), ckpt.sha256]
 
 
@@ -212,7 +209,11 @@ class TokenizerStage:
             "residual_scale": float(model.residual_scale),
             "kind": model.kind,
             "dataset": str(self.folder.root),
-            **({"codes_sha256": codes_lineage(self.parent)} if self.parent is not None else {}),
+            **(
+                {"codes_sha256": codes_lineage(self.parent.checkpoint)}
+                if self.parent is not None
+                else {}
+            ),
         }
 
     def parents(self) -> dict:

@@ -193,7 +193,7 @@ def check_parents(ckpt, tokenizer=None, text_encoder=None) -> None:
         want = parents.get("tokenizer", {}).get("sha256")
         have = tokenizer.checkpoint.sha256
         # a refit decoder keeps its parents' encoder and codebook, so their stages fit it
-        if want not in codes_lineage(tokenizer):
+        if want not in codes_lineage(tokenizer.checkpoint):
             raise CheckpointError(
                 f"{ckpt.path}: trained with tokenizer {parents.get('tokenizer', {}).get('path')} "
                 f"(sha256 {str(want)[:12]}...), not with {tokenizer.checkpoint.path} "
