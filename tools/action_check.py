@@ -12,6 +12,8 @@ With `--tokenizer RUN --data DIR` it checks a tokenizer instead: for every actio
 of `--split` labelled with it (`labels.txt`, at most `--clips`, their first 196 frames) are
 reconstructed, and the same geometric check is applied to the real clip, its decoding from z
 and from z_q alone. An action the tokenizer cannot reconstruct, no generator on it can make.
+Beside the counts it prints each decoding's MPJPE (mm, root-aligned as the tokenizer's
+validation reports it) averaged over the action's clips.
 
     python tools/action_check.py --tokenizer RUN --data DIR [--split train] [--clips 12]
 """
@@ -32,6 +34,7 @@ def check_tokenizer(args) -> None:
 
     from dcmotion.data.folder import HumanML3DFolder
     from dcmotion.evaluation.actions import ACTIONS, does_action
+    from dcmotion.evaluation.metrics import mpjpe
     from dcmotion.generators.length import UNIT_LENGTH
     from dcmotion.io.files import atomic_write_text
     from dcmotion.tokenizer.stage import load_tokenizer
@@ -44,11 +47,15 @@ def check_tokenizer(args) -> None:
     norm = tok.normalizer
     frames = DataConfig().max_motion_length  # the T2M loader's crop
     rows = {}
-    print(f"| action | {args.split} clips | real | decode(z) | decode(z_q) |")
-    print("| --- | --- | --- | --- | --- |")
+    print(
+        f"| action | {args.split} clips | real | decode(z) | decode(z_q) "
+        "| MPJPE z mm | MPJPE z_q mm |"
+    )
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for label in sorted(set(ACTIONS) - {"dance-long"}):
         clips = [n for n in names if labels.get(n) == label][: args.clips]
         counts = np.zeros(3, dtype=int)
+        errors = np.zeros(2)
         for name in clips:
             feats = np.load(folder.motion_path(name))
             length = min(len(feats), frames) // UNIT_LENGTH * UNIT_LENGTH
@@ -61,15 +68,24 @@ def check_tokenizer(args) -> None:
                     tok.decode(enc.latent, lengths),
                     tok.decode_tokens(enc.tokens, lengths),
                 )
-            for k, f in enumerate(decoded):
-                counts[k] += does_action(label, tok.joints(f)[0].numpy(), skeleton=folder.skeleton)
+            joints = [tok.joints(f)[0].numpy() for f in decoded]  # (T, J, 3) m
+            for k, j in enumerate(joints):
+                counts[k] += does_action(label, j, skeleton=folder.skeleton)
+            for k, j in enumerate(joints[1:]):
+                errors[k] += mpjpe(j, joints[0]) / len(clips)
         rows[label] = {
             "clips": len(clips),
             "real": int(counts[0]),
             "z": int(counts[1]),
             "z_q": int(counts[2]),
+            "mpjpe_mm_z": round(float(errors[0]), 1),
+            "mpjpe_mm_z_q": round(float(errors[1]), 1),
         }
-        print(f"| {label} | {len(clips)} | {counts[0]} | {counts[1]} | {counts[2]} |", flush=True)
+        print(
+            f"| {label} | {len(clips)} | {counts[0]} | {counts[1]} | {counts[2]} "
+            f"| {errors[0]:.1f} | {errors[1]:.1f} |",
+            flush=True,
+        )
     if args.json:
         record = {"tokenizer": str(args.tokenizer), "split": args.split, "actions": rows}
         atomic_write_text(args.json, json.dumps(record, indent=2) + "\n")
