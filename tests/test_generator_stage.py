@@ -483,6 +483,58 @@ def test_refit_decoder_keeps_the_codes_and_the_stages_trained_on_them(
     card = (folder / "README.md").read_text()
     assert "trained its decoder alone" in card and parent.checkpoint.sha256[:16] in card
 
+    # a refit of the refit, bundled in float16 with the stages of that float16 bundle, loads
+    # (the bundle recorded the hash its generator was trained with)
+    refit2, half2 = tmp_path / "refit2", tmp_path / "half2"
+    again_args = [*TINY_TOKENIZER, "train.max_steps=2", f"refit_decoder={refit}"]
+    assert (
+        main(["train", "tokenizer", "--data", str(tiny_folder), "--out", str(refit2), *again_args])
+        == 0
+    )
+    half1 = tmp_path / "half1"
+    assert main(["bundle", "--model", str(folder), "--out", str(half1), "--half"]) == 0
+    assert (
+        main(
+            [
+                "bundle",
+                "--model",
+                str(half1),
+                "--tokenizer",
+                str(refit2),
+                "--out",
+                str(half2),
+                "--half",
+            ]
+        )
+        == 0
+    )
+    TextToMotion.from_pretrained(half2)(["a person walks"], [24], seed=0)
+    # a tokenizer the generator's codes did not come from is refused before anything is written
+    other = tmp_path / "other"
+    other_args = [*TINY_TOKENIZER, "train.max_steps=1", "train.seed=7"]
+    assert (
+        main(["train", "tokenizer", "--data", str(tiny_folder), "--out", str(other), *other_args])
+        == 0
+    )
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "bundle",
+                "--model",
+                str(half1),
+                "--tokenizer",
+                str(other),
+                "--out",
+                str(tmp_path / "b3"),
+            ]
+        )
+        != 0
+    )
+    err = capsys.readouterr().err
+    assert "was trained with tokenizer" in err and str(other) in err
+    assert not (tmp_path / "b3").exists()
+
     # another architecture is refused, naming the field, and writes no run
     bad = tmp_path / "bad"
     bad_args = ["train", "tokenizer", "--data", str(tiny_folder), "--out", str(bad)]

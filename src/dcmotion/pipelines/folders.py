@@ -222,7 +222,7 @@ def write_pipeline_folder(
         portable,
         source_names,
     )
-    from dcmotion.tokenizer.stage import codes_lineage
+    from dcmotion.tokenizer.stage import matches_parent
     from dcmotion.training.checkpoint import load_checkpoint, save_checkpoint
 
     out = Path(out)
@@ -236,17 +236,27 @@ def write_pipeline_folder(
         raise PipelineError(f"bundle: output smoothing must be >= 0 frames, got {output_smoothing}")
     if out.exists() and not force:
         raise PipelineExistsError(f"{out}: already exists; pass --force to replace it")
+    headers = {name: ckpt for name, (_, ckpt) in stages.items()}
+    # the stages that read tokens must read the bundled tokenizer's (a refit decoder shares its
+    # codes with earlier checkpoints); the length estimator reads only lengths
+    tokenizer = headers["tokenizer"]
+    for name in ("generator", "diffusion"):
+        recorded = headers.get(name) and headers[name].meta.get("parents", {}).get("tokenizer")
+        if recorded and not matches_parent(recorded, tokenizer):
+            raise PipelineError(
+                f"bundle: {headers[name].path} was trained with tokenizer "
+                f"{recorded.get('path')} (sha256 {str(recorded.get('sha256'))[:12]}...), whose "
+                f"codes {tokenizer.path} (sha256 {tokenizer.sha256[:12]}...) does not share; "
+                "bundle the tokenizer it was trained with, or one refit from it"
+            )
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_dir(out) as tmp:
         new_sha: dict[str, str] = {}
         old_sha: dict[str, str] = {}
         entries = {}
-        headers = {name: ckpt for name, (_, ckpt) in stages.items()}
         known = {}  # absolute source paths -> the stage's name in the bundle
         for name, header in headers.items():
             known.update(source_names(name, header.path))
-        # a refit tokenizer decoder shares its codes with earlier checkpoints (their stages fit)
-        lineage = {name: codes_lineage(h) for name, h in headers.items()}
         for name in _parents_first(headers):
             weights, ckpt = stages[name]
             old_sha[name] = ckpt.sha256
@@ -256,11 +266,11 @@ def write_pipeline_folder(
             parents = {}
             for pname, info in ckpt.meta.get("parents", {}).items():
                 info = dict(info)
-                if pname in new_sha and info.get("sha256") in lineage.get(pname, []):
-                    info = {
+                if pname in new_sha and matches_parent(info, headers[pname]):
+                    info = {  # the hash it was trained with is kept through re-bundling
                         "path": pname,
                         "sha256": new_sha[pname],
-                        "source_sha256": info.get("sha256"),
+                        "source_sha256": info.get("source_sha256") or info.get("sha256"),
                     }
                 parents[pname] = info
             meta = ckpt.meta

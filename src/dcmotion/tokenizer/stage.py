@@ -67,9 +67,20 @@ class TokenizerConfig:
 
 def codes_lineage(ckpt: Checkpoint) -> list[str]:
     """The weights hashes of every checkpoint whose encoder and codebook the tokenizer
-    checkpoint `ckpt` shares: for a refit decoder its parents', then its own (a stage trained
-    on any of them reads the same tokens and residuals)."""
-    return [*ckpt.extra.get("codes_sha256", []), ckpt.sha256]
+    checkpoint `ckpt` shares: for a refit decoder its parents', for a bundled copy the
+    checkpoint it was copied from (`source_sha256`), then its own (a stage trained on any of
+    them reads the same tokens and residuals)."""
+    source = ckpt.extra.get("source_sha256")
+    return [*ckpt.extra.get("codes_sha256", []), *([source] if source else []), ckpt.sha256]
+
+
+def matches_parent(parent: dict, ckpt: Checkpoint) -> bool:
+    """Whether a parent entry in a stage's metadata ({"sha256": ..., optionally
+    "source_sha256": the hash the stage was trained with, before a bundle rewrote it}) is the
+    checkpoint `ckpt`, a bundled copy of it, or, for a tokenizer, one whose encoder and codebook
+    `ckpt` shares (`codes_lineage`): then the stage reads what `ckpt` gives it."""
+    lineage = codes_lineage(ckpt)
+    return any(parent.get(key) in lineage for key in ("sha256", "source_sha256") if parent.get(key))
 
 
 def load_tokenizer(path: str | Path, map_location: str = "cpu") -> Tokenizer:

@@ -188,12 +188,12 @@ def check_parents(ckpt, tokenizer=None, text_encoder=None) -> None:
     this text encoder (same identity); a None parent is not checked."""
     parents = ckpt.meta.get("parents", {})
     if tokenizer is not None:
-        from dcmotion.tokenizer.stage import codes_lineage
+        from dcmotion.tokenizer.stage import matches_parent
 
         want = parents.get("tokenizer", {}).get("sha256")
         have = tokenizer.checkpoint.sha256
         # a refit decoder keeps its parents' encoder and codebook, so their stages fit it
-        if want not in codes_lineage(tokenizer.checkpoint):
+        if not matches_parent(parents.get("tokenizer", {}), tokenizer.checkpoint):
             raise CheckpointError(
                 f"{ckpt.path}: trained with tokenizer {parents.get('tokenizer', {}).get('path')} "
                 f"(sha256 {str(want)[:12]}...), not with {tokenizer.checkpoint.path} "
