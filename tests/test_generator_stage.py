@@ -485,52 +485,23 @@ def test_refit_decoder_keeps_the_codes_and_the_stages_trained_on_them(
 
     # a refit of the refit, bundled in float16 with the stages of that float16 bundle, loads
     # (the bundle recorded the hash its generator was trained with)
-    refit2, half2 = tmp_path / "refit2", tmp_path / "half2"
-    again_args = [*TINY_TOKENIZER, "train.max_steps=2", f"refit_decoder={refit}"]
-    assert (
-        main(["train", "tokenizer", "--data", str(tiny_folder), "--out", str(refit2), *again_args])
-        == 0
-    )
-    half1 = tmp_path / "half1"
+    def tokenizer(out, *overrides):
+        train = ["train", "tokenizer", "--data", str(tiny_folder), "--out", str(out)]
+        assert main([*train, *TINY_TOKENIZER, *overrides]) == 0
+
+    def bundle(model, tok, out):
+        return main(["bundle", "--model", str(model), "--tokenizer", str(tok), "--out", str(out)])
+
+    refit2, half1 = tmp_path / "refit2", tmp_path / "half1"
+    tokenizer(refit2, "train.max_steps=2", f"refit_decoder={refit}")
     assert main(["bundle", "--model", str(folder), "--out", str(half1), "--half"]) == 0
-    assert (
-        main(
-            [
-                "bundle",
-                "--model",
-                str(half1),
-                "--tokenizer",
-                str(refit2),
-                "--out",
-                str(half2),
-                "--half",
-            ]
-        )
-        == 0
-    )
-    TextToMotion.from_pretrained(half2)(["a person walks"], [24], seed=0)
+    assert bundle(half1, refit2, tmp_path / "half2") == 0
+    TextToMotion.from_pretrained(tmp_path / "half2")(["a person walks"], [24], seed=0)
     # a tokenizer the generator's codes did not come from is refused before anything is written
     other = tmp_path / "other"
-    other_args = [*TINY_TOKENIZER, "train.max_steps=1", "train.seed=7"]
-    assert (
-        main(["train", "tokenizer", "--data", str(tiny_folder), "--out", str(other), *other_args])
-        == 0
-    )
+    tokenizer(other, "train.max_steps=1", "train.seed=7")
     capsys.readouterr()
-    assert (
-        main(
-            [
-                "bundle",
-                "--model",
-                str(half1),
-                "--tokenizer",
-                str(other),
-                "--out",
-                str(tmp_path / "b3"),
-            ]
-        )
-        != 0
-    )
+    assert bundle(half1, other, tmp_path / "b3") != 0
     err = capsys.readouterr().err
     assert "was trained with tokenizer" in err and str(other) in err
     assert not (tmp_path / "b3").exists()
