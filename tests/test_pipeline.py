@@ -204,6 +204,97 @@ def test_a_distilled_student_learns_the_teachers_sample_in_few_steps(runs, tiny_
     assert a.settings["diffusion_steps"] == 2 and np.isfinite(a.features[0]).all()
 
 
+def _foot_stage(runs, folder, *overrides):
+    """A DiffusionStage on the tiny stages with MDM's foot term, and a validation batch."""
+    from dcmotion.diffusion.stage import DiffusionStage, DiffusionStageConfig
+    from dcmotion.training.config import load_config
+
+    settings = [
+        f"tokenizer={runs['tokenizer']}",
+        f"data.dir={folder}",
+        f"text.cache_dir={runs['root'] / 'cache'}",
+        *DIFFUSION,
+        *overrides,
+    ]
+    stage = DiffusionStage(load_config(DiffusionStageConfig, "diffusion", "cpu", settings))
+    val = stage.val_dataset()
+    val.set_epoch(0)
+    return stage, stage.collate([val[i] for i in range(min(4, len(val)))])
+
+
+@pytest.mark.parametrize("prediction", ["sample", "epsilon"])
+def test_foot_term_is_the_contact_loss_of_the_decoded_x0_estimate(runs, tiny_folder, prediction):  # noqa: F811
+    stage, batch = _foot_stage(
+        runs, tiny_folder, "foot_weight=2", f"model.noise.prediction={prediction}"
+    )
+    model = stage.build_model()
+    model.target_std.fill_(2.5)  # not 1, so a missing rescale shows
+    tok = stage.tokenizer
+    x, lengths, enc, _, _, _, _, _, mask = stage._inputs(model, batch, "cpu", drop=False)
+    # the exact x_0 (the true residual over target_std) decodes to z: the tokenizer's own
+    # reconstruction, so the term is the contact loss of that reconstruction
+    exact = tok.residual(enc) / model.target_std
+    term = stage._foot_term(model, exact, tok.structure(enc), x, lengths, mask)
+    with torch.no_grad():
+        recon = tok.joints(tok.decode(enc.latent, lengths))
+    expected = tok.foot_contact_loss(recon, x[:, : recon.shape[1]], mask[:, : recon.shape[1]])
+    torch.testing.assert_close(term, expected, rtol=1e-4, atol=1e-6)
+    assert float(expected) > 0  # the tiny decoder's feet slide on contact frames
+
+    def loss(weight):
+        stage.config.foot_weight = weight
+        t = torch.tensor([3, 50, 400, 900])[: len(batch)]
+        return stage._loss(model, batch, t, torch.Generator().manual_seed(1), drop=False)
+
+    with_term = loss(2.0)
+    foot = stage._last_foot
+    without = loss(0.0)
+    torch.testing.assert_close(with_term, without + 2.0 * foot)
+    model.zero_grad()
+    foot.backward()  # the term trains the denoiser; the frozen tokenizer gets no gradient
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
+    assert all(p.grad is None for p in tok.parameters())
+
+
+def test_foot_term_trains_logs_and_applies_to_distillation(runs, tiny_folder, tmp_path):  # noqa: F811
+    out = tmp_path / "foot"
+    common = ["--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder)]
+    cache = f"text.cache_dir={runs['root'] / 'cache'}"
+    args = ["train", "diffusion", "--out", str(out), *common, cache, *DIFFUSION]
+    assert main([*args, "foot_weight=1", "train.log_every=1"]) == 0
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    feet = [r["train/foot"] for r in rows if "train/foot" in r]
+    assert len(feet) == 3 and all(np.isfinite(feet)) and min(feet) > 0
+    stage, batch = _foot_stage(
+        runs, tiny_folder, f"distill_from={runs['diffusion']}", "distill_steps=2", "foot_weight=3"
+    )
+    model = stage.build_model()
+
+    def loss(weight):
+        stage.config.foot_weight = weight
+        return stage._distill_loss(model, batch, torch.Generator().manual_seed(2), drop=False)
+
+    with_term = loss(3.0)
+    foot = stage._last_foot
+    torch.testing.assert_close(with_term, loss(0.0) + 3.0 * foot)
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        (["foot_weight=-1"], "foot_weight must be in"),
+        (["foot_weight=1", "model.target=latent"], "foot_weight=1.0 decodes the residual"),
+    ],
+)
+def test_bad_foot_weight_is_refused(runs, tiny_folder, tmp_path, capsys, override, message):  # noqa: F811
+    out = tmp_path / "bad"
+    common = ["--tokenizer", str(runs["tokenizer"]), "--data", str(tiny_folder)]
+    assert main(["train", "diffusion", "--out", str(out), *common, *DIFFUSION, *override]) != 0
+    assert message in capsys.readouterr().err
+    assert not (out / "last").exists()
+
+
 def _distill_args(runs, folder, tmp_path, teacher, *overrides) -> list[str]:
     """`dcmotion train diffusion` arguments distilling `teacher` into tmp_path/s."""
     args = [

@@ -394,12 +394,12 @@ def test_foot_contact_loss_known_answer():
     feats = torch.zeros(1, frames, 263)
     contact = feature_layout("t2m")["foot_contact"]
     mask = torch.ones(1, frames, dtype=torch.bool)
-    assert float(model._foot_contact_loss(joints, feats, mask)) == 0.0  # nothing planted
+    assert float(model.foot_contact_loss(joints, feats, mask)) == 0.0  # nothing planted
     feats[0, :, contact.start + toe] = 1.0
-    assert float(model._foot_contact_loss(joints, feats, mask)) == pytest.approx(0.5 / 3)
+    assert float(model.foot_contact_loss(joints, feats, mask)) == pytest.approx(0.5 / 3)
     mask[0, 3:] = False  # padding: the speed there is not charged, the rest is the same
     joints[0, 3:, skel.foot_joints_left[1], 0] = 100.0
-    assert float(model._foot_contact_loss(joints, feats, mask)) == pytest.approx(0.5 / 3)
+    assert float(model.foot_contact_loss(joints, feats, mask)) == pytest.approx(0.5 / 3)
     x, lengths = _batch((30, 24))
     out = model.eval()(x * 0.1, lengths)
     assert "foot" in out.terms

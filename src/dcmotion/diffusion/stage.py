@@ -14,6 +14,8 @@ instead of eps). The structure is the *ground-truth* z_q (teacher forcing, as th
 it); at inference it is the generator's (`structure_noise` and `generated_structure` train on a
 corrupted structure instead: `corrupt_structure`, `generated_tokens`). The text is replaced by
 the null condition (c = 0) with probability `cond_drop_prob` for classifier-free guidance.
+With `foot_weight` > 0 the loss adds MDM's foot-contact term on the x_0 estimate, decoded through
+the frozen decoder (`_foot_term`).
 
 The structural generator and the length estimator are not needed to train this stage; give them
 (`--generator`, `--length`) so the checkpoint names the whole DC-Motion pipeline and
@@ -108,6 +110,13 @@ class DiffusionStageConfig:
     distill_teacher_steps: int = 10
     distill_guidance: float = 1.0
     distill_precision: str = "float32"
+    # MDM's foot-contact term on the denoiser's x_0 estimate (Tevet et al. 2022, "Human Motion
+    # Diffusion Model", Sec. 3, where it acts on the diffusion's x_0 prediction): z_q + x_0 / s
+    # is decoded by the frozen decoder and the decoded feet's world speed (m/s) is pulled to
+    # zero on the frames where the clip's own foot is in contact (`Tokenizer.foot_contact_loss`,
+    # SmoothL1), weighted by `foot_weight` against the diffusion loss; 0 turns it off. Residual
+    # target only; it applies to the distillation loss too (the student's x_0 estimate)
+    foot_weight: float = 0.0
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self) -> None:
@@ -120,6 +129,12 @@ class DiffusionStageConfig:
         _check_range("distill_steps", self.distill_steps, 1, 100)
         _check_range("distill_teacher_steps", self.distill_teacher_steps, 1, 1000)
         _check_range("distill_guidance", self.distill_guidance, 0.0, 100.0)
+        _check_range("foot_weight", self.foot_weight, 0.0, 1000.0)
+        if self.foot_weight > 0 and self.model.target != "residual":
+            raise ValueError(
+                f"foot_weight={self.foot_weight} decodes the residual's x_0 estimate: it needs "
+                f"model.target=residual, got {self.model.target!r}"
+            )
         if self.distill_precision not in ("float32", "bfloat16"):
             raise ValueError(
                 f"distill_precision must be 'float32' or 'bfloat16', got {self.distill_precision!r}"
@@ -481,7 +496,7 @@ class DiffusionStage(FrozenTokenizerStage):
 
     def _loss(self, model, batch, timesteps=None, generator=None, drop=True):
         device = next(model.parameters()).device
-        _, _, _, x0, cond, structure, units, frame_mask, mask = self._inputs(
+        x, lengths, _, x0, cond, structure, units, frame_mask, mask = self._inputs(
             model, batch, device, generator, drop
         )
         batch_size = x0.shape[0]
@@ -499,7 +514,23 @@ class DiffusionStage(FrozenTokenizerStage):
             loss = err[frame_mask].mean()
         else:
             loss = err.mean()
+        if self.config.foot_weight > 0:
+            estimate = predicted_x0(self.scheduler, out, x_t, timesteps)
+            self._last_foot = self._foot_term(model, estimate, structure, x, lengths, mask)
+            loss = loss + self.config.foot_weight * self._last_foot
         return loss
+
+    def _foot_term(self, model, estimate, structure, features, lengths, mask) -> torch.Tensor:
+        """The foot-contact term of the residual x_0 estimate (B, N, D) over target_std: decode
+        z_q + x_0 target_std / s with the frozen decoder (the gradient flows to the estimate
+        only) and read the feet's speed on the clip's contact frames; features (B, T, F) is the
+        normalised clip whose contact labels are used, mask (B, T) its valid frames."""
+        base = model.module if hasattr(model, "module") else model
+        s = self.tokenizer.residual_scale if self.tokenizer.kind == "dc" else 1.0  # as `_inputs`
+        decoded = self.tokenizer.decode(structure + estimate * base.target_std / s, lengths)
+        frames = decoded.shape[1]
+        joints = self.tokenizer.joints(decoded)
+        return self.tokenizer.foot_contact_loss(joints, features[:, :frames], mask[:, :frames])
 
     def teacher_sample(
         self, shape, cond, structure, units, frame_mask, generator=None, device="cpu"
@@ -530,7 +561,7 @@ class DiffusionStage(FrozenTokenizerStage):
         """Mean squared error between the student's x_0 estimate at one of its steps (drawn
         per clip) and the teacher's sample, over valid frames for the motion target."""
         device = next(model.parameters()).device
-        _, _, _, x0, cond, structure, units, frame_mask, _ = self._inputs(
+        x, lengths, _, x0, cond, structure, units, frame_mask, mask = self._inputs(
             model, batch, device, generator, drop
         )
         noise, target = self.teacher_sample(
@@ -539,15 +570,23 @@ class DiffusionStage(FrozenTokenizerStage):
         step = torch.randint(0, self.config.distill_steps, (x0.shape[0],), generator=generator)
         x_t, t = student_inputs(self.student_scheduler, noise, target, step)
         out = model(x_t, t, cond, structure, units, frame_mask)
-        err = (predicted_x0(self.student_scheduler, out, x_t, t) - target).pow(2).mean(-1)
-        return err[frame_mask].mean() if frame_mask is not None else err.mean()
+        estimate = predicted_x0(self.student_scheduler, out, x_t, t)
+        err = (estimate - target).pow(2).mean(-1)
+        loss = err[frame_mask].mean() if frame_mask is not None else err.mean()
+        if self.config.foot_weight > 0:
+            self._last_foot = self._foot_term(model, estimate, structure, x, lengths, mask)
+            loss = loss + self.config.foot_weight * self._last_foot
+        return loss
 
     def loss(self, model, batch):
         if self.teacher is not None:
             loss = self._distill_loss(model, batch)
         else:
             loss = self._loss(model, batch)
-        return loss, {"loss": float(loss.detach())}
+        terms = {"loss": float(loss.detach())}
+        if self.config.foot_weight > 0:  # the foot term alone, unweighted (m/s, SmoothL1)
+            terms["foot"] = float(self._last_foot.detach())
+        return loss, terms
 
     # -- validation -----------------------------------------------------------------------------
     @torch.no_grad()

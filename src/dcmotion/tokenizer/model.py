@@ -298,7 +298,7 @@ class Tokenizer(nn.Module):
         raw = features * self.norm_std + self.norm_mean
         return features_to_joints(raw, self.skeleton)
 
-    def _foot_contact_loss(self, joints: Tensor, features: Tensor, mask: Tensor) -> Tensor:
+    def foot_contact_loss(self, joints: Tensor, features: Tensor, mask: Tensor) -> Tensor:
         """SmoothL1 to zero of the decoded feet's world speed (m/s) where the real motion's
         contact label is on; joints (B, T, J, 3) decoded, features (B, T, F) the normalised
         input, mask (B, T) valid frames. Row t's label belongs to the step t -> t+1."""
@@ -480,7 +480,7 @@ class Tokenizer(nn.Module):
                 kept = recon.clone()
                 kept[..., root] = recon[..., root].detach()
                 pred_world = self.joints(kept)
-            terms["foot"] = self._foot_contact_loss(pred_world, features, mask)
+            terms["foot"] = self.foot_contact_loss(pred_world, features, mask)
             loss = loss + cfg.foot_weight * terms["foot"]
         if "codebook" in terms:
             loss = loss + terms["codebook"]
