@@ -26,6 +26,7 @@ from dcmotion.evaluation import (
     multimodality,
     per_joint_error,
     r_precision,
+    skating_entries,
     text_motion_matching,
 )
 from dcmotion.motion import T2M
@@ -378,6 +379,30 @@ def test_a_foot_sliding_on_the_ground_skates_at_its_speed():
     assert foot_skating(joints)["skate_ratio"] == 1.0
     # With no speed averaging, the contact-weighted speed is (1 m/s + 0 m/s) / 2 feet.
     assert foot_skating(joints, window=1)["skate_speed"] == pytest.approx(0.5)
+
+
+def test_skating_entries_are_the_ones_the_ratio_counts_with_their_speed_and_height():
+    joints = _standing(frames=41)
+    left, right = DEFAULT_FOOT_JOINTS
+    joints[:, left, 0] += 1.0 * np.arange(41) / FPS  # a stance sliding at 1 m/s, 1 cm up
+    joints[:, left, 1] = 0.01
+    # a low swing at 3 m/s over the first 19 frame pairs, 4 cm up, then a still stance
+    joints[:, right, 2] += 3.0 * np.minimum(np.arange(41), 19) / FPS
+    joints[:20, right, 1] = 0.04
+    out = skating_entries(joints)
+    # the left foot skates on all 40 pairs; the right on its 19 moving ones (the window-5
+    # average at their ends is still 3 m/s * 3/5 > 0.5 m/s)
+    assert int(np.isclose(out["speed"], 1.0).sum()) == 40
+    swing = out["speed"] > 2
+    assert int(swing.sum()) == 19
+    np.testing.assert_allclose(out["speed"][swing], 3.0)
+    np.testing.assert_allclose(out["height"][swing], 0.04)
+    np.testing.assert_allclose(out["height"][~swing], 0.01)
+    # the ratio counts a pair once when any foot skates
+    assert foot_skating(joints)["skate_ratio"] == 1.0
+    batch = np.stack([joints, _standing(frames=41)])
+    assert len(skating_entries(batch, lengths=[41, 30])["speed"]) == 59
+    assert len(skating_entries(_standing())["speed"]) == 0
 
 
 def test_skating_speed_average_is_zero_padded_at_the_clip_ends_as_in_gmd():

@@ -27,6 +27,7 @@ from dcmotion.evaluation.physical import (
     foot_skating,
     ground_penetration,
     jerk,
+    skating_entries,
 )
 from dcmotion.evaluation.protocol import format_mean_ci, mean_confidence_interval
 
@@ -42,6 +43,7 @@ __all__ = [
     "fid_from_embeddings",
     "floating",
     "foot_skating",
+    "skating_entries",
     "format_mean_ci",
     "ground_penetration",
     "jerk",

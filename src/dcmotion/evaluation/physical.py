@@ -22,7 +22,14 @@ from scipy.ndimage import uniform_filter1d
 from dcmotion.evaluation.metrics import as_float_array
 from dcmotion.motion.skeleton import T2M
 
-__all__ = ["foot_skating", "floating", "ground_penetration", "jerk", "DEFAULT_FOOT_JOINTS"]
+__all__ = [
+    "foot_skating",
+    "skating_entries",
+    "floating",
+    "ground_penetration",
+    "jerk",
+    "DEFAULT_FOOT_JOINTS",
+]
 
 # The toe joints ("left_foot", "right_foot" in SMPL naming: 10, 11 for t2m), the joints GMD's
 # skate ratio measures; the ankles are the first entries of the skeleton's foot pairs.
@@ -137,12 +144,9 @@ def foot_skating(
 
     ratios, contact_speed_sum, contact_count = [], 0.0, 0
     for clip in clips:
-        foot = clip[:, feet]  # (T, F, 3)
-        speed = np.linalg.norm(np.diff(foot[..., [0, 2]], axis=0), axis=-1) * fps  # (T-1, F)
-        speed_avg = uniform_filter1d(speed, size=window, axis=0, mode="constant", origin=0)
-        low = foot[..., 1] - floor_height < height_threshold  # (T, F)
-        contact = low[:-1] & low[1:]
-        skating = contact & (speed > speed_threshold) & (speed_avg > speed_threshold)
+        speed, speed_avg, _, contact, skating = _skating_entries(
+            clip, feet, fps, height_threshold, speed_threshold, window, floor_height
+        )
         ratios.append(skating.any(axis=1).mean())
         contact_speed_sum += float(speed_avg[contact].sum())
         contact_count += int(contact.sum())
@@ -150,6 +154,53 @@ def foot_skating(
         "skate_ratio": float(np.mean(ratios)),
         "skate_speed": contact_speed_sum / contact_count if contact_count else 0.0,
     }
+
+
+def _skating_entries(clip, feet, fps, height_threshold, speed_threshold, window, floor_height):
+    """The (T-1, F) arrays of `foot_skating` for one (T, J, 3) clip: speed (m/s), speed_avg,
+    height above the floor at the pair's first frame (m), contact and skating (bool)."""
+    foot = clip[:, feet]  # (T, F, 3)
+    speed = np.linalg.norm(np.diff(foot[..., [0, 2]], axis=0), axis=-1) * fps  # (T-1, F)
+    speed_avg = uniform_filter1d(speed, size=window, axis=0, mode="constant", origin=0)
+    height = foot[..., 1] - floor_height  # (T, F)
+    low = height < height_threshold
+    contact = low[:-1] & low[1:]
+    skating = contact & (speed > speed_threshold) & (speed_avg > speed_threshold)
+    return speed, speed_avg, height[:-1], contact, skating
+
+
+def skating_entries(
+    joints,
+    fps: float = T2M.fps,
+    foot_joints=DEFAULT_FOOT_JOINTS,
+    height_threshold: float = 0.05,
+    speed_threshold: float = 0.5,
+    window: int = 5,
+    floor_height: float = 0.0,
+    lengths=None,
+) -> dict[str, np.ndarray]:
+    """What `foot_skating`'s ratio counts: every (frame pair, foot) entry it calls skating,
+    pooled over the clips, with the same definition and arguments.
+
+    A foot that stays within `height_threshold` of the floor while it swings forward counts as
+    skating as much as a planted foot that slides; their speeds tell them apart (a swing moves
+    at walking pace or faster, about 1.5-4 m/s, a sliding stance slower).
+
+    Returns:
+        {"speed": (K,) horizontal speeds in m/s, "height": (K,) heights above the floor in
+        metres} of the K skating entries.
+    """
+    fps = _positive(fps, "fps", "frames per second")
+    clips = _clips(joints, lengths, 2, "foot skating")
+    feet = _foot_indices(foot_joints, clips[0].shape[1])
+    speeds, heights = [], []
+    for clip in clips:
+        speed, _, height, _, skating = _skating_entries(
+            clip, feet, fps, height_threshold, speed_threshold, window, floor_height
+        )
+        speeds.append(speed[skating])
+        heights.append(height[skating])
+    return {"speed": np.concatenate(speeds), "height": np.concatenate(heights)}
 
 
 def ground_penetration(joints, floor_height: float = 0.0, lengths=None) -> float:
