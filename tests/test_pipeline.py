@@ -266,6 +266,16 @@ def test_foot_term_trains_logs_and_applies_to_distillation(runs, tiny_folder, tm
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     feet = [r["train/foot"] for r in rows if "train/foot" in r]
     assert len(feet) == 3 and all(np.isfinite(feet)) and min(feet) > 0
+    # validation keeps the diffusion loss alone in val/loss (comparable with runs without the
+    # term, and what best/ is chosen by) and reports the term beside it
+    stage, batch = _foot_stage(runs, tiny_folder, "foot_weight=1")
+    model = stage.build_model()
+    loader = [batch]
+    with_term = stage.validate(model, loader)
+    stage.config.foot_weight = 0.0
+    without = stage.validate(model, loader)
+    assert with_term["val/loss"] == pytest.approx(without["val/loss"], rel=1e-5)
+    assert with_term["val/foot"] > 0 and "val/foot" not in without
     stage, batch = _foot_stage(
         runs, tiny_folder, f"distill_from={runs['diffusion']}", "distill_steps=2", "foot_weight=3"
     )

@@ -595,7 +595,8 @@ class DiffusionStage(FrozenTokenizerStage):
         device = next(model.parameters()).device
         generator = torch.Generator().manual_seed(0)
         grid = torch.linspace(0, c.noise.num_train_timesteps - 1, VAL_TIMESTEPS).long()
-        loss_sum, count = 0.0, 0
+        loss_sum, foot_sum, count = 0.0, 0.0, 0
+        weight = self.config.foot_weight
         sums: dict[str, float] = {}
         frames = 0
         steps = self.config.val_sampling_steps
@@ -603,12 +604,16 @@ class DiffusionStage(FrozenTokenizerStage):
             steps = self.config.distill_steps
         for batch in loader:
             n = len(batch)
-            if self.teacher is not None:
-                loss_sum += float(self._distill_loss(model, batch, generator, drop=False)) * n
-            else:
-                for t in grid:
+            # val/loss is the diffusion (or distillation) loss alone, val/foot the foot term
+            draws = [None] if self.teacher is not None else list(grid)
+            for t in draws:
+                if t is None:
+                    loss = self._distill_loss(model, batch, generator, drop=False)
+                else:
                     loss = self._loss(model, batch, torch.full((n,), int(t)), generator, False)
-                    loss_sum += float(loss) * n / len(grid)
+                foot = float(self._last_foot) if weight > 0 else 0.0
+                loss_sum += (float(loss) - weight * foot) * n / len(draws)
+                foot_sum += foot * n / len(draws)
             count += n
             if c.target in ("residual", "latent") and c.uses_structure:
                 x, lengths, enc, x0, cond, structure, units, _, mask = self._inputs(
@@ -640,6 +645,8 @@ class DiffusionStage(FrozenTokenizerStage):
                     sums[name] = sums.get(name, 0.0) + s
                 frames += k
         out = {"val/loss": loss_sum / max(count, 1)}
+        if weight > 0:
+            out["val/foot"] = foot_sum / max(count, 1)
         mm = 1000.0 * get_skeleton(self.folder.skeleton).unit_scale
         for name, total in sums.items():
             out[f"val/mpjpe_mm_{name}"] = total / max(frames, 1) * mm
