@@ -5,7 +5,8 @@ within 5 cm of the floor and moves faster than 0.5 m/s. A real walk's toe passes
 its swing at 2-4 m/s, so real clips score about 0.06; a stance that slides counts the same. This
 splits the counted entries by speed (`skating_entries`) for test clips, their reconstructions
 from z and from the true tokens z_q, and each model's motion generated from the clips' captions
-and lengths:
+and lengths. Each clip is read from its first frame, up to the evaluation's 196 frames (the
+T2M evaluation draws its crops and captions at random, so its ratios differ a little):
 
     python tools/skating_kinds.py --data ~/.cache/dcmotion/datasets/bandai-namco \
         [--model B ...] [--clips 60] [--seeds 1] [--threads 1]
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 from dcmotion.app.assets import default_model
-from dcmotion.data.dataset import UNIT_LENGTH
+from dcmotion.data.dataset import MIN_MOTION_LEN, UNIT_LENGTH
 from dcmotion.evaluation.physical import foot_skating, skating_entries
 from dcmotion.motion import features_to_joints
 from dcmotion.pipelines import TextToMotion
@@ -60,15 +61,19 @@ def main() -> None:
     split = args.data / f"{args.split}.txt"
     if not split.is_file():
         raise SystemExit(f"{split}: no such split file (expected a prepared dataset folder)")
-    names = split.read_text().split()
-    names = names[:: max(1, len(names) // args.clips)][: args.clips]
     models = args.model or [default_model()]
     pipes = [TextToMotion.from_pretrained(m) for m in models]
     tok = pipes[0].tokenizer.float()
     fps = pipes[0].fps
     frames = tok.config.max_len - UNIT_LENGTH  # the evaluation crop (T2M's 196 for HumanML3D)
-    feats = [np.load(args.data / "new_joint_vecs" / f"{n}.npy")[:frames] for n in names]
-    feats = [f[: len(f) // UNIT_LENGTH * UNIT_LENGTH] for f in feats]
+    shortest = MIN_MOTION_LEN[tok.skeleton]  # the clips the T2M evaluation keeps
+    feats = {
+        n: np.load(args.data / "new_joint_vecs" / f"{n}.npy")[:frames]
+        for n in split.read_text().split()
+    }
+    names = [n for n, f in feats.items() if len(f) >= shortest]
+    names = names[:: max(1, len(names) // args.clips)][: args.clips]
+    feats = [feats[n][: len(feats[n]) // UNIT_LENGTH * UNIT_LENGTH] for n in names]
     captions = [
         (args.data / "texts" / f"{n}.txt").read_text().splitlines()[0].split("#")[0] for n in names
     ]
