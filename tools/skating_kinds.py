@@ -9,7 +9,7 @@ and lengths. Each clip is read from its first frame, up to the evaluation's 196 
 T2M evaluation draws its crops and captions at random, so its ratios differ a little):
 
     python tools/skating_kinds.py --data ~/.cache/dcmotion/datasets/bandai-namco \
-        [--model B ...] [--clips 60] [--seeds 1] [--threads 1]
+        [--model B ...] [--clips N] [--seeds 1] [--threads 1]
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, required=True, help="the prepared dataset folder")
     parser.add_argument("--model", type=Path, nargs="*", default=None, help="default: bundled")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--clips", type=int, default=60, help="every k-th clip of the split")
+    parser.add_argument("--clips", type=int, default=0, help="this many, spread (0: all)")
     parser.add_argument("--seeds", type=int, default=1)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -72,7 +72,8 @@ def main() -> None:
         for n in split.read_text().split()
     }
     names = [n for n, f in feats.items() if len(f) >= shortest]
-    names = names[:: max(1, len(names) // args.clips)][: args.clips]
+    if 0 < args.clips < len(names):  # evenly spread over the split (its files are sorted)
+        names = [names[int(i)] for i in np.linspace(0, len(names) - 1, args.clips).round()]
     feats = [feats[n][: len(feats[n]) // UNIT_LENGTH * UNIT_LENGTH] for n in names]
     captions = [
         (args.data / "texts" / f"{n}.txt").read_text().splitlines()[0].split("#")[0] for n in names
