@@ -133,12 +133,9 @@ def foot_skating(
     Returns:
         {"skate_ratio": mean per-clip fraction in [0, 1], "skate_speed": m/s}.
     """
-    fps = _positive(fps, "fps", "frames per second")
-    height_threshold = _positive(height_threshold, "height_threshold", "metres")
-    speed_threshold = _positive(speed_threshold, "speed_threshold", "m/s")
-    floor_height = _finite(floor_height, "floor_height")
-    if not isinstance(window, (int, np.integer)) or window < 1:
-        raise ValueError(f"window: expected a positive number of frame pairs, got {window!r}")
+    fps, height_threshold, speed_threshold, floor_height = _skating_settings(
+        fps, height_threshold, speed_threshold, window, floor_height
+    )
     clips = _clips(joints, lengths, 2, "foot skating")
     feet = _foot_indices(foot_joints, clips[0].shape[1])
 
@@ -154,6 +151,19 @@ def foot_skating(
         "skate_ratio": float(np.mean(ratios)),
         "skate_speed": contact_speed_sum / contact_count if contact_count else 0.0,
     }
+
+
+def _skating_settings(fps, height_threshold, speed_threshold, window, floor_height):
+    """The checked (fps, height_threshold, speed_threshold, floor_height) of the skating
+    metrics; ValueError naming a bad one."""
+    if not isinstance(window, (int, np.integer)) or window < 1:
+        raise ValueError(f"window: expected a positive number of frame pairs, got {window!r}")
+    return (
+        _positive(fps, "fps", "frames per second"),
+        _positive(height_threshold, "height_threshold", "metres"),
+        _positive(speed_threshold, "speed_threshold", "m/s"),
+        _finite(floor_height, "floor_height"),
+    )
 
 
 def _skating_entries(clip, feet, fps, height_threshold, speed_threshold, window, floor_height):
@@ -190,7 +200,9 @@ def skating_entries(
         {"speed": (K,) horizontal speeds in m/s, "height": (K,) heights above the floor in
         metres} of the K skating entries.
     """
-    fps = _positive(fps, "fps", "frames per second")
+    fps, height_threshold, speed_threshold, floor_height = _skating_settings(
+        fps, height_threshold, speed_threshold, window, floor_height
+    )
     clips = _clips(joints, lengths, 2, "foot skating")
     feet = _foot_indices(foot_joints, clips[0].shape[1])
     speeds, heights = [], []
