@@ -28,6 +28,8 @@ The generated rungs sample the tokens with the pipeline's defaults; `--guidance`
 `--temperature` and `--topk` set the token sampler instead (as `dcmotion generate` does).
 `--residual-scale L` decodes C[y] + L r~ / s in the rungs with a sampled residual (1: the
 method; 0: the tokens alone), to see whether the residual helps in proportion.
+`--contact-guidance N` refines every sampled residual with N steps of contact guidance
+(`dcmotion.diffusion.guidance`; default: the model's).
 """
 
 from __future__ import annotations
@@ -101,9 +103,12 @@ def make_rungs(
     diffusion_steps: int | None,
     diffusion_guidance: float | None,
     sampler: dict | None = None,
+    contact_steps: int | None = None,
 ):
     """{rung: generate(captions, lengths, seed, sources) -> (features, joints)}; `sampler`:
-    the token sampler's settings (guidance, steps, temperature, topk) for the generated rungs."""
+    the token sampler's settings (guidance, steps, temperature, topk) for the generated rungs;
+    `contact_steps`: contact guidance on every sampled residual (None: the model's default)."""
+    from dcmotion.diffusion.guidance import ContactGuidance, guide_residual
     from dcmotion.diffusion.schedule import ddim_sample
     from dcmotion.motion import features_to_joints, rigid_features
     from dcmotion.pipelines import TextToMotion
@@ -116,6 +121,8 @@ def make_rungs(
     guidance = diffusion_guidance
     if pipe.diffusion is not None and guidance is None:
         guidance = pipe.diffusion.config.noise.sampling_guidance
+    if pipe.diffusion is not None and pipe.diffusion.config.target == "residual":
+        contact_steps = pipe.resolve_contact_steps(contact_steps)
 
     def encode(sources, lengths):
         width = max(lengths)
@@ -166,6 +173,8 @@ def make_rungs(
             )
             * d.target_std
         )
+        if contact_steps:
+            r = guide_residual(tok, enc.tokens, frames, r, ContactGuidance(steps=contact_steps))
         return finish(tok.decode_tokens(enc.tokens, frames, r), lengths)
 
     def generated(model):
@@ -176,6 +185,7 @@ def make_rungs(
                 seed=seed,
                 diffusion_steps=diffusion_steps,
                 diffusion_guidance=guidance if model.diffusion is not None else None,
+                **({"contact_guidance": contact_steps} if model.has_residual else {}),
                 **(sampler or {}),
             )
             return out.features, out.joints
@@ -245,6 +255,13 @@ def main() -> None:
     parser.add_argument("--temperature", type=float, default=None)
     parser.add_argument("--topk", type=int, default=None)
     parser.add_argument("--residual-scale", type=float, default=1.0)
+    parser.add_argument(
+        "--contact-guidance",
+        type=int,
+        default=None,
+        metavar="N",
+        help="contact-guidance steps on each sampled residual (default: the model's)",
+    )
     parser.add_argument("--rungs", nargs="*", default=None, help=f"a subset of {list(RUNGS)}")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", type=Path, default=None)
@@ -270,7 +287,9 @@ def main() -> None:
         for k in ("guidance", "steps", "temperature", "topk")
         if getattr(args, k) is not None
     }
-    rungs = make_rungs(pipe, args.diffusion_steps, args.diffusion_guidance, sampler)
+    rungs = make_rungs(
+        pipe, args.diffusion_steps, args.diffusion_guidance, sampler, args.contact_guidance
+    )
     if args.tokenizer is not None:  # the model's generator and diffusion fit its own codebook
         rungs = {k: v for k, v in rungs.items() if k in TOKENIZER_RUNGS}
     if args.rungs:
@@ -306,6 +325,7 @@ def main() -> None:
         "replications": args.replications,
         "diffusion_steps": args.diffusion_steps,
         "sampler": sampler,
+        "contact_guidance": args.contact_guidance,
         "residual_scale": args.residual_scale,
         "rows": rows,
     }

@@ -195,6 +195,7 @@ _seed = _int_in(0, SEED_MAX)
 _guidance = _number_in(0.0, 100.0)
 _temperature = _number_in(0.0, 100.0)
 _steps = _int_in(1, 1000)
+_contact_steps = _int_in(0, 1000)  # dcmotion.diffusion.guidance.MAX_STEPS
 #: Samples `generate` runs through the networks together: memory grows with it, about 2 MiB
 #: per 196-frame sample (a batch of 16 adds ~30 MiB to the loaded bundled model).
 GENERATE_BATCH = 16
@@ -897,6 +898,15 @@ FORMAT_ARG = arg(
             help="the diffusion's guidance on the text (default: the model's; 1 bundled)",
         ),
         arg(
+            "--contact-guidance",
+            type=_contact_steps,
+            default=None,
+            metavar="N",
+            help="gradient steps that refine the sampled residual so that planted feet hold, "
+            "the root's path kept (default: the model's; 0: off; docs/diffusion.md, "
+            "'Contact guidance')",
+        ),
+        arg(
             "--foot-cleanup",
             action="store_true",
             help="move the root so that planted feet do not slide (the pose is kept; the "
@@ -1027,6 +1037,7 @@ def generate(args: argparse.Namespace) -> int:
                 diffusion_steps=args.diffusion_steps,
                 diffusion_guidance=args.diffusion_guidance,
                 foot_cleanup=args.foot_cleanup,
+                contact_guidance=args.contact_guidance,
                 precision=args.precision,
             )
             gen_s = time.perf_counter() - t0
@@ -1076,6 +1087,7 @@ def _sampling(args: argparse.Namespace) -> dict:
         "diffusion_steps": args.diffusion_steps,
         "diffusion_guidance": args.diffusion_guidance,
         "foot_cleanup": getattr(args, "foot_cleanup", False),
+        "contact_guidance": getattr(args, "contact_guidance", None),
         "precision": getattr(args, "precision", "float32"),
     }
 
@@ -1338,6 +1350,13 @@ def edit(args: argparse.Namespace) -> int:
             "2.5; the shipped model uses 1)",
         ),
         arg(
+            "--contact-guidance",
+            type=_contact_steps,
+            metavar="N",
+            help="the bundled diffusion's default contact-guidance steps on the sampled "
+            "residual (default: as trained, 0)",
+        ),
+        arg(
             "--smoothing",
             type=float,
             metavar="SIGMA",
@@ -1397,6 +1416,7 @@ def bundle(args: argparse.Namespace) -> int:
         sampling_guidance=args.diffusion_guidance,
         token_guidance=args.guidance,
         output_smoothing=args.smoothing,
+        contact_guidance=args.contact_guidance,
         evaluations=evaluations,
     )
     size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
@@ -1458,6 +1478,14 @@ def bundle(args: argparse.Namespace) -> int:
             type=_guidance,
             default=None,
             help="the diffusion's guidance on the text (default: the model's; 1 bundled)",
+        ),
+        arg(
+            "--contact-guidance",
+            type=_contact_steps,
+            default=None,
+            metavar="N",
+            help="contact-guidance steps on each sampled residual (generate's "
+            "--contact-guidance; default: the model's)",
         ),
         arg(
             "--foot-cleanup",

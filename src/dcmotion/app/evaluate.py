@@ -151,6 +151,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
     model = None
     diffusion_steps, diffusion_guidance = args.diffusion_steps, args.diffusion_guidance
     guidance = args.guidance
+    contact = args.contact_guidance
     if not args.real_only:
         from dcmotion.pipelines import TextToMotion
 
@@ -165,6 +166,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
             diffusion_steps = noise.sampling_steps if diffusion_steps is None else diffusion_steps
             if diffusion_guidance is None:
                 diffusion_guidance = noise.sampling_guidance
+        contact = pipe.resolve_contact_steps(contact)  # the model's default when not given
 
         def generate(captions, lengths, seed):
             out = pipe(
@@ -176,6 +178,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
                 diffusion_steps=diffusion_steps,
                 diffusion_guidance=diffusion_guidance,
                 foot_cleanup=args.foot_cleanup,
+                contact_guidance=contact,
                 precision=args.precision,
             )
             return out.features, out.joints
@@ -197,6 +200,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
             diffusion_guidance=diffusion_guidance,
             subset=args.subset,
             foot_cleanup=args.foot_cleanup,
+            contact_guidance=contact or 0,
             precision=args.precision,
         )
         results[mode] = evaluate_model(

@@ -68,6 +68,9 @@ class NoiseScheduleConfig:
     # classifier-free guidance scale on the text, generate's default (the paper gives none;
     # 1 is the conditional model alone, one network pass per step)
     sampling_guidance: float = 2.5
+    # gradient steps of contact guidance on a sampled residual, generate's default
+    # (dcmotion.diffusion.guidance; 0: off)
+    sampling_contact_steps: int = 0
     eta: float = 0.0  # DDIM eta (MLD: 0, deterministic given the start noise)
     # the network's output and regression target (PREDICTIONS); the paper's is epsilon
     prediction: Prediction = "epsilon"
@@ -96,6 +99,13 @@ class NoiseScheduleConfig:
                 f"timestep_spacing must be one of {SPACINGS}, got {self.timestep_spacing!r}"
             )
         check_guidance(self.sampling_guidance)
+        check_contact_steps(self.sampling_contact_steps)
+
+
+def check_contact_steps(steps: int) -> None:
+    from dcmotion.diffusion.guidance import ContactGuidance
+
+    ContactGuidance(steps=steps).validate()
 
 
 def check_guidance(scale: float) -> None:

@@ -108,6 +108,7 @@ class ProtocolConfig:
     diffusion_guidance: float | None = None  # None: the model's default
     subset: str | None = None  # "long" | "complex": score only those entries (Table VI)
     foot_cleanup: bool = False  # the planted-feet root correction (dcmotion.motion.contact)
+    contact_guidance: int = 0  # steps on each sampled residual (dcmotion.diffusion.guidance)
     precision: str = "float32"  # the networks' arithmetic (TextToMotion.__call__)
 
     def validate(self, num_clips: int) -> None:

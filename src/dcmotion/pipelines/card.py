@@ -281,6 +281,7 @@ def model_card(folder: str | os.PathLike, evaluations: list[dict] | None = None)
         ("sampling_steps", "DDIM steps"),
         ("sampling_guidance", "the diffusion's guidance on the text"),
         ("output_smoothing", "output smoothing (sigma, frames)"),
+        ("contact_guidance", "contact-guidance steps"),
     ):
         if spec.get(key) is not None:
             defaults.append(f"{what} {spec[key]:g}")

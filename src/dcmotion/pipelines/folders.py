@@ -147,6 +147,7 @@ def bundle_pipeline(
     sampling_guidance: float | None = None,
     token_guidance: float | None = None,
     output_smoothing: float | None = None,
+    contact_guidance: int | None = None,
     evaluations: list[dict] | None = None,
 ) -> Path:
     """Write a self-contained pipeline folder: one checkpoint folder per stage, `pipeline.json`,
@@ -167,6 +168,8 @@ def bundle_pipeline(
             (`GeneratorConfig.sampling_guidance`; None: as trained).
         output_smoothing: the bundled tokenizer's Gaussian filter on decoded motion, sigma in
             frames (`TokenizerModelConfig.output_smoothing`; None: as trained).
+        contact_guidance: the bundled diffusion's default contact-guidance steps on the
+            sampled residual (`NoiseScheduleConfig.sampling_contact_steps`; None: as trained).
         evaluations: `card.load_evaluation` results (`dcmotion evaluate --json` files) for the
             card's metrics (None: "not evaluated").
     Paths in the checkpoints' metadata become portable (`card.portable`): a bundled stage by
@@ -193,6 +196,7 @@ def bundle_pipeline(
         sampling_guidance=sampling_guidance,
         token_guidance=token_guidance,
         output_smoothing=output_smoothing,
+        contact_guidance=contact_guidance,
         evaluations=evaluations,
     )
 
@@ -208,6 +212,7 @@ def write_pipeline_folder(
     sampling_guidance: float | None = None,
     token_guidance: float | None = None,
     output_smoothing: float | None = None,
+    contact_guidance: int | None = None,
     evaluations: list[dict] | None = None,
 ) -> Path:
     """Write a pipeline folder from stage name -> (weights, the `Checkpoint` they came from:
@@ -287,6 +292,17 @@ def write_pipeline_folder(
                 check_guidance(sampling_guidance)
                 config = json.loads(json.dumps(config))
                 config["model"]["noise"]["sampling_guidance"] = float(sampling_guidance)
+            if contact_guidance is not None and name == "diffusion":
+                from dcmotion.diffusion.schedule import check_contact_steps
+
+                if config["model"].get("target", "residual") != "residual":
+                    raise PipelineError(
+                        f"bundle: contact guidance {contact_guidance} refines a sampled "
+                        f"residual; {ckpt.path} samples the {config['model']['target']}"
+                    )
+                check_contact_steps(contact_guidance)
+                config = json.loads(json.dumps(config))
+                config["model"]["noise"]["sampling_contact_steps"] = int(contact_guidance)
             if token_guidance is not None and name == "generator":
                 from dcmotion.generators.transformer import check_sampling_guidance
 
@@ -320,6 +336,7 @@ def write_pipeline_folder(
             "sampling_guidance": sampling_guidance,
             "token_guidance": token_guidance,
             "output_smoothing": output_smoothing,
+            "contact_guidance": contact_guidance,
             "stages": {name: entries[name] for name in STAGE_ORDER if name in entries},
         }
         (tmp / PIPELINE_FILE).write_text(json.dumps(spec, indent=2) + "\n", encoding="utf-8")

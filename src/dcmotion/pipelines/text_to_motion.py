@@ -67,7 +67,8 @@ class MotionBatch:
     joints: per sample (T_i, J, 3) float32 joint positions in the skeleton's unit
         (metres for t2m), y up, recovered from the features (`features_to_joints`, "ric").
     lengths: frames per sample (T_i). tokens: (B, N) structural tokens, None without a generator.
-    timings: seconds per stage ("text", "length", "tokens", "residual", "decode", "joints").
+    timings: seconds per stage ("text", "length", "tokens", "residual", "contact",
+        "decode", "joints"; "contact" only with contact guidance).
     """
 
     texts: list[str]
@@ -359,6 +360,36 @@ class TextToMotion:
                 "compiled steps support left-to-right generators without cross-attention"
             )
 
+    @property
+    def has_residual(self) -> bool:
+        """Whether the diffusion samples a residual to the tokens (contact guidance refines it)."""
+        return self.diffusion is not None and self.diffusion.config.target == "residual"
+
+    def resolve_contact_steps(self, steps: int | None) -> int:
+        """The contact-guidance steps to run: `steps`, or the model's default when None."""
+        from dcmotion.diffusion.guidance import MAX_STEPS
+
+        if steps is None:
+            return self.diffusion.config.noise.sampling_contact_steps if self.has_residual else 0
+        if isinstance(steps, bool) or not isinstance(steps, int | np.integer):
+            raise PipelineError(
+                f"contact guidance {steps!r}: expected an integer in [0, {MAX_STEPS}]"
+            )
+        if not 0 <= steps <= MAX_STEPS:
+            raise PipelineError(
+                f"contact guidance {steps}: expected an integer in [0, {MAX_STEPS}]"
+            )
+        if steps and not self.has_residual:
+            raise PipelineError(
+                f"contact guidance {steps}: it refines a sampled residual, and this model has "
+                + (
+                    "no diffusion"
+                    if self.diffusion is None
+                    else f"none (its diffusion samples the {self.diffusion.config.target})"
+                )
+            )
+        return int(steps)
+
     @torch.no_grad()
     def generate(
         self,
@@ -374,6 +405,7 @@ class TextToMotion:
         diffusion_guidance: float | None = None,
         length_mode: Literal["sample", "argmax"] = "sample",
         foot_cleanup: bool = False,
+        contact_guidance: int | None = None,
         samples: int | list[int] | None = None,
         compiled: bool = False,
     ) -> MotionBatch:
@@ -396,6 +428,11 @@ class TextToMotion:
             diffusion_steps: DDIM steps (None: the model's default, 50 in the paper).
             diffusion_guidance: classifier-free guidance of the denoiser on the text (None:
                 the model's default, `noise.sampling_guidance`; 1 bundled, 2.5 trained).
+            contact_guidance: gradient steps that refine the sampled residual so that the feet
+                the decoded motion marks as planted hold, keeping the root's path
+                (`dcmotion.diffusion.guidance`; None: the model's default,
+                `noise.sampling_contact_steps`, 0 unless the bundle sets its own; 0: off).
+                Only a residual diffusion has a residual to refine.
             foot_cleanup: move the root so that feet the motion marks as planted do not slide
                 (`dcmotion.motion.contact.remove_foot_sliding`; the pose is unchanged, the
                 distance travelled can shrink: docs/diffusion.md, "Sliding feet").
@@ -467,6 +504,7 @@ class TextToMotion:
 
         if self.diffusion is not None and diffusion_guidance is None:  # the model's default
             diffusion_guidance = self.diffusion.config.noise.sampling_guidance
+        contact_guidance = self.resolve_contact_steps(contact_guidance)
         tokens = prototype = None
         # a diffusion of z or x without structure needs no tokens (full-latent / raw-motion)
         needs_tokens = (
@@ -542,6 +580,17 @@ class TextToMotion:
         # rounding shows as frame-to-frame noise in the joints (docs/performance.md)
         with torch.autocast(self.device.type, enabled=False):
             with timer("decode"):
+                if residual is not None and contact_guidance:
+                    from dcmotion.diffusion.guidance import ContactGuidance, guide_residual
+
+                    with timer("contact"):
+                        residual = guide_residual(
+                            self.tokenizer,
+                            tokens,
+                            frames_dev,
+                            residual.float(),
+                            ContactGuidance(steps=contact_guidance),
+                        )
                 if residual is not None:  # z^ = z_q^ + r^ / s (the tokenizer's own composition)
                     features_norm = self.tokenizer.decode_tokens(
                         tokens, frames_dev, residual.float()
@@ -577,6 +626,7 @@ class TextToMotion:
             diffusion_guidance=diffusion_guidance if self.diffusion else None,
             length_mode=length_mode if lengths is None else "given",
             foot_cleanup=bool(foot_cleanup),
+            contact_guidance=contact_guidance,
             compiled=bool(compiled),
         )
         return MotionBatch(
