@@ -11,6 +11,7 @@ from dcmotion.app.cli import main
 from dcmotion.diffusion.guidance import (
     MAX_STEPS,
     ContactGuidance,
+    bone_error,
     guide_residual,
     planted_pairs,
     planted_speed,
@@ -84,6 +85,24 @@ def test_planted_speed_is_smooth_l1_of_the_feet_speed_on_the_planted_pairs(bundl
         assert got[i].item() == pytest.approx(want, rel=1e-4)
 
 
+def test_bone_term_is_zero_on_rigid_joints_and_keeps_guided_limbs_rigid(bundled_pipeline):
+    tok = bundled_pipeline.tokenizer
+    feats = joints_to_features(synthetic_motion(frames=40, seed=3))  # exact target bones
+    x = tok.normalizer.normalize(torch.from_numpy(feats).float())[None]
+    valid = torch.ones(1, len(feats))
+    assert bone_error(tok, x, valid).item() < 5e-4  # metres (float32 normalisation rounding)
+    tokens, lengths, r = _residual(bundled_pipeline, TEXTS, 100)
+    valid = torch.ones(len(TEXTS), 100)
+
+    def error(res):
+        with torch.no_grad():
+            return bone_error(tok, tok.decode_tokens(tokens, lengths, res), valid)
+
+    loose = guide_residual(tok, tokens, lengths, r, ContactGuidance(steps=6, bones=0.0))
+    rigid = guide_residual(tok, tokens, lengths, r, ContactGuidance(steps=6, bones=10.0))
+    assert (error(rigid) < error(loose)).all() and (error(rigid) < error(r)).all()
+
+
 def test_guidance_holds_planted_feet_and_keeps_tokens_and_root_path(bundled_pipeline):
     pipe = bundled_pipeline
     plain = pipe.generate(TEXTS, 100, seed=3, contact_guidance=0)
@@ -153,7 +172,13 @@ def test_a_model_without_a_residual_refuses_guidance(bundled_pipeline):
 
 @pytest.mark.parametrize(
     "field, value",
-    [("step_size", -0.1), ("proximity", float("nan")), ("root", float("inf")), ("steps", 1.0)],
+    [
+        ("step_size", -0.1),
+        ("proximity", float("nan")),
+        ("root", float("inf")),
+        ("bones", -1),
+        ("steps", 1.0),
+    ],
 )
 def test_bad_settings_are_refused_by_name(field, value):
     with pytest.raises(ValueError, match=f"contact guidance {field}|contact guidance steps"):

@@ -4,22 +4,26 @@ The residual r^ drawn by the denoiser carries the motion's fine detail, and with
 the sliding of planted feet (docs/diffusion.md, "What the skate ratio counts"). Contact
 guidance refines r^ after sampling, before the motion is returned, by descending
 
-    L(u) = foot(u) + proximity * mean(u^2) + root * mean_t |root(u)_t - root(0)_t|^2,
+    L(u) = foot(u) + proximity * mean(u^2) + root * mean_t |root(u)_t - root(0)_t|^2
+           + bones * mean_t,b |bone_b(u)_t - bone_b|,
     r = r^ + std(r^) * u,   u starts at 0,
 
 per sample, where foot is the SmoothL1 of the decoded feet's world speed (m/s) on the frame
 pairs the decoded motion itself marks as planted (its foot-contact channels, read once from
-the unguided decode, so the labels cannot be switched off), and root(u) the decoded root
-channels (rotation and linear velocity, height; normalised units). The proximity term keeps r
+the unguided decode, so the labels cannot be switched off), root(u) the decoded root channels
+(rotation and linear velocity, height; normalised units), and bone_b(u)_t the length (metres)
+of bone b at frame t of the decoded joints, bone_b the skeleton's. The proximity term keeps r
 near the sample the model drew; the root term keeps the path and the speed it chose, so that a
 planted foot is held by moving the legs, not by slowing the body (which is what moving the root,
-`--foot-cleanup`, does). Only r changes: the tokens, the codebook and the decoder do not.
+`--foot-cleanup`, does); the bone term keeps the limbs from stretching to reach the planted
+spot. Only r changes: the tokens, the codebook and the decoder do not.
 
-Guiding a motion diffusion's sample with the gradient of a foot-contact objective follows GMD
+Steering a motion diffusion's output with the gradient of a physical objective follows GMD
 (Karunratanakul et al. 2023, "Guided Motion Diffusion for Controllable Human Motion
-Synthesis", Sec. 4) and DNO (Karunratanakul et al. 2024, "Optimizing Diffusion Noise Can Serve
-As Universal Motion Priors", Sec. 3, whose foot-skate loss is an objective of the same kind);
-here the variable is the continuous residual, not the noise, and the decoder is the
+Synthesis"; korrawe/guided-motion-diffusion) and DNO (Karunratanakul et al. 2024, "Optimizing
+Diffusion Noise Can Serve As Universal Motion Priors", arXiv 2312.11994; korrawe/
+Diffusion-Noise-Optimization dno.py), which runs Adam on the sampler's noise against a task
+loss; here the variable is the continuous residual, not the noise, and the decoder is the
 tokenizer's. The foot term is `Tokenizer.foot_contact_loss`'s (MDM, Tevet et al. 2022, Sec. 3).
 
 Each sample's steps use only its own gradient (Adam is element-wise, every term is a
@@ -36,6 +40,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from dcmotion.motion import feature_layout, get_skeleton
+from dcmotion.motion.kinematics import bone_length_error
 
 #: Largest number of guidance steps accepted (each is one decode and its backward pass).
 MAX_STEPS = 1000
@@ -49,6 +54,7 @@ class ContactGuidance:
     step_size: float = 0.1  # Adam's learning rate on u, i.e. in units of std(r^)
     proximity: float = 0.01  # weight of mean(u^2)
     root: float = 3.0  # weight of the decoded root channels' squared change
+    bones: float = 1.0  # weight of the mean bone-length error, metres
 
     def validate(self) -> None:
         if isinstance(self.steps, bool) or not isinstance(self.steps, int):
@@ -57,7 +63,7 @@ class ContactGuidance:
             raise ValueError(
                 f"contact guidance steps must be in [0, {MAX_STEPS}], got {self.steps}"
             )
-        for name in ("step_size", "proximity", "root"):
+        for name in ("step_size", "proximity", "root", "bones"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
                 raise ValueError(f"contact guidance {name} must be a number >= 0, got {value!r}")
@@ -88,6 +94,14 @@ def planted_speed(tokenizer, decoded: Tensor, planted: Tensor) -> Tensor:
     loss = F.smooth_l1_loss(speed, torch.zeros_like(speed), reduction="none").sum(-1)
     weight = planted.to(loss.dtype)
     return (loss * weight).sum((1, 2)) / (3 * weight.sum((1, 2))).clamp_min(1)
+
+
+def bone_error(tokenizer, decoded: Tensor, valid: Tensor) -> Tensor:
+    """(B,) mean |bone length - the skeleton's| in metres over each sample's valid frames and
+    bones; decoded (B, T, F) normalised, valid (B, T) float."""
+    skel = get_skeleton(tokenizer.skeleton)
+    err = bone_length_error(tokenizer.joints(decoded), skel).abs().mean(-1) * skel.unit_scale
+    return (err * valid).sum(1) / valid.sum(1).clamp_min(1)
 
 
 def guide_residual(
@@ -134,6 +148,8 @@ def guide_residual(
                     + settings.proximity * u.pow(2).flatten(1).mean(1)
                     + settings.root * drift / valid.sum(1).clamp_min(1)
                 )  # (B,): each sample's own objective; their sum separates
+                if settings.bones:
+                    loss = loss + settings.bones * bone_error(tokenizer, decoded, valid)
                 opt.zero_grad(set_to_none=True)
                 loss.sum().backward()
                 opt.step()
