@@ -13,6 +13,7 @@ from dcmotion.diffusion.guidance import (
     ContactGuidance,
     bone_error,
     guide_residual,
+    parse_guidance,
     planted_pairs,
     planted_speed,
 )
@@ -164,7 +165,7 @@ def test_bad_steps_are_refused_by_name(bundled_pipeline, steps):
 def test_a_model_without_a_residual_refuses_guidance(bundled_pipeline):
     p = bundled_pipeline
     tokens_only = TextToMotion(p.tokenizer, p.text_encoder, p.generator, None, p.length_estimator)
-    assert tokens_only.resolve_contact_steps(None) == 0
+    assert tokens_only.resolve_contact_guidance(None).steps == 0
     tokens_only.generate(TEXTS[:1], 80, contact_guidance=0)
     with pytest.raises(PipelineError, match="refines a sampled residual.*no diffusion"):
         tokens_only.generate(TEXTS[:1], 80, contact_guidance=3)
@@ -220,6 +221,38 @@ def test_bundle_sets_the_default_steps(bundled_pipeline, tmp_path, capsys):
     assert main([*args, "--contact-guidance", "7"]) == 0
     pipe = TextToMotion.from_pretrained(out)
     assert pipe.diffusion.config.noise.sampling_contact_steps == 7
-    assert pipe.resolve_contact_steps(None) == 7
+    assert pipe.resolve_contact_guidance(None) == ContactGuidance(steps=7)
     assert "contact-guidance steps 7" in (out / "README.md").read_text()
     assert json.loads((out / "pipeline.json").read_text())["contact_guidance"] == 7
+
+
+def test_own_weights_are_taken_checked_and_recorded(bundled_pipeline):
+    pipe = bundled_pipeline
+    own = ContactGuidance(steps=3, bones=0.0, root=10.0)
+    out = pipe.generate(TEXTS[:1], 80, seed=2, contact_guidance=own)
+    assert out.settings["contact_guidance"] == {
+        "steps": 3,
+        "step_size": 0.1,
+        "proximity": 0.01,
+        "root": 10.0,
+        "bones": 0.0,
+    }
+    same = pipe.generate(TEXTS[:1], 80, seed=2, contact_guidance=ContactGuidance(steps=3))
+    assert same.settings["contact_guidance"] == 3  # the default weights: the steps alone
+    assert np.abs(out.joints[0] - same.joints[0]).max() > 0
+    with pytest.raises(PipelineError, match="contact guidance step_size must be a number >= 0"):
+        pipe.generate(TEXTS[:1], 80, contact_guidance=ContactGuidance(step_size=-1.0))
+
+
+def test_settings_parse_from_text_and_bad_text_is_named():
+    assert parse_guidance("10") == ContactGuidance(steps=10)
+    assert parse_guidance("5:bones=0,root=1.5") == ContactGuidance(steps=5, bones=0.0, root=1.5)
+    for text, message in [
+        ("ten", "steps 'ten' is not an integer"),
+        ("5:knees=1", "unknown weight 'knees'"),
+        ("5:bones=x", "bones='x' is not a number"),
+        ("5:bones=-1", "bones must be a number >= 0"),
+        ("-3", "steps must be in"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            parse_guidance(text)

@@ -28,8 +28,9 @@ The generated rungs sample the tokens with the pipeline's defaults; `--guidance`
 `--temperature` and `--topk` set the token sampler instead (as `dcmotion generate` does).
 `--residual-scale L` decodes C[y] + L r~ / s in the rungs with a sampled residual (1: the
 method; 0: the tokens alone), to see whether the residual helps in proportion.
-`--contact-guidance N` refines every sampled residual with N steps of contact guidance
-(`dcmotion.diffusion.guidance`; default: the model's).
+`--contact-guidance N[:W=V,...]` refines every sampled residual with N steps of contact guidance
+and any weights given by name (`dcmotion.diffusion.guidance.parse_guidance`; default: the
+model's).
 """
 
 from __future__ import annotations
@@ -103,12 +104,13 @@ def make_rungs(
     diffusion_steps: int | None,
     diffusion_guidance: float | None,
     sampler: dict | None = None,
-    contact_steps: int | None = None,
+    contact=None,
 ):
     """{rung: generate(captions, lengths, seed, sources) -> (features, joints)}; `sampler`:
     the token sampler's settings (guidance, steps, temperature, topk) for the generated rungs;
-    `contact_steps`: contact guidance on every sampled residual (None: the model's default)."""
-    from dcmotion.diffusion.guidance import ContactGuidance, guide_residual
+    `contact`: contact guidance on every sampled residual, steps or a `ContactGuidance` (None:
+    the model's default)."""
+    from dcmotion.diffusion.guidance import guide_residual
     from dcmotion.diffusion.schedule import ddim_sample
     from dcmotion.motion import features_to_joints, rigid_features
     from dcmotion.pipelines import TextToMotion
@@ -122,7 +124,7 @@ def make_rungs(
     if pipe.diffusion is not None and guidance is None:
         guidance = pipe.diffusion.config.noise.sampling_guidance
     if pipe.diffusion is not None and pipe.diffusion.config.target == "residual":
-        contact_steps = pipe.resolve_contact_steps(contact_steps)
+        contact = pipe.resolve_contact_guidance(contact)
 
     def encode(sources, lengths):
         width = max(lengths)
@@ -173,8 +175,8 @@ def make_rungs(
             )
             * d.target_std
         )
-        if contact_steps:
-            r = guide_residual(tok, enc.tokens, frames, r, ContactGuidance(steps=contact_steps))
+        if contact is not None and contact.steps:
+            r = guide_residual(tok, enc.tokens, frames, r, contact)
         return finish(tok.decode_tokens(enc.tokens, frames, r), lengths)
 
     def generated(model):
@@ -185,7 +187,7 @@ def make_rungs(
                 seed=seed,
                 diffusion_steps=diffusion_steps,
                 diffusion_guidance=guidance if model.diffusion is not None else None,
-                **({"contact_guidance": contact_steps} if model.has_residual else {}),
+                **({"contact_guidance": contact} if model.has_residual else {}),
                 **(sampler or {}),
             )
             return out.features, out.joints
@@ -257,10 +259,10 @@ def main() -> None:
     parser.add_argument("--residual-scale", type=float, default=1.0)
     parser.add_argument(
         "--contact-guidance",
-        type=int,
         default=None,
-        metavar="N",
-        help="contact-guidance steps on each sampled residual (default: the model's)",
+        metavar="N[:W=V,...]",
+        help="contact-guidance steps on each sampled residual, and any weights by name, e.g. "
+        "10:bones=0 (default: the model's)",
     )
     parser.add_argument("--rungs", nargs="*", default=None, help=f"a subset of {list(RUNGS)}")
     parser.add_argument("--threads", type=int, default=1)
@@ -287,9 +289,15 @@ def main() -> None:
         for k in ("guidance", "steps", "temperature", "topk")
         if getattr(args, k) is not None
     }
-    rungs = make_rungs(
-        pipe, args.diffusion_steps, args.diffusion_guidance, sampler, args.contact_guidance
-    )
+    contact = None
+    if args.contact_guidance is not None:
+        from dcmotion.diffusion.guidance import parse_guidance
+
+        try:
+            contact = parse_guidance(args.contact_guidance)
+        except ValueError as error:
+            parser.error(str(error))
+    rungs = make_rungs(pipe, args.diffusion_steps, args.diffusion_guidance, sampler, contact)
     if args.tokenizer is not None:  # the model's generator and diffusion fit its own codebook
         rungs = {k: v for k, v in rungs.items() if k in TOKENIZER_RUNGS}
     if args.rungs:

@@ -166,7 +166,7 @@ def evaluate_part(options: dict, only: list[int] | None) -> dict:
             diffusion_steps = noise.sampling_steps if diffusion_steps is None else diffusion_steps
             if diffusion_guidance is None:
                 diffusion_guidance = noise.sampling_guidance
-        contact = pipe.resolve_contact_steps(contact)  # the model's default when not given
+        contact = pipe.resolve_contact_guidance(contact).steps  # the model's default when not given
 
         def generate(captions, lengths, seed):
             out = pipe(

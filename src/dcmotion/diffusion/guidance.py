@@ -71,6 +71,33 @@ class ContactGuidance:
                 raise ValueError(f"contact guidance {name} must be finite, got {value!r}")
 
 
+def parse_guidance(text: str) -> ContactGuidance:
+    """'10' or '10:bones=3,root=1' (steps, then any weights by field name) -> ContactGuidance;
+    ValueError naming the part that is not one."""
+    steps, _, rest = str(text).partition(":")
+    fields: dict[str, float] = {}
+    for item in filter(None, rest.split(",")):
+        name, _, value = item.partition("=")
+        if name not in ContactGuidance.__dataclass_fields__ or name == "steps":
+            weights = [f for f in ContactGuidance.__dataclass_fields__ if f != "steps"]
+            raise ValueError(
+                f"contact guidance {text!r}: unknown weight {name!r}; one of {weights}"
+            )
+        try:
+            fields[name] = float(value)
+        except ValueError:
+            raise ValueError(
+                f"contact guidance {text!r}: {name}={value!r} is not a number"
+            ) from None
+    try:
+        count = int(steps)
+    except ValueError:
+        raise ValueError(f"contact guidance {text!r}: steps {steps!r} is not an integer") from None
+    setting = ContactGuidance(steps=count, **fields)
+    setting.validate()
+    return setting
+
+
 def planted_pairs(tokenizer, decoded: Tensor, lengths: Tensor) -> Tensor:
     """(B, T-1, 4) bool: frame pair (t, t+1) of foot joint k is planted in the decoded motion.
 

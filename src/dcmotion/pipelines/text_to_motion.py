@@ -32,6 +32,7 @@ folders is `dcmotion.pipelines.folders`' job.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from contextlib import contextmanager
@@ -42,6 +43,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from dcmotion.diffusion.guidance import ContactGuidance
 from dcmotion.generators.transformer import GUIDANCE_MAX
 from dcmotion.motion.skeleton import get_skeleton
 from dcmotion.pipelines.folders import PIPELINE_FILE, PipelineError, inside_folder, resolve_stages
@@ -365,30 +367,42 @@ class TextToMotion:
         """Whether the diffusion samples a residual to the tokens (contact guidance refines it)."""
         return self.diffusion is not None and self.diffusion.config.target == "residual"
 
-    def resolve_contact_steps(self, steps: int | None) -> int:
-        """The contact-guidance steps to run: `steps`, or the model's default when None."""
+    def resolve_contact_guidance(self, guidance=None):
+        """The contact guidance to run, `ContactGuidance` (dcmotion.diffusion.guidance): from
+        a number of steps with the default weights, from a `ContactGuidance` as given, or the
+        model's default (`noise.sampling_contact_steps`) when None. PipelineError for a bad
+        value, or for steps > 0 on a model with no sampled residual."""
         from dcmotion.diffusion.guidance import MAX_STEPS
 
-        if steps is None:
-            return self.diffusion.config.noise.sampling_contact_steps if self.has_residual else 0
-        if isinstance(steps, bool) or not isinstance(steps, int | np.integer):
+        if guidance is None:
+            steps = self.diffusion.config.noise.sampling_contact_steps if self.has_residual else 0
+            return ContactGuidance(steps=steps)
+        if isinstance(guidance, ContactGuidance):
+            try:
+                guidance.validate()
+            except ValueError as error:
+                raise PipelineError(str(error)) from None
+        elif isinstance(guidance, bool) or not isinstance(guidance, int | np.integer):
             raise PipelineError(
-                f"contact guidance {steps!r}: expected an integer in [0, {MAX_STEPS}]"
+                f"contact guidance {guidance!r}: expected an integer in [0, {MAX_STEPS}]"
             )
-        if not 0 <= steps <= MAX_STEPS:
+        elif not 0 <= guidance <= MAX_STEPS:
             raise PipelineError(
-                f"contact guidance {steps}: expected an integer in [0, {MAX_STEPS}]"
+                f"contact guidance {guidance}: expected an integer in [0, {MAX_STEPS}]"
             )
-        if steps and not self.has_residual:
+        else:
+            guidance = ContactGuidance(steps=int(guidance))
+        if guidance.steps and not self.has_residual:
             raise PipelineError(
-                f"contact guidance {steps}: it refines a sampled residual, and this model has "
+                f"contact guidance {guidance.steps}: it refines a sampled residual, and this "
+                "model has "
                 + (
                     "no diffusion"
                     if self.diffusion is None
                     else f"none (its diffusion samples the {self.diffusion.config.target})"
                 )
             )
-        return int(steps)
+        return guidance
 
     @torch.no_grad()
     def generate(
@@ -405,7 +419,7 @@ class TextToMotion:
         diffusion_guidance: float | None = None,
         length_mode: Literal["sample", "argmax"] = "sample",
         foot_cleanup: bool = False,
-        contact_guidance: int | None = None,
+        contact_guidance: int | ContactGuidance | None = None,
         samples: int | list[int] | None = None,
         compiled: bool = False,
     ) -> MotionBatch:
@@ -431,8 +445,9 @@ class TextToMotion:
             contact_guidance: gradient steps that refine the sampled residual so that the feet
                 the decoded motion marks as planted hold, keeping the root's path
                 (`dcmotion.diffusion.guidance`; None: the model's default,
-                `noise.sampling_contact_steps`, 0 unless the bundle sets its own; 0: off).
-                Only a residual diffusion has a residual to refine.
+                `noise.sampling_contact_steps`, 0 unless the bundle sets its own; 0: off), or
+                a `ContactGuidance` with its own weights. Only a residual diffusion has a
+                residual to refine.
             foot_cleanup: move the root so that feet the motion marks as planted do not slide
                 (`dcmotion.motion.contact.remove_foot_sliding`; the pose is unchanged, the
                 distance travelled can shrink: docs/diffusion.md, "Sliding feet").
@@ -504,7 +519,7 @@ class TextToMotion:
 
         if self.diffusion is not None and diffusion_guidance is None:  # the model's default
             diffusion_guidance = self.diffusion.config.noise.sampling_guidance
-        contact_guidance = self.resolve_contact_steps(contact_guidance)
+        contact = self.resolve_contact_guidance(contact_guidance)
         tokens = prototype = None
         # a diffusion of z or x without structure needs no tokens (full-latent / raw-motion)
         needs_tokens = (
@@ -580,8 +595,8 @@ class TextToMotion:
         # rounding shows as frame-to-frame noise in the joints (docs/performance.md)
         with torch.autocast(self.device.type, enabled=False):
             with timer("decode"):
-                if residual is not None and contact_guidance:
-                    from dcmotion.diffusion.guidance import ContactGuidance, guide_residual
+                if residual is not None and contact.steps:
+                    from dcmotion.diffusion.guidance import guide_residual
 
                     with timer("contact"):
                         residual = guide_residual(
@@ -589,7 +604,7 @@ class TextToMotion:
                             tokens,
                             frames_dev,
                             residual.float(),
-                            ContactGuidance(steps=contact_guidance),
+                            contact,
                         )
                 if residual is not None:  # z^ = z_q^ + r^ / s (the tokenizer's own composition)
                     features_norm = self.tokenizer.decode_tokens(
@@ -626,7 +641,9 @@ class TextToMotion:
             diffusion_guidance=diffusion_guidance if self.diffusion else None,
             length_mode=length_mode if lengths is None else "given",
             foot_cleanup=bool(foot_cleanup),
-            contact_guidance=contact_guidance,
+            contact_guidance=contact.steps
+            if contact == ContactGuidance(steps=contact.steps)
+            else dataclasses.asdict(contact),
             compiled=bool(compiled),
         )
         return MotionBatch(
