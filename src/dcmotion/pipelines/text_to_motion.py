@@ -43,7 +43,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from dcmotion.diffusion.guidance import ContactGuidance
+from dcmotion.diffusion.guidance import MAX_STEPS, ContactGuidance, guide_residual
 from dcmotion.generators.transformer import GUIDANCE_MAX
 from dcmotion.motion.skeleton import get_skeleton
 from dcmotion.pipelines.folders import PIPELINE_FILE, PipelineError, inside_folder, resolve_stages
@@ -372,8 +372,6 @@ class TextToMotion:
         a number of steps with the default weights, from a `ContactGuidance` as given, or the
         model's default (`noise.sampling_contact_steps`) when None. PipelineError for a bad
         value, or for steps > 0 on a model with no sampled residual."""
-        from dcmotion.diffusion.guidance import MAX_STEPS
-
         if guidance is None:
             steps = self.diffusion.config.noise.sampling_contact_steps if self.has_residual else 0
             return ContactGuidance(steps=steps)
@@ -594,18 +592,12 @@ class TextToMotion:
         # the decoder and what follows run in float32 (a few ms): under bfloat16 autocast their
         # rounding shows as frame-to-frame noise in the joints (docs/performance.md)
         with torch.autocast(self.device.type, enabled=False):
+            if residual is not None and contact.steps:
+                with timer("contact"):  # the decoder in float32, as below
+                    residual = guide_residual(
+                        self.tokenizer, tokens, frames_dev, residual.float(), contact
+                    )
             with timer("decode"):
-                if residual is not None and contact.steps:
-                    from dcmotion.diffusion.guidance import guide_residual
-
-                    with timer("contact"):
-                        residual = guide_residual(
-                            self.tokenizer,
-                            tokens,
-                            frames_dev,
-                            residual.float(),
-                            contact,
-                        )
                 if residual is not None:  # z^ = z_q^ + r^ / s (the tokenizer's own composition)
                     features_norm = self.tokenizer.decode_tokens(
                         tokens, frames_dev, residual.float()
